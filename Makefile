@@ -1,0 +1,84 @@
+# junction — set-up, the reference experiment, and the test suite.
+#
+#   make setup   venv + Python client (editable, with dev tools) + release build of the workspace
+#   make main    set-up, then the reference experiment
+#   make test    set-up, then the whole test suite (what CI runs: .ci/run)
+#   make bench   simulator throughput (placeholder)
+
+SHELL := bash
+.SHELLFLAGS := -euo pipefail -c
+.DEFAULT_GOAL := help
+.DELETE_ON_ERROR:
+MAKEFLAGS += --no-builtin-rules
+
+PYTHON ?= python3
+VENV := .venv
+VPY := $(VENV)/bin/python
+STAMP := $(VENV)/.stamp
+PYPROJECT := clients/python/pyproject.toml
+# pip >= 21.3 installs pyproject-only packages in editable mode (PEP 660).
+PIP_MIN_MAJOR := 22
+
+JUNCTION := target/release/junction
+
+# The reference experiment run by `make main` (one line; change it here).
+MAIN_CMD ?= $(JUNCTION) simulate --scenario t-junction-left --episodes 200 --policy random --seed 1
+
+.PHONY: help setup venv rust-tools build main test bench
+
+help:
+	@echo "make main    # set-up on a fresh machine, then the reference experiment"
+	@echo "make test    # set-up, then the whole test suite (what CI runs)"
+	@echo "make setup   # only the set-up (venv, Python client, release build)"
+	@echo "make bench   # simulator throughput (placeholder)"
+
+setup: venv rust-tools build
+
+# Create the venv when it is missing or broken; (re)install the Python client when the stamp is
+# missing or older than its pyproject.toml.
+venv:
+	@if ! $(VPY) -c 'import sys' >/dev/null 2>&1; then \
+	  echo "setup: creating $(VENV) with $$(command -v $(PYTHON))"; \
+	  rm -rf $(VENV); \
+	  if ! $(PYTHON) -m venv $(VENV); then \
+	    echo "setup: '$(PYTHON) -m venv' failed; install Python >= 3.10 with the venv module" \
+	         "(on Debian: apt-get install python3-venv)" >&2; \
+	    exit 1; \
+	  fi; \
+	fi
+	@if [ -f $(STAMP) ] && [ ! $(PYPROJECT) -nt $(STAMP) ]; then \
+	  echo "setup: Python client is current ($(STAMP))"; \
+	else \
+	  if ! $(VPY) -c 'import sys, pip; sys.exit(int(pip.__version__.split(".")[0]) < $(PIP_MIN_MAJOR))' \
+	       >/dev/null 2>&1; then \
+	    echo "setup: upgrading pip"; \
+	    $(VPY) -m pip install --progress-bar off --upgrade pip; \
+	  fi; \
+	  echo "setup: installing clients/python[dev] (editable)"; \
+	  $(VPY) -m pip install --progress-bar off -e 'clients/python[dev]'; \
+	  touch $(STAMP); \
+	fi
+
+# clippy and rustfmt are needed by `make test`.
+rust-tools:
+	@if ! cargo clippy --version >/dev/null 2>&1 || ! cargo fmt --version >/dev/null 2>&1; then \
+	  echo "setup: adding rustup components clippy and rustfmt"; \
+	  rustup component add clippy rustfmt; \
+	fi
+
+build:
+	cargo build --release --workspace --bins
+
+main: setup
+	$(MAIN_CMD)
+
+test: setup
+	cargo fmt --all -- --check
+	cargo clippy --workspace --all-targets --release -- -D warnings
+	cargo test --workspace --release
+	$(VENV)/bin/ruff check clients/python tests
+	$(VENV)/bin/ruff format --check clients/python tests
+	$(VENV)/bin/pytest -q tests clients/python/tests
+
+bench: setup
+	$(JUNCTION) bench --sim-only

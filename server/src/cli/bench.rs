@@ -1,0 +1,95 @@
+//! `junction bench`: in-process steps per second on one core.
+
+use anyhow::Result;
+use junction::scenario::Scenario;
+use junction::sim::world_for;
+use std::time::Instant;
+
+#[derive(clap::Args)]
+pub struct BenchArgs {
+    #[arg(long, default_value = "t-junction-left")]
+    scenario: String,
+    /// Densities to measure (comma separated); default the paper's sweep.
+    #[arg(long, value_delimiter = ',', default_value = "0.05,0.1,0.2,0.3")]
+    densities: Vec<f64>,
+    /// Seconds of measurement per density (after one second of warm-up).
+    #[arg(long, default_value_t = 3.0)]
+    seconds: f64,
+    /// Measure world steps only (traffic, egos, truth), not the full env step.
+    #[arg(long)]
+    sim_only: bool,
+    /// Independent worlds stepped round-robin (as a server handle would).
+    #[arg(long, default_value_t = 1)]
+    envs: usize,
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(serde::Serialize)]
+struct Row {
+    density: f64,
+    steps: u64,
+    seconds: f64,
+    steps_per_second: f64,
+    mean_vehicles: f64,
+}
+
+pub fn run(a: BenchArgs) -> Result<()> {
+    let base = Scenario::load(&a.scenario)?;
+    let mut rows = Vec::new();
+    for &density in &a.densities {
+        let mut o = toml::Table::new();
+        o.insert("traffic.density".into(), toml::Value::Float(density));
+        let sc = base.with_overrides(o)?;
+        let mut worlds: Vec<_> = (0..a.envs.max(1)).map(|i| world_for(sc.clone(), i as u64)).collect();
+        // Episodes of warm-up plus a trial's worth of steps, then a fresh seed (as training does).
+        let episode_steps = ((sc.time.warmup / sc.time.dt) as u64 + sc.time.decision_steps as u64).max(1);
+        let mut seed = worlds.len() as u64;
+        let mut run_for = |secs: f64, count: bool| {
+            let t0 = Instant::now();
+            let (mut steps, mut vehicles) = (0u64, 0u64);
+            while t0.elapsed().as_secs_f64() < secs {
+                for _ in 0..256 {
+                    for w in worlds.iter_mut() {
+                        if w.step >= episode_steps {
+                            w.reset(seed);
+                            seed += 1;
+                        }
+                        w.step();
+                        vehicles += w.vehicle_count() as u64;
+                    }
+                    steps += worlds.len() as u64;
+                }
+            }
+            let dt = t0.elapsed().as_secs_f64();
+            (steps, dt, if count { vehicles as f64 / steps.max(1) as f64 } else { 0.0 })
+        };
+        run_for(1.0_f64.min(a.seconds), false);
+        let (steps, secs, mean_vehicles) = run_for(a.seconds, true);
+        let row = Row { density, steps, seconds: secs, steps_per_second: steps as f64 / secs, mean_vehicles };
+        if !a.json {
+            println!(
+                "density {:>5}: {:>12.0} world steps/s on one core ({} steps in {:.2} s, {:.1} vehicles on the road on average)",
+                row.density, row.steps_per_second, row.steps, row.seconds, row.mean_vehicles
+            );
+        }
+        rows.push(row);
+    }
+    if !a.sim_only {
+        eprintln!("note: only --sim-only exists until the env stage lands; figures above are world steps");
+    }
+    if a.json {
+        let at_01 = rows.iter().find(|r| (r.density - 0.1).abs() < 1e-12).or(rows.first());
+        println!(
+            "{}",
+            serde_json::json!({
+                "scenario": a.scenario,
+                "sim_only": a.sim_only,
+                "envs": a.envs,
+                "env_steps_per_second": at_01.map(|r| r.steps_per_second),
+                "rows": rows,
+            })
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,112 @@
+//! Range checks: every violation names its key, its value and the allowed range.
+
+use super::{Layout, Route, Scenario, ScenarioError};
+
+struct Check(Vec<String>);
+
+impl Check {
+    fn range(&mut self, key: &str, v: f64, lo: f64, hi: f64, unit: &str) {
+        if !(v.is_finite() && v >= lo && v <= hi) {
+            self.0.push(format!("{key} = {v}: must be in [{lo}, {hi}]{unit}"));
+        }
+    }
+    fn positive(&mut self, key: &str, v: f64, hi: f64, unit: &str) {
+        if !(v.is_finite() && v > 0.0 && v <= hi) {
+            self.0.push(format!("{key} = {v}: must be in (0, {hi}]{unit}"));
+        }
+    }
+    fn fail(&mut self, msg: String) {
+        self.0.push(msg);
+    }
+}
+
+pub(super) fn validate(s: &Scenario) -> Result<(), ScenarioError> {
+    let mut c = Check(Vec::new());
+    let t = &s.time;
+    c.positive("time.dt", t.dt, 1.0, " s");
+    if !(1..=100_000).contains(&t.decision_steps) {
+        c.fail(format!("time.decision_steps = {}: must be in [1, 100000]", t.decision_steps));
+    }
+    c.range("time.warmup", t.warmup, 0.0, 3600.0, " s");
+
+    let r = &s.road;
+    c.positive("road.lane_width", r.lane_width, 10.0, " m");
+    c.range("road.arm_length", r.arm_length, 20.0, 5000.0, " m");
+    c.positive("road.speed_limit", r.speed_limit, 70.0, " m/s");
+    c.range("road.approach_length", r.approach_length, 1.0, 500.0, " m");
+    c.range("road.exit_length", r.exit_length, 1.0, 500.0, " m");
+
+    let tr = &s.traffic;
+    let max_density = if t.dt > 0.0 { 1.0 / t.dt } else { f64::INFINITY };
+    c.range("traffic.density", tr.density, 0.0, max_density, " vehicles/s per lane (at most one per step)");
+    c.positive("traffic.length", tr.length, 30.0, " m");
+    c.positive("traffic.width", tr.width, r.lane_width.max(0.0), " m (at most road.lane_width)");
+    c.range("traffic.depart_speed_factor", tr.depart_speed_factor, 0.0, 1.0, "");
+    let i = &tr.idm;
+    c.positive("traffic.idm.accel", i.accel, 20.0, " m/s²");
+    c.positive("traffic.idm.decel", i.decel, 20.0, " m/s²");
+    c.range(
+        "traffic.idm.emergency_decel",
+        i.emergency_decel,
+        i.decel.max(0.0),
+        50.0,
+        " m/s² (at least traffic.idm.decel)",
+    );
+    c.positive("traffic.idm.tau", i.tau, 10.0, " s");
+    c.range("traffic.idm.min_gap", i.min_gap, 0.0, 20.0, " m");
+    c.positive("traffic.idm.delta", i.delta, 20.0, "");
+    c.positive("traffic.idm.stepping", i.stepping, 10.0, " s");
+    let f = &tr.speed_factor;
+    c.positive("traffic.speed_factor.min", f.min, 5.0, "");
+    c.range("traffic.speed_factor.max", f.max, f.min.max(0.0), 5.0, " (at least traffic.speed_factor.min)");
+    c.range("traffic.speed_factor.mean", f.mean, f.min.max(0.0), f.max.max(0.0), " (between min and max)");
+    c.range("traffic.speed_factor.dev", f.dev, 0.0, 2.0, "");
+    c.range("traffic.imperfection", tr.imperfection, 0.0, 1.0, "");
+    c.range("traffic.brake_light.base", tr.brake_light.base, 0.0, 10.0, "");
+    c.range("traffic.brake_light.per_speed", tr.brake_light.per_speed, 0.0, 10.0, "");
+
+    if s.ego.is_empty() {
+        c.fail("ego: a scenario needs at least one [[ego]]".into());
+    }
+    if s.ego.len() > 16 {
+        c.fail(format!("ego: {} egos, at most 16 are supported", s.ego.len()));
+    }
+    for (n, e) in s.ego.iter().enumerate() {
+        let k = |f: &str| format!("ego[{n}].{f}");
+        if e.name.is_empty() || s.ego[..n].iter().any(|o| o.name == e.name) {
+            c.fail(format!("{} = '{}': must be non-empty and unique", k("name"), e.name));
+        }
+        let needs_north = matches!(e.route, Route::NorthLeft | Route::NorthRight | Route::WestLeft);
+        if needs_north && s.road.layout != Layout::FourWay {
+            c.fail(format!("{}: route {:?} needs road.layout = \"four-way\"", k("route"), e.route));
+        }
+        c.positive(&k("length"), e.length, 30.0, " m");
+        c.positive(&k("width"), e.width, r.lane_width.max(0.0), " m (at most road.lane_width)");
+        c.range(
+            &k("stop_gap"),
+            e.stop_gap,
+            0.0,
+            (r.approach_length - e.length).max(0.0),
+            " m (the ego must fit on its approach)",
+        );
+        c.positive(
+            &k("target_speed"),
+            e.target_speed,
+            r.speed_limit.max(0.0),
+            " m/s (at most road.speed_limit)",
+        );
+        if !(1..=8).contains(&e.go_accels.len()) {
+            c.fail(format!("{}: {} entries, must have 1 to 8", k("go_accels"), e.go_accels.len()));
+        }
+        for (j, a) in e.go_accels.iter().enumerate() {
+            c.positive(&format!("{}[{j}]", k("go_accels")), *a, 10.0, " m/s²");
+        }
+    }
+    c.positive("metrics.distance_cap", s.metrics.distance_cap, 1000.0, " m");
+
+    if c.0.is_empty() {
+        Ok(())
+    } else {
+        Err(ScenarioError::Invalid(c.0))
+    }
+}

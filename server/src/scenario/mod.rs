@@ -1,0 +1,250 @@
+//! Scenarios: every number the simulator uses, read from TOML and validated.
+//!
+//! A scenario file either lists every field or names a built-in scenario to start from with
+//! `extends = "NAME"` and overrides what differs. Field documentation: `docs/scenarios.md`.
+
+mod builtin;
+mod check;
+
+pub use builtin::{builtin, builtin_names, BUILTIN};
+
+use crate::world::idm::IdmParams;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ScenarioError {
+    #[error("unknown scenario '{name}' (built-in: {known}; or give a path to a .toml file)")]
+    Unknown { name: String, known: String },
+    #[error("cannot read scenario file {path}: {source}")]
+    Io { path: String, source: std::io::Error },
+    #[error("scenario is not valid TOML: {0}")]
+    Syntax(String),
+    #[error("scenario key '{key}': {message}")]
+    Field { key: String, message: String },
+    #[error("scenario is invalid:\n  {}", .0.join("\n  "))]
+    Invalid(Vec<String>),
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Scenario {
+    pub name: String,
+    pub description: String,
+    pub time: TimeSpec,
+    pub road: RoadSpec,
+    pub traffic: TrafficSpec,
+    pub ego: Vec<EgoSpec>,
+    pub metrics: MetricsSpec,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TimeSpec {
+    /// Simulation step, s.
+    pub dt: f64,
+    /// Decision steps per trial, counted from the first offered go.
+    pub decision_steps: u32,
+    /// Traffic simulated before a trial so the road reaches its steady state, s.
+    pub warmup: f64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Layout {
+    /// Main road east–west, one minor stem to the south.
+    TJunction,
+    /// Main road east–west, minor stems to the south and the north.
+    FourWay,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RoadSpec {
+    pub layout: Layout,
+    /// Width of every lane, m (one lane per direction).
+    pub lane_width: f64,
+    /// Length of each main-road arm from the junction centre, m.
+    pub arm_length: f64,
+    /// Speed limit of the main road, m/s.
+    pub speed_limit: f64,
+    /// Length of an ego path before the junction box, m.
+    pub approach_length: f64,
+    /// Length of an ego path after its turn, m.
+    pub exit_length: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrafficSpec {
+    /// Emission probability per second per main-road lane.
+    pub density: f64,
+    pub length: f64,
+    pub width: f64,
+    /// Insertion speed as a fraction of the vehicle's desired speed.
+    pub depart_speed_factor: f64,
+    pub idm: IdmParams,
+    pub speed_factor: SpeedFactorSpec,
+    /// Krauss-style dawdling σ (SUMO's dawdle2); 0 gives SUMO's deterministic IDM.
+    pub imperfection: f64,
+    pub brake_light: BrakeLightSpec,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SpeedFactorSpec {
+    pub mean: f64,
+    pub dev: f64,
+    pub min: f64,
+    pub max: f64,
+}
+
+/// A vehicle brakes in a step when its speed drops by more than
+/// `dt·(base + per_speed·v)·v`, or (with `when_stopped`) when it stands still.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BrakeLightSpec {
+    pub base: f64,
+    pub per_speed: f64,
+    pub when_stopped: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Route {
+    /// From the south stem, left across the eastbound lane into the westbound lane.
+    SouthLeft,
+    /// From the south stem, right into the eastbound lane.
+    SouthRight,
+    /// From the north stem (four-way only), left into the eastbound lane.
+    NorthLeft,
+    /// From the north stem (four-way only), right into the westbound lane.
+    NorthRight,
+    /// Westbound on the main road, left into the south stem.
+    EastLeft,
+    /// Eastbound on the main road, left into the north stem (four-way only).
+    WestLeft,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EgoSpec {
+    pub name: String,
+    pub route: Route,
+    pub length: f64,
+    pub width: f64,
+    /// Distance from the stop line back to the junction box edge, m.
+    pub stop_gap: f64,
+    /// Speed held once reached through and after the turn, m/s.
+    pub target_speed: f64,
+    /// Accelerations of the go actions, m/s² (action 0 is wait).
+    pub go_accels: Vec<f64>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MetricsSpec {
+    /// Gaps larger than this are reported as this, m.
+    pub distance_cap: f64,
+}
+
+impl Scenario {
+    /// A built-in scenario by name, or a TOML file by path.
+    pub fn load(name_or_path: &str) -> Result<Self, ScenarioError> {
+        if let Some(text) = builtin(name_or_path) {
+            return Self::from_toml(text);
+        }
+        let path = Path::new(name_or_path);
+        if path.extension().is_some_and(|e| e == "toml") || path.exists() {
+            let text = std::fs::read_to_string(path)
+                .map_err(|source| ScenarioError::Io { path: name_or_path.to_string(), source })?;
+            return Self::from_toml(&text);
+        }
+        Err(ScenarioError::Unknown {
+            name: name_or_path.to_string(),
+            known: builtin_names().collect::<Vec<_>>().join(", "),
+        })
+    }
+
+    /// Parses a scenario from TOML text, resolving `extends`, and validates it.
+    pub fn from_toml(text: &str) -> Result<Self, ScenarioError> {
+        let table: toml::Table = text
+            .parse()
+            .map_err(|e: toml::de::Error| ScenarioError::Syntax(e.to_string().trim_end().to_string()))?;
+        Self::from_table(table)
+    }
+
+    /// Builds a scenario from a parsed table, resolving `extends`, and validates it.
+    pub fn from_table(mut table: toml::Table) -> Result<Self, ScenarioError> {
+        if let Some(base) = table.remove("extends") {
+            let base_name = base.as_str().ok_or_else(|| ScenarioError::Field {
+                key: "extends".into(),
+                message: "must be the name of a built-in scenario (a string)".into(),
+            })?;
+            let text = builtin(base_name).ok_or_else(|| ScenarioError::Field {
+                key: "extends".into(),
+                message: format!(
+                    "unknown built-in scenario '{base_name}' (built-in: {})",
+                    builtin_names().collect::<Vec<_>>().join(", ")
+                ),
+            })?;
+            let mut merged: toml::Table =
+                text.parse().map_err(|e: toml::de::Error| ScenarioError::Syntax(e.to_string()))?;
+            merged.remove("extends");
+            merge(&mut merged, table);
+            table = merged;
+        }
+        let scenario: Scenario =
+            serde_path_to_error::deserialize(toml::Value::Table(table)).map_err(|e| {
+                ScenarioError::Field { key: e.path().to_string(), message: e.inner().to_string() }
+            })?;
+        scenario.validate()?;
+        Ok(scenario)
+    }
+
+    /// Applies overrides given as dotted keys (`traffic.density = 0.2`) and re-validates.
+    pub fn with_overrides(&self, overrides: toml::Table) -> Result<Self, ScenarioError> {
+        let mut table = toml::Table::try_from(self).map_err(|e| ScenarioError::Syntax(e.to_string()))?;
+        for (key, value) in overrides {
+            let mut nested = toml::Table::new();
+            insert_dotted(&mut nested, &key, value);
+            merge(&mut table, nested);
+        }
+        Self::from_table(table)
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).unwrap_or_default()
+    }
+
+    pub fn validate(&self) -> Result<(), ScenarioError> {
+        check::validate(self)
+    }
+}
+
+/// Deep-merges `over` into `base`: tables merge key by key, everything else replaces.
+fn merge(base: &mut toml::Table, over: toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
+}
+
+fn insert_dotted(table: &mut toml::Table, key: &str, value: toml::Value) {
+    match key.split_once('.') {
+        None => {
+            table.insert(key.to_string(), value);
+        }
+        Some((head, rest)) => {
+            let entry =
+                table.entry(head.to_string()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
+            if let toml::Value::Table(t) = entry {
+                insert_dotted(t, rest, value);
+            }
+        }
+    }
+}

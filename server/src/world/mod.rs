@@ -1,0 +1,224 @@
+//! The world: the truth of the traffic scene, stepped in a fixed order over plain data.
+//!
+//! Step order (all updates read the previous step's state):
+//! 1. each lane sees the egos on it as obstacles;
+//! 2. traffic: IDM + imperfection + SUMO bounds, brake lights;
+//! 3. egos move along their paths;
+//! 4. emission and insertion at lane starts, removal past lane ends;
+//! 5. truth: collisions and footprint gaps between every ego and every vehicle.
+
+pub mod ego;
+pub mod footprint;
+pub mod geometry;
+pub mod idm;
+pub mod rng;
+pub mod road;
+pub mod traffic;
+
+use crate::scenario::Scenario;
+use ego::Ego;
+use footprint::Footprint;
+use idm::Idm;
+use rand_chacha::ChaCha8Rng;
+use rng::Stream;
+use road::{EgoId, Road};
+use std::sync::Arc;
+use traffic::{emits, Insertion, LaneTraffic, Obstacle, TrafficModel};
+
+/// Lane-independent constants derived from the scenario once.
+#[derive(Debug, Clone)]
+pub struct WorldParams {
+    pub dt: f64,
+    pub idm: Idm,
+    pub insertion: Insertion,
+    pub emit_per_step: f64,
+}
+
+impl WorldParams {
+    pub fn new(sc: &Scenario) -> Self {
+        let t = &sc.traffic;
+        Self {
+            dt: sc.time.dt,
+            idm: Idm::new(t.idm, sc.time.dt),
+            insertion: Insertion::new(
+                t.length,
+                sc.road.speed_limit,
+                t.depart_speed_factor,
+                t.idm.min_gap,
+                t.idm.tau,
+                t.speed_factor,
+            ),
+            emit_per_step: t.density * sc.time.dt,
+        }
+    }
+}
+
+/// What is true about one ego after a step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EgoTruth {
+    /// Its footprint overlaps a traffic vehicle's or another ego's.
+    pub collided: bool,
+    /// Smallest footprint gap to any traffic vehicle, capped at `metrics.distance_cap`.
+    pub min_gap: f64,
+}
+
+/// The scene. `road` and `scenario` are shared between all worlds made from one scenario.
+#[derive(Debug, Clone)]
+pub struct World {
+    pub scenario: Arc<Scenario>,
+    pub road: Arc<Road>,
+    pub params: WorldParams,
+    pub seed: u64,
+    /// Steps simulated since reset.
+    pub step: u64,
+    pub lanes: Vec<LaneTraffic>,
+    pub egos: Vec<Ego>,
+    pub truth: Vec<EgoTruth>,
+    /// Traffic vehicles braking in the last step.
+    pub braking: u32,
+    emission_rng: Vec<ChaCha8Rng>,
+    factor_rng: Vec<ChaCha8Rng>,
+    next_id: u32,
+    /// Per-lane obstacle lists, reused every step.
+    obstacles: Vec<Vec<Obstacle>>,
+}
+
+impl World {
+    pub fn new(scenario: Arc<Scenario>, road: Arc<Road>, seed: u64) -> Self {
+        let n_lanes = road.lanes.len();
+        let n_egos = road.paths.len();
+        // Room for a jammed lane: vehicles of length + min gap bumper to bumper.
+        let cap = road.lanes.iter().map(|l| l.length).fold(0.0, f64::max)
+            / (scenario.traffic.length + scenario.traffic.idm.min_gap);
+        let mut w = Self {
+            params: WorldParams::new(&scenario),
+            seed,
+            step: 0,
+            lanes: (0..n_lanes).map(|_| LaneTraffic::with_capacity(cap.ceil() as usize + 1)).collect(),
+            egos: Vec::with_capacity(n_egos),
+            truth: Vec::with_capacity(n_egos),
+            braking: 0,
+            emission_rng: Vec::new(),
+            factor_rng: Vec::new(),
+            next_id: 0,
+            obstacles: (0..n_lanes).map(|_| Vec::with_capacity(n_egos)).collect(),
+            scenario,
+            road,
+        };
+        w.reset(seed);
+        w
+    }
+
+    /// A fresh scene for episode `seed`: empty road, egos at their stop lines. Reuses storage.
+    pub fn reset(&mut self, seed: u64) {
+        self.seed = seed;
+        self.step = 0;
+        self.braking = 0;
+        self.next_id = 0;
+        for l in &mut self.lanes {
+            l.vehicles.clear();
+            l.pending = 0;
+            l.clear_next_factor();
+        }
+        let n = self.road.lanes.len() as u16;
+        self.emission_rng = (0..n).map(|lane| Stream::Emission { lane }.rng(seed)).collect();
+        self.factor_rng = (0..n).map(|lane| Stream::SpeedFactor { lane }.rng(seed)).collect();
+        self.egos.clear();
+        self.truth.clear();
+        for (spec, path) in self.scenario.ego.iter().zip(&self.road.paths) {
+            self.egos.push(Ego::waiting(path.stop_s, spec.target_speed));
+            self.truth.push(EgoTruth { collided: false, min_gap: self.scenario.metrics.distance_cap });
+        }
+        self.update_truth();
+    }
+
+    /// Footprint of ego `i` now.
+    pub fn ego_footprint(&self, i: EgoId) -> Footprint {
+        self.road.paths[i.0 as usize].footprint(self.egos[i.0 as usize].s)
+    }
+
+    /// Advances the scene by one step.
+    pub fn step(&mut self) {
+        self.collect_obstacles();
+        let t = &self.scenario.traffic;
+        let model = TrafficModel {
+            idm: &self.params.idm,
+            length: t.length,
+            brake_light: &t.brake_light,
+            imperfection: t.imperfection,
+            seed: self.seed,
+            step: self.step,
+            dt: self.params.dt,
+        };
+        let mut braking = 0;
+        for (lane, obstacles) in self.lanes.iter_mut().zip(&self.obstacles) {
+            braking += lane.step(&model, obstacles);
+        }
+        self.braking = braking;
+        for e in &mut self.egos {
+            e.step(self.params.dt);
+        }
+        for (i, lane) in self.lanes.iter_mut().enumerate() {
+            if emits(&mut self.emission_rng[i], self.params.emit_per_step) {
+                lane.pending += 1;
+            }
+            lane.remove_finished(self.road.lanes[i].length, t.length);
+        }
+        self.step += 1;
+        self.collect_obstacles();
+        for (i, lane) in self.lanes.iter_mut().enumerate() {
+            lane.try_insert(
+                &self.params.insertion,
+                &mut self.factor_rng[i],
+                &mut self.next_id,
+                &self.obstacles[i],
+            );
+        }
+        self.update_truth();
+    }
+
+    /// For every lane, the egos whose footprints are on it, sorted by their rear on the lane.
+    fn collect_obstacles(&mut self) {
+        for (lane, obs) in self.road.lanes.iter().zip(self.obstacles.iter_mut()) {
+            obs.clear();
+            for (i, ego) in self.egos.iter().enumerate() {
+                let path = &self.road.paths[i];
+                let fp = path.footprint(ego.s);
+                if let Some((rear, _)) = lane.occupancy(&fp) {
+                    let heading = path.curve.pose(ego.s - path.length / 2.0).heading;
+                    let along = crate::world::geometry::Vec2::from_heading(heading).dot(lane.dir);
+                    obs.push(Obstacle { rear, speed: (ego.speed * along).max(0.0) });
+                }
+            }
+            obs.sort_by(|a, b| a.rear.total_cmp(&b.rear));
+        }
+    }
+
+    fn update_truth(&mut self) {
+        let cap = self.scenario.metrics.distance_cap;
+        let len = self.scenario.traffic.length;
+        let width = self.scenario.traffic.width;
+        for i in 0..self.egos.len() {
+            let fp = self.ego_footprint(EgoId(i as u16));
+            let mut gap = cap;
+            for (lane, traffic) in self.road.lanes.iter().zip(&self.lanes) {
+                for v in &traffic.vehicles {
+                    let other = Footprint::new(lane.vehicle_pose(v.pos, len), len, width);
+                    gap = gap.min(fp.gap_capped(&other, cap));
+                }
+            }
+            let mut collided = gap == 0.0;
+            for j in 0..self.egos.len() {
+                if j != i && fp.overlaps(&self.ego_footprint(EgoId(j as u16))) {
+                    collided = true;
+                }
+            }
+            self.truth[i] = EgoTruth { collided, min_gap: gap };
+        }
+    }
+
+    /// Number of traffic vehicles on the road.
+    pub fn vehicle_count(&self) -> usize {
+        self.lanes.iter().map(|l| l.vehicles.len()).sum()
+    }
+}

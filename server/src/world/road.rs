@@ -1,0 +1,262 @@
+//! The road network built from a scenario: main-road lanes, ego paths, and the conflict zones
+//! between them, all derived from the geometry.
+
+use super::footprint::Footprint;
+use super::geometry::{Curve, CurveBuilder, Pose, Vec2};
+use crate::scenario::{Route, Scenario};
+use std::f64::consts::{FRAC_PI_2, PI};
+
+/// Index of a main-road lane.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub struct LaneId(pub u16);
+
+/// Index of an ego (and of its path).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub struct EgoId(pub u16);
+
+/// A straight main-road lane carrying traffic; positions on it are arc lengths from its start.
+#[derive(Debug, Clone)]
+pub struct Lane {
+    pub id: LaneId,
+    pub name: &'static str,
+    pub curve: Curve,
+    pub start: Vec2,
+    pub dir: Vec2,
+    pub length: f64,
+    pub speed_limit: f64,
+    /// Arc length of the point nearest the junction centre.
+    pub centre_s: f64,
+    /// The strip traffic can occupy: the lane's length by the traffic width.
+    pub band: Footprint,
+}
+
+impl Lane {
+    fn straight(
+        id: u16,
+        name: &'static str,
+        start: Vec2,
+        heading: f64,
+        length: f64,
+        speed_limit: f64,
+        traffic_width: f64,
+    ) -> Self {
+        let curve = CurveBuilder::start(start, heading).line(length).build();
+        let dir = Vec2::from_heading(heading);
+        let centre_s = (Vec2::default() - start).dot(dir);
+        let band = Footprint::new(curve.pose(length / 2.0), length, traffic_width);
+        Self { id: LaneId(id), name, curve, start, dir, length, speed_limit, centre_s, band }
+    }
+
+    /// Arc length of a point along the lane (unclamped).
+    pub fn along(&self, p: Vec2) -> f64 {
+        (p - self.start).dot(self.dir)
+    }
+
+    /// The `[rear, front]` arc-length span a footprint covers on this lane, if it is on the lane.
+    pub fn occupancy(&self, fp: &Footprint) -> Option<(f64, f64)> {
+        if !fp.overlaps(&self.band) {
+            return None;
+        }
+        let mut lo = f64::INFINITY;
+        let mut hi = f64::NEG_INFINITY;
+        for c in fp.corners() {
+            let u = self.along(c);
+            lo = lo.min(u);
+            hi = hi.max(u);
+        }
+        Some((lo, hi))
+    }
+
+    /// Centre pose of a vehicle of `length` whose front bumper is at `front`.
+    pub fn vehicle_pose(&self, front: f64, length: f64) -> Pose {
+        let s = front - length / 2.0;
+        Pose { pos: self.start + self.dir.scale(s), heading: self.dir.y.atan2(self.dir.x) }
+    }
+}
+
+/// The stretch of an ego path on which the ego's footprint covers a lane.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LaneConflict {
+    pub lane: LaneId,
+    /// Front-bumper arc lengths on the ego path where the overlap begins and ends.
+    pub ego_enter: f64,
+    pub ego_exit: f64,
+    /// The span of the lane the ego covers while in the conflict.
+    pub lane_lo: f64,
+    pub lane_hi: f64,
+}
+
+/// The stretch of two ego paths on which their footprints can overlap.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PathConflict {
+    pub a: EgoId,
+    pub b: EgoId,
+    pub a_enter: f64,
+    pub a_exit: f64,
+    pub b_enter: f64,
+    pub b_exit: f64,
+}
+
+/// An ego's route through the junction.
+#[derive(Debug, Clone)]
+pub struct EgoPath {
+    pub route: Route,
+    pub curve: Curve,
+    pub length: f64,
+    pub width: f64,
+    /// Front-bumper arc length at the stop line, where the ego waits.
+    pub stop_s: f64,
+    /// Front-bumper arc length past which the ego has left every conflict zone.
+    pub clear_s: f64,
+    pub conflicts: Vec<LaneConflict>,
+}
+
+impl EgoPath {
+    /// Footprint of the ego whose front bumper is at arc length `s`.
+    pub fn footprint(&self, s: f64) -> Footprint {
+        Footprint::new(self.curve.pose(s - self.length / 2.0), self.length, self.width)
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct Road {
+    pub lanes: Vec<Lane>,
+    pub paths: Vec<EgoPath>,
+    pub path_conflicts: Vec<PathConflict>,
+    /// Half the side of the square junction box, m.
+    pub box_half: f64,
+}
+
+/// Resolution of the conflict-zone search along ego paths, m.
+const CONFLICT_STEP: f64 = 0.02;
+
+impl Road {
+    pub fn build(sc: &Scenario) -> Self {
+        let r = &sc.road;
+        let w = r.lane_width;
+        let a = r.arm_length;
+        let tw = sc.traffic.width;
+        // Main road along x, right-hand traffic: eastbound south of the centre line.
+        let lanes = vec![
+            Lane::straight(0, "eastbound", Vec2::new(-a, -w / 2.0), 0.0, 2.0 * a, r.speed_limit, tw),
+            Lane::straight(1, "westbound", Vec2::new(a, w / 2.0), PI, 2.0 * a, r.speed_limit, tw),
+        ];
+        let box_half = w;
+        let paths = sc
+            .ego
+            .iter()
+            .map(|e| {
+                let (heading, turn) = route_geometry(e.route);
+                let d = Vec2::from_heading(heading);
+                let right = d.left().scale(-1.0);
+                let start = d.scale(-(box_half + r.approach_length)) + right.scale(w / 2.0);
+                let (radius, sweep) = match turn {
+                    Turn::Left => (box_half + w / 2.0, FRAC_PI_2),
+                    Turn::Right => (box_half - w / 2.0, -FRAC_PI_2),
+                };
+                let curve = CurveBuilder::start(start, heading)
+                    .line(r.approach_length)
+                    .arc(radius, sweep)
+                    .line(r.exit_length)
+                    .build();
+                let mut path = EgoPath {
+                    route: e.route,
+                    length: e.length,
+                    width: e.width,
+                    stop_s: r.approach_length - e.stop_gap,
+                    clear_s: 0.0,
+                    conflicts: Vec::new(),
+                    curve,
+                };
+                path.conflicts = lane_conflicts(&path, &lanes);
+                path.clear_s = path.conflicts.iter().map(|c| c.ego_exit).fold(path.stop_s, f64::max);
+                path
+            })
+            .collect::<Vec<_>>();
+        let mut path_conflicts = Vec::new();
+        for i in 0..paths.len() {
+            for j in i + 1..paths.len() {
+                if let Some(c) = path_conflict(&paths, i, j) {
+                    path_conflicts.push(c);
+                }
+            }
+        }
+        Self { lanes, paths, path_conflicts, box_half }
+    }
+}
+
+enum Turn {
+    Left,
+    Right,
+}
+
+fn route_geometry(route: Route) -> (f64, Turn) {
+    match route {
+        Route::SouthLeft => (FRAC_PI_2, Turn::Left),
+        Route::SouthRight => (FRAC_PI_2, Turn::Right),
+        Route::NorthLeft => (-FRAC_PI_2, Turn::Left),
+        Route::NorthRight => (-FRAC_PI_2, Turn::Right),
+        Route::EastLeft => (PI, Turn::Left),
+        Route::WestLeft => (0.0, Turn::Left),
+    }
+}
+
+fn samples(from: f64, to: f64) -> impl Iterator<Item = f64> {
+    let n = ((to - from) / CONFLICT_STEP).ceil().max(1.0) as usize;
+    (0..=n).map(move |i| from + (to - from) * i as f64 / n as f64)
+}
+
+fn lane_conflicts(path: &EgoPath, lanes: &[Lane]) -> Vec<LaneConflict> {
+    let end = path.curve.length() + path.length;
+    lanes
+        .iter()
+        .filter_map(|lane| {
+            let mut c: Option<LaneConflict> = None;
+            for s in samples(path.stop_s, end) {
+                if let Some((lo, hi)) = lane.occupancy(&path.footprint(s)) {
+                    let z = c.get_or_insert(LaneConflict {
+                        lane: lane.id,
+                        ego_enter: s,
+                        ego_exit: s,
+                        lane_lo: lo,
+                        lane_hi: hi,
+                    });
+                    z.ego_exit = s;
+                    z.lane_lo = z.lane_lo.min(lo);
+                    z.lane_hi = z.lane_hi.max(hi);
+                }
+            }
+            c
+        })
+        .collect()
+}
+
+fn path_conflict(paths: &[EgoPath], i: usize, j: usize) -> Option<PathConflict> {
+    let (p, q) = (&paths[i], &paths[j]);
+    let coarse = 0.25;
+    let sample = |path: &EgoPath| {
+        let n = ((path.curve.length() + path.length - path.stop_s) / coarse).ceil() as usize;
+        (0..=n).map(|k| path.stop_s + k as f64 * coarse).map(|s| (s, path.footprint(s))).collect::<Vec<_>>()
+    };
+    let (ps, qs) = (sample(p), sample(q));
+    let mut out: Option<PathConflict> = None;
+    for (s, fp) in &ps {
+        for (u, fq) in &qs {
+            if fp.overlaps(fq) {
+                let c = out.get_or_insert(PathConflict {
+                    a: EgoId(i as u16),
+                    b: EgoId(j as u16),
+                    a_enter: *s,
+                    a_exit: *s,
+                    b_enter: *u,
+                    b_exit: *u,
+                });
+                c.a_enter = c.a_enter.min(*s);
+                c.a_exit = c.a_exit.max(*s);
+                c.b_enter = c.b_enter.min(*u);
+                c.b_exit = c.b_exit.max(*u);
+            }
+        }
+    }
+    out
+}
