@@ -1,9 +1,12 @@
 //! junction: an intersection traffic simulator with a prediction shield, for safe RL.
 //!
-//! The crate follows the data flow of DESIGN.md §4: [`scenario`] → [`world`] → (sensing →
-//! shield → env → server, in later modules).
+//! The modules follow the data flow of DESIGN.md §4: [`scenario`] → [`world`] (the truth) →
+//! [`sensing`] (what the ego believes) → [`shield`] (the action mask and its δ) → episodes
+//! ([`sim`]) → (env, server, clients in later stages).
 
 pub mod scenario;
+pub mod sensing;
+pub mod shield;
 pub mod sim;
 pub mod validation;
 pub mod world;

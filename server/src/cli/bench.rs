@@ -2,7 +2,8 @@
 
 use anyhow::Result;
 use junction::scenario::Scenario;
-use junction::sim::world_for;
+use junction::sim::Runner;
+use junction::world::road::EgoId;
 use std::time::Instant;
 
 #[derive(clap::Args)]
@@ -15,7 +16,8 @@ pub struct BenchArgs {
     /// Seconds of measurement per density (after one second of warm-up).
     #[arg(long, default_value_t = 3.0)]
     seconds: f64,
-    /// Measure world steps only (traffic, egos, truth), not the full env step.
+    /// Measure world steps only (traffic, egos, truth); without it, every step also runs the
+    /// sensor, the trackers and the shield's check for the waiting ego.
     #[arg(long)]
     sim_only: bool,
     /// Independent worlds stepped round-robin (as a server handle would).
@@ -41,7 +43,8 @@ pub fn run(a: BenchArgs) -> Result<()> {
         let mut o = toml::Table::new();
         o.insert("traffic.density".into(), toml::Value::Float(density));
         let sc = base.with_overrides(o)?;
-        let mut worlds: Vec<_> = (0..a.envs.max(1)).map(|i| world_for(sc.clone(), i as u64)).collect();
+        let mut worlds: Vec<_> = (0..a.envs.max(1)).map(|i| Runner::new(sc.clone(), i as u64)).collect();
+        let full = !a.sim_only;
         // Episodes of warm-up plus a trial's worth of steps, then a fresh seed (as training does).
         let episode_steps = ((sc.time.warmup / sc.time.dt) as u64 + sc.time.decision_steps as u64).max(1);
         let mut seed = worlds.len() as u64;
@@ -50,13 +53,20 @@ pub fn run(a: BenchArgs) -> Result<()> {
             let (mut steps, mut vehicles) = (0u64, 0u64);
             while t0.elapsed().as_secs_f64() < secs {
                 for _ in 0..256 {
-                    for w in worlds.iter_mut() {
-                        if w.step >= episode_steps {
-                            w.reset(seed);
+                    for r in worlds.iter_mut() {
+                        if r.world.step >= episode_steps {
+                            r.world.reset(seed);
+                            r.sensor.reset();
                             seed += 1;
                         }
-                        w.step();
-                        vehicles += w.vehicle_count() as u64;
+                        r.world.step();
+                        if full {
+                            // The waiting ego's step: sensing, tracking and the shield's check.
+                            r.sensor.observe(&r.world);
+                            let d = r.shield.decide(&r.world, EgoId(0), &r.sensor.tracks);
+                            std::hint::black_box(d);
+                        }
+                        vehicles += r.world.vehicle_count() as u64;
                     }
                     steps += worlds.len() as u64;
                 }
@@ -69,14 +79,16 @@ pub fn run(a: BenchArgs) -> Result<()> {
         let row = Row { density, steps, seconds: secs, steps_per_second: steps as f64 / secs, mean_vehicles };
         if !a.json {
             println!(
-                "density {:>5}: {:>12.0} world steps/s on one core ({} steps in {:.2} s, {:.1} vehicles on the road on average)",
-                row.density, row.steps_per_second, row.steps, row.seconds, row.mean_vehicles
+                "density {:>5}: {:>12.0} {} steps/s on one core ({} steps in {:.2} s, {:.1} vehicles on the road on average)",
+                row.density,
+                row.steps_per_second,
+                if full { "world+sensing+shield" } else { "world" },
+                row.steps,
+                row.seconds,
+                row.mean_vehicles
             );
         }
         rows.push(row);
-    }
-    if !a.sim_only {
-        eprintln!("note: only --sim-only exists until the env stage lands; figures above are world steps");
     }
     if a.json {
         let at_01 = rows.iter().find(|r| (r.density - 0.1).abs() < 1e-12).or(rows.first());

@@ -1,11 +1,20 @@
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 use junction::scenario::{builtin, builtin_names, Scenario};
-use junction::sim::{run_episode, world_for, Policy, Summary};
+use junction::shield::calibrate::calibrate;
+use junction::shield::certificate::certificate;
+use junction::sim::{simulate, Policy, PolicyKind};
 use junction::validation::{read_trajectory, replay, ReplayParams};
 use junction::world::idm::IdmParams;
 use std::process::ExitCode;
-use std::time::Instant;
+
+fn progress(n: u64, what: &str) -> Result<indicatif::ProgressBar> {
+    let style = indicatif::ProgressStyle::with_template(&format!(
+        "{{bar:40}} {{pos}}/{{len}} {what} {{per_sec}} eta {{eta}}"
+    ))
+    .context("progress template")?;
+    Ok(indicatif::ProgressBar::new(n).with_style(style))
+}
 
 mod bench;
 
@@ -35,10 +44,19 @@ enum Command {
         #[arg(long, default_value_t = 100)]
         episodes: u64,
         #[arg(long, value_enum, default_value = "random")]
-        policy: Policy,
+        policy: PolicyKind,
+        /// Acceleration of go-when-safe's go, m/s² (one of the scenario's go_accels).
+        #[arg(long, default_value_t = 1.5)]
+        go_accel: f64,
         /// Override traffic.density (vehicles per second per lane).
         #[arg(long)]
         density: Option<f64>,
+        /// Switch the shield off: every action is offered.
+        #[arg(long)]
+        no_shield: bool,
+        /// Extra traffic margin, m (overrides shield.extra_margin).
+        #[arg(long)]
+        margin: Option<f64>,
         /// First episode seed; episode i uses seed + i.
         #[arg(long, default_value_t = 0)]
         seed: u64,
@@ -75,6 +93,44 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Fit the shield's quadratic prediction uncertainty from simulated traffic; prints TOML.
+    Calibrate {
+        #[arg(long, default_value = "t-junction-left")]
+        scenario: String,
+        #[arg(long, default_value_t = 200)]
+        episodes: u32,
+        /// Steps recorded per episode after warm-up.
+        #[arg(long, default_value_t = 300)]
+        steps: u32,
+        /// Longest prediction horizon, steps (default: what the slowest go needs).
+        #[arg(long)]
+        horizon: Option<u32>,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Print the per-horizon errors and the fit as JSON instead of TOML.
+        #[arg(long)]
+        json: bool,
+    },
+    /// The paper's safety certificate: κ_n and the union-bound δ.
+    Certificate {
+        #[arg(long)]
+        sigma_m: f64,
+        #[arg(long)]
+        sigma_c: f64,
+        #[arg(long)]
+        sigma_n: f64,
+        /// Margin in measured standard deviations σ_M.
+        #[arg(long)]
+        k: f64,
+        /// How far traffic controls away, in σ_c.
+        #[arg(long)]
+        kappa_c: f64,
+        /// Agents in the union bound.
+        #[arg(long, default_value_t = 1)]
+        agents: u32,
+        #[arg(long)]
+        json: bool,
+    },
     /// Measure steps per second in-process.
     Bench(bench::BenchArgs),
 }
@@ -96,14 +152,16 @@ pub fn main() -> ExitCode {
     }
 }
 
-fn load(scenario: &str, density: Option<f64>) -> Result<Scenario> {
-    let mut sc = Scenario::load(scenario)?;
-    if let Some(d) = density {
-        let mut o = toml::Table::new();
-        o.insert("traffic.density".into(), toml::Value::Float(d));
-        sc = sc.with_overrides(o)?;
+/// Loads a scenario and applies the command line's overrides (dotted key, value).
+fn load(scenario: &str, overrides: &[(&str, Option<toml::Value>)]) -> Result<Scenario> {
+    let sc = Scenario::load(scenario)?;
+    let mut o = toml::Table::new();
+    for (k, v) in overrides {
+        if let Some(v) = v {
+            o.insert(k.to_string(), v.clone());
+        }
     }
-    Ok(sc)
+    Ok(if o.is_empty() { sc } else { sc.with_overrides(o)? })
 }
 
 fn run(cmd: Command) -> Result<ExitCode> {
@@ -124,22 +182,36 @@ fn run(cmd: Command) -> Result<ExitCode> {
                 }
             }
         }
-        Command::Simulate { scenario, episodes, policy, density, seed, json } => {
-            let sc = load(&scenario, density)?;
-            let mut world = world_for(sc, seed);
-            let bar = indicatif::ProgressBar::new(episodes).with_style(
-                indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} episodes {per_sec} eta {eta}")
-                    .context("progress template")?,
-            );
-            let mut summary = Summary::default();
-            let t0 = Instant::now();
-            for i in 0..episodes {
-                let r = run_episode(&mut world, policy, seed.wrapping_add(i));
-                summary.add(&r);
-                bar.inc(1);
-            }
+        Command::Simulate {
+            scenario,
+            episodes,
+            policy,
+            go_accel,
+            density,
+            no_shield,
+            margin,
+            seed,
+            json,
+        } => {
+            let sc = load(
+                &scenario,
+                &[
+                    ("traffic.density", density.map(toml::Value::Float)),
+                    ("shield.extra_margin", margin.map(toml::Value::Float)),
+                    ("shield.enabled", no_shield.then_some(toml::Value::Boolean(false))),
+                ],
+            )?;
+            let accels = &sc.ego[0].go_accels;
+            let go_action = match accels.iter().position(|a| (a - go_accel).abs() < 1e-9) {
+                Some(j) => j + 1,
+                None if policy == PolicyKind::GoWhenSafe => {
+                    bail!("--go-accel {go_accel} is not one of the scenario's go_accels {accels:?}")
+                }
+                None => 1,
+            };
+            let bar = progress(episodes, "episodes")?;
+            let summary = simulate(sc, &Policy { kind: policy, go_action }, episodes, seed, || bar.inc(1));
             bar.finish_and_clear();
-            summary.finish(t0.elapsed().as_secs_f64());
             if json {
                 println!("{}", serde_json::to_string(&summary)?);
             } else {
@@ -190,6 +262,38 @@ fn run(cmd: Command) -> Result<ExitCode> {
                 );
             }
             return Ok(if ok { ExitCode::SUCCESS } else { ExitCode::FAILURE });
+        }
+        Command::Calibrate { scenario, episodes, steps, horizon, seed, json } => {
+            let sc = Scenario::load(&scenario)?;
+            let horizon = horizon.unwrap_or_else(|| {
+                let road = junction::world::road::Road::build(&sc);
+                let plan = junction::shield::ShieldPlan::new(&sc, &road);
+                plan.plans.iter().flatten().filter_map(|p| p.steps).max().unwrap_or(sc.shield.horizon_steps)
+            });
+            if horizon == 0 || steps == 0 || episodes == 0 {
+                bail!("--episodes, --steps and --horizon must be at least 1");
+            }
+            eprintln!(
+                "calibrating over {episodes} episodes of {steps} steps, horizons up to {horizon} steps"
+            );
+            let cal = calibrate(&sc, episodes, steps, horizon, seed);
+            if json {
+                println!("{}", serde_json::to_string(&cal)?);
+            } else {
+                print!("{}", cal.to_toml(&scenario, seed));
+            }
+        }
+        Command::Certificate { sigma_m, sigma_c, sigma_n, k, kappa_c, agents, json } => {
+            let c = certificate(sigma_m, sigma_c, sigma_n, k, kappa_c, agents)?;
+            if json {
+                println!("{}", serde_json::to_string(&c)?);
+            } else {
+                println!(
+                    "alpha_c {:.4}, alpha_n {:.4}; kappa_n = (k + kappa_c·alpha_c)/alpha_n = {:.4}\n\
+                     per agent P[leave margin] <= 1/(2·kappa_n²) = {:.4e}; delta over {} agents = {:.4e}",
+                    c.alpha_c, c.alpha_n, c.kappa_n, c.per_agent, c.agents, c.delta
+                );
+            }
         }
         Command::Bench(args) => bench::run(args)?,
     }

@@ -28,6 +28,7 @@ pub(super) fn validate(s: &Scenario) -> Result<(), ScenarioError> {
         c.fail(format!("time.decision_steps = {}: must be in [1, 100000]", t.decision_steps));
     }
     c.range("time.warmup", t.warmup, 0.0, 3600.0, " s");
+    c.range("time.max_start_wait", t.max_start_wait, 0.0, 36_000.0, " s");
 
     let r = &s.road;
     c.positive("road.lane_width", r.lane_width, 10.0, " m");
@@ -102,6 +103,29 @@ pub(super) fn validate(s: &Scenario) -> Result<(), ScenarioError> {
             c.positive(&format!("{}[{j}]", k("go_accels")), *a, 10.0, " m/s²");
         }
     }
+    let se = &s.sensing;
+    c.range("sensing.range", se.range, 1.0, r.arm_length.max(1.0), " m (at most road.arm_length)");
+    c.range("sensing.position_noise", se.position_noise, 0.0, 10.0, " m");
+    c.positive("sensing.process_noise", se.process_noise, 20.0, " m/s²");
+    c.positive("sensing.initial_speed_std", se.initial_speed_std, 50.0, " m/s");
+    let sh = &s.shield;
+    c.range("shield.detection_margin", sh.detection_margin, 0.0, 50.0, " m");
+    for (i, q) in sh.traffic_quadratic.iter().enumerate() {
+        c.range(&format!("shield.traffic_quadratic[{i}]"), *q, 0.0, 100.0, "");
+    }
+    c.positive("shield.quadratic_sigmas", sh.quadratic_sigmas, 100.0, "");
+    c.range("shield.lateral_margin", sh.lateral_margin, 0.0, 10.0, " m");
+    c.range("shield.extra_margin", sh.extra_margin, 0.0, 100.0, " m");
+    for (i, q) in sh.ego_quadratic.iter().enumerate() {
+        c.range(&format!("shield.ego_quadratic[{i}]"), *q, 0.0, 100.0, "");
+    }
+    if !(1..=10_000).contains(&sh.horizon_steps) {
+        c.fail(format!("shield.horizon_steps = {}: must be in [1, 10000]", sh.horizon_steps));
+    }
+    if !(sh.alpha_c.is_finite() && (0.0..1.0).contains(&sh.alpha_c)) {
+        c.fail(format!("shield.alpha_c = {}: must be in [0, 1)", sh.alpha_c));
+    }
+    c.range("shield.kappa_c", sh.kappa_c, 0.0, 100.0, "");
     c.positive("metrics.distance_cap", s.metrics.distance_cap, 1000.0, " m");
 
     if c.0.is_empty() {

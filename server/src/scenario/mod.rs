@@ -35,7 +35,49 @@ pub struct Scenario {
     pub road: RoadSpec,
     pub traffic: TrafficSpec,
     pub ego: Vec<EgoSpec>,
+    pub sensing: SensingSpec,
+    pub shield: ShieldSpec,
     pub metrics: MetricsSpec,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SensingSpec {
+    /// Vehicles whose centre is within this distance of the junction centre, along the main
+    /// road, are detected, m.
+    pub range: f64,
+    /// σ of the detection noise on each position axis, m.
+    pub position_noise: f64,
+    /// σ of the white acceleration the Kalman filter assumes, m/s².
+    pub process_noise: f64,
+    /// σ of the velocity prior of a new track (which starts at the lane's speed limit), m/s.
+    pub initial_speed_std: f64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ShieldSpec {
+    /// Off: every action is offered (for showing what the shield prevents).
+    pub enabled: bool,
+    /// Fixed margin around each traffic vehicle for detection uncertainty, m (the paper's 2 m).
+    pub detection_margin: f64,
+    /// Growth of the traffic margin with the prediction horizon t: c0 + c1·t + c2·t², m.
+    /// Fitted by `junction calibrate` to `quadratic_sigmas` standard deviations.
+    pub traffic_quadratic: [f64; 3],
+    /// How many standard deviations of the prediction error `traffic_quadratic` covers.
+    pub quadratic_sigmas: f64,
+    /// Lateral margin around traffic (they keep their lanes), m.
+    pub lateral_margin: f64,
+    /// The margin knob: added to every traffic margin, m (the rule-based margin sweep).
+    pub extra_margin: f64,
+    /// The ego's own margin with horizon t: c0 + c1·t + c2·t², m.
+    pub ego_quadratic: [f64; 3],
+    /// Longest prediction horizon, steps; a go that cannot complete within it is unsafe.
+    pub horizon_steps: u32,
+    /// σ_c / σ_M of the certificate: the share of the spread that is the traffic's control.
+    pub alpha_c: f64,
+    /// κ_c of the certificate: how far (in σ_c) traffic controls away from the ego.
+    pub kappa_c: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -47,6 +89,9 @@ pub struct TimeSpec {
     pub decision_steps: u32,
     /// Traffic simulated before a trial so the road reaches its steady state, s.
     pub warmup: f64,
+    /// Longest wait after warm-up for the shield's first offered go before the trial clock
+    /// starts anyway, s.
+    pub max_start_wait: f64,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]

@@ -201,9 +201,15 @@ impl World {
         for i in 0..self.egos.len() {
             let fp = self.ego_footprint(EgoId(i as u16));
             let mut gap = cap;
+            let reach = cap + fp.bounding_radius() + len.hypot(width) / 2.0;
             for (lane, traffic) in self.road.lanes.iter().zip(&self.lanes) {
+                // Along the lane first: most vehicles are far beyond the cap.
+                let ego_u = lane.along(fp.centre);
                 for v in &traffic.vehicles {
-                    let other = Footprint::new(lane.vehicle_pose(v.pos, len), len, width);
+                    if (v.pos - len / 2.0 - ego_u).abs() >= reach {
+                        continue;
+                    }
+                    let other = lane.vehicle_footprint(v.pos, len, width);
                     gap = gap.min(fp.gap_capped(&other, cap));
                 }
             }

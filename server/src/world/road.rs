@@ -67,6 +67,16 @@ impl Lane {
         Some((lo, hi))
     }
 
+    /// Footprint of a traffic vehicle whose front bumper is at `front` (no trigonometry).
+    pub fn vehicle_footprint(&self, front: f64, length: f64, width: f64) -> Footprint {
+        Footprint {
+            centre: self.start + self.dir.scale(front - length / 2.0),
+            axis: self.dir,
+            half_length: length / 2.0,
+            half_width: width / 2.0,
+        }
+    }
+
     /// Centre pose of a vehicle of `length` whose front bumper is at `front`.
     pub fn vehicle_pose(&self, front: f64, length: f64) -> Pose {
         let s = front - length / 2.0;
@@ -168,7 +178,8 @@ impl Road {
                     conflicts: Vec::new(),
                     curve,
                 };
-                path.conflicts = lane_conflicts(&path, &lanes);
+                let turn_end = r.approach_length + radius * sweep.abs();
+                path.conflicts = lane_conflicts(&path, &lanes, turn_end);
                 path.clear_s = path.conflicts.iter().map(|c| c.ego_exit).fold(path.stop_s, f64::max);
                 path
             })
@@ -206,8 +217,11 @@ fn samples(from: f64, to: f64) -> impl Iterator<Item = f64> {
     (0..=n).map(move |i| from + (to - from) * i as f64 / n as f64)
 }
 
-fn lane_conflicts(path: &EgoPath, lanes: &[Lane]) -> Vec<LaneConflict> {
+/// Where the ego's footprint covers each lane. On the lane it joins the cover never ends; that
+/// conflict ends when the ego's rear has finished the turn and it drives along the lane.
+fn lane_conflicts(path: &EgoPath, lanes: &[Lane], turn_end: f64) -> Vec<LaneConflict> {
     let end = path.curve.length() + path.length;
+    let aligned = turn_end + path.length;
     lanes
         .iter()
         .filter_map(|lane| {
@@ -224,6 +238,11 @@ fn lane_conflicts(path: &EgoPath, lanes: &[Lane]) -> Vec<LaneConflict> {
                     z.ego_exit = s;
                     z.lane_lo = z.lane_lo.min(lo);
                     z.lane_hi = z.lane_hi.max(hi);
+                }
+            }
+            if let Some(z) = c.as_mut() {
+                if z.ego_exit >= end - CONFLICT_STEP && aligned < z.ego_exit {
+                    z.ego_exit = aligned.max(z.ego_enter);
                 }
             }
             c

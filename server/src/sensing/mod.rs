@@ -1,0 +1,128 @@
+//! Sensing: noisy detections of the traffic in range, and one Kalman track per detected vehicle.
+//!
+//! Detections are the true centre plus Gaussian noise; association is by vehicle identity (the
+//! paper's tracker is not the subject). The shield and the observation read only these tracks.
+
+pub mod kalman;
+
+use crate::world::geometry::Vec2;
+use crate::world::rng::unit_hash;
+use crate::world::road::LaneId;
+use crate::world::traffic::VehicleId;
+use crate::world::World;
+use kalman::{CvModel, Kalman};
+use nalgebra::Vector2;
+
+/// What the ego believes about one traffic vehicle.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Track {
+    pub lane: LaneId,
+    pub vehicle: VehicleId,
+    pub filter: Kalman,
+    /// Steps since the track was created (0 on its first detection).
+    pub age: u32,
+}
+
+impl Track {
+    pub fn position(&self) -> Vec2 {
+        let p = self.filter.position();
+        Vec2::new(p.x, p.y)
+    }
+    pub fn velocity(&self) -> Vec2 {
+        let v = self.filter.velocity();
+        Vec2::new(v.x, v.y)
+    }
+    pub fn heading(&self) -> f64 {
+        self.filter.heading()
+    }
+}
+
+/// The ego's sensor and tracker. Tracks are kept in (lane, vehicle) order, which is the order
+/// of vehicles on their lanes, so each step is a merge of two sorted lists without allocation.
+#[derive(Debug, Clone)]
+pub struct Sensor {
+    model: CvModel,
+    range: f64,
+    noise: f64,
+    initial_speed_std: f64,
+    pub tracks: Vec<Track>,
+    spare: Vec<Track>,
+}
+
+/// Salt of the detection-noise draws (see [`unit_hash`]).
+const SENSOR_SALT: u64 = 0x5e_9507;
+
+/// Two independent standard normals from counter-based uniforms (Box–Muller).
+fn normal_pair(seed: u64, vehicle: u32, step: u64) -> (f64, f64) {
+    let u1 = unit_hash(seed, SENSOR_SALT, vehicle as u64, step);
+    let u2 = unit_hash(seed, SENSOR_SALT + 1, vehicle as u64, step);
+    let r = (-2.0 * (1.0 - u1).ln()).sqrt();
+    let (s, c) = (std::f64::consts::TAU * u2).sin_cos();
+    (r * c, r * s)
+}
+
+impl Sensor {
+    pub fn new(world: &World) -> Self {
+        let s = &world.scenario.sensing;
+        let cap = world.lanes.iter().map(|l| l.vehicles.capacity()).sum::<usize>();
+        Self {
+            model: CvModel::new(world.params.dt, s.process_noise, s.position_noise),
+            range: s.range,
+            noise: s.position_noise,
+            initial_speed_std: s.initial_speed_std,
+            tracks: Vec::with_capacity(cap),
+            spare: Vec::with_capacity(cap),
+        }
+    }
+
+    pub fn reset(&mut self) {
+        self.tracks.clear();
+    }
+
+    /// Detects every vehicle in range and updates, creates or drops tracks.
+    pub fn observe(&mut self, world: &World) {
+        let length = world.scenario.traffic.length;
+        self.spare.clear();
+        let mut old = 0;
+        for (lane, traffic) in world.road.lanes.iter().zip(&world.lanes) {
+            for v in &traffic.vehicles {
+                let centre = v.pos - length / 2.0;
+                if (centre - lane.centre_s).abs() > self.range {
+                    continue;
+                }
+                let key = (lane.id, v.id);
+                while old < self.tracks.len() && (self.tracks[old].lane, self.tracks[old].vehicle) < key {
+                    old += 1; // its vehicle left the range: dropped
+                }
+                let truth = lane.start + lane.dir.scale(centre);
+                let (nx, ny) = normal_pair(world.seed, v.id.0, world.step);
+                let z = Vector2::new(truth.x + self.noise * nx, truth.y + self.noise * ny);
+                let track =
+                    if old < self.tracks.len() && (self.tracks[old].lane, self.tracks[old].vehicle) == key {
+                        let mut t = self.tracks[old];
+                        old += 1;
+                        t.filter.predict(&self.model);
+                        t.filter.update(&self.model, z);
+                        t.age += 1;
+                        t
+                    } else {
+                        // Prior: moving along the lane at its speed limit.
+                        let v_prior = lane.dir.scale(lane.speed_limit);
+                        Track {
+                            lane: lane.id,
+                            vehicle: v.id,
+                            filter: Kalman::start(
+                                &self.model,
+                                z,
+                                Vector2::new(v_prior.x, v_prior.y),
+                                self.initial_speed_std,
+                            ),
+                            age: 0,
+                        }
+                    };
+                self.spare.push(track);
+            }
+        }
+        std::mem::swap(&mut self.tracks, &mut self.spare);
+    }
+}

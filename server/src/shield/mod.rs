@@ -1,0 +1,212 @@
+//! The prediction shield: predicts every tracked vehicle and every go profile of the ego, and
+//! masks the go actions whose predicted regions overlap (the paper's contribution).
+//!
+//! Traffic: constant velocity along its lane from the Kalman estimate; region = its footprint
+//! grown along the lane by `detection_margin + traffic_quadratic(t) + extra_margin` and sideways
+//! by `lateral_margin`. Ego: along its path for each go profile, footprint grown by
+//! `ego_quadratic(t)`. The check runs at every step until the ego completes the manoeuvre
+//! (past every conflict zone at its target speed).
+
+pub mod calibrate;
+pub mod certificate;
+pub mod overlap;
+
+use crate::scenario::{Scenario, ShieldSpec};
+use crate::sensing::Track;
+use crate::world::ego::{Ego, EgoMotion};
+use crate::world::footprint::Footprint;
+use crate::world::road::{EgoId, EgoPath, Road};
+use crate::world::World;
+use certificate::kappa_n;
+use overlap::{clipped_span, spans_meet};
+
+/// Most go profiles per ego (the scenario allows 1 to 8).
+pub const MAX_GO: usize = 8;
+/// Most actions per ego: wait plus the go profiles.
+pub const MAX_ACTIONS: usize = MAX_GO + 1;
+
+fn quadratic(q: &[f64; 3], t: f64) -> f64 {
+    q[0] + q[1] * t + q[2] * t * t
+}
+
+/// One step of a go plan where the ego covers a lane.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct LaneStep {
+    /// Prediction horizon, s.
+    t: f64,
+    /// Along-lane extent of the ego's inflated footprint inside the traffic band.
+    lo: f64,
+    hi: f64,
+    /// Traffic margin along the lane at this horizon.
+    margin: f64,
+}
+
+/// A go profile predicted from the stop line, computed once per scenario.
+#[derive(Debug, Clone)]
+pub struct GoPlan {
+    pub accel: f64,
+    /// Steps until the manoeuvre is complete; `None` if it cannot complete within the horizon.
+    pub steps: Option<u32>,
+    /// Per lane, the steps at which the ego covers it.
+    lane_steps: Vec<Vec<LaneStep>>,
+    /// The ego's inflated footprint at each step 1..=steps (for checks against other egos).
+    footprints: Vec<Footprint>,
+    /// Smallest k = margin / σ_M over the steps in conflict (∞ if σ_M is 0 there).
+    pub k_min: f64,
+}
+
+/// Per-scenario shield data shared by every env of that scenario.
+#[derive(Debug, Clone)]
+pub struct ShieldPlan {
+    pub spec: ShieldSpec,
+    /// `plans[ego][profile]`.
+    pub plans: Vec<Vec<GoPlan>>,
+    traffic_length: f64,
+    dt: f64,
+}
+
+/// The shield's verdict for one ego at one step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Decision {
+    /// `mask[a]`: action `a` is offered (0 = wait, then the go profiles).
+    pub mask: [bool; MAX_ACTIONS],
+    pub n_actions: usize,
+    /// Union-bound δ of each go profile from the margins it was checked with (NaN if unchecked).
+    pub delta: [f64; MAX_GO],
+    /// Traffic vehicles and other egos the check covered (the union bound's m).
+    pub agents_checked: u32,
+}
+
+impl Decision {
+    pub fn any_go(&self) -> bool {
+        self.mask[1..self.n_actions].iter().any(|&m| m)
+    }
+    pub fn offered(&self, action: usize) -> bool {
+        action < self.n_actions && self.mask[action]
+    }
+}
+
+/// Steps at which a profile from rest at the stop line completes, with the ego's state per step.
+fn drive(path: &EgoPath, target: f64, accel: f64, dt: f64, horizon: u32) -> (Vec<Ego>, Option<u32>) {
+    let mut e = Ego::waiting(path.stop_s, target);
+    e.commit(accel);
+    let mut states = Vec::new();
+    for k in 1..=horizon {
+        e.step(dt);
+        states.push(e);
+        if e.s >= path.clear_s && e.speed >= e.target_speed {
+            return (states, Some(k));
+        }
+    }
+    (states, None)
+}
+
+impl ShieldPlan {
+    pub fn new(sc: &Scenario, road: &Road) -> Self {
+        let spec = sc.shield;
+        let dt = sc.time.dt;
+        let half_band = sc.traffic.width / 2.0 + spec.lateral_margin;
+        let sigma_m = |t: f64| quadratic(&spec.traffic_quadratic, t) / spec.quadratic_sigmas;
+        let plans = sc
+            .ego
+            .iter()
+            .zip(&road.paths)
+            .map(|(e, path)| {
+                e.go_accels
+                    .iter()
+                    .map(|&accel| {
+                        let (states, steps) = drive(path, e.target_speed, accel, dt, spec.horizon_steps);
+                        let mut lane_steps = vec![Vec::new(); road.lanes.len()];
+                        let mut footprints = Vec::with_capacity(states.len());
+                        let mut k_min = f64::INFINITY;
+                        for (i, st) in states.iter().enumerate() {
+                            let t = (i + 1) as f64 * dt;
+                            let fp = path.footprint(st.s).inflated(quadratic(&spec.ego_quadratic, t));
+                            footprints.push(fp);
+                            let margin = spec.detection_margin
+                                + quadratic(&spec.traffic_quadratic, t)
+                                + spec.extra_margin;
+                            for lane in &road.lanes {
+                                if let Some((lo, hi)) = clipped_span(lane, &fp, half_band) {
+                                    lane_steps[lane.id.0 as usize].push(LaneStep { t, lo, hi, margin });
+                                    if sigma_m(t) > 0.0 {
+                                        k_min = k_min.min(margin / sigma_m(t));
+                                    }
+                                }
+                            }
+                        }
+                        GoPlan { accel, steps, lane_steps, footprints, k_min }
+                    })
+                    .collect()
+            })
+            .collect();
+        Self { spec, plans, traffic_length: sc.traffic.length, dt }
+    }
+
+    /// The verdict for ego `me` given the tracks its sensor holds.
+    pub fn decide(&self, world: &World, me: EgoId, tracks: &[Track]) -> Decision {
+        let i = me.0 as usize;
+        let plans = &self.plans[i];
+        let n_actions = plans.len() + 1;
+        let mut d =
+            Decision { mask: [false; MAX_ACTIONS], n_actions, delta: [f64::NAN; MAX_GO], agents_checked: 0 };
+        let ego = &world.egos[i];
+        if let EgoMotion::Driving { accel } = ego.motion {
+            // Committed: only the committed action is offered.
+            if let Some(j) = plans.iter().position(|p| p.accel == accel) {
+                d.mask[j + 1] = true;
+            }
+            return d;
+        }
+        d.mask[0] = true;
+        if !self.spec.enabled {
+            d.mask[1..n_actions].iter_mut().for_each(|m| *m = true);
+            return d;
+        }
+        let m = tracks
+            .iter()
+            .filter(|t| plans.iter().any(|p| !p.lane_steps[t.lane.0 as usize].is_empty()))
+            .count()
+            + world.egos.len()
+            - 1;
+        d.agents_checked = m as u32;
+        for (j, plan) in plans.iter().enumerate() {
+            let kn = kappa_n(plan.k_min, self.spec.alpha_c, self.spec.kappa_c);
+            d.delta[j] = certificate::union_delta(m as u32, kn);
+            if plan.steps.is_none() {
+                continue;
+            }
+            let safe = tracks.iter().all(|t| self.track_clear(world, plan, t))
+                && (0..world.egos.len()).filter(|&o| o != i).all(|o| self.ego_clear(world, plan, o));
+            d.mask[j + 1] = safe;
+        }
+        d
+    }
+
+    fn track_clear(&self, world: &World, plan: &GoPlan, t: &Track) -> bool {
+        let steps = &plan.lane_steps[t.lane.0 as usize];
+        if steps.is_empty() {
+            return true;
+        }
+        let lane = &world.road.lanes[t.lane.0 as usize];
+        let len = self.traffic_length;
+        let front = lane.along(t.position()) + len / 2.0;
+        let v = t.velocity().dot(lane.dir).max(0.0);
+        !steps.iter().any(|s| spans_meet(front + v * s.t, len, s.margin, s.lo, s.hi))
+    }
+
+    /// Another ego: along its committed plan, or standing at its stop line while it waits.
+    fn ego_clear(&self, world: &World, plan: &GoPlan, other: usize) -> bool {
+        let path = &world.road.paths[other];
+        let mut e = world.egos[other];
+        for (k, mine) in plan.footprints.iter().enumerate() {
+            e.step(self.dt);
+            let t = (k + 1) as f64 * self.dt;
+            let theirs = path.footprint(e.s).inflated(quadratic(&self.spec.ego_quadratic, t));
+            if mine.overlaps(&theirs) {
+                return false;
+            }
+        }
+        true
+    }
+}

@@ -1,0 +1,190 @@
+//! Evidence that the shield works (issue 3): fixed seeds, thousands of episodes.
+
+use junction::scenario::Scenario;
+use junction::shield::certificate::{kappa_n, union_delta};
+use junction::sim::{simulate, Policy, PolicyKind, Runner};
+use junction::world::traffic::{Vehicle, VehicleId};
+
+fn scenario(overrides: &[(&str, toml::Value)]) -> Scenario {
+    let sc = Scenario::load("t-junction-left").unwrap();
+    let mut t = toml::Table::new();
+    for (k, v) in overrides {
+        t.insert(k.to_string(), v.clone());
+    }
+    sc.with_overrides(t).unwrap()
+}
+
+const RANDOM: Policy = Policy { kind: PolicyKind::Random, go_action: 1 };
+
+#[test]
+fn random_inside_the_shield_never_collides_at_any_density() {
+    for (density, seed) in [(0.05, 1000), (0.1, 2000), (0.2, 3000), (0.3, 4000)] {
+        let sc = scenario(&[("traffic.density", toml::Value::Float(density))]);
+        let s = simulate(sc, &RANDOM, 2000, seed, || {});
+        assert_eq!(s.collisions, 0, "density {density}: {s:?}");
+        assert!(s.successes > 1500, "density {density}: the shield must still let the ego go: {s:?}");
+    }
+}
+
+#[test]
+fn random_without_the_shield_collides() {
+    let sc = scenario(&[("shield.enabled", toml::Value::Boolean(false))]);
+    let s = simulate(sc, &RANDOM, 1000, 7, || {});
+    assert!(s.collisions > 50, "{s:?}");
+}
+
+#[test]
+fn a_wider_margin_waits_longer_and_keeps_more_distance() {
+    let go = Policy { kind: PolicyKind::GoWhenSafe, go_action: 3 };
+    let run = |m: f64| {
+        let sc = scenario(&[
+            ("traffic.density", toml::Value::Float(0.2)),
+            ("shield.extra_margin", toml::Value::Float(m)),
+        ]);
+        simulate(sc, &go, 1500, 99, || {})
+    };
+    let (narrow, wide) = (run(0.0), run(10.0));
+    assert_eq!(narrow.collisions + wide.collisions, 0);
+    assert!(wide.mean_time_to_go > narrow.mean_time_to_go + 0.5, "{narrow:?}\n{wide:?}");
+    assert!(wide.mean_min_distance > narrow.mean_min_distance + 0.5, "{narrow:?}\n{wide:?}");
+}
+
+/// A runner with an empty road and the ego at its stop line.
+fn empty_road() -> Runner {
+    let mut r = Runner::new(scenario(&[("traffic.density", toml::Value::Float(0.0))]), 1);
+    r.world.reset(1);
+    r.sensor.reset();
+    r
+}
+
+fn place(r: &mut Runner, lane: usize, front: f64, speed: f64) {
+    let id = VehicleId(1000 + r.world.lanes.iter().map(|l| l.vehicles.len()).sum::<usize>() as u32);
+    let v0 = r.world.road.lanes[lane].speed_limit;
+    r.world.lanes[lane].vehicles.push(Vehicle { id, pos: front, speed, v0, braking: false });
+}
+
+#[test]
+fn empty_road_offers_every_go_and_wait() {
+    let mut r = empty_road();
+    r.sensor.observe(&r.world);
+    let d = r.decide();
+    assert_eq!(d.n_actions, 4);
+    assert!(d.mask[..4].iter().all(|m| *m), "{d:?}");
+    assert_eq!(d.agents_checked, 0);
+    assert!(d.delta[..3].iter().all(|x| *x == 0.0));
+}
+
+#[test]
+fn a_car_about_to_reach_the_junction_masks_every_go_but_not_wait() {
+    let mut r = empty_road();
+    // Eastbound car 40 m before the junction centre at the speed limit: it reaches the ego's
+    // crossing while any go profile would be in it. (At 20 m it would already be past when
+    // even the quickest go arrives, and the shield rightly allows that.)
+    let lane = r.world.road.lanes[0].clone();
+    place(&mut r, 0, lane.centre_s - 40.0, 13.4);
+    r.sensor.observe(&r.world);
+    let d = r.decide();
+    assert!(d.mask[0]);
+    assert!(!d.any_go(), "{d:?}");
+    assert_eq!(d.agents_checked, 1);
+    // Once it has passed well beyond the junction, going is safe again.
+    r.world.lanes[0].vehicles[0].pos = lane.centre_s + 40.0;
+    r.sensor.reset();
+    r.sensor.observe(&r.world);
+    assert!(r.decide().mask[3], "{:?} tracks {:?}", r.decide(), r.sensor.tracks);
+}
+
+#[test]
+fn a_car_far_away_allows_the_fast_go_before_the_slow_one() {
+    // Distance at which a car at the speed limit leaves room only for the quicker profiles.
+    let mut found_split = false;
+    for d in (40..=100).step_by(2) {
+        let mut r = empty_road();
+        let lane = r.world.road.lanes[0].clone();
+        place(&mut r, 0, lane.centre_s - d as f64, 13.4);
+        r.sensor.observe(&r.world);
+        let m = r.decide().mask;
+        // A faster profile is never less safe than a slower one against an approaching car.
+        assert!(!m[1] || m[3], "distance {d}: {m:?}");
+        found_split |= m[3] && !m[1];
+    }
+    assert!(found_split, "some distance should allow 1.5 m/s² but not 0.5 m/s²");
+}
+
+#[test]
+fn once_committed_only_the_committed_action_is_offered() {
+    let mut r = empty_road();
+    r.sensor.observe(&r.world);
+    r.world.egos[0].commit(1.0);
+    r.step();
+    let d = r.decide();
+    assert_eq!(&d.mask[..4], &[false, false, true, false]);
+}
+
+#[test]
+fn no_shield_offers_everything_even_in_danger() {
+    let mut r = Runner::new(
+        scenario(&[
+            ("traffic.density", toml::Value::Float(0.0)),
+            ("shield.enabled", toml::Value::Boolean(false)),
+        ]),
+        1,
+    );
+    let c = r.world.road.lanes[0].centre_s;
+    place(&mut r, 0, c - 10.0, 13.4);
+    r.sensor.observe(&r.world);
+    assert!(r.decide().mask[..4].iter().all(|m| *m));
+}
+
+#[test]
+fn delta_follows_the_union_bound_over_the_agents_checked() {
+    let mut r = empty_road();
+    let c = r.world.road.lanes[0].centre_s;
+    for k in 0..3 {
+        place(&mut r, 0, c - 50.0 - 20.0 * k as f64, 13.4);
+    }
+    r.sensor.observe(&r.world);
+    let d = r.decide();
+    assert_eq!(d.agents_checked, 3);
+    let spec = r.shield.spec;
+    for (j, plan) in r.shield.plans[0].iter().enumerate() {
+        let want = union_delta(3, kappa_n(plan.k_min, spec.alpha_c, spec.kappa_c));
+        assert!((d.delta[j] - want).abs() < 1e-15);
+        assert!(d.delta[j] > 0.0 && d.delta[j] < 1.0);
+    }
+    // A wider margin means more standard deviations and a smaller δ.
+    let mut wide = Runner::new(
+        scenario(&[
+            ("traffic.density", toml::Value::Float(0.0)),
+            ("shield.extra_margin", toml::Value::Float(5.0)),
+        ]),
+        1,
+    );
+    for k in 0..3 {
+        place(&mut wide, 0, c - 50.0 - 20.0 * k as f64, 13.4);
+    }
+    wide.sensor.observe(&wide.world);
+    let dw = wide.decide();
+    assert!(dw.delta[2] < d.delta[2], "{} vs {}", dw.delta[2], d.delta[2]);
+}
+
+#[test]
+fn shipped_quadratic_is_what_calibrate_prints() {
+    // docs/scenarios.md: `junction calibrate --scenario t-junction-left --episodes 1000` (seed 0,
+    // 300 steps, horizon = the slowest go's steps) produced the shipped coefficients.
+    let sc = Scenario::load("t-junction-left").unwrap();
+    let road = junction::world::road::Road::build(&sc);
+    let plan = junction::shield::ShieldPlan::new(&sc, &road);
+    let horizon = plan.plans.iter().flatten().filter_map(|p| p.steps).max().unwrap();
+    let cal = junction::shield::calibrate::calibrate(&sc, 1000, 300, horizon, 0);
+    for (fit, shipped) in cal.quadratic.iter().zip(sc.shield.traffic_quadratic) {
+        assert!(
+            (fit - shipped).abs() <= 5e-5,
+            "fit {:?} vs shipped {:?}",
+            cal.quadratic,
+            sc.shield.traffic_quadratic
+        );
+    }
+    // And the fit covers the target it was made for over most horizons.
+    assert!(cal.worst_shortfall < 1.0, "{}", cal.worst_shortfall);
+}
