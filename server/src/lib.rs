@@ -1,9 +1,10 @@
 //! junction: an intersection traffic simulator with a prediction shield, for safe RL.
 //!
 //! The modules follow the data flow of DESIGN.md §4: [`scenario`] → [`world`] (the truth) →
-//! [`sensing`] (what the ego believes) → [`shield`] (the action mask and its δ) → episodes
-//! ([`sim`]) → (env, server, clients in later stages).
+//! [`sensing`] (what the ego believes) → [`shield`] (the action mask and its δ) → [`env`] (observations, rewards,
+//! episodes) → (server, clients in later stages). [`sim`] plays built-in policies.
 
+pub mod env;
 pub mod scenario;
 pub mod sensing;
 pub mod shield;

@@ -1,18 +1,18 @@
 //! Detections and Kalman tracks on real traffic (issue 3).
 
+use junction::env::Env;
 use junction::scenario::Scenario;
-use junction::sim::Runner;
 use std::collections::HashSet;
 
 #[test]
 fn tracks_are_exactly_the_vehicles_in_range_and_are_dropped_when_they_leave() {
-    let mut r = Runner::new(Scenario::load("t-junction-left").unwrap(), 3);
+    let mut r = Env::new(Scenario::load("t-junction-left").unwrap()).unwrap();
     let range = r.world.scenario.sensing.range;
     let len = r.world.scenario.traffic.length;
     let mut created = 0;
     let mut seen: HashSet<u32> = HashSet::new();
     for _ in 0..5000 {
-        r.step();
+        r.advance();
         let mut in_range = Vec::new();
         for (lane, traffic) in r.world.road.lanes.iter().zip(&r.world.lanes) {
             for v in &traffic.vehicles {
@@ -21,9 +21,9 @@ fn tracks_are_exactly_the_vehicles_in_range_and_are_dropped_when_they_leave() {
                 }
             }
         }
-        let tracked: Vec<_> = r.sensor.tracks.iter().map(|t| (t.lane, t.vehicle)).collect();
+        let tracked: Vec<_> = r.sensors[0].tracks.iter().map(|t| (t.lane, t.vehicle)).collect();
         assert_eq!(tracked, in_range, "step {}", r.world.step);
-        for t in &r.sensor.tracks {
+        for t in &r.sensors[0].tracks {
             if seen.insert(t.vehicle.0) {
                 assert_eq!(t.age, 0, "a new track starts at its first detection");
                 created += 1;
@@ -37,12 +37,12 @@ fn tracks_are_exactly_the_vehicles_in_range_and_are_dropped_when_they_leave() {
 fn mature_tracks_beat_the_raw_detection_noise() {
     let sc = Scenario::load("t-junction-left").unwrap();
     let noise = sc.sensing.position_noise;
-    let mut r = Runner::new(sc, 4);
+    let mut r = Env::new(sc).unwrap();
     let len = r.world.scenario.traffic.length;
     let (mut pos_sq, mut vel_sq, mut head_sq, mut n) = (0.0, 0.0, 0.0, 0u64);
     for _ in 0..20_000 {
-        r.step();
-        for t in &r.sensor.tracks {
+        r.advance();
+        for t in &r.sensors[0].tracks {
             if t.age < 25 {
                 continue;
             }

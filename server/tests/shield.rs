@@ -1,8 +1,10 @@
 //! Evidence that the shield works (issue 3): fixed seeds, thousands of episodes.
 
+use junction::env::Env;
 use junction::scenario::Scenario;
 use junction::shield::certificate::{kappa_n, union_delta};
-use junction::sim::{simulate, Policy, PolicyKind, Runner};
+use junction::sim::{simulate, Policy, PolicyKind};
+use junction::world::road::EgoId;
 use junction::world::traffic::{Vehicle, VehicleId};
 
 fn scenario(overrides: &[(&str, toml::Value)]) -> Scenario {
@@ -20,7 +22,7 @@ const RANDOM: Policy = Policy { kind: PolicyKind::Random, go_action: 1 };
 fn random_inside_the_shield_never_collides_at_any_density() {
     for (density, seed) in [(0.05, 1000), (0.1, 2000), (0.2, 3000), (0.3, 4000)] {
         let sc = scenario(&[("traffic.density", toml::Value::Float(density))]);
-        let s = simulate(sc, &RANDOM, 2000, seed, || {});
+        let s = simulate(sc, &RANDOM, 2000, seed, || {}).unwrap();
         assert_eq!(s.collisions, 0, "density {density}: {s:?}");
         assert!(s.successes > 1500, "density {density}: the shield must still let the ego go: {s:?}");
     }
@@ -29,7 +31,7 @@ fn random_inside_the_shield_never_collides_at_any_density() {
 #[test]
 fn random_without_the_shield_collides() {
     let sc = scenario(&[("shield.enabled", toml::Value::Boolean(false))]);
-    let s = simulate(sc, &RANDOM, 1000, 7, || {});
+    let s = simulate(sc, &RANDOM, 1000, 7, || {}).unwrap();
     assert!(s.collisions > 50, "{s:?}");
 }
 
@@ -41,7 +43,7 @@ fn a_wider_margin_waits_longer_and_keeps_more_distance() {
             ("traffic.density", toml::Value::Float(0.2)),
             ("shield.extra_margin", toml::Value::Float(m)),
         ]);
-        simulate(sc, &go, 1500, 99, || {})
+        simulate(sc, &go, 1500, 99, || {}).unwrap()
     };
     let (narrow, wide) = (run(0.0), run(10.0));
     assert_eq!(narrow.collisions + wide.collisions, 0);
@@ -50,14 +52,14 @@ fn a_wider_margin_waits_longer_and_keeps_more_distance() {
 }
 
 /// A runner with an empty road and the ego at its stop line.
-fn empty_road() -> Runner {
-    let mut r = Runner::new(scenario(&[("traffic.density", toml::Value::Float(0.0))]), 1);
+fn empty_road() -> Env {
+    let mut r = Env::new(scenario(&[("traffic.density", toml::Value::Float(0.0))])).unwrap();
     r.world.reset(1);
-    r.sensor.reset();
+    r.sensors[0].reset();
     r
 }
 
-fn place(r: &mut Runner, lane: usize, front: f64, speed: f64) {
+fn place(r: &mut Env, lane: usize, front: f64, speed: f64) {
     let id = VehicleId(1000 + r.world.lanes.iter().map(|l| l.vehicles.len()).sum::<usize>() as u32);
     let v0 = r.world.road.lanes[lane].speed_limit;
     r.world.lanes[lane].vehicles.push(Vehicle { id, pos: front, speed, v0, braking: false });
@@ -66,8 +68,8 @@ fn place(r: &mut Runner, lane: usize, front: f64, speed: f64) {
 #[test]
 fn empty_road_offers_every_go_and_wait() {
     let mut r = empty_road();
-    r.sensor.observe(&r.world);
-    let d = r.decide();
+    r.sensors[0].observe(&r.world);
+    let d = r.decide(EgoId(0));
     assert_eq!(d.n_actions, 4);
     assert!(d.mask[..4].iter().all(|m| *m), "{d:?}");
     assert_eq!(d.agents_checked, 0);
@@ -82,16 +84,16 @@ fn a_car_about_to_reach_the_junction_masks_every_go_but_not_wait() {
     // even the quickest go arrives, and the shield rightly allows that.)
     let lane = r.world.road.lanes[0].clone();
     place(&mut r, 0, lane.centre_s - 40.0, 13.4);
-    r.sensor.observe(&r.world);
-    let d = r.decide();
+    r.sensors[0].observe(&r.world);
+    let d = r.decide(EgoId(0));
     assert!(d.mask[0]);
     assert!(!d.any_go(), "{d:?}");
     assert_eq!(d.agents_checked, 1);
     // Once it has passed well beyond the junction, going is safe again.
     r.world.lanes[0].vehicles[0].pos = lane.centre_s + 40.0;
-    r.sensor.reset();
-    r.sensor.observe(&r.world);
-    assert!(r.decide().mask[3], "{:?} tracks {:?}", r.decide(), r.sensor.tracks);
+    r.sensors[0].reset();
+    r.sensors[0].observe(&r.world);
+    assert!(r.decide(EgoId(0)).mask[3], "{:?} tracks {:?}", r.decide(EgoId(0)), r.sensors[0].tracks);
 }
 
 #[test]
@@ -102,8 +104,8 @@ fn a_car_far_away_allows_the_fast_go_before_the_slow_one() {
         let mut r = empty_road();
         let lane = r.world.road.lanes[0].clone();
         place(&mut r, 0, lane.centre_s - d as f64, 13.4);
-        r.sensor.observe(&r.world);
-        let m = r.decide().mask;
+        r.sensors[0].observe(&r.world);
+        let m = r.decide(EgoId(0)).mask;
         // A faster profile is never less safe than a slower one against an approaching car.
         assert!(!m[1] || m[3], "distance {d}: {m:?}");
         found_split |= m[3] && !m[1];
@@ -114,26 +116,24 @@ fn a_car_far_away_allows_the_fast_go_before_the_slow_one() {
 #[test]
 fn once_committed_only_the_committed_action_is_offered() {
     let mut r = empty_road();
-    r.sensor.observe(&r.world);
+    r.sensors[0].observe(&r.world);
     r.world.egos[0].commit(1.0);
-    r.step();
-    let d = r.decide();
+    r.advance();
+    let d = r.decide(EgoId(0));
     assert_eq!(&d.mask[..4], &[false, false, true, false]);
 }
 
 #[test]
 fn no_shield_offers_everything_even_in_danger() {
-    let mut r = Runner::new(
-        scenario(&[
-            ("traffic.density", toml::Value::Float(0.0)),
-            ("shield.enabled", toml::Value::Boolean(false)),
-        ]),
-        1,
-    );
+    let mut r = Env::new(scenario(&[
+        ("traffic.density", toml::Value::Float(0.0)),
+        ("shield.enabled", toml::Value::Boolean(false)),
+    ]))
+    .unwrap();
     let c = r.world.road.lanes[0].centre_s;
     place(&mut r, 0, c - 10.0, 13.4);
-    r.sensor.observe(&r.world);
-    assert!(r.decide().mask[..4].iter().all(|m| *m));
+    r.sensors[0].observe(&r.world);
+    assert!(r.decide(EgoId(0)).mask[..4].iter().all(|m| *m));
 }
 
 #[test]
@@ -143,8 +143,8 @@ fn delta_follows_the_union_bound_over_the_agents_checked() {
     for k in 0..3 {
         place(&mut r, 0, c - 50.0 - 20.0 * k as f64, 13.4);
     }
-    r.sensor.observe(&r.world);
-    let d = r.decide();
+    r.sensors[0].observe(&r.world);
+    let d = r.decide(EgoId(0));
     assert_eq!(d.agents_checked, 3);
     let spec = r.shield.spec;
     for (j, plan) in r.shield.plans[0].iter().enumerate() {
@@ -153,18 +153,16 @@ fn delta_follows_the_union_bound_over_the_agents_checked() {
         assert!(d.delta[j] > 0.0 && d.delta[j] < 1.0);
     }
     // A wider margin means more standard deviations and a smaller δ.
-    let mut wide = Runner::new(
-        scenario(&[
-            ("traffic.density", toml::Value::Float(0.0)),
-            ("shield.extra_margin", toml::Value::Float(5.0)),
-        ]),
-        1,
-    );
+    let mut wide = Env::new(scenario(&[
+        ("traffic.density", toml::Value::Float(0.0)),
+        ("shield.extra_margin", toml::Value::Float(5.0)),
+    ]))
+    .unwrap();
     for k in 0..3 {
         place(&mut wide, 0, c - 50.0 - 20.0 * k as f64, 13.4);
     }
-    wide.sensor.observe(&wide.world);
-    let dw = wide.decide();
+    wide.sensors[0].observe(&wide.world);
+    let dw = wide.decide(EgoId(0));
     assert!(dw.delta[2] < d.delta[2], "{} vs {}", dw.delta[2], d.delta[2]);
 }
 

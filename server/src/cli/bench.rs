@@ -1,8 +1,8 @@
 //! `junction bench`: in-process steps per second on one core.
 
 use anyhow::Result;
+use junction::env::Env;
 use junction::scenario::Scenario;
-use junction::sim::Runner;
 use junction::world::road::EgoId;
 use std::time::Instant;
 
@@ -43,7 +43,8 @@ pub fn run(a: BenchArgs) -> Result<()> {
         let mut o = toml::Table::new();
         o.insert("traffic.density".into(), toml::Value::Float(density));
         let sc = base.with_overrides(o)?;
-        let mut worlds: Vec<_> = (0..a.envs.max(1)).map(|i| Runner::new(sc.clone(), i as u64)).collect();
+        let mut worlds: Vec<_> =
+            (0..a.envs.max(1)).map(|_| Env::new(sc.clone())).collect::<Result<_, _>>()?;
         let full = !a.sim_only;
         // Episodes of warm-up plus a trial's worth of steps, then a fresh seed (as training does).
         let episode_steps = ((sc.time.warmup / sc.time.dt) as u64 + sc.time.decision_steps as u64).max(1);
@@ -56,14 +57,14 @@ pub fn run(a: BenchArgs) -> Result<()> {
                     for r in worlds.iter_mut() {
                         if r.world.step >= episode_steps {
                             r.world.reset(seed);
-                            r.sensor.reset();
+                            r.sensors[0].reset();
                             seed += 1;
                         }
                         r.world.step();
                         if full {
                             // The waiting ego's step: sensing, tracking and the shield's check.
-                            r.sensor.observe(&r.world);
-                            let d = r.shield.decide(&r.world, EgoId(0), &r.sensor.tracks);
+                            r.sensors[0].observe(&r.world);
+                            let d = r.decide(EgoId(0));
                             std::hint::black_box(d);
                         }
                         vehicles += r.world.vehicle_count() as u64;

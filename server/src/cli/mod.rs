@@ -210,7 +210,7 @@ fn run(cmd: Command) -> Result<ExitCode> {
                 None => 1,
             };
             let bar = progress(episodes, "episodes")?;
-            let summary = simulate(sc, &Policy { kind: policy, go_action }, episodes, seed, || bar.inc(1));
+            let summary = simulate(sc, &Policy { kind: policy, go_action }, episodes, seed, || bar.inc(1))?;
             bar.finish_and_clear();
             if json {
                 println!("{}", serde_json::to_string(&summary)?);

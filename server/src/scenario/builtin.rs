@@ -1,8 +1,12 @@
 //! The scenarios shipped in `scenarios/`, compiled in so the binary works from anywhere.
 
 /// (name, TOML text) of every built-in scenario.
-pub const BUILTIN: &[(&str, &str)] =
-    &[("t-junction-left", include_str!("../../../scenarios/t-junction-left.toml"))];
+pub const BUILTIN: &[(&str, &str)] = &[
+    ("t-junction-left", include_str!("../../../scenarios/t-junction-left.toml")),
+    ("t-junction-right", include_str!("../../../scenarios/t-junction-right.toml")),
+    ("t-junction-two-egos", include_str!("../../../scenarios/t-junction-two-egos.toml")),
+    ("four-way-two-egos", include_str!("../../../scenarios/four-way-two-egos.toml")),
+];
 
 pub fn builtin(name: &str) -> Option<&'static str> {
     BUILTIN.iter().find(|(n, _)| *n == name).map(|(_, t)| *t)

@@ -116,6 +116,7 @@ pub(super) fn validate(s: &Scenario) -> Result<(), ScenarioError> {
     c.positive("shield.quadratic_sigmas", sh.quadratic_sigmas, 100.0, "");
     c.range("shield.lateral_margin", sh.lateral_margin, 0.0, 10.0, " m");
     c.range("shield.extra_margin", sh.extra_margin, 0.0, 100.0, " m");
+    c.range("shield.acceleration_allowance", sh.acceleration_allowance, 0.0, 20.0, " m/s²");
     for (i, q) in sh.ego_quadratic.iter().enumerate() {
         c.range(&format!("shield.ego_quadratic[{i}]"), *q, 0.0, 100.0, "");
     }
@@ -126,6 +127,22 @@ pub(super) fn validate(s: &Scenario) -> Result<(), ScenarioError> {
         c.fail(format!("shield.alpha_c = {}: must be in [0, 1)", sh.alpha_c));
     }
     c.range("shield.kappa_c", sh.kappa_c, 0.0, 100.0, "");
+    if !(1..=1000).contains(&s.observation.bins) {
+        c.fail(format!("observation.bins = {}: must be in [1, 1000]", s.observation.bins));
+    }
+    let rw = &s.reward;
+    for (k, v) in [
+        ("reward.braking.success", rw.braking.success),
+        ("reward.braking.per_braking_step", rw.braking.per_braking_step),
+        ("reward.braking.timeout", rw.braking.timeout),
+        ("reward.braking.collision", rw.braking.collision),
+        ("reward.margin.scale", rw.margin.scale),
+        ("reward.margin.offset", rw.margin.offset),
+        ("reward.margin.timeout", rw.margin.timeout),
+        ("reward.margin.collision", rw.margin.collision),
+    ] {
+        c.range(k, v, -1e6, 1e6, "");
+    }
     c.positive("metrics.distance_cap", s.metrics.distance_cap, 1000.0, " m");
 
     if c.0.is_empty() {

@@ -37,7 +37,72 @@ pub struct Scenario {
     pub ego: Vec<EgoSpec>,
     pub sensing: SensingSpec,
     pub shield: ShieldSpec,
+    pub observation: ObservationSpec,
+    pub reward: RewardSpec,
+    pub env: EnvSpecToml,
     pub metrics: MetricsSpec,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ObservationSpec {
+    /// Bins per lane row over the sensing range (the paper's 26).
+    pub bins: u32,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RewardKind {
+    /// Reward B: minimise the braking the ego causes.
+    Braking,
+    /// Reward M: maximise the minimum distance, with timeout penalty z.
+    Margin,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RewardSpec {
+    pub kind: RewardKind,
+    pub braking: BrakingReward,
+    pub margin: MarginReward,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BrakingReward {
+    pub success: f64,
+    /// Added for every traffic vehicle braking in a step of the trial (negative).
+    pub per_braking_step: f64,
+    pub timeout: f64,
+    pub collision: f64,
+}
+
+/// On success `scale·(d − offset)`, d the trial's minimum gap capped at `metrics.distance_cap`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MarginReward {
+    pub scale: f64,
+    pub offset: f64,
+    /// The paper's z.
+    pub timeout: f64,
+    pub collision: f64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum InvalidAction {
+    /// An action the shield does not offer is replaced by wait (and reported).
+    Wait,
+    /// It is an error.
+    Error,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EnvSpecToml {
+    pub invalid_action: InvalidAction,
+    /// Single agent: after a go, simulate to the outcome inside the same step.
+    pub fast_forward: bool,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -70,6 +135,10 @@ pub struct ShieldSpec {
     pub lateral_margin: f64,
     /// The margin knob: added to every traffic margin, m (the rule-based margin sweep).
     pub extra_margin: f64,
+    /// Beyond the paper: let a vehicle slower than the speed limit speed up to it at this rate
+    /// (m/s²) in its predicted region's leading edge; 0 keeps pure constant velocity. For
+    /// scenarios where other egos disturb traffic and it recovers faster than CV predicts.
+    pub acceleration_allowance: f64,
     /// The ego's own margin with horizon t: c0 + c1·t + c2·t², m.
     pub ego_quadratic: [f64; 3],
     /// Longest prediction horizon, steps; a go that cannot complete within it is unsafe.

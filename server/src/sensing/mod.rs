@@ -47,22 +47,25 @@ pub struct Sensor {
     initial_speed_std: f64,
     pub tracks: Vec<Track>,
     spare: Vec<Track>,
+    /// Whose sensor this is: each ego's detections have their own noise.
+    ego: u16,
 }
 
 /// Salt of the detection-noise draws (see [`unit_hash`]).
 const SENSOR_SALT: u64 = 0x5e_9507;
 
 /// Two independent standard normals from counter-based uniforms (Box–Muller).
-fn normal_pair(seed: u64, vehicle: u32, step: u64) -> (f64, f64) {
-    let u1 = unit_hash(seed, SENSOR_SALT, vehicle as u64, step);
-    let u2 = unit_hash(seed, SENSOR_SALT + 1, vehicle as u64, step);
+fn normal_pair(seed: u64, ego: u16, vehicle: u32, step: u64) -> (f64, f64) {
+    let salt = SENSOR_SALT + 2 * ego as u64 * 0x1_0000;
+    let u1 = unit_hash(seed, salt, vehicle as u64, step);
+    let u2 = unit_hash(seed, salt + 1, vehicle as u64, step);
     let r = (-2.0 * (1.0 - u1).ln()).sqrt();
     let (s, c) = (std::f64::consts::TAU * u2).sin_cos();
     (r * c, r * s)
 }
 
 impl Sensor {
-    pub fn new(world: &World) -> Self {
+    pub fn new(world: &World, ego: u16) -> Self {
         let s = &world.scenario.sensing;
         let cap = world.lanes.iter().map(|l| l.vehicles.capacity()).sum::<usize>();
         Self {
@@ -72,6 +75,7 @@ impl Sensor {
             initial_speed_std: s.initial_speed_std,
             tracks: Vec::with_capacity(cap),
             spare: Vec::with_capacity(cap),
+            ego,
         }
     }
 
@@ -95,7 +99,7 @@ impl Sensor {
                     old += 1; // its vehicle left the range: dropped
                 }
                 let truth = lane.start + lane.dir.scale(centre);
-                let (nx, ny) = normal_pair(world.seed, v.id.0, world.step);
+                let (nx, ny) = normal_pair(world.seed, self.ego, v.id.0, world.step);
                 let z = Vector2::new(truth.x + self.noise * nx, truth.y + self.noise * ny);
                 let track =
                     if old < self.tracks.len() && (self.tracks[old].lane, self.tracks[old].vehicle) == key {

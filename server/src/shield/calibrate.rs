@@ -31,7 +31,7 @@ pub struct Calibration {
 pub fn calibrate(sc: &Scenario, episodes: u32, steps: u32, horizon: u32, seed: u64) -> Calibration {
     let road = Arc::new(Road::build(sc));
     let mut world = World::new(Arc::new(sc.clone()), road, seed);
-    let mut sensor = Sensor::new(&world);
+    let mut sensor = Sensor::new(&world, 0);
     let dt = sc.time.dt;
     let len = sc.traffic.length;
     let h = horizon as usize;

@@ -62,6 +62,7 @@ pub struct ShieldPlan {
     /// `plans[ego][profile]`.
     pub plans: Vec<Vec<GoPlan>>,
     traffic_length: f64,
+    emergency_decel: f64,
     dt: f64,
 }
 
@@ -140,7 +141,13 @@ impl ShieldPlan {
                     .collect()
             })
             .collect();
-        Self { spec, plans, traffic_length: sc.traffic.length, dt }
+        Self {
+            spec,
+            plans,
+            traffic_length: sc.traffic.length,
+            emergency_decel: sc.traffic.idm.emergency_decel,
+            dt,
+        }
     }
 
     /// The verdict for ego `me` given the tracks its sensor holds.
@@ -176,14 +183,28 @@ impl ShieldPlan {
             if plan.steps.is_none() {
                 continue;
             }
-            let safe = tracks.iter().all(|t| self.track_clear(world, plan, t))
+            let safe = tracks.iter().all(|t| self.track_clear(world, i, plan, t))
                 && (0..world.egos.len()).filter(|&o| o != i).all(|o| self.ego_clear(world, plan, o));
             d.mask[j + 1] = safe;
         }
         d
     }
 
-    fn track_clear(&self, world: &World, plan: &GoPlan, t: &Track) -> bool {
+    /// Whether another committed ego is, or will be, on this vehicle's lane ahead of it, so
+    /// that it may brake for that ego, which constant velocity does not foresee.
+    fn obstructed(&self, world: &World, me: usize, t: &Track, front: f64) -> bool {
+        world.egos.iter().enumerate().any(|(o, e)| {
+            if o == me || e.motion == EgoMotion::Waiting {
+                return false;
+            }
+            world.road.paths[o]
+                .conflicts
+                .iter()
+                .any(|c| c.lane == t.lane && (c.joins || e.s < c.ego_exit) && front <= c.lane_hi)
+        })
+    }
+
+    fn track_clear(&self, world: &World, me: usize, plan: &GoPlan, t: &Track) -> bool {
         let steps = &plan.lane_steps[t.lane.0 as usize];
         if steps.is_empty() {
             return true;
@@ -192,7 +213,43 @@ impl ShieldPlan {
         let len = self.traffic_length;
         let front = lane.along(t.position()) + len / 2.0;
         let v = t.velocity().dot(lane.dir).max(0.0);
-        !steps.iter().any(|s| spans_meet(front + v * s.t, len, s.margin, s.lo, s.hi))
+        // On the lane the ego waits in, the vehicles behind it follow it (it is their IDM
+        // leader) and it only pulls away from them.
+        let path = &world.road.paths[me];
+        let ego = &world.egos[me];
+        if path.conflicts.iter().any(|c| c.lane == t.lane && c.ego_enter <= path.stop_s) {
+            if let Some((rear, _)) = lane.occupancy(&path.footprint(ego.s)) {
+                if front <= rear {
+                    return true;
+                }
+            }
+        }
+        let a = self.spec.acceleration_allowance;
+        let obstructed = self.obstructed(world, me, t, front);
+        if !obstructed && (a == 0.0 || v >= lane.speed_limit) {
+            // The paper's case: constant velocity, symmetric margins.
+            return !steps.iter().any(|s| spans_meet(front + v * s.t, len, s.margin, s.lo, s.hi));
+        }
+        let (dv, t_up) =
+            (lane.speed_limit - v, if a > 0.0 { (lane.speed_limit - v).max(0.0) / a } else { 0.0 });
+        // Extra distance if it speeds up at `a` to the limit, then holds it.
+        let ahead =
+            |t: f64| if t < t_up { a * t * t / 2.0 } else { dv * t_up / 2.0 + dv.max(0.0) * (t - t_up) };
+        // An obstructed vehicle may brake as hard as it can: it can lag CV by up to this.
+        let b = self.emergency_decel;
+        let lag = |t: f64| {
+            if !obstructed {
+                0.0
+            } else if t < v / b {
+                b * t * t / 2.0
+            } else {
+                v * t - v * v / (2.0 * b)
+            }
+        };
+        !steps.iter().any(|s| {
+            let x = front + v * s.t;
+            x + s.margin + ahead(s.t) >= s.lo && x - lag(s.t) - len - s.margin <= s.hi
+        })
     }
 
     /// Another ego: along its committed plan, or standing at its stop line while it waits.

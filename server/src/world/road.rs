@@ -94,6 +94,8 @@ pub struct LaneConflict {
     /// The span of the lane the ego covers while in the conflict.
     pub lane_lo: f64,
     pub lane_hi: f64,
+    /// The ego joins this lane (stays on it after the conflict) rather than crossing it.
+    pub joins: bool,
 }
 
 /// The stretch of two ego paths on which their footprints can overlap.
@@ -234,6 +236,7 @@ fn lane_conflicts(path: &EgoPath, lanes: &[Lane], turn_end: f64) -> Vec<LaneConf
                         ego_exit: s,
                         lane_lo: lo,
                         lane_hi: hi,
+                        joins: false,
                     });
                     z.ego_exit = s;
                     z.lane_lo = z.lane_lo.min(lo);
@@ -243,6 +246,7 @@ fn lane_conflicts(path: &EgoPath, lanes: &[Lane], turn_end: f64) -> Vec<LaneConf
             if let Some(z) = c.as_mut() {
                 if z.ego_exit >= end - CONFLICT_STEP && aligned < z.ego_exit {
                     z.ego_exit = aligned.max(z.ego_enter);
+                    z.joins = true;
                 }
             }
             c

@@ -1,0 +1,425 @@
+//! The environment: what an RL agent sees and gets. One `Env` is one intersection with one or
+//! more egos (agents), reused across episodes without allocating per step.
+//!
+//! Episode: reset warms traffic up, then advances to the first moment the shield offers some
+//! ego a go; every agent's 100-step clock starts there. An agent's trial
+//! ends in success (past every conflict zone at target speed), collision, or timeout (its clock
+//! ran out while waiting); all three are `terminated`. A finished agent leaves; the episode ends
+//! when every agent has finished.
+
+pub mod observe;
+pub mod reward;
+pub mod spec;
+
+use crate::scenario::{InvalidAction, Scenario, ScenarioError};
+use crate::sensing::Sensor;
+use crate::shield::{Decision, ShieldPlan, MAX_ACTIONS};
+use crate::sim::Outcome;
+use crate::world::ego::EgoMotion;
+use crate::world::road::{EgoId, Road};
+use crate::world::World;
+use observe::{encode, EgoFeatures, Grid};
+use serde::Serialize;
+pub use spec::EnvSpec;
+use std::sync::Arc;
+
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum EnvError {
+    #[error("expected {expected} actions (one per agent), got {got}")]
+    ActionCount { expected: usize, got: usize },
+    #[error("agent {agent}: action {action} is outside Discrete({n})")]
+    ActionRange { agent: usize, action: i64, n: usize },
+    #[error("agent {agent}: action {action} is not offered by the shield (mask {mask:?})")]
+    NotOffered { agent: usize, action: usize, mask: Vec<u8> },
+    #[error("the episode is over: call reset")]
+    EpisodeOver,
+    #[error("{0}")]
+    Scenario(String),
+}
+
+impl From<ScenarioError> for EnvError {
+    fn from(e: ScenarioError) -> Self {
+        EnvError::Scenario(e.to_string())
+    }
+}
+
+/// What a finished trial reports (names as the summary keys of DESIGN §6).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct EpisodeMetrics {
+    pub outcome: Outcome,
+    pub min_distance: f64,
+    pub braking_steps: u64,
+    pub decision_steps: u32,
+    /// Decision steps before the go; None if it never went.
+    pub time_to_go: Option<u32>,
+    /// The shield's δ for the go that was taken.
+    pub delta_at_go: Option<f64>,
+    /// Sum of this agent's rewards over the trial.
+    pub episode_return: f64,
+    /// World steps since reset (warm-up included).
+    pub env_steps: u64,
+}
+
+/// Per-agent information of the last step.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct AgentInfo {
+    /// The chosen action was not offered and wait was taken instead.
+    pub replaced: bool,
+    /// Set on the step the agent's trial ended.
+    pub episode: Option<EpisodeMetrics>,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct AgentState {
+    active: bool,
+    decision_steps: u32,
+    min_gap: f64,
+    braking_steps: u64,
+    time_to_go: Option<u32>,
+    delta_at_go: Option<f64>,
+    ret: f64,
+    decision: Decision,
+}
+
+pub struct Env {
+    pub world: World,
+    /// One sensor per ego (each with its own detection noise).
+    pub sensors: Vec<Sensor>,
+    pub shield: Arc<ShieldPlan>,
+    spec: Arc<EnvSpec>,
+    /// The scenario as made (per-episode options apply on top of it).
+    base: Arc<Scenario>,
+    agents: Vec<AgentState>,
+    grid: Grid,
+    // Outputs of the last reset/step, agent-major.
+    obs: Vec<f32>,
+    mask: Vec<u8>,
+    rewards: Vec<f64>,
+    terminated: Vec<bool>,
+    truncated: Vec<bool>,
+    infos: Vec<AgentInfo>,
+    nearest: Vec<f64>,
+    needs_reset: bool,
+}
+
+impl Env {
+    pub fn new(scenario: Scenario) -> Result<Self, EnvError> {
+        let n_go = scenario.ego[0].go_accels.len();
+        if scenario.ego.iter().any(|e| e.go_accels.len() != n_go) {
+            return Err(EnvError::Scenario("every ego must have the same number of go_accels".into()));
+        }
+        let base = Arc::new(scenario);
+        let road = Arc::new(Road::build(&base));
+        let shield = Arc::new(ShieldPlan::new(&base, &road));
+        let world = World::new(base.clone(), road, 0);
+        let mut env = Self {
+            sensors: (0..base.ego.len()).map(|i| Sensor::new(&world, i as u16)).collect(),
+            spec: Arc::new(EnvSpec::new(&base, &world.road.lanes.iter().map(|l| l.name).collect::<Vec<_>>())),
+            grid: Grid { lanes: 0, bins: 0, range: 0.0, speed_limit: 0.0 },
+            world,
+            shield,
+            agents: Vec::new(),
+            obs: Vec::new(),
+            mask: Vec::new(),
+            rewards: Vec::new(),
+            terminated: Vec::new(),
+            truncated: Vec::new(),
+            infos: Vec::new(),
+            nearest: Vec::new(),
+            needs_reset: true,
+            base,
+        };
+        env.size_buffers();
+        Ok(env)
+    }
+
+    fn size_buffers(&mut self) {
+        let n = self.world.egos.len().max(self.base.ego.len());
+        let sc = &self.world.scenario;
+        self.grid = Grid {
+            lanes: self.world.road.lanes.len(),
+            bins: sc.observation.bins as usize,
+            range: sc.sensing.range,
+            speed_limit: sc.road.speed_limit,
+        };
+        self.obs = vec![0.0; n * self.spec.obs_len];
+        self.mask = vec![0; n * self.spec.n_actions];
+        self.rewards = vec![0.0; n];
+        self.terminated = vec![false; n];
+        self.truncated = vec![false; n];
+        self.infos = vec![AgentInfo { replaced: false, episode: None }; n];
+        self.nearest = vec![0.0; self.grid.lanes * self.grid.bins];
+    }
+
+    pub fn spec(&self) -> &Arc<EnvSpec> {
+        &self.spec
+    }
+    pub fn scenario(&self) -> &Arc<Scenario> {
+        &self.world.scenario
+    }
+    pub fn n_agents(&self) -> usize {
+        self.spec.agents.len()
+    }
+    /// Flat observations of every agent, agent-major.
+    pub fn observations(&self) -> &[f32] {
+        &self.obs
+    }
+    /// Action masks of every agent (1 = offered), agent-major.
+    pub fn masks(&self) -> &[u8] {
+        &self.mask
+    }
+    pub fn rewards(&self) -> &[f64] {
+        &self.rewards
+    }
+    pub fn terminated(&self) -> &[bool] {
+        &self.terminated
+    }
+    pub fn truncated(&self) -> &[bool] {
+        &self.truncated
+    }
+    pub fn infos(&self) -> &[AgentInfo] {
+        &self.infos
+    }
+    /// Agents still in their trial.
+    pub fn active(&self, agent: usize) -> bool {
+        self.agents.get(agent).is_some_and(|a| a.active)
+    }
+    pub fn done(&self) -> bool {
+        !self.needs_reset && self.agents.iter().all(|a| !a.active)
+    }
+    /// The shield's current verdict for an agent.
+    pub fn decision(&self, agent: usize) -> &Decision {
+        &self.agents[agent].decision
+    }
+
+    /// One world step, then every ego's sensor.
+    pub fn advance(&mut self) {
+        self.world.step();
+        for s in &mut self.sensors {
+            s.observe(&self.world);
+        }
+    }
+
+    pub fn decide(&self, ego: EgoId) -> Decision {
+        self.shield.decide(&self.world, ego, &self.sensors[ego.0 as usize].tracks)
+    }
+
+    /// Starts episode `seed`. `options` are scenario overrides for this episode only (dotted
+    /// keys, validated like the TOML); without them the env's own scenario is used.
+    pub fn reset(&mut self, seed: u64, options: Option<&toml::Table>) -> Result<(), EnvError> {
+        let wanted = match options {
+            Some(o) if !o.is_empty() => Arc::new(self.base.with_overrides(o.clone())?),
+            _ => self.base.clone(),
+        };
+        if *wanted != *self.world.scenario {
+            self.rebuild(wanted)?;
+        }
+        self.world.reset(seed);
+        for s in &mut self.sensors {
+            s.reset();
+        }
+        let t = self.world.scenario.time.clone();
+        let warmup = (t.warmup / t.dt).round() as u64;
+        for _ in 0..warmup {
+            self.advance();
+        }
+        let max_wait = (t.max_start_wait / t.dt).round() as u64;
+        let n = self.n_agents();
+        let cap = self.world.scenario.metrics.distance_cap;
+        self.agents.clear();
+        for i in 0..n {
+            self.agents.push(AgentState {
+                active: true,
+                decision_steps: 0,
+                min_gap: cap,
+                braking_steps: 0,
+                time_to_go: None,
+                delta_at_go: None,
+                ret: 0.0,
+                decision: self.decide(EgoId(i as u16)),
+            });
+        }
+        let mut waited = 0;
+        while waited < max_wait && !self.agents.iter().any(|a| a.decision.any_go()) {
+            self.advance();
+            for i in 0..n {
+                self.agents[i].decision = self.decide(EgoId(i as u16));
+            }
+            waited += 1;
+        }
+        for i in 0..n {
+            self.agents[i].min_gap = self.world.truth[i].min_gap;
+        }
+        self.rewards.fill(0.0);
+        self.terminated.fill(false);
+        self.truncated.fill(false);
+        self.infos.fill(AgentInfo { replaced: false, episode: None });
+        self.needs_reset = false;
+        self.write_observations();
+        Ok(())
+    }
+
+    fn rebuild(&mut self, scenario: Arc<Scenario>) -> Result<(), EnvError> {
+        let fresh = Env::new((*scenario).clone())?;
+        if fresh.spec.obs_len != self.spec.obs_len || fresh.spec.n_actions != self.spec.n_actions {
+            return Err(EnvError::Scenario(
+                "per-episode options must not change the observation or action space".into(),
+            ));
+        }
+        let base = self.base.clone();
+        *self = fresh;
+        self.base = base;
+        Ok(())
+    }
+
+    /// One decision step: one action per agent (finished agents' actions are ignored).
+    pub fn step(&mut self, actions: &[i64]) -> Result<(), EnvError> {
+        if self.needs_reset || self.done() {
+            return Err(EnvError::EpisodeOver);
+        }
+        let n = self.n_agents();
+        if actions.len() != n {
+            return Err(EnvError::ActionCount { expected: n, got: actions.len() });
+        }
+        let n_actions = self.spec.n_actions;
+        // Validate everything before changing anything, so a refused step loses nothing.
+        for (i, &a) in actions.iter().enumerate() {
+            if !self.agents[i].active {
+                continue;
+            }
+            if a < 0 || a as usize >= n_actions {
+                return Err(EnvError::ActionRange { agent: i, action: a, n: n_actions });
+            }
+            let d = &self.agents[i].decision;
+            if !d.offered(a as usize) && self.world.scenario.env.invalid_action == InvalidAction::Error {
+                return Err(EnvError::NotOffered {
+                    agent: i,
+                    action: a as usize,
+                    mask: d.mask[..n_actions].iter().map(|&m| m as u8).collect(),
+                });
+            }
+        }
+        self.rewards.fill(0.0);
+        for (i, &chosen) in actions.iter().enumerate() {
+            self.infos[i] = AgentInfo { replaced: false, episode: None };
+            let a = &mut self.agents[i];
+            if !a.active || self.world.egos[i].motion != EgoMotion::Waiting {
+                continue;
+            }
+            let mut action = chosen as usize;
+            if action > 0 && i > 0 {
+                // Egos commit in agent order: a go must still be safe given the goes committed
+                // by earlier agents in this same step (they were waiting when it was offered).
+                a.decision = self.shield.decide(&self.world, EgoId(i as u16), &self.sensors[i].tracks);
+            }
+            if !a.decision.offered(action) {
+                self.infos[i].replaced = true;
+                action = 0;
+            }
+            a.decision_steps += 1;
+            if action > 0 {
+                a.time_to_go = Some(a.decision_steps.saturating_sub(1));
+                a.delta_at_go = Some(a.decision.delta[action - 1]);
+                let accel = self.world.scenario.ego[i].go_accels[action - 1];
+                self.world.egos[i].commit(accel);
+            }
+        }
+        let fast = self.world.scenario.env.fast_forward && n == 1;
+        loop {
+            self.advance();
+            self.account();
+            let any_waiting =
+                (0..n).any(|i| self.agents[i].active && self.world.egos[i].motion == EgoMotion::Waiting);
+            if !fast || any_waiting || self.done() {
+                break;
+            }
+        }
+        // Timeouts: an agent that used its last decision step waiting.
+        let cap = self.world.scenario.time.decision_steps;
+        for i in 0..n {
+            let a = &self.agents[i];
+            if a.active && a.decision_steps >= cap && self.world.egos[i].motion == EgoMotion::Waiting {
+                self.finish(i, Outcome::Timeout);
+            }
+        }
+        for i in 0..n {
+            if self.agents[i].active {
+                self.agents[i].decision = self.decide(EgoId(i as u16));
+            }
+        }
+        self.write_observations();
+        Ok(())
+    }
+
+    /// Metrics, step rewards and collision/success after one world step.
+    fn account(&mut self) {
+        let spec = self.world.scenario.reward;
+        let braking = self.world.braking;
+        for i in 0..self.n_agents() {
+            let a = &mut self.agents[i];
+            if !a.active {
+                continue;
+            }
+            a.braking_steps += braking as u64;
+            a.min_gap = a.min_gap.min(self.world.truth[i].min_gap);
+            let r = reward::per_step(&spec, braking);
+            a.ret += r;
+            self.rewards[i] += r;
+            let e = &self.world.egos[i];
+            if self.world.truth[i].collided {
+                self.finish(i, Outcome::Collision);
+            } else if e.s >= self.world.road.paths[i].clear_s && e.speed >= e.target_speed {
+                self.finish(i, Outcome::Success);
+            }
+        }
+    }
+
+    fn finish(&mut self, i: usize, outcome: Outcome) {
+        let spec = self.world.scenario.reward;
+        let a = &mut self.agents[i];
+        let r = reward::terminal(&spec, outcome, a.min_gap);
+        a.ret += r;
+        a.active = false;
+        self.rewards[i] += r;
+        self.terminated[i] = true;
+        self.infos[i].episode = Some(EpisodeMetrics {
+            outcome,
+            min_distance: a.min_gap,
+            braking_steps: a.braking_steps,
+            decision_steps: a.decision_steps,
+            time_to_go: a.time_to_go,
+            delta_at_go: a.delta_at_go,
+            episode_return: a.ret,
+            env_steps: self.world.step,
+        });
+    }
+
+    fn write_observations(&mut self) {
+        let (len, na) = (self.spec.obs_len, self.spec.n_actions);
+        let cap = self.world.scenario.time.decision_steps as f64;
+        for i in 0..self.n_agents() {
+            let a = &self.agents[i];
+            let path = &self.world.road.paths[i];
+            let ego = &self.world.egos[i];
+            let features = EgoFeatures {
+                speed: ego.speed,
+                target_speed: ego.target_speed,
+                progress: (ego.s - path.stop_s) / (path.clear_s - path.stop_s).max(1e-9),
+                steps_left: (cap - a.decision_steps as f64) / cap,
+                committed: ego.motion != EgoMotion::Waiting,
+            };
+            encode(
+                &mut self.obs[i * len..(i + 1) * len],
+                &mut self.nearest,
+                &self.sensors[i].tracks,
+                &self.grid,
+                &features,
+            );
+            let m = &mut self.mask[i * na..(i + 1) * na];
+            for (k, slot) in m.iter_mut().enumerate() {
+                *slot = (a.active && a.decision.mask[k]) as u8;
+            }
+        }
+        debug_assert!(na <= MAX_ACTIONS);
+    }
+}
