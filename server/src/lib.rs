@@ -2,11 +2,12 @@
 //!
 //! The modules follow the data flow of DESIGN.md §4: [`scenario`] → [`world`] (the truth) →
 //! [`sensing`] (what the ego believes) → [`shield`] (the action mask and its δ) → [`env`] (observations, rewards,
-//! episodes) → (server, clients in later stages). [`sim`] plays built-in policies.
+//! episodes) → [`server`] (ZeroMQ + MessagePack). [`sim`] plays built-in policies.
 
 pub mod env;
 pub mod scenario;
 pub mod sensing;
+pub mod server;
 pub mod shield;
 pub mod sim;
 pub mod validation;

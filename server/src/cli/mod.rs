@@ -133,6 +133,30 @@ enum Command {
     },
     /// Measure steps per second in-process.
     Bench(bench::BenchArgs),
+    /// Serve envs over ZeroMQ + MessagePack (docs/protocol.md).
+    Serve {
+        /// ZeroMQ endpoint to bind (tcp://HOST:PORT or ipc://PATH).
+        #[arg(long, default_value = "tcp://127.0.0.1:5555")]
+        endpoint: String,
+        /// Worker threads for stepping a handle's envs (default: all cores).
+        #[arg(long)]
+        threads: Option<usize>,
+        /// Largest request accepted, bytes.
+        #[arg(long, default_value_t = 64 << 20)]
+        max_message_bytes: u64,
+        #[arg(long, default_value_t = 4096)]
+        max_envs_per_handle: u32,
+        #[arg(long, default_value_t = 100_000)]
+        max_envs: u32,
+        #[arg(long, default_value_t = 256)]
+        max_handles_per_client: u32,
+        /// Seconds to wait for room in a peer's send queue before dropping it.
+        #[arg(long, default_value_t = 5.0)]
+        send_timeout: f64,
+        /// error, warn, info, debug or trace (or a tracing filter).
+        #[arg(long, default_value = "info")]
+        log_level: String,
+    },
 }
 
 pub fn main() -> ExitCode {
@@ -296,6 +320,41 @@ fn run(cmd: Command) -> Result<ExitCode> {
             }
         }
         Command::Bench(args) => bench::run(args)?,
+        Command::Serve {
+            endpoint,
+            threads,
+            max_message_bytes,
+            max_envs_per_handle,
+            max_envs,
+            max_handles_per_client,
+            send_timeout,
+            log_level,
+        } => {
+            let filter = tracing_subscriber::EnvFilter::try_new(&log_level)
+                .with_context(|| format!("--log-level '{log_level}' is not a level or filter"))?;
+            tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+            if !(send_timeout.is_finite() && send_timeout > 0.0) {
+                bail!("--send-timeout must be a positive number of seconds");
+            }
+            let threads =
+                threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+            if threads == 0 {
+                bail!("--threads must be at least 1");
+            }
+            junction::server::serve(junction::server::ServeOptions {
+                endpoint,
+                config: junction::server::handler::Config {
+                    limits: junction_protocol::Limits {
+                        max_message_bytes,
+                        max_envs_per_handle,
+                        max_envs_total: max_envs,
+                        max_handles_per_client,
+                    },
+                    threads,
+                },
+                send_timeout: std::time::Duration::from_secs_f64(send_timeout),
+            })?;
+        }
     }
     Ok(ExitCode::SUCCESS)
 }

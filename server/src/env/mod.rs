@@ -114,7 +114,7 @@ impl Env {
         let world = World::new(base.clone(), road, 0);
         let mut env = Self {
             sensors: (0..base.ego.len()).map(|i| Sensor::new(&world, i as u16)).collect(),
-            spec: Arc::new(EnvSpec::new(&base, &world.road.lanes.iter().map(|l| l.name).collect::<Vec<_>>())),
+            spec: Arc::new(spec::build(&base, &world.road.lanes.iter().map(|l| l.name).collect::<Vec<_>>())),
             grid: Grid { lanes: 0, bins: 0, range: 0.0, speed_limit: 0.0 },
             world,
             shield,
@@ -153,6 +153,10 @@ impl Env {
 
     pub fn spec(&self) -> &Arc<EnvSpec> {
         &self.spec
+    }
+    /// The scenario the env was made with (per-episode options apply on top of it).
+    pub fn base_scenario(&self) -> &Arc<Scenario> {
+        &self.base
     }
     pub fn scenario(&self) -> &Arc<Scenario> {
         &self.world.scenario

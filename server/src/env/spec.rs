@@ -1,52 +1,23 @@
 //! The declared shape of what an agent sees and does: one place for the observation layout,
-//! the action space and the agents, reported as is by the server's `make`.
+//! the action space and the agents, reported as is by the server's `make` (the types are the
+//! protocol's, so the clients read exactly this).
 
 use crate::scenario::Scenario;
-use serde::{Deserialize, Serialize};
+pub use junction_protocol::{EnvSpec, ObsField};
 
 /// Channels of an occupied grid bin, in order.
 pub const GRID_CHANNELS: [&str; 3] = ["heading", "speed", "occupied"];
 /// Entries of the ego vector, in order.
 pub const EGO_FEATURES: [&str; 4] = ["speed", "progress", "steps_left", "committed"];
 
-/// One named block of the flat float32 observation.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct ObsField {
-    pub name: String,
-    /// Offset into the flat observation, in elements.
-    pub offset: usize,
-    /// Row-major shape of the block.
-    pub shape: Vec<usize>,
-    /// What each index of the last axis means.
-    pub labels: Vec<String>,
-    /// Every value lies in [low, high].
-    pub low: f32,
-    pub high: f32,
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct EnvSpec {
-    pub scenario: String,
-    pub agents: Vec<String>,
-    /// Length of one agent's flat float32 observation.
-    pub obs_len: usize,
-    pub obs_fields: Vec<ObsField>,
-    /// Discrete(n): 0 = wait, 1.. = go with `go_accels[i - 1]`.
-    pub n_actions: usize,
-    pub go_accels: Vec<f64>,
-    pub lanes: Vec<String>,
-    pub bins: usize,
-    pub decision_steps: u32,
-    pub dt: f64,
-}
-
-impl EnvSpec {
-    pub fn new(sc: &Scenario, lanes: &[&str]) -> Self {
+/// The spec of an env of `sc` whose main road has `lanes`.
+pub fn build(sc: &Scenario, lanes: &[&str]) -> EnvSpec {
+    {
         let bins = sc.observation.bins as usize;
         let grid_len = lanes.len() * bins * GRID_CHANNELS.len();
         // Every ego has the same number of go profiles (checked by the env).
         let go_accels = sc.ego[0].go_accels.clone();
-        Self {
+        EnvSpec {
             scenario: sc.name.clone(),
             agents: sc.ego.iter().map(|e| e.name.clone()).collect(),
             obs_len: grid_len + EGO_FEATURES.len(),

@@ -321,7 +321,7 @@ impl Scenario {
         let mut table = toml::Table::try_from(self).map_err(|e| ScenarioError::Syntax(e.to_string()))?;
         for (key, value) in overrides {
             let mut nested = toml::Table::new();
-            insert_dotted(&mut nested, &key, value);
+            insert_dotted(&mut nested, resolve_alias(&key), value);
             merge(&mut table, nested);
         }
         Self::from_table(table)
@@ -334,6 +334,20 @@ impl Scenario {
     pub fn validate(&self) -> Result<(), ScenarioError> {
         check::validate(self)
     }
+}
+
+/// Short names for the overrides people sweep most (`density=0.2`, `reward=margin`, `z=-5`,
+/// `margin=2`), accepted wherever dotted keys are.
+pub const ALIASES: &[(&str, &str)] = &[
+    ("density", "traffic.density"),
+    ("reward", "reward.kind"),
+    ("z", "reward.margin.timeout"),
+    ("margin", "shield.extra_margin"),
+];
+
+/// The dotted key an override name stands for.
+pub fn resolve_alias(key: &str) -> &str {
+    ALIASES.iter().find(|(a, _)| *a == key).map_or(key, |(_, k)| k)
 }
 
 /// Deep-merges `over` into `base`: tables merge key by key, everything else replaces.

@@ -1,0 +1,368 @@
+//! Commands: decode a request, check it, act on the state, encode the reply. Nothing a client
+//! sends can panic this code or touch another client's handles.
+
+use super::batch::{episode_seed, Batch, Refusal, Slot, SlotReport};
+use crate::env::{Env, EnvError};
+use crate::scenario::{builtin, builtin_names, Scenario, ScenarioError};
+use junction_protocol::{
+    decode, encode, Actions, Bare, Close, EnvInfo, ErrorCode, ErrorReply, Header, Hello, HelloReply, Limits,
+    Make, MakeReply, OkReply, Overrides, Reset, ScenarioInfo, ScenariosReply, Step, Value, PROTOCOL_VERSION,
+};
+use serde::de::DeserializeOwned;
+use std::collections::HashMap;
+
+/// Server settings that clients can see (`hello`).
+#[derive(Debug, Clone, Copy)]
+pub struct Config {
+    pub limits: Limits,
+    pub threads: usize,
+}
+
+struct Handle {
+    owner: Vec<u8>,
+    batch: Batch,
+}
+
+pub struct State {
+    config: Config,
+    pool: rayon::ThreadPool,
+    handles: HashMap<u64, Handle>,
+    next_handle: u64,
+    envs_total: u64,
+}
+
+type Reply = Result<Vec<u8>, ErrorReply>;
+
+fn err(id: Option<u64>, code: ErrorCode, msg: impl Into<String>) -> ErrorReply {
+    ErrorReply::new(id, code, msg)
+}
+
+fn to_toml(v: &Value) -> toml::Value {
+    match v {
+        Value::Bool(b) => toml::Value::Boolean(*b),
+        Value::Int(i) => toml::Value::Integer(*i),
+        Value::Float(f) => toml::Value::Float(*f),
+        Value::Str(s) => toml::Value::String(s.clone()),
+        Value::List(l) => toml::Value::Array(l.iter().map(to_toml).collect()),
+    }
+}
+
+fn overrides_table(o: &Overrides) -> toml::Table {
+    o.iter().map(|(k, v)| (k.clone(), to_toml(v))).collect()
+}
+
+fn env_error(id: Option<u64>, e: EnvError, code_for_scenario: ErrorCode) -> ErrorReply {
+    match e {
+        EnvError::Scenario(m) => err(id, code_for_scenario, m),
+        EnvError::EpisodeOver => err(id, ErrorCode::EpisodeOver, e.to_string()),
+        other => err(id, ErrorCode::BadAction, other.to_string()),
+    }
+}
+
+impl State {
+    pub fn new(config: Config) -> Result<Self, rayon::ThreadPoolBuildError> {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(config.threads.max(1)).build()?;
+        Ok(Self { config, pool, handles: HashMap::new(), next_handle: 1, envs_total: 0 })
+    }
+
+    /// Answers one request from `peer`. Always returns a reply.
+    pub fn handle(&mut self, peer: &[u8], payload: &[u8]) -> Vec<u8> {
+        if payload.len() as u64 > self.config.limits.max_message_bytes {
+            return encode(&err(
+                None,
+                ErrorCode::MessageTooLarge,
+                format!(
+                    "message of {} bytes exceeds the limit of {}",
+                    payload.len(),
+                    self.config.limits.max_message_bytes
+                ),
+            ));
+        }
+        let header: Header = match decode(payload) {
+            Ok(h) => h,
+            Err(e) => {
+                return encode(&err(
+                    None,
+                    ErrorCode::Malformed,
+                    format!("a request is a MessagePack map with a string field 'cmd': {e}"),
+                ))
+            }
+        };
+        let id = header.id;
+        if let Some(v) = header.v {
+            if v != PROTOCOL_VERSION {
+                return encode(&err(
+                    id,
+                    ErrorCode::UnsupportedVersion,
+                    format!("protocol version {v} is not supported; this server speaks {PROTOCOL_VERSION}"),
+                ));
+            }
+        }
+        let result = match header.cmd.as_str() {
+            "hello" => self.hello(payload, id),
+            "scenarios" => self.scenarios(payload, id),
+            "make" => self.make(peer, payload, id),
+            "reset" => self.reset(peer, payload, id),
+            "step" => self.step(peer, payload, id),
+            "close" => self.close(peer, payload, id),
+            other => Err(err(
+                id,
+                ErrorCode::UnknownCommand,
+                format!("unknown command '{other}' (commands: hello, scenarios, make, reset, step, close)"),
+            )),
+        };
+        result.unwrap_or_else(|e| encode(&e))
+    }
+
+    /// Drops every handle of a peer (its envs are freed).
+    pub fn forget_peer(&mut self, peer: &[u8]) -> usize {
+        let gone: Vec<u64> = self.handles.iter().filter(|(_, h)| h.owner == peer).map(|(k, _)| *k).collect();
+        for k in &gone {
+            if let Some(h) = self.handles.remove(k) {
+                self.envs_total -= h.batch.slots.len() as u64;
+            }
+        }
+        gone.len()
+    }
+
+    pub fn handle_count(&self) -> usize {
+        self.handles.len()
+    }
+
+    fn parse<T: DeserializeOwned>(payload: &[u8], id: Option<u64>, cmd: &str) -> Result<T, ErrorReply> {
+        decode(payload).map_err(|e| err(id, ErrorCode::Malformed, format!("'{cmd}' request: {e}")))
+    }
+
+    fn owned(&mut self, peer: &[u8], handle: u64, id: Option<u64>) -> Result<&mut Handle, ErrorReply> {
+        match self.handles.get_mut(&handle) {
+            Some(h) if h.owner == peer => Ok(h),
+            // Another client's handle looks exactly like a missing one.
+            _ => Err(err(id, ErrorCode::UnknownHandle, format!("no handle {handle} for this client"))),
+        }
+    }
+
+    fn hello(&mut self, payload: &[u8], id: Option<u64>) -> Reply {
+        let h: Hello = Self::parse(payload, id, "hello")?;
+        Ok(encode(&HelloReply {
+            ok: true,
+            id: h.id,
+            protocol: PROTOCOL_VERSION,
+            server: format!("junction {}", env!("CARGO_PKG_VERSION")),
+            limits: self.config.limits,
+            threads: self.config.threads as u32,
+        }))
+    }
+
+    fn scenarios(&mut self, payload: &[u8], id: Option<u64>) -> Reply {
+        let b: Bare = Self::parse(payload, id, "scenarios")?;
+        let mut scenarios = Vec::new();
+        for name in builtin_names() {
+            let sc = Scenario::load(name).map_err(|e| err(b.id, ErrorCode::Internal, e.to_string()))?;
+            scenarios.push(ScenarioInfo {
+                name: name.to_string(),
+                description: sc.description.clone(),
+                agents: sc.ego.iter().map(|e| e.name.clone()).collect(),
+            });
+        }
+        Ok(encode(&ScenariosReply { ok: true, id: b.id, scenarios }))
+    }
+
+    fn make(&mut self, peer: &[u8], payload: &[u8], id: Option<u64>) -> Reply {
+        let m: Make = Self::parse(payload, id, "make")?;
+        let id = m.id;
+        let limits = self.config.limits;
+        let n = m.num_envs;
+        if n == 0 {
+            return Err(err(id, ErrorCode::Malformed, "num_envs must be at least 1"));
+        }
+        if n > limits.max_envs_per_handle {
+            return Err(err(
+                id,
+                ErrorCode::LimitExceeded,
+                format!("num_envs {n} exceeds max_envs_per_handle {}", limits.max_envs_per_handle),
+            ));
+        }
+        if self.envs_total + n as u64 > limits.max_envs_total as u64 {
+            return Err(err(
+                id,
+                ErrorCode::LimitExceeded,
+                format!(
+                    "{} envs exist; {n} more exceed max_envs_total {}",
+                    self.envs_total, limits.max_envs_total
+                ),
+            ));
+        }
+        let mine = self.handles.values().filter(|h| h.owner == peer).count() as u32;
+        if mine >= limits.max_handles_per_client {
+            return Err(err(
+                id,
+                ErrorCode::LimitExceeded,
+                format!("this client has {mine} handles, the limit is {}", limits.max_handles_per_client),
+            ));
+        }
+        let mut scenario = match (&m.scenario, &m.toml) {
+            (Some(name), None) => {
+                if builtin(name).is_none() {
+                    let known = builtin_names().collect::<Vec<_>>().join(", ");
+                    return Err(err(
+                        id,
+                        ErrorCode::UnknownScenario,
+                        format!("unknown scenario '{name}' (built-in: {known})"),
+                    ));
+                }
+                Scenario::load(name).map_err(|e| err(id, ErrorCode::Internal, e.to_string()))?
+            }
+            (None, Some(text)) => Scenario::from_toml(text).map_err(|e| match e {
+                ScenarioError::Unknown { .. } => err(id, ErrorCode::UnknownScenario, e.to_string()),
+                other => err(id, ErrorCode::BadScenario, other.to_string()),
+            })?,
+            _ => {
+                return Err(err(
+                    id,
+                    ErrorCode::Malformed,
+                    "give exactly one of 'scenario' (a name) and 'toml'",
+                ))
+            }
+        };
+        if let Some(o) = &m.overrides {
+            scenario = scenario
+                .with_overrides(overrides_table(o))
+                .map_err(|e| err(id, ErrorCode::BadOverride, e.to_string()))?;
+        }
+        let first = Env::new(scenario).map_err(|e| env_error(id, e, ErrorCode::BadScenario))?;
+        let spec = first.spec().clone();
+        let base = first.base_scenario().as_ref().clone();
+        let mut slots = Vec::with_capacity(n as usize);
+        slots.push(Slot { env: first, seed: m.seed, episode: 0, done: false, started: false });
+        for i in 1..n {
+            let env = Env::new(base.clone()).map_err(|e| env_error(id, e, ErrorCode::BadScenario))?;
+            slots.push(Slot {
+                env,
+                seed: m.seed.wrapping_add(i as u64),
+                episode: 0,
+                done: false,
+                started: false,
+            });
+        }
+        let handle = self.next_handle;
+        self.next_handle += 1;
+        self.envs_total += n as u64;
+        self.handles.insert(
+            handle,
+            Handle {
+                owner: peer.to_vec(),
+                batch: Batch { slots, spec: spec.clone(), autoreset: m.autoreset },
+            },
+        );
+        Ok(encode(&MakeReply {
+            ok: true,
+            id,
+            handle,
+            num_envs: n,
+            autoreset: m.autoreset,
+            spec: (*spec).clone(),
+        }))
+    }
+
+    fn reset(&mut self, peer: &[u8], payload: &[u8], id: Option<u64>) -> Reply {
+        let r: Reset = Self::parse(payload, id, "reset")?;
+        let id = r.id;
+        let pool = &self.pool;
+        let h = match self.handles.get_mut(&r.handle) {
+            Some(h) if h.owner == peer => h,
+            _ => {
+                return Err(err(
+                    id,
+                    ErrorCode::UnknownHandle,
+                    format!("no handle {} for this client", r.handle),
+                ))
+            }
+        };
+        let n = h.batch.slots.len();
+        if let Some(envs) = &r.envs {
+            if let Some(bad) = envs.iter().find(|&&i| i as usize >= n) {
+                return Err(err(
+                    id,
+                    ErrorCode::Malformed,
+                    format!("envs: index {bad} is out of range for {n} envs"),
+                ));
+            }
+        }
+        let count = r.envs.as_ref().map_or(n, |e| e.len());
+        let seeds = match (r.seed, r.seeds) {
+            (Some(_), Some(_)) => {
+                return Err(err(id, ErrorCode::Malformed, "give 'seed' or 'seeds', not both"))
+            }
+            (Some(s), None) => Some((0..count).map(|i| s.wrapping_add(i as u64)).collect::<Vec<_>>()),
+            (None, Some(s)) if s.len() != count => {
+                return Err(err(
+                    id,
+                    ErrorCode::Malformed,
+                    format!("seeds: {} given for {count} envs", s.len()),
+                ))
+            }
+            (None, s) => s,
+        };
+        let options = r.options.as_ref().map(overrides_table);
+        let chosen = h
+            .batch
+            .reset(pool, r.envs.as_deref(), seeds, options.as_ref())
+            .map_err(|e| env_error(id, e, ErrorCode::BadOverride))?;
+        let mut reports: Vec<SlotReport> = (0..n).map(|_| SlotReport::default()).collect();
+        for i in chosen {
+            let s = &h.batch.slots[i];
+            reports[i].info = Some(EnvInfo {
+                env: i as u32,
+                agents: Vec::new(),
+                reset: true,
+                seed: Some(episode_seed(s.seed, s.episode)),
+                final_obs: None,
+                final_mask: None,
+            });
+        }
+        let reply = h.batch.reply(id, r.handle, reports);
+        Ok(encode(&reply))
+    }
+
+    fn step(&mut self, peer: &[u8], payload: &[u8], id: Option<u64>) -> Reply {
+        let s: Step = Self::parse(payload, id, "step")?;
+        let id = s.id;
+        let actions: Vec<i64> = match &s.actions {
+            Actions::List(l) => l.clone(),
+            Actions::Bytes(b) => {
+                if b.len() % 4 != 0 {
+                    return Err(err(
+                        id,
+                        ErrorCode::BadAction,
+                        format!("actions: {} bytes is not a whole number of int32", b.len()),
+                    ));
+                }
+                b.chunks_exact(4).map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]) as i64).collect()
+            }
+        };
+        let pool = &self.pool;
+        let h = match self.handles.get_mut(&s.handle) {
+            Some(h) if h.owner == peer => h,
+            _ => {
+                return Err(err(
+                    id,
+                    ErrorCode::UnknownHandle,
+                    format!("no handle {} for this client", s.handle),
+                ))
+            }
+        };
+        h.batch.check_actions(&actions).map_err(|Refusal { code, message }| err(id, code, message))?;
+        let reports =
+            h.batch.step(pool, &actions).map_err(|e| err(id, ErrorCode::Internal, e.to_string()))?;
+        Ok(encode(&h.batch.reply(id, s.handle, reports)))
+    }
+
+    fn close(&mut self, peer: &[u8], payload: &[u8], id: Option<u64>) -> Reply {
+        let c: Close = Self::parse(payload, id, "close")?;
+        self.owned(peer, c.handle, c.id)?;
+        if let Some(h) = self.handles.remove(&c.handle) {
+            self.envs_total -= h.batch.slots.len() as u64;
+        }
+        Ok(encode(&OkReply { ok: true, id: c.id }))
+    }
+}

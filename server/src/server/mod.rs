@@ -1,0 +1,134 @@
+//! `junction serve`: a ZeroMQ ROUTER socket speaking the protocol of `docs/protocol.md`.
+//!
+//! One loop receives a request, answers it (batched env work runs on a worker pool) and queues
+//! the reply. A peer that does not read its replies cannot stall the others: a reply that
+//! cannot be queued within `send_timeout` is dropped and the peer's handles are freed.
+
+pub mod batch;
+pub mod handler;
+
+use anyhow::{bail, Context, Result};
+use bytes::Bytes;
+use handler::{Config, State};
+use std::time::Duration;
+use zeromq::{Socket, SocketRecv, SocketSend, ZmqMessage};
+
+pub struct ServeOptions {
+    pub endpoint: String,
+    pub config: Config,
+    pub send_timeout: Duration,
+}
+
+/// Removes a stale ipc socket file (the crate does not), so a restarted server can bind.
+fn clear_stale_ipc(endpoint: &str) -> Result<()> {
+    if let Some(path) = endpoint.strip_prefix("ipc://") {
+        let p = std::path::Path::new(path);
+        if p.exists() {
+            use std::os::unix::fs::FileTypeExt;
+            let ft = std::fs::metadata(p)?.file_type();
+            if !ft.is_socket() {
+                bail!("{path} exists and is not a socket; refusing to remove it");
+            }
+            std::fs::remove_file(p).with_context(|| format!("removing stale ipc socket {path}"))?;
+        }
+    }
+    Ok(())
+}
+
+/// Splits a ROUTER message into (peer, envelope delimiter present, payload).
+fn split(msg: ZmqMessage) -> Option<(Bytes, bool, Bytes)> {
+    let mut frames = msg.into_vecdeque();
+    let peer = frames.pop_front()?;
+    // A REQ peer puts an empty delimiter before the payload; a DEALER need not.
+    let delimited = frames.front().is_some_and(|f| f.is_empty()) && frames.len() == 2;
+    if delimited {
+        frames.pop_front();
+    }
+    if frames.len() != 1 {
+        return Some((peer, delimited, Bytes::new()));
+    }
+    Some((peer, delimited, frames.pop_front()?))
+}
+
+pub fn serve(opts: ServeOptions) -> Result<()> {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .context("starting the async runtime")?;
+    rt.block_on(run(opts))
+}
+
+async fn shutdown_signal() {
+    let ctrl_c = tokio::signal::ctrl_c();
+    #[cfg(unix)]
+    {
+        let mut term = match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(t) => t,
+            Err(_) => {
+                let _ = ctrl_c.await;
+                return;
+            }
+        };
+        tokio::select! {
+            _ = ctrl_c => {},
+            _ = term.recv() => {},
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = ctrl_c.await;
+    }
+}
+
+async fn run(opts: ServeOptions) -> Result<()> {
+    clear_stale_ipc(&opts.endpoint)?;
+    let mut socket = zeromq::RouterSocket::new();
+    let bound = socket.bind(&opts.endpoint).await.with_context(|| format!("binding {}", opts.endpoint))?;
+    let mut state = State::new(opts.config).context("starting the worker pool")?;
+    tracing::info!(endpoint = %bound, threads = opts.config.threads, "junction serve: listening");
+    let shutdown = shutdown_signal();
+    tokio::pin!(shutdown);
+    loop {
+        let msg = tokio::select! {
+            m = socket.recv() => m,
+            _ = &mut shutdown => {
+                tracing::info!("shutting down");
+                break;
+            }
+        };
+        let msg = match msg {
+            Ok(m) => m,
+            Err(e) => {
+                tracing::warn!(error = %e, "receive failed");
+                continue;
+            }
+        };
+        let Some((peer, delimited, payload)) = split(msg) else { continue };
+        let reply = tokio::task::block_in_place(|| state.handle(&peer, &payload));
+        let mut out = ZmqMessage::from(reply);
+        if delimited {
+            out.push_front(Bytes::new());
+        }
+        out.push_front(peer.clone());
+        match tokio::time::timeout(opts.send_timeout, socket.send(out)).await {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => {
+                let freed = state.forget_peer(&peer);
+                tracing::warn!(error = %e, freed, "reply could not be sent; peer's handles freed");
+            }
+            Err(_) => {
+                let freed = state.forget_peer(&peer);
+                tracing::warn!(freed, "peer is not reading its replies; reply dropped and its handles freed");
+            }
+        }
+    }
+    // Sends are only queued: give the I/O tasks a moment to flush the last replies.
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let _ = socket.close().await;
+    if let Some(path) = opts.endpoint.strip_prefix("ipc://") {
+        let _ = std::fs::remove_file(path);
+    }
+    tracing::info!(handles = state.handle_count(), "stopped");
+    Ok(())
+}
