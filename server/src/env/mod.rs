@@ -224,7 +224,11 @@ impl Env {
         }
         let t = self.world.scenario.time.clone();
         let warmup = (t.warmup / t.dt).round() as u64;
-        for _ in 0..warmup {
+        let sensed = ((self.world.scenario.sensing.warmup / t.dt).round() as u64).min(warmup);
+        for _ in 0..warmup - sensed {
+            self.world.step();
+        }
+        for _ in 0..sensed {
             self.advance();
         }
         let max_wait = (t.max_start_wait / t.dt).round() as u64;

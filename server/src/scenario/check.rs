@@ -108,6 +108,7 @@ pub(super) fn validate(s: &Scenario) -> Result<(), ScenarioError> {
     c.range("sensing.position_noise", se.position_noise, 0.0, 10.0, " m");
     c.positive("sensing.process_noise", se.process_noise, 20.0, " m/s²");
     c.positive("sensing.initial_speed_std", se.initial_speed_std, 50.0, " m/s");
+    c.range("sensing.warmup", se.warmup, 0.0, t.warmup.max(0.0), " s (at most time.warmup)");
     let sh = &s.shield;
     c.range("shield.detection_margin", sh.detection_margin, 0.0, 50.0, " m");
     for (i, q) in sh.traffic_quadratic.iter().enumerate() {

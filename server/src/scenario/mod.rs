@@ -117,6 +117,9 @@ pub struct SensingSpec {
     pub process_noise: f64,
     /// σ of the velocity prior of a new track (which starts at the lane's speed limit), m/s.
     pub initial_speed_std: f64,
+    /// The sensors run only during the last this-many seconds of the warm-up: enough for every
+    /// track to converge, and the warm-up before it costs only the world.
+    pub warmup: f64,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
