@@ -38,6 +38,9 @@ pub struct BenchArgs {
     /// Independent envs stepped round-robin (as a server handle would).
     #[arg(long, default_value_t = 1)]
     envs: usize,
+    /// Override any scenario field: --set env.traffic=continue (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE", value_parser = super::parse_override)]
+    set: Vec<(String, toml::Value)>,
     #[arg(long)]
     json: bool,
 }
@@ -90,7 +93,7 @@ fn measure(stage: Stage, envs: &mut [Env], secs: f64, seed: &mut u64) -> Row {
                         if env.done() || env.world.step == 0 {
                             let t = Instant::now();
                             // A valid scenario and no options: reset cannot fail here.
-                            let _ = env.reset(*seed, None);
+                            let _ = env.next_episode(*seed);
                             reset_time += t.elapsed();
                             *seed += 1;
                             episodes += 1;
@@ -128,6 +131,9 @@ pub fn run(a: BenchArgs) -> Result<()> {
         let mut o = toml::Table::new();
         o.insert("traffic.density".into(), toml::Value::Float(density));
         o.insert("env.fast_forward".into(), toml::Value::Boolean(false));
+        for (k, v) in &a.set {
+            o.insert(k.clone(), v.clone());
+        }
         let sc = base.with_overrides(o)?;
         let mut envs: Vec<Env> =
             (0..a.envs.max(1)).map(|_| Env::new(sc.clone())).collect::<Result<_, _>>()?;

@@ -57,6 +57,9 @@ enum Command {
         /// Extra traffic margin, m (overrides shield.extra_margin).
         #[arg(long)]
         margin: Option<f64>,
+        /// Override any scenario field: --set traffic.imperfection=0 (repeatable).
+        #[arg(long = "set", value_name = "KEY=VALUE", value_parser = parse_override)]
+        set: Vec<(String, toml::Value)>,
         /// First episode seed; episode i uses seed + i.
         #[arg(long, default_value_t = 0)]
         seed: u64,
@@ -133,6 +136,12 @@ enum Command {
     },
     /// Measure steps per second in-process.
     Bench(bench::BenchArgs),
+    /// A bare ZeroMQ + MessagePack echo (the transport's floor, for benchmarks): replies to
+    /// {cmd: "echo", size: N} with N bytes.
+    Echo {
+        #[arg(long, default_value = "tcp://127.0.0.1:5556")]
+        endpoint: String,
+    },
     /// Serve envs over ZeroMQ + MessagePack (docs/protocol.md).
     Serve {
         /// ZeroMQ endpoint to bind (tcp://HOST:PORT or ipc://PATH).
@@ -176,10 +185,28 @@ pub fn main() -> ExitCode {
     }
 }
 
+/// `KEY=VALUE` with VALUE read as a TOML value, or as a string if it is not one.
+pub fn parse_override(s: &str) -> Result<(String, toml::Value), String> {
+    let (k, v) = s.split_once('=').ok_or_else(|| format!("'{s}' is not KEY=VALUE"))?;
+    let value = format!("v = {v}")
+        .parse::<toml::Table>()
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(v.to_string()));
+    Ok((junction::scenario::resolve_alias(k.trim()).to_string(), value))
+}
+
 /// Loads a scenario and applies the command line's overrides (dotted key, value).
-fn load(scenario: &str, overrides: &[(&str, Option<toml::Value>)]) -> Result<Scenario> {
+fn load(
+    scenario: &str,
+    overrides: &[(&str, Option<toml::Value>)],
+    set: &[(String, toml::Value)],
+) -> Result<Scenario> {
     let sc = Scenario::load(scenario)?;
     let mut o = toml::Table::new();
+    for (k, v) in set {
+        o.insert(k.clone(), v.clone());
+    }
     for (k, v) in overrides {
         if let Some(v) = v {
             o.insert(k.to_string(), v.clone());
@@ -214,6 +241,7 @@ fn run(cmd: Command) -> Result<ExitCode> {
             density,
             no_shield,
             margin,
+            set,
             seed,
             json,
         } => {
@@ -224,6 +252,7 @@ fn run(cmd: Command) -> Result<ExitCode> {
                     ("shield.extra_margin", margin.map(toml::Value::Float)),
                     ("shield.enabled", no_shield.then_some(toml::Value::Boolean(false))),
                 ],
+                &set,
             )?;
             let accels = &sc.ego[0].go_accels;
             let go_action = match accels.iter().position(|a| (a - go_accel).abs() < 1e-9) {
@@ -320,6 +349,7 @@ fn run(cmd: Command) -> Result<ExitCode> {
             }
         }
         Command::Bench(args) => bench::run(args)?,
+        Command::Echo { endpoint } => junction::server::echo::echo(&endpoint)?,
         Command::Serve {
             endpoint,
             threads,

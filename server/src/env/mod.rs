@@ -11,7 +11,7 @@ pub mod observe;
 pub mod reward;
 pub mod spec;
 
-use crate::scenario::{InvalidAction, Scenario, ScenarioError};
+use crate::scenario::{InvalidAction, Scenario, ScenarioError, TrafficBetweenEpisodes};
 use crate::sensing::Sensor;
 use crate::shield::{Decision, ShieldPlan, MAX_ACTIONS};
 use crate::sim::Outcome;
@@ -231,6 +231,30 @@ impl Env {
         for _ in 0..sensed {
             self.advance();
         }
+        self.begin_trial();
+        Ok(())
+    }
+
+    /// The next episode of a finished one. With `env.traffic = "continue"` the traffic keeps
+    /// running and only the egos go back to their stop lines (no warm-up: the road is already
+    /// in its steady state); otherwise, or when an ego's stop line is occupied, or before the
+    /// first episode, it is `reset(seed, None)`.
+    pub fn next_episode(&mut self, seed: u64) -> Result<(), EnvError> {
+        let continuing = self.world.scenario.env.traffic == TrafficBetweenEpisodes::Continue
+            && self.world.scenario == self.base
+            && !self.needs_reset
+            && self.done();
+        if continuing && self.world.respawn_egos() {
+            self.begin_trial();
+            return Ok(());
+        }
+        self.reset(seed, None)
+    }
+
+    /// Waits for the shield's first offered go, starts every agent's clock and writes the first
+    /// observations.
+    fn begin_trial(&mut self) {
+        let t = &self.world.scenario.time;
         let max_wait = (t.max_start_wait / t.dt).round() as u64;
         let n = self.n_agents();
         let cap = self.world.scenario.metrics.distance_cap;
@@ -264,14 +288,16 @@ impl Env {
         self.infos.fill(AgentInfo { replaced: false, episode: None });
         self.needs_reset = false;
         self.write_observations();
-        Ok(())
     }
 
     fn rebuild(&mut self, scenario: Arc<Scenario>) -> Result<(), EnvError> {
         let fresh = Env::new((*scenario).clone())?;
-        if fresh.spec.obs_len != self.spec.obs_len || fresh.spec.n_actions != self.spec.n_actions {
+        if fresh.spec.obs_len != self.spec.obs_len
+            || fresh.spec.n_actions != self.spec.n_actions
+            || fresh.spec.agents != self.spec.agents
+        {
             return Err(EnvError::Scenario(
-                "per-episode options must not change the observation or action space".into(),
+                "per-episode options must not change the agents or the observation or action space".into(),
             ));
         }
         let base = self.base.clone();

@@ -97,12 +97,23 @@ pub enum InvalidAction {
     Error,
 }
 
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TrafficBetweenEpisodes {
+    /// Every episode starts from an empty road warmed up for `time.warmup`.
+    Fresh,
+    /// An episode that follows a finished one (autoreset, or reset without a seed) keeps the
+    /// traffic running and puts the egos back at their stop lines: no warm-up per episode.
+    Continue,
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct EnvSpecToml {
     pub invalid_action: InvalidAction,
     /// Single agent: after a go, simulate to the outcome inside the same step.
     pub fast_forward: bool,
+    pub traffic: TrafficBetweenEpisodes,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]

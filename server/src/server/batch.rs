@@ -132,7 +132,12 @@ impl Batch {
         }
         let run = |(slot, p): (&mut Slot, &Option<(u64, u64)>)| -> Result<(), EnvError> {
             if let Some((seed, k)) = *p {
-                slot.env.reset(episode_seed(seed, k), options)?;
+                let continues = k > 0 && options.is_none_or(|o| o.is_empty());
+                if continues {
+                    slot.env.next_episode(episode_seed(seed, k))?;
+                } else {
+                    slot.env.reset(episode_seed(seed, k), options)?;
+                }
                 slot.seed = seed;
                 slot.episode = k;
                 slot.done = false;
@@ -219,7 +224,7 @@ impl Batch {
             if slot.done {
                 // Next-step autoreset: this step only resets (Disabled never gets here).
                 slot.episode += 1;
-                slot.env.reset(episode_seed(slot.seed, slot.episode), None)?;
+                slot.env.next_episode(episode_seed(slot.seed, slot.episode))?;
                 slot.done = false;
                 rep.info = Some(EnvInfo {
                     env: e as u32,
@@ -268,7 +273,7 @@ impl Batch {
                     });
                     slot.episode += 1;
                     let seed = episode_seed(slot.seed, slot.episode);
-                    slot.env.reset(seed, None)?;
+                    slot.env.next_episode(seed)?;
                     slot.done = false;
                     info.reset = true;
                     info.seed = Some(seed);

@@ -5,6 +5,7 @@
 //! cannot be queued within `send_timeout` is dropped and the peer's handles are freed.
 
 pub mod batch;
+pub mod echo;
 pub mod handler;
 
 use anyhow::{bail, Context, Result};
@@ -51,8 +52,9 @@ fn split(msg: ZmqMessage) -> Option<(Bytes, bool, Bytes)> {
 }
 
 pub fn serve(opts: ServeOptions) -> Result<()> {
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(1)
+    // One thread: requests are answered one at a time anyway, and env work runs on the rayon
+    // pool, so a multi-threaded runtime would only add hand-offs to every round trip.
+    let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
         .context("starting the async runtime")?;
@@ -105,7 +107,7 @@ async fn run(opts: ServeOptions) -> Result<()> {
             }
         };
         let Some((peer, delimited, payload)) = split(msg) else { continue };
-        let reply = tokio::task::block_in_place(|| state.handle(&peer, &payload));
+        let reply = state.handle(&peer, &payload);
         let mut out = ZmqMessage::from(reply);
         if delimited {
             out.push_front(Bytes::new());

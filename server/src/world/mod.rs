@@ -132,6 +132,22 @@ impl World {
         self.update_truth();
     }
 
+    /// Puts every ego back at its stop line, waiting, in the running traffic. Returns false
+    /// (and leaves the egos where they were) if a stop line is occupied by traffic.
+    pub fn respawn_egos(&mut self) -> bool {
+        let before = self.egos.clone();
+        for ((e, spec), path) in self.egos.iter_mut().zip(&self.scenario.ego).zip(&self.road.paths) {
+            *e = Ego::waiting(path.stop_s, spec.target_speed);
+        }
+        self.update_truth();
+        if self.truth.iter().any(|t| t.collided) {
+            self.egos = before;
+            self.update_truth();
+            return false;
+        }
+        true
+    }
+
     /// Footprint of ego `i` now.
     pub fn ego_footprint(&self, i: EgoId) -> Footprint {
         self.road.paths[i.0 as usize].footprint(self.egos[i.0 as usize].s)
