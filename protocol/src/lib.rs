@@ -126,7 +126,8 @@ pub struct Reset {
     /// One seed per env (or per env named in `envs`).
     #[serde(default)]
     pub seeds: Option<Vec<u64>>,
-    /// Scenario overrides for the coming episodes of the reset envs.
+    /// Scenario overrides for the episodes this reset starts (later autoresets use the scenario
+    /// as made), as Gymnasium's `reset(options=...)`.
     #[serde(default)]
     pub options: Option<Overrides>,
     /// Reset only these envs (indices); the others keep running and report unchanged.

@@ -62,6 +62,7 @@ pub struct Summary {
     pub successes: u64,
     pub collisions: u64,
     pub timeouts: u64,
+    /// Mean distance d over the trials that went (timeouts have no manoeuvre).
     pub mean_min_distance: f64,
     pub mean_braking_steps: f64,
     pub mean_decision_steps: f64,
@@ -79,7 +80,11 @@ impl Summary {
     pub fn add(&mut self, m: &EpisodeMetrics) {
         let n = self.episodes as f64;
         let mean = |acc: f64, x: f64| (acc * n + x) / (n + 1.0);
-        self.mean_min_distance = mean(self.mean_min_distance, m.min_distance);
+        if m.time_to_go.is_some() {
+            // d is the manoeuvre's distance: averaged over the trials that went.
+            let went = (self.successes + self.collisions) as f64;
+            self.mean_min_distance = (self.mean_min_distance * went + m.min_distance) / (went + 1.0);
+        }
         self.mean_braking_steps = mean(self.mean_braking_steps, m.braking_steps as f64);
         self.mean_decision_steps = mean(self.mean_decision_steps, m.decision_steps as f64);
         self.mean_return = mean(self.mean_return, m.episode_return);

@@ -73,12 +73,25 @@ pub struct AgentInfo {
 struct AgentState {
     active: bool,
     decision_steps: u32,
+    /// Smallest distance d since the go (the manoeuvre's), and while waiting before it.
     min_gap: f64,
+    wait_gap: f64,
     braking_steps: u64,
     time_to_go: Option<u32>,
     delta_at_go: Option<f64>,
     ret: f64,
     decision: Decision,
+}
+
+/// Agent `i`'s distance to traffic now, for the trial's d: the lanes it still has to clear.
+fn trial_gap(world: &World, i: usize) -> f64 {
+    let path = &world.road.paths[i];
+    let s = world.egos[i].s;
+    let t = &world.truth[i];
+    (0..world.road.lanes.len())
+        .filter(|&l| path.lane_counts_for_distance(l, s))
+        .map(|l| t.lane_gap[l])
+        .fold(world.scenario.metrics.distance_cap, f64::min)
 }
 
 pub struct Env {
@@ -264,6 +277,7 @@ impl Env {
                 active: true,
                 decision_steps: 0,
                 min_gap: cap,
+                wait_gap: cap,
                 braking_steps: 0,
                 time_to_go: None,
                 delta_at_go: None,
@@ -280,7 +294,7 @@ impl Env {
             waited += 1;
         }
         for i in 0..n {
-            self.agents[i].min_gap = self.world.truth[i].min_gap;
+            self.agents[i].wait_gap = self.trial_gap(i);
         }
         self.rewards.fill(0.0);
         self.terminated.fill(false);
@@ -356,6 +370,7 @@ impl Env {
                 a.delta_at_go = Some(a.decision.delta[action - 1]);
                 let accel = self.world.scenario.ego[i].go_accels[action - 1];
                 self.world.egos[i].commit(accel);
+                self.start_gap(i);
             }
         }
         let fast = self.world.scenario.env.fast_forward && n == 1;
@@ -385,6 +400,16 @@ impl Env {
         Ok(())
     }
 
+    fn trial_gap(&self, i: usize) -> f64 {
+        trial_gap(&self.world, i)
+    }
+
+    /// Starts the manoeuvre's distance d at the moment of the go.
+    fn start_gap(&mut self, i: usize) {
+        let gap = trial_gap(&self.world, i);
+        self.agents[i].min_gap = gap;
+    }
+
     /// Metrics, step rewards and collision/success after one world step.
     fn account(&mut self) {
         let spec = self.world.scenario.reward;
@@ -395,7 +420,12 @@ impl Env {
                 continue;
             }
             a.braking_steps += braking as u64;
-            a.min_gap = a.min_gap.min(self.world.truth[i].min_gap);
+            let gap = trial_gap(&self.world, i);
+            if a.time_to_go.is_some() {
+                a.min_gap = a.min_gap.min(gap);
+            } else {
+                a.wait_gap = a.wait_gap.min(gap);
+            }
             let r = reward::per_step(&spec, braking);
             a.ret += r;
             self.rewards[i] += r;
@@ -418,7 +448,7 @@ impl Env {
         self.terminated[i] = true;
         self.infos[i].episode = Some(EpisodeMetrics {
             outcome,
-            min_distance: a.min_gap,
+            min_distance: if a.time_to_go.is_some() { a.min_gap } else { a.wait_gap },
             braking_steps: a.braking_steps,
             decision_steps: a.decision_steps,
             time_to_go: a.time_to_go,

@@ -5,8 +5,8 @@ use super::batch::{episode_seed, Batch, Refusal, Slot, SlotReport};
 use crate::env::{Env, EnvError};
 use crate::scenario::{builtin, builtin_names, Scenario, ScenarioError};
 use junction_protocol::{
-    decode, encode, Actions, Bare, Close, EnvInfo, ErrorCode, ErrorReply, Header, Hello, HelloReply, Limits,
-    Make, MakeReply, OkReply, Overrides, Reset, ScenarioInfo, ScenariosReply, Step, Value, PROTOCOL_VERSION,
+    encode, Actions, Bare, Close, EnvInfo, ErrorCode, ErrorReply, Header, Hello, HelloReply, Limits, Make,
+    MakeReply, OkReply, Overrides, Reset, ScenarioInfo, ScenariosReply, Step, Value, PROTOCOL_VERSION,
 };
 use serde::de::DeserializeOwned;
 use std::collections::HashMap;
@@ -59,6 +59,22 @@ fn env_error(id: Option<u64>, e: EnvError, code_for_scenario: ErrorCode) -> Erro
     }
 }
 
+/// Decodes a request that must be exactly one MessagePack map: rmp-serde alone would also read
+/// a struct from an array by position, and ignore bytes after the value.
+fn decode_map<T: DeserializeOwned>(payload: &[u8]) -> Result<T, String> {
+    let is_map = matches!(payload.first(), Some(0x80..=0x8f | 0xde | 0xdf));
+    if !is_map {
+        return Err("the payload is not a MessagePack map".into());
+    }
+    let mut de = rmp_serde::Deserializer::new(payload);
+    let value = T::deserialize(&mut de).map_err(|e| e.to_string())?;
+    let rest = de.into_inner();
+    if !rest.is_empty() {
+        return Err(format!("{} bytes follow the request's map", rest.len()));
+    }
+    Ok(value)
+}
+
 impl State {
     pub fn new(config: Config) -> Result<Self, rayon::ThreadPoolBuildError> {
         let pool = rayon::ThreadPoolBuilder::new().num_threads(config.threads.max(1)).build()?;
@@ -78,13 +94,13 @@ impl State {
                 ),
             ));
         }
-        let header: Header = match decode(payload) {
+        let header: Header = match decode_map(payload) {
             Ok(h) => h,
             Err(e) => {
                 return encode(&err(
                     None,
                     ErrorCode::Malformed,
-                    format!("a request is a MessagePack map with a string field 'cmd': {e}"),
+                    format!("a request is one MessagePack map with a string field 'cmd': {e}"),
                 ))
             }
         };
@@ -130,7 +146,7 @@ impl State {
     }
 
     fn parse<T: DeserializeOwned>(payload: &[u8], id: Option<u64>, cmd: &str) -> Result<T, ErrorReply> {
-        decode(payload).map_err(|e| err(id, ErrorCode::Malformed, format!("'{cmd}' request: {e}")))
+        decode_map(payload).map_err(|e| err(id, ErrorCode::Malformed, format!("'{cmd}' request: {e}")))
     }
 
     fn owned(&mut self, peer: &[u8], handle: u64, id: Option<u64>) -> Result<&mut Handle, ErrorReply> {

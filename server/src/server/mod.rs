@@ -10,6 +10,7 @@ pub mod handler;
 
 use anyhow::{bail, Context, Result};
 use bytes::Bytes;
+use futures_util::StreamExt;
 use handler::{Config, State};
 use std::time::Duration;
 use zeromq::{Socket, SocketRecv, SocketSend, ZmqMessage};
@@ -88,12 +89,24 @@ async fn run(opts: ServeOptions) -> Result<()> {
     let mut socket = zeromq::RouterSocket::new();
     let bound = socket.bind(&opts.endpoint).await.with_context(|| format!("binding {}", opts.endpoint))?;
     let mut state = State::new(opts.config).context("starting the worker pool")?;
+    // A peer that disconnects can never reach its handles again: free them at once.
+    let mut events = socket.monitor();
     tracing::info!(endpoint = %bound, threads = opts.config.threads, "junction serve: listening");
     let shutdown = shutdown_signal();
     tokio::pin!(shutdown);
     loop {
         let msg = tokio::select! {
             m = socket.recv() => m,
+            Some(event) = events.next() => {
+                if let zeromq::SocketEvent::Disconnected(peer) = event {
+                    let peer: Bytes = peer.into();
+                    let freed = state.forget_peer(&peer);
+                    if freed > 0 {
+                        tracing::info!(freed, "peer disconnected; its handles were freed");
+                    }
+                }
+                continue;
+            }
             _ = &mut shutdown => {
                 tracing::info!("shutting down");
                 break;

@@ -53,6 +53,9 @@ impl WorldParams {
     }
 }
 
+/// Most main-road lanes a road has (fixed so truth is plain data).
+pub const MAX_LANES: usize = 4;
+
 /// What is true about one ego after a step.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EgoTruth {
@@ -60,6 +63,14 @@ pub struct EgoTruth {
     pub collided: bool,
     /// Smallest footprint gap to any traffic vehicle, capped at `metrics.distance_cap`.
     pub min_gap: f64,
+    /// The same per lane (the trial's distance d counts only lanes the ego still has to clear).
+    pub lane_gap: [f64; MAX_LANES],
+}
+
+impl EgoTruth {
+    fn clear(cap: f64) -> Self {
+        Self { collided: false, min_gap: cap, lane_gap: [cap; MAX_LANES] }
+    }
 }
 
 /// The scene. `road` and `scenario` are shared between all worlds made from one scenario.
@@ -86,6 +97,7 @@ pub struct World {
 impl World {
     pub fn new(scenario: Arc<Scenario>, road: Arc<Road>, seed: u64) -> Self {
         let n_lanes = road.lanes.len();
+        assert!(n_lanes <= MAX_LANES, "a road has at most {MAX_LANES} lanes");
         let n_egos = road.paths.len();
         // Room for a jammed lane: vehicles of length + min gap bumper to bumper.
         let cap = road.lanes.iter().map(|l| l.length).fold(0.0, f64::max)
@@ -127,7 +139,7 @@ impl World {
         self.truth.clear();
         for (spec, path) in self.scenario.ego.iter().zip(&self.road.paths) {
             self.egos.push(Ego::waiting(path.stop_s, spec.target_speed));
-            self.truth.push(EgoTruth { collided: false, min_gap: self.scenario.metrics.distance_cap });
+            self.truth.push(EgoTruth::clear(self.scenario.metrics.distance_cap));
         }
         self.update_truth();
     }
@@ -216,9 +228,9 @@ impl World {
         let width = self.scenario.traffic.width;
         for i in 0..self.egos.len() {
             let fp = self.ego_footprint(EgoId(i as u16));
-            let mut gap = cap;
+            let mut t = EgoTruth::clear(cap);
             let reach = cap + fp.bounding_radius() + len.hypot(width) / 2.0;
-            for (lane, traffic) in self.road.lanes.iter().zip(&self.lanes) {
+            for (l, (lane, traffic)) in self.road.lanes.iter().zip(&self.lanes).enumerate() {
                 // Along the lane first: most vehicles are far beyond the cap.
                 let ego_u = lane.along(fp.centre);
                 for v in &traffic.vehicles {
@@ -226,16 +238,17 @@ impl World {
                         continue;
                     }
                     let other = lane.vehicle_footprint(v.pos, len, width);
-                    gap = gap.min(fp.gap_capped(&other, cap));
+                    t.lane_gap[l] = t.lane_gap[l].min(fp.gap_capped(&other, cap));
                 }
+                t.min_gap = t.min_gap.min(t.lane_gap[l]);
             }
-            let mut collided = gap == 0.0;
+            t.collided = t.min_gap == 0.0;
             for j in 0..self.egos.len() {
                 if j != i && fp.overlaps(&self.ego_footprint(EgoId(j as u16))) {
-                    collided = true;
+                    t.collided = true;
                 }
             }
-            self.truth[i] = EgoTruth { collided, min_gap: gap };
+            self.truth[i] = t;
         }
     }
 

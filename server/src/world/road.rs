@@ -124,6 +124,13 @@ pub struct EgoPath {
 }
 
 impl EgoPath {
+    /// The trial's distance d to traffic on `lane` counts while the ego still has that lane's
+    /// conflict ahead of or under it; a lane it has cleared, or never crosses, is only
+    /// oncoming traffic passing alongside (1.7 m away with the default lanes).
+    pub fn lane_counts_for_distance(&self, lane: usize, s: f64) -> bool {
+        self.conflicts.iter().any(|c| c.lane.0 as usize == lane && s <= c.ego_exit)
+    }
+
     /// Footprint of the ego whose front bumper is at arc length `s`.
     pub fn footprint(&self, s: f64) -> Footprint {
         Footprint::new(self.curve.pose(s - self.length / 2.0), self.length, self.width)
