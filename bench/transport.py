@@ -1,6 +1,6 @@
 """Server step round trips from Python beside a bare ZeroMQ + MessagePack echo of the same sizes.
 
-    .venv/bin/python bench/transport.py [--seconds 3] [--envs 1,16,64,256] [--set KEY=VALUE] [--json]
+    .venv/bin/python bench/transport.py [--seconds 3] [--envs 1,16,64,256] [--set K=V] [--json]
 
 Starts `junction serve` and `junction echo` on free loopback ports, steps each batch size with
 uniformly random offered actions for a few seconds, then times echo replies of exactly the
@@ -11,6 +11,7 @@ and, with --json, one JSON object on the last line.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import socket
 import subprocess
@@ -85,7 +86,9 @@ def bench_steps(
         # Uniform over the offered actions, vectorised: argmax of random keys on offered slots.
         keys = rng.random(mask.shape) * mask
         actions = keys.argmax(axis=1).astype("<i4").tobytes()
-        req = msgpack.packb({"cmd": "step", "handle": handle, "actions": actions}, use_bin_type=True)
+        req = msgpack.packb(
+            {"cmd": "step", "handle": handle, "actions": actions}, use_bin_type=True
+        )
         t0 = time.perf_counter()
         raw = conn.call_raw(req)
         reply = msgpack.unpackb(raw, raw=False)
@@ -135,13 +138,13 @@ def main() -> None:
         key, _, raw = kv.partition("=")
         value: object = {"true": True, "false": False}.get(raw, raw)
         if isinstance(value, str):
-            try:
+            with contextlib.suppress(ValueError):
                 value = float(raw)
-            except ValueError:
-                pass
         overrides[key] = value
     sp, ep = free_port(), free_port()
-    serve = subprocess.Popen([str(BIN), "serve", "--endpoint", f"tcp://127.0.0.1:{sp}", "--log-level", "warn"])
+    serve = subprocess.Popen(
+        [str(BIN), "serve", "--endpoint", f"tcp://127.0.0.1:{sp}", "--log-level", "warn"]
+    )
     echo = subprocess.Popen([str(BIN), "echo", "--endpoint", f"tcp://127.0.0.1:{ep}"])
     rows = []
     try:
@@ -160,12 +163,19 @@ def main() -> None:
         for p in (serve, echo):
             p.terminate()
             p.wait(timeout=10)
-    print(f"{'envs':>5} {'reply B':>9} {'median µs':>10} {'p99 µs':>9} {'echo med':>9} {'echo p99':>9} {'ratio':>6} {'env-steps/s':>12}")
+    cols = [
+        ("envs", "envs", 5, ".0f"),
+        ("reply B", "reply_bytes", 9, ".0f"),
+        ("median µs", "median_us", 10, ".1f"),
+        ("p99 µs", "p99_us", 9, ".1f"),
+        ("echo med", "echo_median_us", 9, ".1f"),
+        ("echo p99", "echo_p99_us", 9, ".1f"),
+        ("ratio", "ratio_to_echo", 6, ".2f"),
+        ("env-steps/s", "env_steps_per_second", 12, ".0f"),
+    ]
+    print(" ".join(f"{title:>{w}}" for title, _, w, _ in cols))
     for r in rows:
-        print(
-            f"{r['envs']:>5} {r['reply_bytes']:>9.0f} {r['median_us']:>10.1f} {r['p99_us']:>9.1f} "
-            f"{r['echo_median_us']:>9.1f} {r['echo_p99_us']:>9.1f} {r['ratio_to_echo']:>6.2f} {r['env_steps_per_second']:>12.0f}"
-        )
+        print(" ".join(f"{float(r[key]):>{w}{fmt}}" for _, key, w, fmt in cols))
     if args.json:
         print(json.dumps({"rows": rows}))
 

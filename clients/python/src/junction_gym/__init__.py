@@ -1,11 +1,81 @@
-"""Python clients for the junction intersection simulator server.
+"""Python clients for the junction intersection simulator server (``junction serve``).
 
-For now this package only knows how to find the ``junction`` executable; the Gymnasium,
-Gymnasium-vector and PettingZoo clients arrive with later work.
+* :class:`JunctionEnv` — a single-agent :class:`gymnasium.Env`; registered as
+  ``junction/TJunctionLeft-v0``, ``junction/TJunctionRight-v0`` and ``junction/Junction-v0``
+  when this package is imported.
+* :class:`JunctionVectorEnv` — a :class:`gymnasium.vector.VectorEnv` of many envs on one
+  server handle (also ``gymnasium.make_vec``).
+* :class:`JunctionParallelEnv` — a PettingZoo ``ParallelEnv`` for the multi-ego scenarios
+  (needs the ``pettingzoo`` extra).
+* :class:`Server` — launches ``junction serve``; :class:`Client` — the protocol, one request
+  at a time.
+
+Every env takes ``endpoint=`` (a running server) or ``server=``; without either, it starts a
+server of its own (shared by the envs of the process) from the ``junction`` binary that
+:func:`find_binary` finds.
 """
 
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
 from junction_gym.binary import BinaryNotFoundError, find_binary
+from junction_gym.client import Client
+from junction_gym.env import JunctionEnv
+from junction_gym.errors import (
+    ERROR_CODES,
+    JunctionError,
+    RequestTimeout,
+    ServerGone,
+    ServerStartError,
+)
+from junction_gym.protocol import PROTOCOL_VERSION, Batch, EnvSpec, HelloInfo, MakeInfo, ObsField
+from junction_gym.registration import GENERIC_ID, GYMNASIUM_IDS, register_envs
+from junction_gym.server import Server
+from junction_gym.vector import JunctionVectorEnv
+
+if TYPE_CHECKING:
+    from junction_gym.parallel import PARALLEL_IDS, JunctionParallelEnv, parallel_env
 
 __version__ = "0.1.0"
 
-__all__ = ["BinaryNotFoundError", "__version__", "find_binary"]
+__all__ = [
+    "ERROR_CODES",
+    "GENERIC_ID",
+    "GYMNASIUM_IDS",
+    "PARALLEL_IDS",
+    "PROTOCOL_VERSION",
+    "Batch",
+    "BinaryNotFoundError",
+    "Client",
+    "EnvSpec",
+    "HelloInfo",
+    "JunctionEnv",
+    "JunctionError",
+    "JunctionParallelEnv",
+    "JunctionVectorEnv",
+    "MakeInfo",
+    "ObsField",
+    "RequestTimeout",
+    "Server",
+    "ServerGone",
+    "ServerStartError",
+    "__version__",
+    "find_binary",
+    "parallel_env",
+    "register_envs",
+]
+
+_PARALLEL = ("PARALLEL_IDS", "JunctionParallelEnv", "parallel_env")
+
+
+def __getattr__(name: str) -> Any:
+    # The PettingZoo env is imported on first use: pettingzoo is an optional extra.
+    if name in _PARALLEL:
+        from junction_gym import parallel
+
+        return getattr(parallel, name)
+    raise AttributeError(f"module 'junction_gym' has no attribute {name!r}")
+
+
+register_envs()

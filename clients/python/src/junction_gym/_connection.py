@@ -1,0 +1,132 @@
+"""What the three envs share: where the server is, the scenario arguments, and clean-up."""
+
+from __future__ import annotations
+
+import contextlib
+import weakref
+from collections.abc import Mapping
+from typing import Any
+
+from junction_gym.client import Client
+from junction_gym.errors import JunctionError, RequestTimeout, ServerGone
+from junction_gym.protocol import OVERRIDE_ALIASES, AutoresetName, MakeInfo, OverrideValue
+from junction_gym.server import Server, acquire_shared_server, release_shared_server
+
+DEFAULT_SCENARIO = "t-junction-left"
+_CLOSE_TIMEOUT = 5.0
+
+
+def scenario_overrides(
+    *,
+    density: float | None = None,
+    reward: str | None = None,
+    z: float | None = None,
+    margin: float | None = None,
+    overrides: Mapping[str, OverrideValue] | None = None,
+) -> dict[str, OverrideValue]:
+    """The ``make`` overrides from the short keyword arguments and a dict of dotted keys."""
+    out: dict[str, OverrideValue] = dict(overrides or {})
+    for alias, value in (("density", density), ("reward", reward), ("z", z), ("margin", margin)):
+        if value is None:
+            continue
+        dotted = OVERRIDE_ALIASES[alias]
+        if alias in out or dotted in out:
+            raise ValueError(f"{alias}= and overrides[{dotted!r}] both set {dotted}; give one")
+        out[alias] = value
+    return out
+
+
+def reset_overrides(options: Mapping[str, Any] | None) -> dict[str, OverrideValue] | None:
+    """The scenario overrides in ``reset(options=...)``: ``options["overrides"]``, if any.
+
+    Other keys are left to wrappers (Gymnasium and PettingZoo pass options through).
+    """
+    if not options:
+        return None
+    value = options.get("overrides")
+    if value is None:
+        return None
+    if not isinstance(value, Mapping):
+        raise TypeError(
+            f"options['overrides'] must be a dict of scenario keys to values, not {value!r}"
+        )
+    return dict(value)
+
+
+def _release(client: Client, shared: Server | None) -> None:
+    client.close()
+    if shared is not None:
+        release_shared_server(shared)
+
+
+class Connection:
+    """A client of an explicit endpoint, of a given :class:`Server`, or of the shared server."""
+
+    client: Client
+
+    def __init__(
+        self,
+        *,
+        endpoint: str | None,
+        server: Server | None,
+        token: str | None,
+        timeout: float | None,
+    ) -> None:
+        if endpoint is not None and server is not None:
+            raise ValueError("give endpoint= or server=, not both")
+        shared: Server | None = None
+        if server is not None:
+            client = server.client(timeout=timeout, token=token)
+        elif endpoint is not None:
+            client = Client(endpoint, timeout=timeout, token=token)
+        else:
+            shared = acquire_shared_server()
+            try:
+                client = shared.client(timeout=timeout, token=token)
+            except BaseException:
+                release_shared_server(shared)
+                raise
+        self.client = client
+        self.server = server if server is not None else shared
+        self.handle: int | None = None
+        self._finalizer = weakref.finalize(self, _release, client, shared)
+
+    def make(
+        self,
+        scenario: str | None,
+        *,
+        toml: str | None,
+        overrides: Mapping[str, OverrideValue],
+        num_envs: int,
+        autoreset: AutoresetName,
+    ) -> MakeInfo:
+        if scenario is None and toml is None:
+            scenario = DEFAULT_SCENARIO
+        try:
+            made = self.client.make(
+                scenario,
+                toml=toml,
+                overrides=overrides,
+                num_envs=num_envs,
+                seed=0,
+                autoreset=autoreset,
+            )
+        except BaseException:
+            self.close()
+            raise
+        self.handle = made.handle
+        return made
+
+    @property
+    def closed(self) -> bool:
+        return not self._finalizer.alive
+
+    def close(self) -> None:
+        """Frees the handle (if the server is still there) and the socket; idempotent."""
+        if not self._finalizer.alive:
+            return
+        handle, self.handle = self.handle, None
+        if handle is not None:
+            with contextlib.suppress(JunctionError, ServerGone, RequestTimeout):
+                self.client.close_handle(handle, timeout=_CLOSE_TIMEOUT)
+        self._finalizer()

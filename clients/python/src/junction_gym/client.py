@@ -1,0 +1,332 @@
+"""A small synchronous client for ``junction serve``: one ZeroMQ DEALER socket, one request
+at a time.
+
+Every request carries the protocol version and an ``id``; the reply with the same ``id`` is the
+answer (a late reply to an earlier, timed-out request is dropped). Waiting is done in short
+polls, so a request never hangs: it raises :class:`~junction_gym.errors.RequestTimeout` when the
+timeout passes, and :class:`~junction_gym.errors.ServerGone` as soon as a watched server process
+is seen to have exited. An error reply raises :class:`~junction_gym.errors.JunctionError`.
+
+A client is not thread-safe; use one per thread (handles belong to the socket that made them).
+"""
+
+from __future__ import annotations
+
+import enum
+import itertools
+import time
+from collections.abc import Mapping, Sequence
+from typing import Any, Final, Literal, Protocol
+
+import numpy as np
+import zmq
+from numpy.typing import ArrayLike
+
+from junction_gym.errors import JunctionError, RequestTimeout
+from junction_gym.protocol import (
+    AUTORESET_MODES,
+    PROTOCOL_VERSION,
+    AutoresetName,
+    Batch,
+    HelloInfo,
+    MakeInfo,
+    OverrideValue,
+    ScenarioInfo,
+    pack,
+    unpack,
+)
+
+__all__ = ["DEFAULT_TIMEOUT", "Client", "Liveness"]
+
+DEFAULT_TIMEOUT = 60.0
+"""Seconds a request waits for its reply unless told otherwise."""
+
+_POLL_SLICE_MS = 200
+
+
+class _Default(enum.Enum):
+    TOKEN = 0
+
+
+DEFAULT: Final = _Default.TOKEN
+"""Stands for "the client's own timeout" in a request's ``timeout`` argument."""
+
+Timeout = float | None | Literal[_Default.TOKEN]
+
+
+class Liveness(Protocol):
+    """Something that can tell whether the server is still there (a launched :class:`Server`)."""
+
+    def check_alive(self) -> None:
+        """Raises :class:`ServerGone` if the server has exited."""
+
+
+class Client:
+    """Talks to one ``junction serve`` at ``endpoint`` (``tcp://host:port`` or ``ipc://path``).
+
+    Args:
+        endpoint: the server's ZeroMQ endpoint.
+        timeout: seconds each request waits for its reply (``None``: no limit, which still
+            notices a watched server's death).
+        token: the shared secret for servers that require one (sent in ``hello``).
+        watch: a launched server to check while waiting, so that its death raises
+            :class:`ServerGone` at once instead of a timeout.
+        hello: send ``hello`` now (checks the protocol version and the token); the answer is
+            :attr:`info`.
+        context: the ZeroMQ context (default: the process-wide ``zmq.Context.instance()``).
+    """
+
+    endpoint: str
+    timeout: float | None
+    info: HelloInfo | None
+
+    def __init__(
+        self,
+        endpoint: str,
+        *,
+        timeout: float | None = DEFAULT_TIMEOUT,
+        token: str | None = None,
+        watch: Liveness | None = None,
+        hello: bool = True,
+        context: zmq.Context[Any] | None = None,
+    ) -> None:
+        self.endpoint = endpoint
+        self.timeout = timeout
+        self.info = None
+        self._token = token
+        self._watch = watch
+        self._ids = itertools.count(1)
+        self._socket: zmq.Socket[Any] | None = None
+        ctx = context if context is not None else zmq.Context.instance()
+        sock = ctx.socket(zmq.DEALER)
+        sock.setsockopt(zmq.LINGER, 0)
+        try:
+            sock.connect(endpoint)
+        except zmq.ZMQError as err:
+            sock.close(linger=0)
+            raise ValueError(f"cannot connect to {endpoint!r}: {err}") from err
+        self._socket = sock
+        self._poller = zmq.Poller()
+        self._poller.register(sock, zmq.POLLIN)
+        if hello:
+            try:
+                self.hello()
+            except BaseException:
+                self.close()
+                raise
+
+    # ------------------------------------------------------------------------------------------
+    # plumbing
+
+    @property
+    def closed(self) -> bool:
+        return self._socket is None
+
+    def request(
+        self, cmd: str, fields: Mapping[str, Any] | None = None, *, timeout: Timeout = DEFAULT
+    ) -> dict[str, Any]:
+        """Sends ``{"cmd": cmd, "v": 1, "id": n, **fields}`` and returns the ``ok`` reply.
+
+        Raises:
+            JunctionError: the server answered with an error reply.
+            RequestTimeout: no reply within ``timeout`` seconds (default: :attr:`timeout`).
+            ServerGone: the watched server process has exited.
+        """
+        sock = self._socket
+        if sock is None:
+            raise RuntimeError("this junction client is closed")
+        wait = self.timeout if timeout is DEFAULT else timeout
+        request_id = next(self._ids)
+        message: dict[str, Any] = {"cmd": cmd, "v": PROTOCOL_VERSION, "id": request_id}
+        if fields:
+            message.update(fields)
+        deadline = None if wait is None else time.monotonic() + wait
+        self._send(sock, pack(message), cmd, deadline)
+        while True:
+            frame = self._receive(sock, cmd, deadline, wait)
+            try:
+                reply = unpack(frame)
+            except ValueError as err:
+                raise JunctionError(
+                    "malformed", f"undecodable reply from the server: {err}", cmd
+                ) from err
+            reply_id = reply.get("id")
+            if reply_id is not None and reply_id != request_id:
+                continue  # a late answer to an earlier request that timed out
+            if reply.get("ok") is True:
+                return reply
+            error = reply.get("error")
+            if isinstance(error, Mapping):
+                raise JunctionError(str(error.get("code")), str(error.get("message")), cmd)
+            raise JunctionError(
+                "malformed", f"the server's reply has neither ok nor error: {reply}", cmd
+            )
+
+    def _send(self, sock: zmq.Socket[Any], frame: bytes, cmd: str, deadline: float | None) -> None:
+        while True:
+            try:
+                sock.send(frame, flags=zmq.NOBLOCK, copy=True)
+                return
+            except zmq.Again:
+                # The outgoing queue is full (no server has ever connected): wait a little.
+                self._check_watch()
+                if deadline is not None and time.monotonic() >= deadline:
+                    raise RequestTimeout(
+                        f"could not send {cmd!r} to {self.endpoint}: nothing is accepting there"
+                    ) from None
+                time.sleep(0.01)
+
+    def _receive(
+        self, sock: zmq.Socket[Any], cmd: str, deadline: float | None, wait: float | None
+    ) -> bytes:
+        while True:
+            if deadline is None:
+                slice_ms = _POLL_SLICE_MS
+            else:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    self._check_watch()
+                    raise RequestTimeout(
+                        f"no reply to {cmd!r} from the junction server at {self.endpoint} "
+                        f"within {wait:g} s (is it running, and reachable there?)"
+                    )
+                slice_ms = min(_POLL_SLICE_MS, max(1, int(left * 1000) + 1))
+            if self._poller.poll(slice_ms):
+                return sock.recv(copy=True)
+            self._check_watch()
+
+    def _check_watch(self) -> None:
+        if self._watch is not None:
+            self._watch.check_alive()
+
+    def close(self) -> None:
+        """Closes the socket (the server drops nothing by itself: close handles first)."""
+        sock, self._socket = self._socket, None
+        if sock is not None:
+            self._poller.unregister(sock)
+            sock.close(linger=0)
+
+    def __enter__(self) -> Client:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        state = "closed" if self.closed else "open"
+        return f"Client({self.endpoint!r}, {state})"
+
+    # ------------------------------------------------------------------------------------------
+    # commands
+
+    def hello(self, *, timeout: Timeout = DEFAULT) -> HelloInfo:
+        """Checks the protocol version (and the token); returns and keeps the server's answer."""
+        fields: dict[str, Any] = {"client": "junction-gym"}
+        if self._token is not None:
+            fields["token"] = self._token
+        reply = self.request("hello", fields, timeout=timeout)
+        info = HelloInfo.from_reply(reply)
+        if info.protocol != PROTOCOL_VERSION:
+            raise JunctionError(
+                "unsupported_version",
+                f"the server speaks protocol {info.protocol}; "
+                f"this client speaks {PROTOCOL_VERSION}",
+                "hello",
+            )
+        self.info = info
+        return info
+
+    def scenarios(self) -> list[ScenarioInfo]:
+        """The server's built-in scenarios."""
+        reply = self.request("scenarios")
+        return [
+            ScenarioInfo(
+                name=str(s["name"]),
+                description=str(s["description"]),
+                agents=tuple(str(a) for a in s["agents"]),
+            )
+            for s in reply["scenarios"]
+        ]
+
+    def make(
+        self,
+        scenario: str | None = None,
+        *,
+        toml: str | None = None,
+        overrides: Mapping[str, OverrideValue] | None = None,
+        num_envs: int = 1,
+        seed: int = 0,
+        autoreset: AutoresetName = "next-step",
+    ) -> MakeInfo:
+        """Makes ``num_envs`` envs of a built-in ``scenario`` or an inline ``toml`` scenario."""
+        if (scenario is None) == (toml is None):
+            raise ValueError("give exactly one of scenario= (a built-in name) and toml=")
+        if autoreset not in AUTORESET_MODES:
+            raise ValueError(f"autoreset must be one of {AUTORESET_MODES}, not {autoreset!r}")
+        fields: dict[str, Any] = {
+            "num_envs": int(num_envs),
+            "seed": int(seed),
+            "autoreset": autoreset,
+        }
+        if scenario is not None:
+            fields["scenario"] = scenario
+        if toml is not None:
+            fields["toml"] = toml
+        if overrides:
+            fields["overrides"] = _plain_overrides(overrides)
+        return MakeInfo.from_reply(self.request("make", fields))
+
+    def reset(
+        self,
+        handle: int,
+        *,
+        seed: int | None = None,
+        seeds: Sequence[int] | None = None,
+        options: Mapping[str, OverrideValue] | None = None,
+        envs: Sequence[int] | None = None,
+    ) -> Batch:
+        """Starts new episodes: all envs, or only ``envs`` (the others report unchanged).
+
+        ``seed``: env i gets ``seed + i``; ``seeds``: one per env (or per env in ``envs``);
+        neither: each env continues its own seed sequence. ``options`` are scenario overrides
+        for the coming episodes.
+        """
+        fields: dict[str, Any] = {"handle": int(handle)}
+        if seed is not None:
+            fields["seed"] = int(seed)
+        if seeds is not None:
+            fields["seeds"] = [int(s) for s in seeds]
+        if options:
+            fields["options"] = _plain_overrides(options)
+        if envs is not None:
+            fields["envs"] = [int(i) for i in envs]
+        return Batch.from_reply(self.request("reset", fields))
+
+    def step(self, handle: int, actions: ArrayLike) -> Batch:
+        """One step of every env: ``actions`` ``[num_envs, num_agents]`` (sent as int32 bytes)."""
+        raw = np.ascontiguousarray(actions, dtype="<i4").tobytes()
+        return Batch.from_reply(self.request("step", {"handle": int(handle), "actions": raw}))
+
+    def close_handle(self, handle: int, *, timeout: Timeout = DEFAULT) -> None:
+        """Frees a handle's envs on the server."""
+        self.request("close", {"handle": int(handle)}, timeout=timeout)
+
+
+def _plain_overrides(overrides: Mapping[str, OverrideValue]) -> dict[str, Any]:
+    """Overrides as MessagePack-ready values (numpy scalars become Python ones)."""
+    out: dict[str, Any] = {}
+    for key, value in overrides.items():
+        out[str(key)] = _plain(value)
+    return out
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, (bool, int, float, str)):
+        return value
+    raise TypeError(f"override value {value!r} is not a bool, int, float, str or list of them")

@@ -1,0 +1,180 @@
+"""``JunctionEnv``: one single-agent junction env as a :class:`gymnasium.Env`."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any, SupportsInt
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from numpy.typing import NDArray
+
+from junction_gym._connection import Connection, reset_overrides, scenario_overrides
+from junction_gym.client import DEFAULT_TIMEOUT, Client
+from junction_gym.protocol import Batch, EnvSpec, EpisodeDict, OverrideValue
+from junction_gym.server import Server
+
+__all__ = ["JunctionEnv", "episode_info", "observation_space", "random_seed"]
+
+_SEED_BOUND = 2**63
+
+
+def observation_space(spec: EnvSpec) -> spaces.Box:
+    """``Box(low, high, (obs_len,), float32)``, the bounds taken from ``spec.obs_fields``."""
+    low, high = spec.obs_bounds()
+    return spaces.Box(low=low, high=high, shape=(spec.obs_len,), dtype=np.float32)
+
+
+def random_seed(rng: np.random.Generator) -> int:
+    """A seed for the server drawn from ``rng`` (for a first reset that was given none)."""
+    return int(rng.integers(0, _SEED_BOUND))
+
+
+def episode_info(info: dict[str, Any], episode: EpisodeDict | None) -> None:
+    """Adds a finished trial's metrics to a step's ``info``, as ``episode_metrics``/``is_success``.
+
+    (``info["episode"]`` is left to ``RecordEpisodeStatistics`` and SB3's ``Monitor``.)
+    """
+    if episode is None:
+        return
+    info["episode_metrics"] = dict(episode)
+    info["is_success"] = episode["outcome"] == "success"
+
+
+def no_render(render_mode: str | None) -> None:
+    if render_mode is not None:
+        raise ValueError(
+            f"render_mode={render_mode!r} is not available: the junction server does not render "
+            "yet, so only render_mode=None is accepted (`junction render` draws episodes to "
+            "files from the command line)"
+        )
+
+
+class JunctionEnv(gym.Env[NDArray[np.float32], np.int64]):
+    """A single-agent junction scenario served by ``junction serve``.
+
+    Observation: the agent's flat float32 vector (lane grid, then the ego features; see
+    :attr:`junction_spec` ``.obs_fields``). Action: ``Discrete(n)``, 0 = wait, ``k`` = go with
+    ``go_accels[k - 1]``. Every ``info`` holds ``action_mask`` (int8, 1 = offered by the safety
+    shield; also :meth:`action_masks`, MaskablePPO's convention); a step's ``info`` says whether
+    the action was ``replaced`` by wait, and the final step's carries ``episode_metrics``
+    (outcome, min_distance, braking_steps, decision_steps, time_to_go, delta_at_go,
+    episode_return, env_steps) and ``is_success``. Episodes end in ``terminated`` (success,
+    collision or timeout); ``truncated`` is always false. A go is fast-forwarded: the step that
+    takes it returns the outcome.
+
+    Args:
+        scenario: a built-in scenario name (default ``t-junction-left``).
+        toml: an inline scenario in TOML instead (it may ``extends`` a built-in).
+        density, reward, z, margin: the short overrides (``traffic.density``, ``reward.kind``
+            ``"braking"``/``"margin"``, ``reward.margin.timeout``, ``shield.extra_margin``).
+        overrides: more overrides, dotted scenario keys to values.
+        endpoint: a running server's endpoint; ``server``: a :class:`Server` to use; neither:
+            the process's shared launched server.
+        token: the server's shared secret, if it needs one.
+        timeout: seconds a request may wait for its reply.
+        render_mode: only ``None`` for now (the server does not render yet).
+
+    ``reset(options={"overrides": {...}})`` sets scenario overrides for the coming episodes
+    (other option keys are ignored, as they may be meant for wrappers).
+    """
+
+    metadata: dict[str, Any] = {"render_modes": []}
+    observation_space: spaces.Box  # type: ignore[assignment]
+    action_space: spaces.Discrete
+
+    def __init__(
+        self,
+        scenario: str | None = None,
+        *,
+        toml: str | None = None,
+        density: float | None = None,
+        reward: str | None = None,
+        z: float | None = None,
+        margin: float | None = None,
+        overrides: Mapping[str, OverrideValue] | None = None,
+        endpoint: str | None = None,
+        server: Server | None = None,
+        token: str | None = None,
+        timeout: float | None = DEFAULT_TIMEOUT,
+        render_mode: str | None = None,
+    ) -> None:
+        no_render(render_mode)
+        self.render_mode = render_mode
+        made_overrides = scenario_overrides(
+            density=density, reward=reward, z=z, margin=margin, overrides=overrides
+        )
+        self._conn = Connection(endpoint=endpoint, server=server, token=token, timeout=timeout)
+        made = self._conn.make(
+            scenario, toml=toml, overrides=made_overrides, num_envs=1, autoreset="disabled"
+        )
+        spec = made.spec
+        if spec.num_agents != 1:
+            self._conn.close()
+            raise ValueError(
+                f"scenario {spec.scenario!r} has {spec.num_agents} agents {list(spec.agents)}; "
+                "JunctionEnv is single-agent: use junction_gym.JunctionParallelEnv (PettingZoo)"
+            )
+        self.junction_spec: EnvSpec = spec
+        self.handle: int = made.handle
+        self.observation_space = observation_space(spec)
+        self.action_space = spaces.Discrete(spec.n_actions)
+        self._mask = np.zeros(spec.n_actions, dtype=np.int8)
+        self._seeded = False
+
+    @property
+    def client(self) -> Client:
+        return self._conn.client
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[NDArray[np.float32], dict[str, Any]]:
+        super().reset(seed=seed)
+        if seed is None and not self._seeded:
+            seed = random_seed(self.np_random)
+        batch = self._conn.client.reset(self.handle, seed=seed, options=reset_overrides(options))
+        self._seeded = True
+        info: dict[str, Any] = {"action_mask": self._take_mask(batch)}
+        for entry in batch.infos:
+            seed_used = entry.get("seed")
+            if seed_used is not None:
+                # A u64 (a NumPy scalar, so that vector infos batch it as uint64).
+                info["seed"] = np.uint64(seed_used)
+        return batch.obs[0, 0].copy(), info
+
+    def step(
+        self, action: SupportsInt
+    ) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
+        batch = self._conn.client.step(self.handle, [[int(action)]])
+        info: dict[str, Any] = {"action_mask": self._take_mask(batch), "replaced": False}
+        for entry in batch.infos:
+            for agent in entry["agents"][:1]:
+                info["replaced"] = bool(agent["replaced"])
+                episode_info(info, agent["episode"])
+        return (
+            batch.obs[0, 0].copy(),
+            float(batch.reward[0, 0]),
+            bool(batch.terminated[0, 0]),
+            bool(batch.truncated[0, 0]),
+            info,
+        )
+
+    def _take_mask(self, batch: Batch) -> NDArray[np.int8]:
+        self._mask = batch.mask[0, 0].astype(np.int8)
+        return self._mask.copy()
+
+    def action_masks(self) -> NDArray[np.bool_]:
+        """The actions the shield offers now (``True`` = offered), for MaskablePPO."""
+        return self._mask.astype(bool)
+
+    def render(self) -> None:
+        """Nothing to render: ``render_mode`` is ``None`` (the server does not render yet)."""
+        return None
+
+    def close(self) -> None:
+        """Frees the server-side env and the socket (and the shared server, if last); idempotent."""
+        conn = getattr(self, "_conn", None)
+        if conn is not None:
+            conn.close()
+        super().close()

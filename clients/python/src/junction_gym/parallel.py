@@ -1,0 +1,184 @@
+"""``JunctionParallelEnv``: a (multi-ego) junction scenario as a PettingZoo ``ParallelEnv``.
+
+Needs the ``pettingzoo`` extra (``pip install 'junction-gym[pettingzoo]'``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from numpy.typing import NDArray
+from pettingzoo import ParallelEnv
+
+from junction_gym._connection import Connection, reset_overrides, scenario_overrides
+from junction_gym.client import DEFAULT_TIMEOUT, Client
+from junction_gym.env import episode_info, no_render, observation_space, random_seed
+from junction_gym.protocol import Batch, EnvSpec, OverrideValue
+from junction_gym.server import Server
+
+__all__ = ["PARALLEL_IDS", "AgentObs", "JunctionParallelEnv", "parallel_env"]
+
+PARALLEL_IDS: dict[str, str] = {
+    "junction/TJunctionTwoEgos-v0": "t-junction-two-egos",
+    "junction/FourWayTwoEgos-v0": "four-way-two-egos",
+}
+"""PettingZoo ids of the multi-ego built-in scenarios (for :func:`parallel_env`)."""
+
+AgentObs = dict[str, NDArray[Any]]
+
+
+class JunctionParallelEnv(ParallelEnv[str, AgentObs, int]):  # type: ignore[misc]
+    """Every ego of a junction scenario acting at once (PettingZoo's parallel API).
+
+    Each agent observes ``{"observation": float32 vector, "action_mask": int8 vector}`` (the
+    PettingZoo convention; 1 = offered by the safety shield) and acts in ``Discrete(n)``. Rewards
+    and terminations are per agent; an agent whose trial ended (success, collision or timeout:
+    ``terminated``) is removed from :attr:`agents`, and the episode is over when none is left.
+    Its last step's info holds ``episode_metrics`` and ``is_success``; every step's info says
+    whether its action was ``replaced`` by wait. A missing action counts as wait.
+
+    Arguments as for :class:`~junction_gym.JunctionEnv` (default scenario
+    ``t-junction-two-egos``); single-agent scenarios work too.
+    """
+
+    metadata: dict[str, Any] = {
+        "name": "junction_v0",
+        "render_modes": [],
+        "is_parallelizable": True,
+    }
+
+    def __init__(
+        self,
+        scenario: str | None = None,
+        *,
+        toml: str | None = None,
+        density: float | None = None,
+        reward: str | None = None,
+        z: float | None = None,
+        margin: float | None = None,
+        overrides: Mapping[str, OverrideValue] | None = None,
+        endpoint: str | None = None,
+        server: Server | None = None,
+        token: str | None = None,
+        timeout: float | None = DEFAULT_TIMEOUT,
+        render_mode: str | None = None,
+    ) -> None:
+        no_render(render_mode)
+        if scenario is None and toml is None:
+            scenario = "t-junction-two-egos"
+        made_overrides = scenario_overrides(
+            density=density, reward=reward, z=z, margin=margin, overrides=overrides
+        )
+        self._conn = Connection(endpoint=endpoint, server=server, token=token, timeout=timeout)
+        made = self._conn.make(
+            scenario, toml=toml, overrides=made_overrides, num_envs=1, autoreset="disabled"
+        )
+        spec = made.spec
+        self.junction_spec: EnvSpec = spec
+        self.handle: int = made.handle
+        self.render_mode = render_mode
+        self.possible_agents: list[str] = list(spec.agents)
+        self.agents: list[str] = []
+        self._index = {agent: i for i, agent in enumerate(self.possible_agents)}
+        box = observation_space(spec)
+        mask_box = spaces.Box(low=0, high=1, shape=(spec.n_actions,), dtype=np.int8)
+        self.observation_spaces = {
+            agent: spaces.Dict({"observation": box, "action_mask": mask_box})
+            for agent in self.possible_agents
+        }
+        self.action_spaces = {
+            agent: spaces.Discrete(spec.n_actions) for agent in self.possible_agents
+        }
+        self._actions = np.zeros((1, len(self.possible_agents)), dtype="<i4")
+        self._seeded = False
+
+    @property
+    def client(self) -> Client:
+        return self._conn.client
+
+    def observation_space(self, agent: str) -> spaces.Space[Any]:
+        return self.observation_spaces[agent]
+
+    def action_space(self, agent: str) -> spaces.Space[Any]:
+        return self.action_spaces[agent]
+
+    def reset(
+        self, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, AgentObs], dict[str, dict[str, Any]]]:
+        if seed is None and not self._seeded:
+            seed = random_seed(np.random.default_rng())
+        batch = self._conn.client.reset(self.handle, seed=seed, options=reset_overrides(options))
+        self._seeded = True
+        self.agents = list(self.possible_agents)
+        observations = {agent: self._observe(batch, i) for agent, i in self._index.items()}
+        infos: dict[str, dict[str, Any]] = {agent: {} for agent in self.agents}
+        return observations, infos
+
+    def step(
+        self, actions: Mapping[str, Any]
+    ) -> tuple[
+        dict[str, AgentObs],
+        dict[str, float],
+        dict[str, bool],
+        dict[str, bool],
+        dict[str, dict[str, Any]],
+    ]:
+        live = self.agents
+        acts = self._actions
+        acts.fill(0)
+        for agent, action in actions.items():
+            i = self._index.get(agent)
+            if i is None:
+                raise KeyError(f"unknown agent {agent!r} (agents: {self.possible_agents})")
+            acts[0, i] = int(action)
+        batch = self._conn.client.step(self.handle, acts)
+        agent_infos = {entry["env"]: entry["agents"] for entry in batch.infos}.get(0)
+        observations: dict[str, AgentObs] = {}
+        rewards: dict[str, float] = {}
+        terminations: dict[str, bool] = {}
+        truncations: dict[str, bool] = {}
+        infos: dict[str, dict[str, Any]] = {}
+        for agent in live:
+            i = self._index[agent]
+            observations[agent] = self._observe(batch, i)
+            rewards[agent] = float(batch.reward[0, i])
+            terminations[agent] = bool(batch.terminated[0, i])
+            truncations[agent] = bool(batch.truncated[0, i])
+            info: dict[str, Any] = {"replaced": False}
+            if agent_infos and i < len(agent_infos):
+                info["replaced"] = bool(agent_infos[i]["replaced"])
+                episode_info(info, agent_infos[i]["episode"])
+            infos[agent] = info
+        self.agents = [a for a in live if not (terminations[a] or truncations[a])]
+        return observations, rewards, terminations, truncations, infos
+
+    def _observe(self, batch: Batch, i: int) -> AgentObs:
+        return {
+            "observation": batch.obs[0, i].copy(),
+            "action_mask": batch.mask[0, i].astype(np.int8),
+        }
+
+    def render(self) -> None:
+        """Nothing to render: ``render_mode`` is ``None`` (the server does not render yet)."""
+        return None
+
+    def close(self) -> None:
+        conn = getattr(self, "_conn", None)
+        if conn is not None:
+            conn.close()
+
+
+def parallel_env(
+    id_or_scenario: str = "junction/TJunctionTwoEgos-v0", **kwargs: Any
+) -> JunctionParallelEnv:
+    """A :class:`JunctionParallelEnv` by PettingZoo id (:data:`PARALLEL_IDS`) or scenario name."""
+    scenario = PARALLEL_IDS.get(id_or_scenario, id_or_scenario)
+    if "/" in scenario:
+        raise ValueError(
+            f"unknown PettingZoo id {id_or_scenario!r}; known: {sorted(PARALLEL_IDS)} "
+            "(or pass a built-in scenario name)"
+        )
+    return JunctionParallelEnv(scenario, **kwargs)

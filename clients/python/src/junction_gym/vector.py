@@ -1,0 +1,350 @@
+"""``JunctionVectorEnv``: a batch of single-agent junction envs on one server handle.
+
+One ``step`` is one round trip, whatever the number of envs; the observations are numpy views on
+the reply's bytes (read-only; ``copy=True`` gives writable copies). The info dict follows
+Gymnasium's vector convention (every key ``k`` has a boolean ``_k`` saying which envs have it)
+and holds what a :class:`gymnasium.vector.SyncVectorEnv` of :class:`~junction_gym.JunctionEnv`
+would: ``action_mask`` always; ``replaced`` for envs that stepped; ``seed`` for envs that were
+reset; ``episode_metrics`` and ``is_success`` for envs whose trial ended (in ``final_info``,
+beside ``final_obs``, under same-step autoreset). In the vector ``episode_metrics``,
+``time_to_go`` is -1 and ``delta_at_go`` NaN for a trial that never went.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+from numpy.typing import ArrayLike, NDArray
+
+from junction_gym._connection import Connection, reset_overrides, scenario_overrides
+from junction_gym.client import DEFAULT_TIMEOUT, Client
+from junction_gym.env import no_render, observation_space, random_seed
+from junction_gym.protocol import (
+    AutoresetName,
+    Batch,
+    EnvInfoDict,
+    EnvSpec,
+    EpisodeDict,
+    OverrideValue,
+)
+from junction_gym.server import Server
+
+__all__ = ["JunctionVectorEnv", "autoreset_mode"]
+
+_MODES: dict[str, AutoresetMode] = {
+    "next-step": AutoresetMode.NEXT_STEP,
+    "same-step": AutoresetMode.SAME_STEP,
+    "disabled": AutoresetMode.DISABLED,
+}
+_WIRE: dict[AutoresetMode, AutoresetName] = {
+    AutoresetMode.NEXT_STEP: "next-step",
+    AutoresetMode.SAME_STEP: "same-step",
+    AutoresetMode.DISABLED: "disabled",
+}
+
+_METRIC_DTYPES: tuple[tuple[str, type[np.generic]], ...] = (
+    ("min_distance", np.float64),
+    ("episode_return", np.float64),
+    ("braking_steps", np.int64),
+    ("decision_steps", np.int64),
+    ("env_steps", np.int64),
+)
+
+
+def autoreset_mode(mode: AutoresetMode | str) -> AutoresetMode:
+    """An :class:`AutoresetMode` from itself, its value (``"NextStep"``) or the wire name."""
+    if isinstance(mode, AutoresetMode):
+        return mode
+    if mode in _MODES:
+        return _MODES[mode]
+    try:
+        return AutoresetMode(mode)
+    except ValueError:
+        names = [*_MODES, *(m.value for m in AutoresetMode)]
+        raise ValueError(f"autoreset_mode must be one of {names}, not {mode!r}") from None
+
+
+class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.int64], NDArray[Any]]):
+    """``num_envs`` copies of a single-agent junction scenario, stepped in one request.
+
+    Args:
+        num_envs: how many envs (one server handle holds them all).
+        scenario, toml, density, reward, z, margin, overrides, endpoint, server, token,
+            timeout, render_mode: as for :class:`~junction_gym.JunctionEnv`.
+        autoreset_mode: Gymnasium's :class:`~gymnasium.vector.AutoresetMode` (or
+            ``"next-step"``, ``"same-step"``, ``"disabled"``); it is the handle's mode on the
+            server and ``metadata["autoreset_mode"]``.
+        copy: return writable copies of the observations instead of read-only views.
+
+    ``reset(seed=s)`` gives env i the seed ``s + i`` (a list gives one seed per env);
+    ``options={"reset_mask": mask}`` resets only the masked envs (what disabled autoreset
+    needs); ``options={"overrides": {...}}`` sets scenario overrides for the coming episodes.
+    """
+
+    metadata: dict[str, Any] = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        scenario: str | None = None,
+        *,
+        autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
+        toml: str | None = None,
+        density: float | None = None,
+        reward: str | None = None,
+        z: float | None = None,
+        margin: float | None = None,
+        overrides: Mapping[str, OverrideValue] | None = None,
+        endpoint: str | None = None,
+        server: Server | None = None,
+        token: str | None = None,
+        timeout: float | None = DEFAULT_TIMEOUT,
+        render_mode: str | None = None,
+        copy: bool = False,
+    ) -> None:
+        no_render(render_mode)
+        if int(num_envs) < 1:
+            raise ValueError(f"num_envs must be at least 1, not {num_envs}")
+        mode = _mode_of(autoreset_mode)
+        made_overrides = scenario_overrides(
+            density=density, reward=reward, z=z, margin=margin, overrides=overrides
+        )
+        self._conn = Connection(endpoint=endpoint, server=server, token=token, timeout=timeout)
+        made = self._conn.make(
+            scenario,
+            toml=toml,
+            overrides=made_overrides,
+            num_envs=int(num_envs),
+            autoreset=_WIRE[mode],
+        )
+        spec = made.spec
+        if spec.num_agents != 1:
+            self._conn.close()
+            raise ValueError(
+                f"scenario {spec.scenario!r} has {spec.num_agents} agents {list(spec.agents)}; "
+                "JunctionVectorEnv is single-agent: use junction_gym.JunctionParallelEnv"
+            )
+        self.junction_spec: EnvSpec = spec
+        self.handle: int = made.handle
+        self.num_envs = made.num_envs
+        self.render_mode = render_mode
+        self.metadata = {**type(self).metadata, "autoreset_mode": mode}
+        self.autoreset_mode = mode
+        self.copy = copy
+        self.single_observation_space = observation_space(spec)
+        self.single_action_space = spaces.Discrete(spec.n_actions)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self._n_actions = spec.n_actions
+        self._obs_len = spec.obs_len
+        self._mask = np.zeros((self.num_envs, spec.n_actions), dtype=np.int8)
+        self._seeded = False
+
+    @property
+    def client(self) -> Client:
+        return self._conn.client
+
+    # ------------------------------------------------------------------------------------------
+
+    def reset(
+        self,
+        *,
+        seed: int | Sequence[int | None] | None = None,
+        options: dict[str, Any] | None = None,
+    ) -> tuple[NDArray[np.float32], dict[str, Any]]:
+        n = self.num_envs
+        envs: list[int] | None = None
+        if options is not None and "reset_mask" in options:
+            envs = _reset_envs(options["reset_mask"], n)
+        base: int | None = None
+        seeds: list[int] | None = None
+        if isinstance(seed, (int, np.integer)):
+            super().reset(seed=int(seed))
+            base = int(seed)
+        elif seed is not None:
+            given = list(seed)
+            if len(given) != n:
+                raise ValueError(f"a list of seeds needs num_envs={n} of them, got {len(given)}")
+            seeds = [random_seed(self.np_random) if s is None else int(s) for s in given]
+        elif not self._seeded:
+            base = random_seed(self.np_random)
+        if envs is not None:
+            # Seeds of the reset envs only, as env i's seed (base + i, or the i-th of the list).
+            if base is not None:
+                seeds, base = [base + i for i in envs], None
+            elif seeds is not None:
+                seeds = [seeds[i] for i in envs]
+        batch = self._conn.client.reset(
+            self.handle, seed=base, seeds=seeds, options=reset_overrides(options), envs=envs
+        )
+        if envs is None:
+            self._seeded = True
+        mask = self._masks(batch)
+        info: dict[str, Any] = {"action_mask": mask, "_action_mask": np.ones(n, dtype=bool)}
+        reset = np.zeros(n, dtype=bool)
+        seed_arr = np.zeros(n, dtype=np.uint64)
+        for entry in batch.infos:
+            if entry.get("reset"):
+                i = entry["env"]
+                reset[i] = True
+                seed_arr[i] = entry.get("seed") or 0
+        info["seed"], info["_seed"] = seed_arr, reset
+        return self._observations(batch), info
+
+    def step(
+        self, actions: ArrayLike
+    ) -> tuple[
+        NDArray[np.float32],
+        NDArray[np.float64],
+        NDArray[np.bool_],
+        NDArray[np.bool_],
+        dict[str, Any],
+    ]:
+        n = self.num_envs
+        acts = np.asarray(actions)
+        if acts.shape != (n,):
+            acts = acts.reshape(n)
+        batch = self._conn.client.step(self.handle, acts.reshape(n, 1))
+        obs = self._observations(batch)
+        rewards = batch.reward.reshape(n).astype(np.float64)
+        terminated = batch.terminated.reshape(n).copy()
+        truncated = batch.truncated.reshape(n).copy()
+        return obs, rewards, terminated, truncated, self._step_info(batch)
+
+    def _observations(self, batch: Batch) -> NDArray[np.float32]:
+        obs = batch.obs.reshape(self.num_envs, self._obs_len)
+        return obs.copy() if self.copy else obs
+
+    def _masks(self, batch: Batch) -> NDArray[np.int8]:
+        self._mask = batch.mask.reshape(self.num_envs, self._n_actions).view(np.int8)
+        return self._mask
+
+    def _step_info(self, batch: Batch) -> dict[str, Any]:
+        n = self.num_envs
+        same_step = self.autoreset_mode == AutoresetMode.SAME_STEP
+        reset = np.zeros(n, dtype=bool)
+        seeds = np.zeros(n, dtype=np.uint64)
+        replaced = np.zeros(n, dtype=bool)
+        finished: list[EnvInfoDict] = []
+        for entry in batch.infos:
+            i = entry["env"]
+            if entry["reset"]:
+                reset[i] = True
+                seeds[i] = entry["seed"] or 0
+            if not entry["agents"]:
+                continue
+            agent = entry["agents"][0]
+            if agent["replaced"]:
+                replaced[i] = True
+            if agent["episode"] is not None:
+                finished.append(entry)
+        info: dict[str, Any] = {
+            "action_mask": self._masks(batch),
+            "_action_mask": np.ones(n, dtype=bool),
+        }
+        done = np.zeros(n, dtype=bool)
+        done[[e["env"] for e in finished]] = True
+        # Keys only where some env has them (as SyncVectorEnv): an env that was reset did not
+        # step, and under same-step autoreset a finished env's step info is its final_info.
+        stepped = ~(reset | done) if same_step else ~reset
+        if stepped.any():
+            info["replaced"], info["_replaced"] = replaced & stepped, stepped
+        if reset.any():
+            info["seed"], info["_seed"] = seeds, reset
+        if not finished:
+            return info
+        metrics, success = _episode_arrays(finished, n, done)
+        if not same_step:
+            info["episode_metrics"], info["_episode_metrics"] = metrics, done
+            info["is_success"], info["_is_success"] = success, done.copy()
+            return info
+        final_obs = np.full(n, None, dtype=object)
+        final_mask = np.zeros((n, self._n_actions), dtype=np.int8)
+        for entry in finished:
+            i = entry["env"]
+            obs_i, mask_i = batch.final_obs(entry), batch.final_mask(entry)
+            if obs_i is not None:
+                final_obs[i] = obs_i[0].copy() if self.copy else obs_i[0]
+            if mask_i is not None:
+                final_mask[i] = mask_i[0]
+        info["final_obs"], info["_final_obs"] = final_obs, done
+        info["final_info"] = {
+            "action_mask": final_mask,
+            "_action_mask": done.copy(),
+            "replaced": replaced & done,
+            "_replaced": done.copy(),
+            "episode_metrics": metrics,
+            "_episode_metrics": done.copy(),
+            "is_success": success,
+            "_is_success": done.copy(),
+        }
+        info["_final_info"] = done.copy()
+        return info
+
+    def action_masks(self) -> NDArray[np.bool_]:
+        """``[num_envs, n_actions]``: the actions the shield offers now (``True`` = offered)."""
+        return self._mask.astype(bool)
+
+    def render(self) -> None:
+        """Nothing to render: ``render_mode`` is ``None`` (the server does not render yet)."""
+        return None
+
+    def close_extras(self, **kwargs: Any) -> None:
+        conn = getattr(self, "_conn", None)
+        if conn is not None:
+            conn.close()
+
+
+def _mode_of(mode: AutoresetMode | str) -> AutoresetMode:
+    return autoreset_mode(mode)
+
+
+def _reset_envs(reset_mask: Any, n: int) -> list[int]:
+    mask = np.asarray(reset_mask)
+    if mask.dtype != np.bool_ or mask.shape != (n,):
+        raise ValueError(
+            f"options['reset_mask'] must be a bool array of shape ({n},), got "
+            f"{mask.dtype} {mask.shape}"
+        )
+    if not mask.any():
+        raise ValueError("options['reset_mask'] must have at least one True value")
+    return np.flatnonzero(mask).tolist()
+
+
+def _episode_arrays(
+    finished: list[EnvInfoDict], n: int, done: NDArray[np.bool_]
+) -> tuple[dict[str, Any], NDArray[np.bool_]]:
+    """The finished trials' metrics as Gymnasium vector info (arrays with ``_key`` masks)."""
+    where: list[int] = []
+    episodes: list[EpisodeDict] = []
+    for entry in finished:
+        episode = entry["agents"][0]["episode"]
+        if episode is not None:
+            where.append(entry["env"])
+            episodes.append(episode)
+    outcomes = [ep["outcome"] for ep in episodes]
+    metrics: dict[str, Any] = {}
+    outcome = np.full(n, None, dtype=object)
+    outcome[where] = outcomes
+    metrics["outcome"], metrics["_outcome"] = outcome, done.copy()
+    for key, dtype in _METRIC_DTYPES:
+        arr = np.zeros(n, dtype=dtype)
+        arr[where] = [ep[key] for ep in episodes]  # type: ignore[literal-required]
+        metrics[key], metrics[f"_{key}"] = arr, done.copy()
+    # Never went: -1 and NaN (a single env's info says None).
+    time_to_go = np.full(n, -1, dtype=np.int64)
+    delta_at_go = np.full(n, np.nan, dtype=np.float64)
+    time_to_go[where] = [-1 if ep["time_to_go"] is None else ep["time_to_go"] for ep in episodes]
+    delta_at_go[where] = [
+        np.nan if ep["delta_at_go"] is None else ep["delta_at_go"] for ep in episodes
+    ]
+    metrics["time_to_go"], metrics["_time_to_go"] = time_to_go, done.copy()
+    metrics["delta_at_go"], metrics["_delta_at_go"] = delta_at_go, done.copy()
+    success = np.zeros(n, dtype=bool)
+    success[where] = [o == "success" for o in outcomes]
+    return metrics, success
