@@ -110,14 +110,38 @@ impl Summary {
     }
 }
 
+/// A moment of an episode at which an observer sees the env.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Moment<'a> {
+    /// The episode's first decision (after the reset).
+    Reset,
+    /// A world step inside a decision step (a fast-forwarded go spans many).
+    World,
+    /// A decision step has ended, after these actions (one per agent).
+    Decision { actions: &'a [i64] },
+}
+
 /// Plays one episode to its end; every agent uses `policy` with its own random stream.
 pub fn play_episode(
     env: &mut Env,
     policy: &Policy,
     seed: u64,
+    on_trial: impl FnMut(&EpisodeMetrics),
+) -> Result<u64, EnvError> {
+    play_episode_with(env, policy, seed, on_trial, |_, _| {})
+}
+
+/// [`play_episode`], showing the env to `observe` after the reset, after every world step and
+/// after every decision step (renderers and recorders watch an episode through it).
+pub fn play_episode_with(
+    env: &mut Env,
+    policy: &Policy,
+    seed: u64,
     mut on_trial: impl FnMut(&EpisodeMetrics),
+    mut observe: impl FnMut(&Env, Moment<'_>),
 ) -> Result<u64, EnvError> {
     env.reset(seed, None)?;
+    observe(env, Moment::Reset);
     let n = env.n_agents();
     let mut rngs: Vec<ChaCha8Rng> = (0..n).map(|i| Stream::Policy { agent: i as u16 }.rng(seed)).collect();
     let mut actions = vec![0i64; n];
@@ -125,7 +149,8 @@ pub fn play_episode(
         for (i, a) in actions.iter_mut().enumerate() {
             *a = if env.active(i) { policy.act(env.decision(i), &mut rngs[i]) as i64 } else { 0 };
         }
-        env.step(&actions)?;
+        env.step_with(&actions, |e| observe(e, Moment::World))?;
+        observe(env, Moment::Decision { actions: &actions });
         for info in env.infos() {
             if let Some(m) = &info.episode {
                 on_trial(m);

@@ -322,6 +322,14 @@ impl Env {
 
     /// One decision step: one action per agent (finished agents' actions are ignored).
     pub fn step(&mut self, actions: &[i64]) -> Result<(), EnvError> {
+        self.step_with(actions, |_| {})
+    }
+
+    /// [`Env::step`], calling `each_world_step` after every world step inside it (a go that is
+    /// fast-forwarded spans many), so a renderer can draw every simulation step. The env it
+    /// sees is mid-step: the world and the sensors have moved, the decisions and observations
+    /// are still those of the last decision step.
+    pub fn step_with(&mut self, actions: &[i64], mut each_world_step: impl FnMut(&Env)) -> Result<(), EnvError> {
         if self.needs_reset || self.done() {
             return Err(EnvError::EpisodeOver);
         }
@@ -377,6 +385,7 @@ impl Env {
         loop {
             self.advance();
             self.account();
+            each_world_step(self);
             let any_waiting =
                 (0..n).any(|i| self.agents[i].active && self.world.egos[i].motion == EgoMotion::Waiting);
             if !fast || any_waiting || self.done() {

@@ -15,7 +15,7 @@ use crate::scenario::{Scenario, ShieldSpec};
 use crate::sensing::Track;
 use crate::world::ego::{Ego, EgoMotion};
 use crate::world::footprint::Footprint;
-use crate::world::road::{EgoId, EgoPath, Road};
+use crate::world::road::{EgoId, EgoPath, LaneId, Road};
 use crate::world::World;
 use certificate::kappa_n;
 use overlap::{clipped_span, spans_meet};
@@ -29,16 +29,17 @@ fn quadratic(q: &[f64; 3], t: f64) -> f64 {
     q[0] + q[1] * t + q[2] * t * t
 }
 
-/// One step of a go plan where the ego covers a lane.
+/// One step of a go plan where the ego covers a lane (public so the renderer can draw what was
+/// checked).
 #[derive(Debug, Clone, Copy, PartialEq)]
-struct LaneStep {
+pub struct LaneStep {
     /// Prediction horizon, s.
-    t: f64,
+    pub t: f64,
     /// Along-lane extent of the ego's inflated footprint inside the traffic band.
-    lo: f64,
-    hi: f64,
+    pub lo: f64,
+    pub hi: f64,
     /// Traffic margin along the lane at this horizon.
-    margin: f64,
+    pub margin: f64,
 }
 
 /// A go profile predicted from the stop line, computed once per scenario.
@@ -53,6 +54,19 @@ pub struct GoPlan {
     footprints: Vec<Footprint>,
     /// Smallest k = margin / σ_M over the steps in conflict (∞ if σ_M is 0 there).
     pub k_min: f64,
+}
+
+impl GoPlan {
+    /// The ego's inflated footprint at each predicted step 1..=steps, as checked against other
+    /// egos (and drawn by the renderer).
+    pub fn footprints(&self) -> &[Footprint] {
+        &self.footprints
+    }
+
+    /// The steps at which this plan covers `lane`, with the traffic margin checked there.
+    pub fn lane_steps(&self, lane: LaneId) -> &[LaneStep] {
+        self.lane_steps.get(lane.0 as usize).map_or(&[], Vec::as_slice)
+    }
 }
 
 /// Per-scenario shield data shared by every env of that scenario.
@@ -233,8 +247,15 @@ impl ShieldPlan {
         let (dv, t_up) =
             (lane.speed_limit - v, if a > 0.0 { (lane.speed_limit - v).max(0.0) / a } else { 0.0 });
         // Extra distance if it speeds up at `a` to the limit, then holds it.
-        let ahead =
-            |t: f64| if t < t_up { a * t * t / 2.0 } else { dv * t_up / 2.0 + dv.max(0.0) * (t - t_up) };
+        let ahead = |t: f64| {
+            if a == 0.0 || dv <= 0.0 {
+                0.0 // constant velocity: no allowance
+            } else if t < t_up {
+                a * t * t / 2.0
+            } else {
+                dv * t_up / 2.0 + dv * (t - t_up)
+            }
+        };
         // An obstructed vehicle may brake as hard as it can: it can lag CV by up to this.
         let b = self.emergency_decel;
         let lag = |t: f64| {

@@ -1,0 +1,41 @@
+//! The client's error type: the server's own refusals apart from what went wrong on the way.
+
+use junction_protocol::ErrorCode;
+use std::time::Duration;
+
+/// Everything a request can end in besides its reply.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// The server answered with an error reply; `code` is stable, `message` is for people.
+    #[error("server refused the request ({code:?}): {message}")]
+    Server { code: ErrorCode, message: String },
+    /// No reply within the client's timeout: the server is gone, stuck, or too slow. The
+    /// client stays usable; a late reply to this request is recognised by its id and dropped.
+    #[error("no reply within {after:?}")]
+    Timeout { after: Duration },
+    /// The socket failed (no peer to send to, connection lost, bad endpoint).
+    #[error("transport: {0}")]
+    Transport(#[source] zeromq::ZmqError),
+    /// A reply that is not what the protocol says (undecodable, wrong frame count, arrays
+    /// whose sizes disagree with their shapes).
+    #[error("undecodable reply: {0}")]
+    Decode(String),
+}
+
+impl Error {
+    /// The server's error code, when the server refused the request.
+    pub fn code(&self) -> Option<ErrorCode> {
+        match self {
+            Error::Server { code, .. } => Some(*code),
+            _ => None,
+        }
+    }
+}
+
+impl From<rmp_serde::decode::Error> for Error {
+    fn from(e: rmp_serde::decode::Error) -> Self {
+        Error::Decode(e.to_string())
+    }
+}
+
+pub type Result<T, E = Error> = std::result::Result<T, E>;
