@@ -1,6 +1,6 @@
 # junction — set-up, the reference experiment, and the test suite.
 #
-#   make setup   venv + Python client (editable, with dev tools) + release build of the workspace
+#   make setup   venv + Python client (editable, with dev tools) + libtorch + release build of the workspace
 #   make main    set-up, then the reference experiment
 #   make test    set-up, then the whole test suite (what CI runs: .ci/run)
 #   make bench   simulator throughput (placeholder)
@@ -21,10 +21,14 @@ PIP_MIN_MAJOR := 22
 
 JUNCTION := target/release/junction
 
+# libtorch for the baselines crate (tch 0.26 = PyTorch 2.13.0), installed by scripts/libtorch.sh.
+# Only junction-baselines links it; `cargo build -p junction` needs none of this.
+export LIBTORCH := $(HOME)/.cache/junction/libtorch/torch
+
 # The reference experiment run by `make main` (one line; change it here).
 MAIN_CMD ?= $(JUNCTION) simulate --scenario t-junction-left --episodes 200 --policy random --seed 1
 
-.PHONY: help setup venv rust-tools build main test bench
+.PHONY: help setup venv rust-tools libtorch build main test bench
 
 help:
 	@echo "make main    # set-up on a fresh machine, then the reference experiment"
@@ -32,7 +36,7 @@ help:
 	@echo "make setup   # only the set-up (venv, Python client, release build)"
 	@echo "make bench   # simulator throughput (placeholder)"
 
-setup: venv rust-tools build
+setup: venv rust-tools libtorch build
 
 # Create the venv when it is missing or broken; (re)install the Python client when the stamp is
 # missing or older than its pyproject.toml.
@@ -66,7 +70,11 @@ rust-tools:
 	  rustup component add clippy rustfmt; \
 	fi
 
-build:
+# Idempotent: fetches the wheels and unpacks them once (~/.cache/junction), then only checks.
+libtorch:
+	@scripts/libtorch.sh >/dev/null
+
+build: libtorch
 	cargo build --release --workspace --bins
 
 main: setup
@@ -76,8 +84,8 @@ test: setup
 	cargo fmt --all -- --check
 	cargo clippy --workspace --all-targets --release -- -D warnings
 	cargo test --workspace --release
-	$(VENV)/bin/ruff check clients/python tests
-	$(VENV)/bin/ruff format --check clients/python tests
+	$(VENV)/bin/ruff check clients/python tests bench
+	$(VENV)/bin/ruff format --check clients/python tests bench
 	$(VENV)/bin/pytest -q tests clients/python/tests
 
 bench: setup

@@ -91,11 +91,18 @@ EXCHANGE: list[tuple[str, str, str, str, dict[str, Any]]] = [
         {"cmd": "step", "v": 1, "id": 6, "handle": 1, "actions": [0]},
     ),
     (
+        "render",
+        "RenderRequest",
+        "RenderReply",
+        "`render`: env 1 as a tiny 8 × 4 RGB frame",
+        {"cmd": "render", "v": 1, "id": 7, "handle": 1, "env": 1, "width": 8, "height": 4},
+    ),
+    (
         "close",
         "Close",
         "OkReply",
         "`close`: free the handle",
-        {"cmd": "close", "v": 1, "id": 7, "handle": 1},
+        {"cmd": "close", "v": 1, "id": 8, "handle": 1},
     ),
 ]
 

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-SUBCOMMANDS = ["scenarios", "simulate", "validate-car-following", "bench"]
+SUBCOMMANDS = ["scenarios", "simulate", "validate-car-following", "bench", "render", "replay"]
 
 
 def run_junction(
@@ -85,3 +85,72 @@ def test_unknown_scenario_is_rejected(junction_bin: Path) -> None:
     )
     assert_clean_failure(result)
     assert "no-such-scenario" in result.stderr, describe(result)
+
+
+def test_render_writes_a_png_and_a_gif(junction_bin: Path, tmp_path: Path) -> None:
+    png, gif = tmp_path / "frame.png", tmp_path / "episode.gif"
+    args = ("--scenario", "t-junction-left", "--seed", "3", "--policy", "go-when-safe")
+    result = run_junction(junction_bin, "render", *args, "--out", str(png))
+    assert result.returncode == 0, describe(result)
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    width, height = int.from_bytes(png.read_bytes()[16:20]), int.from_bytes(png.read_bytes()[20:24])
+    assert (width, height) == (600, 400)
+    result = run_junction(
+        junction_bin,
+        "render",
+        *args,
+        "--out",
+        str(gif),
+        "--every-step",
+        "--width",
+        "200",
+        "--height",
+        "120",
+    )
+    assert result.returncode == 0, describe(result)
+    data = gif.read_bytes()
+    assert data[:6] == b"GIF89a" and int.from_bytes(data[6:8], "little") == 200
+    frames = int(re.search(r"(\d+) frame", result.stdout).group(1))  # type: ignore[union-attr]
+    assert frames > 10, "every simulation step of the fast-forwarded go"
+
+
+def test_render_refuses_what_it_cannot_write(junction_bin: Path, tmp_path: Path) -> None:
+    for extra in (
+        ["--out", str(tmp_path / "x.jpg")],
+        ["--out", str(tmp_path / "x.png"), "--episodes", "2"],
+        ["--out", str(tmp_path / "x.gif"), "--width", "0"],
+    ):
+        assert_clean_failure(run_junction(junction_bin, "render", *extra))
+
+
+def test_recorded_episodes_replay_and_tampering_fails(junction_bin: Path, tmp_path: Path) -> None:
+    folder = tmp_path / "episodes"
+    result = run_junction(
+        junction_bin,
+        "simulate",
+        "--episodes",
+        "3",
+        "--seed",
+        "5",
+        "--policy",
+        "random",
+        "--record",
+        str(folder),
+        "--json",
+    )
+    assert result.returncode == 0, describe(result)
+    files = sorted(folder.glob("episode-*.json"))
+    assert [f.name for f in files] == ["episode-5.json", "episode-6.json", "episode-7.json"]
+    for f in files:
+        replayed = run_junction(junction_bin, "replay", str(f))
+        assert replayed.returncode == 0, describe(replayed)
+        assert "every hash equal" in replayed.stdout
+    text = files[0].read_text()
+    assert '"seed": 5' in text
+    bad = tmp_path / "bad.json"
+    bad.write_text(text.replace('"seed": 5', '"seed": 6', 1))
+    replayed = run_junction(junction_bin, "replay", str(bad))
+    assert replayed.returncode == 1, describe(replayed)
+    assert "the reset differs" in replayed.stderr
+    (tmp_path / "junk.json").write_text("{}")
+    assert_clean_failure(run_junction(junction_bin, "replay", str(tmp_path / "junk.json")))

@@ -891,9 +891,42 @@ def test_message_too_large(limited: str, connect: Callable[..., Client]) -> None
     assert c.ok({"cmd": "hello"})["ok"]
 
 
-@pytest.mark.parametrize("cmd", ["frob", "render", "", "HELLO"])
+@pytest.mark.parametrize("cmd", ["frob", "draw", "", "HELLO", "RENDER"])
 def test_unknown_command(client: Client, cmd: str) -> None:
-    expect_error(client.request({"cmd": cmd, "id": 9}), "unknown_command", 9)
+    msg = expect_error(client.request({"cmd": cmd, "id": 9}), "unknown_command", 9)
+    assert "render" in msg, "the message lists the commands"
+
+
+def test_render_returns_an_rgb_frame(client: Client) -> None:
+    """§3.8: one env of a handle as width·height·3 bytes of RGB, row-major."""
+    h, _ = client.make(num_envs=2, seed=4)
+    client.reset(h)
+    r = client.ok({"cmd": "render", "v": 1, "id": 3, "handle": h})
+    assert set(r) == {"ok", "id", "width", "height", "rgb"}
+    assert (r["id"], r["width"], r["height"]) == (3, 600, 400)
+    assert isinstance(r["rgb"], bytes) and len(r["rgb"]) == 600 * 400 * 3
+    frame = np.frombuffer(r["rgb"], dtype=np.uint8).reshape(400, 600, 3)
+    assert len(np.unique(frame.reshape(-1, 3), axis=0)) > 10, "a picture, not a blank"
+    small = client.ok({"cmd": "render", "handle": h, "env": 1, "width": 32, "height": 20})
+    assert (small["width"], small["height"], len(small["rgb"])) == (32, 20, 32 * 20 * 3)
+    # Rendering changes nothing: the next step is the one it would have been.
+    again = client.ok({"cmd": "render", "handle": h, "env": 1, "width": 32, "height": 20})
+    assert again["rgb"] == small["rgb"]
+
+
+def test_render_errors(server: str, connect: Callable[..., Client]) -> None:
+    alice, mallory = connect(server), connect(server)
+    h, _ = alice.make(num_envs=2)
+    for fields in ({"env": 2}, {"env": -1}, {"width": 0}, {"height": 4097}, {"envs": [0]}, {}):
+        msg = {"cmd": "render", "id": 4, "handle": h, **fields}
+        if not fields:
+            del msg["handle"]
+        expect_error(alice.request(msg), "malformed", 4)
+    assert "out of range" in expect_error(
+        alice.request({"cmd": "render", "id": 4, "handle": h, "env": 2}), "malformed", 4
+    )
+    expect_error(alice.request({"cmd": "render", "id": 5, "handle": h + 99}), "unknown_handle", 5)
+    expect_error(mallory.request({"cmd": "render", "id": 6, "handle": h}), "unknown_handle", 6)
 
 
 @pytest.mark.parametrize("v", [0, 2, 99])

@@ -168,6 +168,26 @@ pub struct Close {
     pub handle: u64,
 }
 
+/// Draws one env of a handle as it is now (a top-down RGB picture).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RenderRequest {
+    pub cmd: String,
+    #[serde(default)]
+    pub v: Option<u32>,
+    #[serde(default)]
+    pub id: Option<u64>,
+    pub handle: u64,
+    /// Which env of the handle.
+    #[serde(default)]
+    pub env: u32,
+    /// Frame size in pixels (default 600 × 400; each 1 to 4096).
+    #[serde(default)]
+    pub width: Option<u32>,
+    #[serde(default)]
+    pub height: Option<u32>,
+}
+
 // ----------------------------------------------------------------------------------------------
 // Replies.
 
@@ -305,6 +325,17 @@ pub struct BatchReply {
     pub infos: Vec<EnvInfo>,
 }
 
+/// One frame: RGB8, row-major (`rgb[3 · (row · width + column) + channel]`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RenderReply {
+    pub ok: bool,
+    pub id: Option<u64>,
+    pub width: u32,
+    pub height: u32,
+    /// `width · height · 3` bytes.
+    pub rgb: ByteBuf,
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct OkReply {
     pub ok: bool,
@@ -399,6 +430,24 @@ mod tests {
             num_env: u32,
         }
         assert!(decode::<Make>(&encode(&Typo { cmd: "make", num_env: 2 })).is_err());
+    }
+
+    #[test]
+    fn render_defaults_to_env_0_and_refuses_unknown_fields() {
+        #[derive(Serialize)]
+        struct Min {
+            cmd: &'static str,
+            handle: u64,
+        }
+        let r: RenderRequest = decode(&encode(&Min { cmd: "render", handle: 2 })).unwrap();
+        assert_eq!((r.handle, r.env, r.width, r.height), (2, 0, None, None));
+        #[derive(Serialize)]
+        struct Typo {
+            cmd: &'static str,
+            handle: u64,
+            envs: u32,
+        }
+        assert!(decode::<RenderRequest>(&encode(&Typo { cmd: "render", handle: 2, envs: 1 })).is_err());
     }
 
     #[test]

@@ -9,7 +9,7 @@
 
 use junction_protocol::{
     decode, encode, Autoreset, Bare, BatchReply, Close, ErrorCode, ErrorReply, Header, Hello, HelloReply,
-    Make, MakeReply, OkReply, Reset, ScenariosReply, Step,
+    Make, MakeReply, OkReply, RenderReply, RenderRequest, Reset, ScenariosReply, Step,
 };
 use serde::de::DeserializeOwned;
 use serde::Serialize;
@@ -26,12 +26,14 @@ const REQUIRED: &[&str] = &[
     "Reset",
     "Step",
     "Close",
+    "RenderRequest",
     "HelloReply",
     "ScenariosReply",
     "MakeReply",
     "BatchReply",
     "ErrorReply",
     "OkReply",
+    "RenderReply",
 ];
 
 #[derive(Debug)]
@@ -187,6 +189,7 @@ fn check(ex: &Example) -> Result<(), String> {
         "Reset" => request::<Reset>(ex, Some("reset")),
         "Step" => request::<Step>(ex, Some("step")),
         "Close" => request::<Close>(ex, Some("close")),
+        "RenderRequest" => request::<RenderRequest>(ex, Some("render")),
         "HelloReply" => ok_flag(reply::<HelloReply>(ex)?.ok, true),
         "ScenariosReply" => ok_flag(reply::<ScenariosReply>(ex)?.ok, true),
         "MakeReply" => {
@@ -207,6 +210,13 @@ fn check(ex: &Example) -> Result<(), String> {
         }
         "ErrorReply" => ok_flag(reply::<ErrorReply>(ex)?.ok, false),
         "OkReply" => ok_flag(reply::<OkReply>(ex)?.ok, true),
+        "RenderReply" => {
+            let r = reply::<RenderReply>(ex)?;
+            if r.rgb.len() != r.width as usize * r.height as usize * 3 {
+                return Err(format!("rgb has {} bytes for {}×{}", r.rgb.len(), r.width, r.height));
+            }
+            ok_flag(r.ok, true)
+        }
         other => Err(format!("type '{other}' is not a protocol type this test knows")),
     }
 }

@@ -177,12 +177,12 @@ def test_reset_options_override_the_coming_episodes(env: JunctionEnv) -> None:
     assert err.value.code == "bad_override"
 
 
-def test_render_mode_is_refused_until_the_server_renders(server: Server) -> None:
-    with pytest.raises(ValueError, match="only render_mode=None"):
-        JunctionEnv(render_mode="rgb_array", server=server)
+def test_unknown_render_modes_are_refused(server: Server) -> None:
+    with pytest.raises(ValueError, match="rgb_array"):
+        JunctionEnv(render_mode="human", server=server)
     env = JunctionEnv(server=server)
     try:
-        env.render()
+        assert env.render() is None, "no render_mode: nothing to render"
     finally:
         env.close()
 

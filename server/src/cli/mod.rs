@@ -16,7 +16,9 @@ fn progress(n: u64, what: &str) -> Result<indicatif::ProgressBar> {
     Ok(indicatif::ProgressBar::new(n).with_style(style))
 }
 
+mod audit;
 mod bench;
+mod render;
 
 #[derive(Parser)]
 #[command(
@@ -41,6 +43,7 @@ enum Command {
         /// Built-in scenario name or path to a TOML file.
         #[arg(long, default_value = "t-junction-left")]
         scenario: String,
+        /// Episodes to run (seeds seed, seed + 1, …).
         #[arg(long, default_value_t = 100)]
         episodes: u64,
         #[arg(long, value_enum, default_value = "random")]
@@ -66,7 +69,16 @@ enum Command {
         /// Print the summary as one JSON object on the last line.
         #[arg(long)]
         json: bool,
+        /// Save every episode as a recording in this folder (episode-SEED.json, for
+        /// `junction replay`; docs/recording.md).
+        #[arg(long, value_name = "DIR")]
+        record: Option<std::path::PathBuf>,
     },
+    /// Draw an episode with a built-in policy: a PNG of one frame or an animated GIF.
+    Render(render::RenderArgs),
+    /// Re-run a recorded episode and check that every step is bit-identical (exit status 1 if
+    /// not); optionally draw it to a GIF.
+    Replay(render::ReplayArgs),
     /// Replay a recorded leader and compare our IDM follower with the recorded follower.
     ValidateCarFollowing {
         /// CSV with columns t, leader_pos, leader_speed, follower_pos, follower_speed[, brakelight].
@@ -75,24 +87,34 @@ enum Command {
         /// Largest allowed absolute error in position (m) and speed (m/s).
         #[arg(long, default_value_t = 1e-6)]
         tolerance: f64,
+        /// The follower's desired speed (lane limit × speed factor), m/s.
         #[arg(long, default_value_t = 13.4)]
         v0: f64,
+        /// Length of the recorded leader, m.
         #[arg(long, default_value_t = 5.0)]
         leader_length: f64,
+        /// IDM maximum acceleration a, m/s² (SUMO default).
         #[arg(long, default_value_t = 2.6)]
         accel: f64,
+        /// IDM comfortable deceleration b, m/s².
         #[arg(long, default_value_t = 4.5)]
         decel: f64,
+        /// Hardest braking, m/s².
         #[arg(long, default_value_t = 9.0)]
         emergency_decel: f64,
+        /// Desired time headway, s.
         #[arg(long, default_value_t = 1.0)]
         tau: f64,
+        /// Standstill gap, m.
         #[arg(long, default_value_t = 2.5)]
         min_gap: f64,
+        /// Acceleration exponent.
         #[arg(long, default_value_t = 4.0)]
         delta: f64,
+        /// SUMO idmStepping, s.
         #[arg(long, default_value_t = 0.25)]
         stepping: f64,
+        /// Print one JSON object on the last line.
         #[arg(long)]
         json: bool,
     },
@@ -100,6 +122,7 @@ enum Command {
     Calibrate {
         #[arg(long, default_value = "t-junction-left")]
         scenario: String,
+        /// Episodes of traffic to record.
         #[arg(long, default_value_t = 200)]
         episodes: u32,
         /// Steps recorded per episode after warm-up.
@@ -108,6 +131,7 @@ enum Command {
         /// Longest prediction horizon, steps (default: what the slowest go needs).
         #[arg(long)]
         horizon: Option<u32>,
+        /// Seed of the first episode.
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Print the per-horizon errors and the fit as JSON instead of TOML.
@@ -116,10 +140,13 @@ enum Command {
     },
     /// The paper's safety certificate: κ_n and the union-bound δ.
     Certificate {
+        /// Measured standard deviation of the trajectory, σ_M.
         #[arg(long)]
         sigma_m: f64,
+        /// Its control part, σ_c (σ_c² + σ_n² = σ_M²).
         #[arg(long)]
         sigma_c: f64,
+        /// Its noise part, σ_n.
         #[arg(long)]
         sigma_n: f64,
         /// Margin in measured standard deviations σ_M.
@@ -131,9 +158,12 @@ enum Command {
         /// Agents in the union bound.
         #[arg(long, default_value_t = 1)]
         agents: u32,
+        /// Print one JSON object on the last line.
         #[arg(long)]
         json: bool,
     },
+    /// Audit the shield at scale: collisions and envelope exits against the stated δ.
+    Audit(audit::AuditArgs),
     /// Measure steps per second in-process.
     Bench(bench::BenchArgs),
     /// A bare ZeroMQ + MessagePack echo (the transport's floor, for benchmarks): replies to
@@ -153,10 +183,13 @@ enum Command {
         /// Largest request accepted, bytes.
         #[arg(long, default_value_t = 64 << 20)]
         max_message_bytes: u64,
+        /// Most envs one `make` may ask for.
         #[arg(long, default_value_t = 4096)]
         max_envs_per_handle: u32,
+        /// Most envs alive on the server, over all clients.
         #[arg(long, default_value_t = 100_000)]
         max_envs: u32,
+        /// Most handles one client may hold at once.
         #[arg(long, default_value_t = 256)]
         max_handles_per_client: u32,
         /// Seconds to wait for room in a peer's send queue before dropping it.
@@ -165,6 +198,16 @@ enum Command {
         /// error, warn, info, debug or trace (or a tracing filter).
         #[arg(long, default_value = "info")]
         log_level: String,
+        /// Allow an endpoint that is not loopback (tcp://0.0.0.0:…, a LAN address). Read
+        /// docs/security.md first: traffic is not encrypted.
+        #[arg(long)]
+        allow_remote: bool,
+        /// Require this shared secret in every client's `hello` (also JUNCTION_TOKEN).
+        #[arg(long, env = "JUNCTION_TOKEN", hide_env_values = true)]
+        token: Option<String>,
+        /// Free the handles of clients that send nothing for this many seconds (0 = never).
+        #[arg(long, default_value_t = 3600.0)]
+        idle_timeout: f64,
     },
 }
 
@@ -215,6 +258,37 @@ fn load(
     Ok(if o.is_empty() { sc } else { sc.with_overrides(o)? })
 }
 
+/// [`simulate`], saving each episode as a recording `DIR/episode-SEED.json`.
+fn simulate_recorded(
+    scenario: Scenario,
+    policy: &Policy,
+    episodes: u64,
+    seed: u64,
+    dir: &std::path::Path,
+    mut each: impl FnMut(),
+) -> Result<junction::sim::Summary> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let mut env = junction::env::Env::new(scenario.clone())?;
+    let mut summary = junction::sim::Summary::default();
+    let mut steps = 0;
+    let t0 = std::time::Instant::now();
+    for i in 0..episodes {
+        let s = seed.wrapping_add(i);
+        let mut rec = junction::recording::Recorder::new(&scenario, s)?;
+        steps += junction::sim::play_episode_with(
+            &mut env,
+            policy,
+            s,
+            |m| summary.add(m),
+            |e, m| rec.observe(e, m),
+        )?;
+        rec.finish().save(&dir.join(format!("episode-{s}.json")))?;
+        each();
+    }
+    summary.finish(steps, t0.elapsed().as_secs_f64());
+    Ok(summary)
+}
+
 fn run(cmd: Command) -> Result<ExitCode> {
     match cmd {
         Command::Scenarios { show } => {
@@ -244,6 +318,7 @@ fn run(cmd: Command) -> Result<ExitCode> {
             set,
             seed,
             json,
+            record,
         } => {
             let sc = load(
                 &scenario,
@@ -263,7 +338,11 @@ fn run(cmd: Command) -> Result<ExitCode> {
                 None => 1,
             };
             let bar = progress(episodes, "episodes")?;
-            let summary = simulate(sc, &Policy { kind: policy, go_action }, episodes, seed, || bar.inc(1))?;
+            let policy = Policy { kind: policy, go_action };
+            let summary = match record {
+                None => simulate(sc, &policy, episodes, seed, || bar.inc(1))?,
+                Some(dir) => simulate_recorded(sc, &policy, episodes, seed, &dir, || bar.inc(1))?,
+            };
             bar.finish_and_clear();
             if json {
                 println!("{}", serde_json::to_string(&summary)?);
@@ -348,7 +427,10 @@ fn run(cmd: Command) -> Result<ExitCode> {
                 );
             }
         }
+        Command::Audit(args) => return audit::run(args),
         Command::Bench(args) => bench::run(args)?,
+        Command::Render(args) => return render::render(args),
+        Command::Replay(args) => return render::replay_cmd(args),
         Command::Echo { endpoint } => junction::server::echo::echo(&endpoint)?,
         Command::Serve {
             endpoint,
@@ -359,7 +441,22 @@ fn run(cmd: Command) -> Result<ExitCode> {
             max_handles_per_client,
             send_timeout,
             log_level,
+            allow_remote,
+            token,
+            idle_timeout,
         } => {
+            if !allow_remote && !junction::server::is_local_endpoint(&endpoint) {
+                bail!(
+                    "{endpoint} is not a loopback endpoint: pass --allow-remote to listen on other \
+                     addresses (traffic is not encrypted; see docs/security.md)"
+                );
+            }
+            if !(idle_timeout.is_finite() && idle_timeout >= 0.0) {
+                bail!("--idle-timeout must be a non-negative number of seconds");
+            }
+            if token.as_deref() == Some("") {
+                bail!("--token must not be empty");
+            }
             let filter = tracing_subscriber::EnvFilter::try_new(&log_level)
                 .with_context(|| format!("--log-level '{log_level}' is not a level or filter"))?;
             tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
@@ -383,6 +480,8 @@ fn run(cmd: Command) -> Result<ExitCode> {
                     threads,
                 },
                 send_timeout: std::time::Duration::from_secs_f64(send_timeout),
+                token,
+                idle_timeout: (idle_timeout > 0.0).then(|| std::time::Duration::from_secs_f64(idle_timeout)),
             })?;
         }
     }

@@ -329,7 +329,11 @@ impl Env {
     /// fast-forwarded spans many), so a renderer can draw every simulation step. The env it
     /// sees is mid-step: the world and the sensors have moved, the decisions and observations
     /// are still those of the last decision step.
-    pub fn step_with(&mut self, actions: &[i64], mut each_world_step: impl FnMut(&Env)) -> Result<(), EnvError> {
+    pub fn step_with(
+        &mut self,
+        actions: &[i64],
+        mut each_world_step: impl FnMut(&Env),
+    ) -> Result<(), EnvError> {
         if self.needs_reset || self.done() {
             return Err(EnvError::EpisodeOver);
         }

@@ -6,10 +6,12 @@ use crate::env::{Env, EnvError};
 use crate::scenario::{builtin, builtin_names, Scenario, ScenarioError};
 use junction_protocol::{
     encode, Actions, Bare, Close, EnvInfo, ErrorCode, ErrorReply, Header, Hello, HelloReply, Limits, Make,
-    MakeReply, OkReply, Overrides, Reset, ScenarioInfo, ScenariosReply, Step, Value, PROTOCOL_VERSION,
+    MakeReply, OkReply, Overrides, RenderReply, RenderRequest, Reset, ScenarioInfo, ScenariosReply, Step,
+    Value, PROTOCOL_VERSION,
 };
 use serde::de::DeserializeOwned;
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
+use std::time::{Duration, Instant};
 
 /// Server settings that clients can see (`hello`).
 #[derive(Debug, Clone, Copy)]
@@ -25,6 +27,12 @@ struct Handle {
 
 pub struct State {
     config: Config,
+    /// When set, a peer must give this token in `hello` before any other command.
+    token: Option<String>,
+    authorized: HashSet<Vec<u8>>,
+    /// Peers silent for longer lose their handles (see [`State::expire_idle`]).
+    idle_timeout: Option<Duration>,
+    last_seen: HashMap<Vec<u8>, Instant>,
     pool: rayon::ThreadPool,
     handles: HashMap<u64, Handle>,
     next_handle: u64,
@@ -47,7 +55,8 @@ fn to_toml(v: &Value) -> toml::Value {
     }
 }
 
-fn overrides_table(o: &Overrides) -> toml::Table {
+/// Protocol overrides (`make`'s `overrides`, `reset`'s `options`) as a TOML table of dotted keys.
+pub fn overrides_table(o: &Overrides) -> toml::Table {
     o.iter().map(|(k, v)| (k.clone(), to_toml(v))).collect()
 }
 
@@ -75,10 +84,53 @@ fn decode_map<T: DeserializeOwned>(payload: &[u8]) -> Result<T, String> {
     Ok(value)
 }
 
+/// Compares secrets in time that depends only on their lengths, not on where they differ.
+fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+    if a.len() != b.len() {
+        return false;
+    }
+    a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
 impl State {
     pub fn new(config: Config) -> Result<Self, rayon::ThreadPoolBuildError> {
         let pool = rayon::ThreadPoolBuilder::new().num_threads(config.threads.max(1)).build()?;
-        Ok(Self { config, pool, handles: HashMap::new(), next_handle: 1, envs_total: 0 })
+        Ok(Self {
+            config,
+            token: None,
+            authorized: HashSet::new(),
+            idle_timeout: None,
+            last_seen: HashMap::new(),
+            pool,
+            handles: HashMap::new(),
+            next_handle: 1,
+            envs_total: 0,
+        })
+    }
+
+    /// Requires every peer to present `token` in `hello` before any other command.
+    pub fn require_token(mut self, token: String) -> Self {
+        self.token = Some(token);
+        self
+    }
+
+    /// Frees the handles of peers that have sent nothing for `after`.
+    pub fn with_idle_timeout(mut self, after: Duration) -> Self {
+        self.idle_timeout = Some(after);
+        self
+    }
+
+    /// Frees the handles of every peer idle for longer than the idle timeout; returns how many
+    /// handles were freed.
+    pub fn expire_idle(&mut self, now: Instant) -> usize {
+        let Some(limit) = self.idle_timeout else { return 0 };
+        let idle: Vec<Vec<u8>> = self
+            .last_seen
+            .iter()
+            .filter(|(_, &t)| now.saturating_duration_since(t) > limit)
+            .map(|(p, _)| p.clone())
+            .collect();
+        idle.iter().map(|p| self.forget_peer(p)).sum()
     }
 
     /// Answers one request from `peer`. Always returns a reply.
@@ -105,6 +157,14 @@ impl State {
             }
         };
         let id = header.id;
+        self.last_seen.insert(peer.to_vec(), Instant::now());
+        if self.token.is_some() && header.cmd != "hello" && !self.authorized.contains(peer) {
+            return encode(&err(
+                id,
+                ErrorCode::Unauthorized,
+                "this server requires a token: send it in 'hello' first",
+            ));
+        }
         if let Some(v) = header.v {
             if v != PROTOCOL_VERSION {
                 return encode(&err(
@@ -115,16 +175,19 @@ impl State {
             }
         }
         let result = match header.cmd.as_str() {
-            "hello" => self.hello(payload, id),
+            "hello" => self.hello(peer, payload, id),
             "scenarios" => self.scenarios(payload, id),
             "make" => self.make(peer, payload, id),
             "reset" => self.reset(peer, payload, id),
             "step" => self.step(peer, payload, id),
             "close" => self.close(peer, payload, id),
+            "render" => self.render(peer, payload, id),
             other => Err(err(
                 id,
                 ErrorCode::UnknownCommand,
-                format!("unknown command '{other}' (commands: hello, scenarios, make, reset, step, close)"),
+                format!(
+                    "unknown command '{other}' (commands: hello, scenarios, make, reset, step, render, close)"
+                ),
             )),
         };
         result.unwrap_or_else(|e| encode(&e))
@@ -132,6 +195,8 @@ impl State {
 
     /// Drops every handle of a peer (its envs are freed).
     pub fn forget_peer(&mut self, peer: &[u8]) -> usize {
+        self.authorized.remove(peer);
+        self.last_seen.remove(peer);
         let gone: Vec<u64> = self.handles.iter().filter(|(_, h)| h.owner == peer).map(|(k, _)| *k).collect();
         for k in &gone {
             if let Some(h) = self.handles.remove(k) {
@@ -157,8 +222,16 @@ impl State {
         }
     }
 
-    fn hello(&mut self, payload: &[u8], id: Option<u64>) -> Reply {
+    fn hello(&mut self, peer: &[u8], payload: &[u8], id: Option<u64>) -> Reply {
         let h: Hello = Self::parse(payload, id, "hello")?;
+        if let Some(token) = &self.token {
+            let given = h.token.as_deref().unwrap_or("");
+            if !constant_time_eq(given.as_bytes(), token.as_bytes()) {
+                self.authorized.remove(peer);
+                return Err(err(id, ErrorCode::Unauthorized, "wrong or missing token"));
+            }
+            self.authorized.insert(peer.to_vec());
+        }
         Ok(encode(&HelloReply {
             ok: true,
             id: h.id,
@@ -371,6 +444,33 @@ impl State {
         let reports =
             h.batch.step(pool, &actions).map_err(|e| err(id, ErrorCode::Internal, e.to_string()))?;
         Ok(encode(&h.batch.reply(id, s.handle, reports)))
+    }
+
+    fn render(&mut self, peer: &[u8], payload: &[u8], id: Option<u64>) -> Reply {
+        let r: RenderRequest = Self::parse(payload, id, "render")?;
+        let id = r.id;
+        let h = self.owned(peer, r.handle, id)?;
+        let n = h.batch.slots.len();
+        let Some(slot) = h.batch.slots.get(r.env as usize) else {
+            return Err(err(
+                id,
+                ErrorCode::Malformed,
+                format!("env: index {} is out of range for {n} envs", r.env),
+            ));
+        };
+        let opts = crate::render::RenderOptions::sized(
+            r.width.unwrap_or(crate::render::DEFAULT_WIDTH),
+            r.height.unwrap_or(crate::render::DEFAULT_HEIGHT),
+        );
+        let frame = crate::render::render(&slot.env, &opts)
+            .map_err(|e| err(id, ErrorCode::Malformed, format!("width/height: {e}")))?;
+        Ok(encode(&RenderReply {
+            ok: true,
+            id,
+            width: frame.width,
+            height: frame.height,
+            rgb: serde_bytes::ByteBuf::from(frame.rgb),
+        }))
     }
 
     fn close(&mut self, peer: &[u8], payload: &[u8], id: Option<u64>) -> Reply {

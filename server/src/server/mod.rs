@@ -19,6 +19,20 @@ pub struct ServeOptions {
     pub endpoint: String,
     pub config: Config,
     pub send_timeout: Duration,
+    /// A shared secret every client must give in `hello` (docs/security.md).
+    pub token: Option<String>,
+    /// Free the handles of clients silent for this long.
+    pub idle_timeout: Option<Duration>,
+}
+
+/// Whether a tcp endpoint binds only to the loopback interface (ipc is local by nature).
+pub fn is_local_endpoint(endpoint: &str) -> bool {
+    let Some(rest) = endpoint.strip_prefix("tcp://") else {
+        return endpoint.starts_with("ipc://");
+    };
+    let host = rest.rsplit_once(':').map_or(rest, |(h, _)| h);
+    let host = host.trim_start_matches('[').trim_end_matches(']');
+    host == "localhost" || host.parse::<std::net::IpAddr>().is_ok_and(|ip| ip.is_loopback())
 }
 
 /// Removes a stale ipc socket file (the crate does not), so a restarted server can bind.
@@ -89,6 +103,13 @@ async fn run(opts: ServeOptions) -> Result<()> {
     let mut socket = zeromq::RouterSocket::new();
     let bound = socket.bind(&opts.endpoint).await.with_context(|| format!("binding {}", opts.endpoint))?;
     let mut state = State::new(opts.config).context("starting the worker pool")?;
+    if let Some(t) = opts.token.clone() {
+        state = state.require_token(t);
+    }
+    if let Some(d) = opts.idle_timeout {
+        state = state.with_idle_timeout(d);
+    }
+    let mut expiry = tokio::time::interval(Duration::from_secs(1));
     // A peer that disconnects can never reach its handles again: free them at once.
     let mut events = socket.monitor();
     tracing::info!(endpoint = %bound, threads = opts.config.threads, "junction serve: listening");
@@ -97,6 +118,13 @@ async fn run(opts: ServeOptions) -> Result<()> {
     loop {
         let msg = tokio::select! {
             m = socket.recv() => m,
+            _ = expiry.tick() => {
+                let freed = state.expire_idle(std::time::Instant::now());
+                if freed > 0 {
+                    tracing::info!(freed, "idle clients' handles were freed");
+                }
+                continue;
+            }
             Some(event) = events.next() => {
                 if let zeromq::SocketEvent::Disconnected(peer) = event {
                     let peer: Bytes = peer.into();
@@ -120,7 +148,17 @@ async fn run(opts: ServeOptions) -> Result<()> {
             }
         };
         let Some((peer, delimited, payload)) = split(msg) else { continue };
-        let reply = state.handle(&peer, &payload);
+        // Input never panics the handler (fuzzed); should a bug do so anyway, this request gets
+        // an `internal` error and the server, and every other client's envs, live on.
+        let reply = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| state.handle(&peer, &payload)))
+            .unwrap_or_else(|_| {
+                tracing::error!("a request panicked the handler; answered with an internal error");
+                junction_protocol::encode(&junction_protocol::ErrorReply::new(
+                    None,
+                    junction_protocol::ErrorCode::Internal,
+                    "the server hit a bug answering this request; please report it",
+                ))
+            });
         let mut out = ZmqMessage::from(reply);
         if delimited {
             out.push_front(Bytes::new());

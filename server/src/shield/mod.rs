@@ -7,6 +7,7 @@
 //! `ego_quadratic(t)`. The check runs at every step until the ego completes the manoeuvre
 //! (past every conflict zone at its target speed).
 
+pub mod audit;
 pub mod calibrate;
 pub mod certificate;
 pub mod overlap;

@@ -7,6 +7,8 @@
   server handle (also ``gymnasium.make_vec``).
 * :class:`JunctionParallelEnv` — a PettingZoo ``ParallelEnv`` for the multi-ego scenarios
   (needs the ``pettingzoo`` extra).
+* :class:`RecordEpisode` — records an episode's actions for ``junction replay``
+  (docs/recording.md).
 * :class:`Server` — launches ``junction serve``; :class:`Client` — the protocol, one request
   at a time.
 
@@ -30,6 +32,7 @@ from junction_gym.errors import (
     ServerStartError,
 )
 from junction_gym.protocol import PROTOCOL_VERSION, Batch, EnvSpec, HelloInfo, MakeInfo, ObsField
+from junction_gym.recording import RecordEpisode, ReplayMismatch
 from junction_gym.registration import GENERIC_ID, GYMNASIUM_IDS, register_envs
 from junction_gym.server import Server
 from junction_gym.vector import JunctionVectorEnv
@@ -56,6 +59,8 @@ __all__ = [
     "JunctionVectorEnv",
     "MakeInfo",
     "ObsField",
+    "RecordEpisode",
+    "ReplayMismatch",
     "RequestTimeout",
     "Server",
     "ServerGone",

@@ -5,15 +5,26 @@ from __future__ import annotations
 import contextlib
 import weakref
 from collections.abc import Mapping
+from dataclasses import dataclass, field
 from typing import Any
 
-from junction_gym.client import Client
+from junction_gym.client import Client, plain_overrides
 from junction_gym.errors import JunctionError, RequestTimeout, ServerGone
 from junction_gym.protocol import OVERRIDE_ALIASES, AutoresetName, MakeInfo, OverrideValue
 from junction_gym.server import Server, acquire_shared_server, release_shared_server
 
 DEFAULT_SCENARIO = "t-junction-left"
 _CLOSE_TIMEOUT = 5.0
+
+
+@dataclass(frozen=True)
+class ScenarioSource:
+    """What a handle was made from, as ``make`` got it: a built-in ``scenario`` name or a
+    ``toml`` text, and the ``overrides`` (a recording stores these, docs/recording.md)."""
+
+    scenario: str | None
+    toml: str | None
+    overrides: dict[str, Any] = field(default_factory=dict)
 
 
 def scenario_overrides(
@@ -89,6 +100,7 @@ class Connection:
         self.client = client
         self.server = server if server is not None else shared
         self.handle: int | None = None
+        self.source: ScenarioSource | None = None
         self._finalizer = weakref.finalize(self, _release, client, shared)
 
     def make(
@@ -115,6 +127,7 @@ class Connection:
             self.close()
             raise
         self.handle = made.handle
+        self.source = ScenarioSource(scenario, toml, plain_overrides(overrides))
         return made
 
     @property

@@ -20,7 +20,7 @@ from typing import Any, Final, Literal, Protocol
 
 import numpy as np
 import zmq
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 from junction_gym.errors import JunctionError, RequestTimeout
 from junction_gym.protocol import (
@@ -273,7 +273,7 @@ class Client:
         if toml is not None:
             fields["toml"] = toml
         if overrides:
-            fields["overrides"] = _plain_overrides(overrides)
+            fields["overrides"] = plain_overrides(overrides)
         return MakeInfo.from_reply(self.request("make", fields))
 
     def reset(
@@ -297,7 +297,7 @@ class Client:
         if seeds is not None:
             fields["seeds"] = [int(s) for s in seeds]
         if options:
-            fields["options"] = _plain_overrides(options)
+            fields["options"] = plain_overrides(options)
         if envs is not None:
             fields["envs"] = [int(i) for i in envs]
         return Batch.from_reply(self.request("reset", fields))
@@ -307,12 +307,35 @@ class Client:
         raw = np.ascontiguousarray(actions, dtype="<i4").tobytes()
         return Batch.from_reply(self.request("step", {"handle": int(handle), "actions": raw}))
 
+    def render(
+        self,
+        handle: int,
+        env: int = 0,
+        *,
+        width: int | None = None,
+        height: int | None = None,
+    ) -> NDArray[np.uint8]:
+        """Draws env ``env`` of a handle as it is now: ``[height, width, 3]`` uint8 RGB.
+
+        The array is a read-only view on the reply's bytes (no per-pixel conversion). The size
+        defaults to the server's (600 × 400).
+        """
+        fields: dict[str, Any] = {"handle": int(handle), "env": int(env)}
+        if width is not None:
+            fields["width"] = int(width)
+        if height is not None:
+            fields["height"] = int(height)
+        reply = self.request("render", fields)
+        w, h = int(reply["width"]), int(reply["height"])
+        frame: NDArray[np.uint8] = np.frombuffer(reply["rgb"], dtype=np.uint8).reshape(h, w, 3)
+        return frame
+
     def close_handle(self, handle: int, *, timeout: Timeout = DEFAULT) -> None:
         """Frees a handle's envs on the server."""
         self.request("close", {"handle": int(handle)}, timeout=timeout)
 
 
-def _plain_overrides(overrides: Mapping[str, OverrideValue]) -> dict[str, Any]:
+def plain_overrides(overrides: Mapping[str, OverrideValue]) -> dict[str, Any]:
     """Overrides as MessagePack-ready values (numpy scalars become Python ones)."""
     out: dict[str, Any] = {}
     for key, value in overrides.items():

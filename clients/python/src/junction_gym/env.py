@@ -10,12 +10,26 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
-from junction_gym._connection import Connection, reset_overrides, scenario_overrides
+from junction_gym._connection import (
+    Connection,
+    ScenarioSource,
+    reset_overrides,
+    scenario_overrides,
+)
 from junction_gym.client import DEFAULT_TIMEOUT, Client
 from junction_gym.protocol import Batch, EnvSpec, EpisodeDict, OverrideValue
 from junction_gym.server import Server
 
-__all__ = ["JunctionEnv", "episode_info", "observation_space", "random_seed"]
+__all__ = [
+    "RENDER_MODES",
+    "JunctionEnv",
+    "check_render_mode",
+    "episode_info",
+    "frame_size",
+    "observation_space",
+    "random_seed",
+    "render_fps",
+]
 
 _SEED_BOUND = 2**63
 
@@ -42,13 +56,31 @@ def episode_info(info: dict[str, Any], episode: EpisodeDict | None) -> None:
     info["is_success"] = episode["outcome"] == "success"
 
 
-def no_render(render_mode: str | None) -> None:
-    if render_mode is not None:
+RENDER_MODES: tuple[str, ...] = ("rgb_array",)
+"""The render modes the envs support: frames drawn by the server (``render`` command)."""
+
+
+def check_render_mode(render_mode: str | None) -> None:
+    if render_mode is not None and render_mode not in RENDER_MODES:
         raise ValueError(
-            f"render_mode={render_mode!r} is not available: the junction server does not render "
-            "yet, so only render_mode=None is accepted (`junction render` draws episodes to "
-            "files from the command line)"
+            f"render_mode={render_mode!r} is not supported: use None or 'rgb_array' (a "
+            "[height, width, 3] uint8 frame drawn by the server)"
         )
+
+
+def render_fps(spec: EnvSpec) -> int:
+    """Frames per second of real time: one frame per simulation step (1 / dt; 5 at 0.2 s)."""
+    return max(1, round(1.0 / spec.dt))
+
+
+def frame_size(size: tuple[int, int] | None) -> tuple[int | None, int | None]:
+    """``(width, height)`` of the frames to ask for; ``None``: the server's 600 × 400."""
+    if size is None:
+        return None, None
+    width, height = (int(v) for v in size)
+    if width < 1 or height < 1:
+        raise ValueError(f"render_size must be (width, height) in pixels, not {size!r}")
+    return width, height
 
 
 class JunctionEnv(gym.Env[NDArray[np.float32], np.int64]):
@@ -62,7 +94,8 @@ class JunctionEnv(gym.Env[NDArray[np.float32], np.int64]):
     (outcome, min_distance, braking_steps, decision_steps, time_to_go, delta_at_go,
     episode_return, env_steps) and ``is_success``. Episodes end in ``terminated`` (success,
     collision or timeout); ``truncated`` is always false. A go is fast-forwarded: the step that
-    takes it returns the outcome.
+    takes it returns the outcome (``overrides={"env.fast_forward": False}`` makes every step one
+    simulation step instead, for smooth videos).
 
     Args:
         scenario: a built-in scenario name (default ``t-junction-left``).
@@ -74,13 +107,16 @@ class JunctionEnv(gym.Env[NDArray[np.float32], np.int64]):
             the process's shared launched server.
         token: the server's shared secret, if it needs one.
         timeout: seconds a request may wait for its reply.
-        render_mode: only ``None`` for now (the server does not render yet).
+        render_mode: ``None`` or ``"rgb_array"``: :meth:`render` returns the server's top-down
+            frame of the env, ``[height, width, 3]`` uint8 (``gymnasium.wrappers.RecordVideo``
+            works with it; ``metadata["render_fps"]`` is 1 / dt).
+        render_size: ``(width, height)`` of the frames (default 600 × 400).
 
     ``reset(options={"overrides": {...}})`` sets scenario overrides for the coming episodes
     (other option keys are ignored, as they may be meant for wrappers).
     """
 
-    metadata: dict[str, Any] = {"render_modes": []}
+    metadata: dict[str, Any] = {"render_modes": list(RENDER_MODES), "render_fps": 5}
     observation_space: spaces.Box  # type: ignore[assignment]
     action_space: spaces.Discrete
 
@@ -99,9 +135,11 @@ class JunctionEnv(gym.Env[NDArray[np.float32], np.int64]):
         token: str | None = None,
         timeout: float | None = DEFAULT_TIMEOUT,
         render_mode: str | None = None,
+        render_size: tuple[int, int] | None = None,
     ) -> None:
-        no_render(render_mode)
+        check_render_mode(render_mode)
         self.render_mode = render_mode
+        self._render_size = frame_size(render_size)
         made_overrides = scenario_overrides(
             density=density, reward=reward, z=z, margin=margin, overrides=overrides
         )
@@ -118,6 +156,7 @@ class JunctionEnv(gym.Env[NDArray[np.float32], np.int64]):
             )
         self.junction_spec: EnvSpec = spec
         self.handle: int = made.handle
+        self.metadata = {**type(self).metadata, "render_fps": render_fps(spec)}
         self.observation_space = observation_space(spec)
         self.action_space = spaces.Discrete(spec.n_actions)
         self._mask = np.zeros(spec.n_actions, dtype=np.int8)
@@ -126,6 +165,13 @@ class JunctionEnv(gym.Env[NDArray[np.float32], np.int64]):
     @property
     def client(self) -> Client:
         return self._conn.client
+
+    @property
+    def junction_source(self) -> ScenarioSource:
+        """The scenario this env was made from (what a recording stores)."""
+        source = self._conn.source
+        assert source is not None, "made in __init__"
+        return source
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -168,9 +214,13 @@ class JunctionEnv(gym.Env[NDArray[np.float32], np.int64]):
         """The actions the shield offers now (``True`` = offered), for MaskablePPO."""
         return self._mask.astype(bool)
 
-    def render(self) -> None:
-        """Nothing to render: ``render_mode`` is ``None`` (the server does not render yet)."""
-        return None
+    def render(self) -> NDArray[np.uint8] | None:
+        """The env as it is now, drawn top-down by the server (``render_mode="rgb_array"``):
+        ``[height, width, 3]`` uint8, a read-only view on the reply. ``None`` without a mode."""
+        if self.render_mode is None:
+            return None
+        width, height = self._render_size
+        return self._conn.client.render(self.handle, 0, width=width, height=height)
 
     def close(self) -> None:
         """Frees the server-side env and the socket (and the shared server, if last); idempotent."""

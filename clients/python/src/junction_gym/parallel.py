@@ -15,7 +15,15 @@ from pettingzoo import ParallelEnv
 
 from junction_gym._connection import Connection, reset_overrides, scenario_overrides
 from junction_gym.client import DEFAULT_TIMEOUT, Client
-from junction_gym.env import episode_info, no_render, observation_space, random_seed
+from junction_gym.env import (
+    RENDER_MODES,
+    check_render_mode,
+    episode_info,
+    frame_size,
+    observation_space,
+    random_seed,
+    render_fps,
+)
 from junction_gym.protocol import Batch, EnvSpec, OverrideValue
 from junction_gym.server import Server
 
@@ -46,7 +54,8 @@ class JunctionParallelEnv(ParallelEnv[str, AgentObs, int]):  # type: ignore[misc
 
     metadata: dict[str, Any] = {
         "name": "junction_v0",
-        "render_modes": [],
+        "render_modes": list(RENDER_MODES),
+        "render_fps": 5,
         "is_parallelizable": True,
     }
 
@@ -65,8 +74,10 @@ class JunctionParallelEnv(ParallelEnv[str, AgentObs, int]):  # type: ignore[misc
         token: str | None = None,
         timeout: float | None = DEFAULT_TIMEOUT,
         render_mode: str | None = None,
+        render_size: tuple[int, int] | None = None,
     ) -> None:
-        no_render(render_mode)
+        check_render_mode(render_mode)
+        self._render_size = frame_size(render_size)
         if scenario is None and toml is None:
             scenario = "t-junction-two-egos"
         made_overrides = scenario_overrides(
@@ -80,6 +91,7 @@ class JunctionParallelEnv(ParallelEnv[str, AgentObs, int]):  # type: ignore[misc
         self.junction_spec: EnvSpec = spec
         self.handle: int = made.handle
         self.render_mode = render_mode
+        self.metadata = {**type(self).metadata, "render_fps": render_fps(spec)}
         self.possible_agents: list[str] = list(spec.agents)
         self.agents: list[str] = []
         self._index = {agent: i for i, agent in enumerate(self.possible_agents)}
@@ -161,9 +173,12 @@ class JunctionParallelEnv(ParallelEnv[str, AgentObs, int]):  # type: ignore[misc
             "action_mask": batch.mask[0, i].astype(np.int8),
         }
 
-    def render(self) -> None:
-        """Nothing to render: ``render_mode`` is ``None`` (the server does not render yet)."""
-        return None
+    def render(self) -> NDArray[np.uint8] | None:
+        """The env drawn by the server (``render_mode="rgb_array"``): ``[height, width, 3]``."""
+        if self.render_mode is None:
+            return None
+        width, height = self._render_size
+        return self._conn.client.render(self.handle, 0, width=width, height=height)
 
     def close(self) -> None:
         conn = getattr(self, "_conn", None)

@@ -23,7 +23,14 @@ from numpy.typing import ArrayLike, NDArray
 
 from junction_gym._connection import Connection, reset_overrides, scenario_overrides
 from junction_gym.client import DEFAULT_TIMEOUT, Client
-from junction_gym.env import no_render, observation_space, random_seed
+from junction_gym.env import (
+    RENDER_MODES,
+    check_render_mode,
+    frame_size,
+    observation_space,
+    random_seed,
+    render_fps,
+)
 from junction_gym.protocol import (
     AutoresetName,
     Batch,
@@ -75,7 +82,8 @@ class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.int64], NDArra
     Args:
         num_envs: how many envs (one server handle holds them all).
         scenario, toml, density, reward, z, margin, overrides, endpoint, server, token,
-            timeout, render_mode: as for :class:`~junction_gym.JunctionEnv`.
+            timeout, render_mode, render_size: as for :class:`~junction_gym.JunctionEnv`
+            (:meth:`render` returns a tuple of frames, one per env, as ``SyncVectorEnv``).
         autoreset_mode: Gymnasium's :class:`~gymnasium.vector.AutoresetMode` (or
             ``"next-step"``, ``"same-step"``, ``"disabled"``); it is the handle's mode on the
             server and ``metadata["autoreset_mode"]``.
@@ -86,7 +94,11 @@ class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.int64], NDArra
     needs); ``options={"overrides": {...}}`` sets scenario overrides for the coming episodes.
     """
 
-    metadata: dict[str, Any] = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
+    metadata: dict[str, Any] = {
+        "render_modes": list(RENDER_MODES),
+        "render_fps": 5,
+        "autoreset_mode": AutoresetMode.NEXT_STEP,
+    }
 
     def __init__(
         self,
@@ -105,9 +117,11 @@ class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.int64], NDArra
         token: str | None = None,
         timeout: float | None = DEFAULT_TIMEOUT,
         render_mode: str | None = None,
+        render_size: tuple[int, int] | None = None,
         copy: bool = False,
     ) -> None:
-        no_render(render_mode)
+        check_render_mode(render_mode)
+        self._render_size = frame_size(render_size)
         if int(num_envs) < 1:
             raise ValueError(f"num_envs must be at least 1, not {num_envs}")
         mode = _mode_of(autoreset_mode)
@@ -133,7 +147,11 @@ class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.int64], NDArra
         self.handle: int = made.handle
         self.num_envs = made.num_envs
         self.render_mode = render_mode
-        self.metadata = {**type(self).metadata, "autoreset_mode": mode}
+        self.metadata = {
+            **type(self).metadata,
+            "autoreset_mode": mode,
+            "render_fps": render_fps(spec),
+        }
         self.autoreset_mode = mode
         self.copy = copy
         self.single_observation_space = observation_space(spec)
@@ -290,9 +308,16 @@ class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.int64], NDArra
         """``[num_envs, n_actions]``: the actions the shield offers now (``True`` = offered)."""
         return self._mask.astype(bool)
 
-    def render(self) -> None:
-        """Nothing to render: ``render_mode`` is ``None`` (the server does not render yet)."""
-        return None
+    def render(self) -> tuple[NDArray[np.uint8], ...] | None:
+        """Every env drawn by the server (``render_mode="rgb_array"``): one ``[height, width,
+        3]`` uint8 frame per env, as :class:`gymnasium.vector.SyncVectorEnv` returns them."""
+        if self.render_mode is None:
+            return None
+        width, height = self._render_size
+        client = self._conn.client
+        return tuple(
+            client.render(self.handle, i, width=width, height=height) for i in range(self.num_envs)
+        )
 
     def close_extras(self, **kwargs: Any) -> None:
         conn = getattr(self, "_conn", None)

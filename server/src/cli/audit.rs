@@ -1,0 +1,156 @@
+//! `junction audit`: the shield audit at scale (junction::shield::audit) over a density sweep,
+//! as a table or JSON. Exit status 1 if any trial collided: the shield promises none.
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use junction::scenario::Scenario;
+use junction::shield::audit::{audit, AuditReport};
+use junction::sim::{Policy, PolicyKind};
+use serde::Serialize;
+use std::process::ExitCode;
+
+#[derive(Args)]
+pub struct AuditArgs {
+    /// Built-in scenario name or path to a TOML file.
+    #[arg(long, default_value = "t-junction-left")]
+    scenario: String,
+    /// Episodes per density.
+    #[arg(long, default_value_t = 1000)]
+    episodes: u64,
+    /// traffic.density values to sweep, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "0.05,0.1,0.2,0.3")]
+    densities: Vec<f64>,
+    /// The policy played inside the shield.
+    #[arg(long, value_enum, default_value = "random")]
+    policy: PolicyKind,
+    /// Override any scenario field: --set traffic.imperfection=0 (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE", value_parser = super::parse_override)]
+    set: Vec<(String, toml::Value)>,
+    /// First episode seed of each density; episode i uses seed + i.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Worker threads (default: all cores); the result does not depend on it.
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Print one JSON object instead of the table.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Serialize)]
+struct Row {
+    density: f64,
+    #[serde(flatten)]
+    report: AuditReport,
+}
+
+#[derive(Serialize)]
+struct Output<'a> {
+    scenario: &'a str,
+    policy: PolicyKind,
+    seed: u64,
+    episodes_per_density: u64,
+    threads: usize,
+    rows: Vec<Row>,
+    total: AuditReport,
+}
+
+fn print_table(out: &Output<'_>) {
+    println!(
+        "shield audit: {} × {} episodes per density, policy {:?}, seed {}, {} threads",
+        out.scenario, out.episodes_per_density, out.policy, out.seed, out.threads
+    );
+    println!(
+        "{:>8} {:>9} {:>6} {:>9} {:>10} {:>6} {:>11} {:>11} {:>7} {:>11} {:>7} {:>10} {:>10} {:>11} {:>8}",
+        "density",
+        "episodes",
+        "coll.",
+        "gos",
+        "veh-gos",
+        "exits",
+        "exit/veh",
+        "exit/go",
+        "toward",
+        "toward/go",
+        "unseen",
+        "mean δ",
+        "max δ",
+        "1/(2κ²)",
+        "seconds"
+    );
+    let line = |label: String, r: &AuditReport| {
+        let t = &r.tally;
+        println!(
+            "{label:>8} {:>9} {:>6} {:>9} {:>10} {:>6} {:>11.3e} {:>11.3e} {:>7} {:>11.3e} {:>7} {:>10.3e} {:>10.3e} {:>11.3e} {:>8.1}",
+            t.episodes,
+            t.collisions,
+            t.go_decisions,
+            t.vehicle_decisions,
+            t.vehicle_exits,
+            r.exit_rate_per_vehicle,
+            r.exit_rate_per_decision,
+            t.vehicle_exits_toward,
+            r.toward_rate_per_decision,
+            t.unseen_intrusions,
+            r.mean_delta,
+            t.max_delta,
+            r.mean_vehicle_bound,
+            r.seconds
+        );
+    };
+    for row in &out.rows {
+        line(format!("{}", row.density), &row.report);
+    }
+    line("all".into(), &out.total);
+    for row in out.rows.iter().filter(|r| !r.report.tally.collision_seeds.is_empty()) {
+        println!("collision seeds at density {}: {:?}", row.density, row.report.tally.collision_seeds);
+    }
+}
+
+pub fn run(args: AuditArgs) -> Result<ExitCode> {
+    if args.densities.is_empty() {
+        bail!("--densities needs at least one value");
+    }
+    let threads = args.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    if threads == 0 {
+        bail!("--threads must be at least 1");
+    }
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().context("worker pool")?;
+    let mut base = Scenario::load(&args.scenario)?;
+    if !args.set.is_empty() {
+        base = base.with_overrides(args.set.iter().cloned().collect())?;
+    }
+    let policy = Policy { kind: args.policy, go_action: 1 };
+    let bar = super::progress(args.episodes * args.densities.len() as u64, "episodes")?;
+    let mut rows = Vec::new();
+    for &density in &args.densities {
+        let mut o = toml::Table::new();
+        o.insert("traffic.density".into(), toml::Value::Float(density));
+        let sc = base.with_overrides(o).with_context(|| format!("density {density}"))?;
+        let inc = || bar.inc(1);
+        let report = pool.install(|| audit(&sc, &policy, args.episodes, args.seed, &inc))?;
+        rows.push(Row { density, report });
+    }
+    bar.finish_and_clear();
+    let total = AuditReport::combine(rows.iter().map(|r| &r.report));
+    let collided = total.tally.collisions > 0;
+    let out = Output {
+        scenario: &args.scenario,
+        policy: args.policy,
+        seed: args.seed,
+        episodes_per_density: args.episodes,
+        threads,
+        rows,
+        total,
+    };
+    if args.json {
+        println!("{}", serde_json::to_string(&out)?);
+    } else {
+        print_table(&out);
+    }
+    if collided {
+        eprintln!("audit: {} collisions with the shield on", out.total.tally.collisions);
+        return Ok(ExitCode::FAILURE);
+    }
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,243 @@
+//! Episode recordings: the scenario, the seed and every agent's actions in a small JSON file,
+//! with a hash of each step's outputs, so a replay proves itself bit-identical
+//! (`docs/recording.md`). `junction render --record`, `junction simulate --record` and the
+//! Python client's `junction_gym.RecordEpisode` write them; `junction replay` checks them.
+
+pub mod hash;
+
+use crate::env::{Env, EnvError};
+use crate::scenario::{builtin, builtin_names, Scenario};
+use crate::server::handler::overrides_table;
+use crate::sim::{Moment, Outcome};
+pub use hash::{state_hash, StateHash};
+use junction_protocol::Overrides;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// The `format` field of every recording.
+pub const FORMAT: &str = "junction-recording";
+/// Bumped on any change a reader could trip on.
+pub const VERSION: u32 = 1;
+
+/// One recorded episode. Exactly one of `scenario` and `toml` is set.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Recording {
+    pub format: String,
+    pub version: u32,
+    /// Who wrote it ("junction 0.1.0", "junction-gym 0.1.0"); informational.
+    #[serde(default)]
+    pub producer: Option<String>,
+    /// A built-in scenario name.
+    #[serde(default)]
+    pub scenario: Option<String>,
+    /// A whole scenario in TOML (it may `extends` a built-in).
+    #[serde(default)]
+    pub toml: Option<String>,
+    /// Overrides applied to the scenario, as `make`'s.
+    #[serde(default)]
+    pub overrides: Overrides,
+    /// This episode's overrides, as `reset`'s `options`.
+    #[serde(default)]
+    pub options: Option<Overrides>,
+    /// The episode seed (what the reset info reports).
+    pub seed: u64,
+    pub agents: Vec<String>,
+    /// Hash of the reset's outputs.
+    pub reset_hash: StateHash,
+    pub steps: Vec<RecordedStep>,
+    /// How each agent's trial ended, if it did; informational (the hashes are the check).
+    #[serde(default)]
+    pub outcomes: Vec<Option<Outcome>>,
+}
+
+/// One decision step: the actions as chosen (the env replaces unoffered ones itself), and the
+/// hash of what came back.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RecordedStep {
+    pub actions: Vec<i64>,
+    pub hash: StateHash,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum RecordingError {
+    #[error("{path}: {source}")]
+    Io { path: String, source: std::io::Error },
+    #[error("not a junction recording: {0}")]
+    Json(#[from] serde_json::Error),
+    #[error("{0}")]
+    Format(String),
+    #[error("the recording's scenario: {0}")]
+    Scenario(String),
+    #[error(transparent)]
+    Env(#[from] EnvError),
+    #[error("{} differs: recorded {recorded}, replayed {replayed}", at(*.step))]
+    Mismatch { step: usize, recorded: StateHash, replayed: StateHash },
+    #[error("the episode ended after {done} steps but {recorded} were recorded")]
+    Ended { done: usize, recorded: usize },
+}
+
+fn at(step: usize) -> String {
+    if step == 0 {
+        "the reset".into()
+    } else {
+        format!("step {step}")
+    }
+}
+
+impl Recording {
+    /// An empty recording of an episode of `scenario` (stored whole, as TOML, so it replays
+    /// even if the built-in it came from changes).
+    pub fn new(scenario: &Scenario, seed: u64) -> Result<Self, RecordingError> {
+        let toml = toml::to_string(scenario).map_err(|e| RecordingError::Scenario(e.to_string()))?;
+        Ok(Self {
+            format: FORMAT.into(),
+            version: VERSION,
+            producer: Some(format!("junction {}", env!("CARGO_PKG_VERSION"))),
+            scenario: None,
+            toml: Some(toml),
+            overrides: Overrides::new(),
+            options: None,
+            seed,
+            agents: scenario.ego.iter().map(|e| e.name.clone()).collect(),
+            reset_hash: StateHash::default(),
+            steps: Vec::new(),
+            outcomes: Vec::new(),
+        })
+    }
+
+    pub fn from_json(text: &str) -> Result<Self, RecordingError> {
+        let rec: Recording = serde_json::from_str(text)?;
+        if rec.format != FORMAT {
+            return Err(RecordingError::Format(format!("format is '{}', not '{FORMAT}'", rec.format)));
+        }
+        if rec.version != VERSION {
+            return Err(RecordingError::Format(format!(
+                "version {} is not supported (this junction reads version {VERSION})",
+                rec.version
+            )));
+        }
+        Ok(rec)
+    }
+
+    pub fn to_json(&self) -> String {
+        serde_json::to_string_pretty(self).expect("a recording always serialises")
+    }
+
+    pub fn load(path: &Path) -> Result<Self, RecordingError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|source| RecordingError::Io { path: path.display().to_string(), source })?;
+        Self::from_json(&text)
+    }
+
+    pub fn save(&self, path: &Path) -> Result<(), RecordingError> {
+        std::fs::write(path, self.to_json() + "\n")
+            .map_err(|source| RecordingError::Io { path: path.display().to_string(), source })
+    }
+
+    /// The scenario the episode ran in, overrides applied.
+    pub fn scenario(&self) -> Result<Scenario, RecordingError> {
+        let bad = |e: crate::scenario::ScenarioError| RecordingError::Scenario(e.to_string());
+        let base = match (&self.scenario, &self.toml) {
+            (Some(name), None) => {
+                let text = builtin(name).ok_or_else(|| {
+                    let known = builtin_names().collect::<Vec<_>>().join(", ");
+                    RecordingError::Scenario(format!("unknown built-in '{name}' (built-in: {known})"))
+                })?;
+                Scenario::from_toml(text).map_err(bad)?
+            }
+            (None, Some(text)) => Scenario::from_toml(text).map_err(bad)?,
+            _ => return Err(RecordingError::Format("give exactly one of 'scenario' and 'toml'".into())),
+        };
+        if self.overrides.is_empty() {
+            return Ok(base);
+        }
+        base.with_overrides(overrides_table(&self.overrides)).map_err(bad)
+    }
+}
+
+/// Builds a recording from the moments of an episode (see [`crate::sim::play_episode_with`]).
+pub struct Recorder {
+    rec: Recording,
+}
+
+impl Recorder {
+    pub fn new(scenario: &Scenario, seed: u64) -> Result<Self, RecordingError> {
+        Ok(Self { rec: Recording::new(scenario, seed)? })
+    }
+
+    pub fn observe(&mut self, env: &Env, moment: Moment<'_>) {
+        match moment {
+            Moment::Reset => {
+                self.rec.reset_hash = state_hash(env);
+                self.rec.steps.clear();
+                self.rec.outcomes = vec![None; env.n_agents()];
+            }
+            Moment::World => {}
+            Moment::Decision { actions } => {
+                self.rec.steps.push(RecordedStep { actions: actions.to_vec(), hash: state_hash(env) });
+                note_outcomes(env, &mut self.rec.outcomes);
+            }
+        }
+    }
+
+    pub fn finish(self) -> Recording {
+        self.rec
+    }
+}
+
+fn note_outcomes(env: &Env, outcomes: &mut [Option<Outcome>]) {
+    for (o, info) in outcomes.iter_mut().zip(env.infos()) {
+        if let Some(m) = &info.episode {
+            *o = Some(m.outcome);
+        }
+    }
+}
+
+/// What a replay found (it stops at the first difference, with an error).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Replayed {
+    pub steps: usize,
+    /// World steps since the reset, warm-up included.
+    pub world_steps: u64,
+    pub done: bool,
+    pub outcomes: Vec<Option<Outcome>>,
+}
+
+/// Re-runs a recording in a fresh env, showing every moment to `observe` (to draw it), and
+/// checks each step's hash against the recorded one.
+pub fn replay(
+    rec: &Recording,
+    mut observe: impl FnMut(&Env, Moment<'_>),
+) -> Result<Replayed, RecordingError> {
+    let mut env = Env::new(rec.scenario()?)?;
+    if env.spec().agents != rec.agents {
+        return Err(RecordingError::Format(format!(
+            "the recording's agents {:?} are not the scenario's {:?}",
+            rec.agents,
+            env.spec().agents
+        )));
+    }
+    let options = rec.options.as_ref().map(overrides_table);
+    env.reset(rec.seed, options.as_ref())?;
+    observe(&env, Moment::Reset);
+    check(0, rec.reset_hash, state_hash(&env))?;
+    let mut outcomes = vec![None; env.n_agents()];
+    for (k, step) in rec.steps.iter().enumerate() {
+        if env.done() {
+            return Err(RecordingError::Ended { done: k, recorded: rec.steps.len() });
+        }
+        env.step_with(&step.actions, |e| observe(e, Moment::World))?;
+        observe(&env, Moment::Decision { actions: &step.actions });
+        check(k + 1, step.hash, state_hash(&env))?;
+        note_outcomes(&env, &mut outcomes);
+    }
+    Ok(Replayed { steps: rec.steps.len(), world_steps: env.world.step, done: env.done(), outcomes })
+}
+
+fn check(step: usize, recorded: StateHash, replayed: StateHash) -> Result<(), RecordingError> {
+    if recorded == replayed {
+        Ok(())
+    } else {
+        Err(RecordingError::Mismatch { step, recorded, replayed })
+    }
+}
