@@ -86,8 +86,13 @@ fn table(overrides: &[(&str, toml::Value)]) -> toml::Table {
     t
 }
 
+/// The scenario with `overrides`. These tests are about the env's mechanics on hand-placed or
+/// sparse traffic, so the shield's phantom traffic beyond the sensing range (which masks the
+/// slow go on an empty road) is off unless a test asks for it.
 fn scenario(name: &str, overrides: &[(&str, toml::Value)]) -> Scenario {
-    Scenario::load(name).unwrap().with_overrides(table(overrides)).unwrap()
+    let mut t = table(&[("shield.unseen_speed_factor", toml::Value::Float(0.0))]);
+    t.extend(table(overrides));
+    Scenario::load(name).unwrap().with_overrides(t).unwrap()
 }
 
 fn make(name: &str, overrides: &[(&str, toml::Value)]) -> Env {

@@ -23,7 +23,7 @@ impl Check {
 pub(super) fn validate(s: &Scenario) -> Result<(), ScenarioError> {
     let mut c = Check(Vec::new());
     let t = &s.time;
-    c.positive("time.dt", t.dt, 1.0, " s");
+    c.range("time.dt", t.dt, 0.01, 1.0, " s");
     if !(1..=100_000).contains(&t.decision_steps) {
         c.fail(format!("time.decision_steps = {}: must be in [1, 100000]", t.decision_steps));
     }
@@ -40,7 +40,7 @@ pub(super) fn validate(s: &Scenario) -> Result<(), ScenarioError> {
     let tr = &s.traffic;
     let max_density = if t.dt > 0.0 { 1.0 / t.dt } else { f64::INFINITY };
     c.range("traffic.density", tr.density, 0.0, max_density, " vehicles/s per lane (at most one per step)");
-    c.positive("traffic.length", tr.length, 30.0, " m");
+    c.range("traffic.length", tr.length, 1.0, 30.0, " m");
     c.positive("traffic.width", tr.width, r.lane_width.max(0.0), " m (at most road.lane_width)");
     c.range("traffic.depart_speed_factor", tr.depart_speed_factor, 0.0, 1.0, "");
     let i = &tr.idm;
@@ -56,7 +56,7 @@ pub(super) fn validate(s: &Scenario) -> Result<(), ScenarioError> {
     c.positive("traffic.idm.tau", i.tau, 10.0, " s");
     c.range("traffic.idm.min_gap", i.min_gap, 0.0, 20.0, " m");
     c.positive("traffic.idm.delta", i.delta, 20.0, "");
-    c.positive("traffic.idm.stepping", i.stepping, 10.0, " s");
+    c.range("traffic.idm.stepping", i.stepping, 0.01, 10.0, " s");
     let f = &tr.speed_factor;
     c.positive("traffic.speed_factor.min", f.min, 5.0, "");
     c.range("traffic.speed_factor.max", f.max, f.min.max(0.0), 5.0, " (at least traffic.speed_factor.min)");
@@ -118,6 +118,7 @@ pub(super) fn validate(s: &Scenario) -> Result<(), ScenarioError> {
     c.range("shield.lateral_margin", sh.lateral_margin, 0.0, 10.0, " m");
     c.range("shield.extra_margin", sh.extra_margin, 0.0, 100.0, " m");
     c.range("shield.acceleration_allowance", sh.acceleration_allowance, 0.0, 20.0, " m/s²");
+    c.range("shield.unseen_speed_factor", sh.unseen_speed_factor, 0.0, 5.0, " (0 = no phantom traffic)");
     for (i, q) in sh.ego_quadratic.iter().enumerate() {
         c.range(&format!("shield.ego_quadratic[{i}]"), *q, 0.0, 100.0, "");
     }

@@ -153,6 +153,10 @@ pub struct ShieldSpec {
     /// (m/s²) in its predicted region's leading edge; 0 keeps pure constant velocity. For
     /// scenarios where other egos disturb traffic and it recovers faster than CV predicts.
     pub acceleration_allowance: f64,
+    /// Traffic the sensor cannot see yet: a phantom vehicle just outside the sensing range on
+    /// every lane a go covers, at the speed limit times this factor (0 = none). Without it a
+    /// slow go that spends long in a lane can meet a car that was beyond the range.
+    pub unseen_speed_factor: f64,
     /// The ego's own margin with horizon t: c0 + c1·t + c2·t², m.
     pub ego_quadratic: [f64; 3],
     /// Longest prediction horizon, steps; a go that cannot complete within it is unsafe.

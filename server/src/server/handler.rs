@@ -376,6 +376,10 @@ impl State {
                     format!("envs: index {bad} is out of range for {n} envs"),
                 ));
             }
+            let mut seen = vec![false; n];
+            if let Some(dup) = envs.iter().find(|&&i| std::mem::replace(&mut seen[i as usize], true)) {
+                return Err(err(id, ErrorCode::Malformed, format!("envs: index {dup} is given twice")));
+            }
         }
         let count = r.envs.as_ref().map_or(n, |e| e.len());
         let seeds = match (r.seed, r.seeds) {

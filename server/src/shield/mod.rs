@@ -199,10 +199,31 @@ impl ShieldPlan {
                 continue;
             }
             let safe = tracks.iter().all(|t| self.track_clear(world, i, plan, t))
+                && self.unseen_clear(world, plan)
                 && (0..world.egos.len()).filter(|&o| o != i).all(|o| self.ego_clear(world, plan, o));
             d.mask[j + 1] = safe;
         }
         d
+    }
+
+    /// Traffic not yet in range: on every lane the plan covers, a phantom vehicle centred just
+    /// outside the sensing range and arriving at the speed limit × `unseen_speed_factor`. That
+    /// speed is already a worst case, so only the fixed detection margin is added to it.
+    fn unseen_clear(&self, world: &World, plan: &GoPlan) -> bool {
+        let factor = self.spec.unseen_speed_factor;
+        if factor <= 0.0 {
+            return true;
+        }
+        let len = self.traffic_length;
+        let range = world.scenario.sensing.range;
+        world.road.lanes.iter().all(|lane| {
+            let v = lane.speed_limit * factor;
+            let front = lane.centre_s - range + len / 2.0;
+            let margin = self.spec.detection_margin;
+            !plan.lane_steps[lane.id.0 as usize]
+                .iter()
+                .any(|s| spans_meet(front + v * s.t, len, margin, s.lo, s.hi))
+        })
     }
 
     /// Whether another committed ego is, or will be, on this vehicle's lane ahead of it, so
