@@ -1,0 +1,201 @@
+//! `eval`: greedy trials of a checkpoint, or of a built-in policy, summarised with the keys of
+//! DESIGN §6. Episode i uses seed `seed + i` in both cases (as `junction simulate` does), so
+//! policies are compared on the same traffic.
+
+use crate::agent::Agent;
+use crate::checkpoint;
+use crate::layout::ObsLayout;
+use crate::scenario::Overrides;
+use crate::source::{InProcess, Source};
+use anyhow::{bail, Result};
+use clap::ValueEnum;
+use junction::env::EpisodeMetrics;
+use junction::scenario::Scenario;
+use junction::sim::{Policy, PolicyKind, Summary};
+use junction::world::rng::Stream;
+use rand_chacha::ChaCha8Rng;
+use std::io::Write;
+use std::path::PathBuf;
+use std::time::Instant;
+
+/// What plays the trials.
+#[derive(Debug, Clone, PartialEq)]
+pub enum PolicySpec {
+    /// `random` (inside the shield), `go-when-safe` or `wait`.
+    Builtin(PolicyKind),
+    /// A training run's directory.
+    Checkpoint(PathBuf),
+}
+
+impl PolicySpec {
+    /// A built-in policy's name, else a checkpoint directory.
+    pub fn parse(s: &str) -> Self {
+        match PolicyKind::from_str(s, false) {
+            Ok(k) => Self::Builtin(k),
+            Err(_) => Self::Checkpoint(PathBuf::from(s)),
+        }
+    }
+}
+
+pub struct EvalOptions {
+    pub policy: PolicySpec,
+    /// Default: the checkpoint's training scenario, or `t-junction-left` for a built-in policy.
+    pub scenario: Option<String>,
+    pub overrides: Overrides,
+    /// go-when-safe's go acceleration, m/s².
+    pub go_accel: f64,
+    pub episodes: u64,
+    pub seed: u64,
+    /// Also write one CSV row per trial here.
+    pub trials: Option<PathBuf>,
+    pub each: Option<Box<dyn FnMut()>>,
+}
+
+/// Gathers the trials: the summary and the optional CSV.
+struct Trials {
+    summary: Summary,
+    csv: Option<std::io::BufWriter<std::fs::File>>,
+}
+
+impl Trials {
+    fn new(path: Option<&PathBuf>) -> Result<Self> {
+        let csv = match path {
+            Some(p) => {
+                let mut w = std::io::BufWriter::new(std::fs::File::create(p)?);
+                writeln!(
+                    w,
+                    "trial,seed,agent,outcome,min_distance,braking_steps,decision_steps,time_to_go,return"
+                )?;
+                Some(w)
+            }
+            None => None,
+        };
+        Ok(Self { summary: Summary::default(), csv })
+    }
+
+    fn add(&mut self, trial: u64, seed: u64, agent: usize, m: &EpisodeMetrics) -> Result<()> {
+        self.summary.add(m);
+        if let Some(w) = &mut self.csv {
+            writeln!(
+                w,
+                "{trial},{seed},{agent},{},{:.4},{},{},{},{:.4}",
+                crate::log::outcome_name(m.outcome),
+                m.min_distance,
+                m.braking_steps,
+                m.decision_steps,
+                m.time_to_go.map(|t| t.to_string()).unwrap_or_default(),
+                m.episode_return
+            )?;
+        }
+        Ok(())
+    }
+
+    fn finish(mut self, env_steps: u64, t0: Instant) -> Result<Summary> {
+        if let Some(w) = &mut self.csv {
+            w.flush()?;
+        }
+        self.summary.finish(env_steps, t0.elapsed().as_secs_f64());
+        Ok(self.summary)
+    }
+}
+
+pub fn eval(mut opts: EvalOptions) -> Result<Summary> {
+    let mut each = opts.each.take().unwrap_or_else(|| Box::new(|| {}));
+    match &opts.policy {
+        PolicySpec::Builtin(kind) => {
+            let sc = opts
+                .overrides
+                .apply(Scenario::load(opts.scenario.as_deref().unwrap_or("t-junction-left"))?)?;
+            let accels = &sc.ego[0].go_accels;
+            let go_action = match accels.iter().position(|a| (a - opts.go_accel).abs() < 1e-9) {
+                Some(j) => j + 1,
+                None if *kind == PolicyKind::GoWhenSafe => {
+                    bail!("--go-accel {} is not one of the scenario's go_accels {accels:?}", opts.go_accel)
+                }
+                None => 1,
+            };
+            // As `junction::sim::play_episode` does it (the same per-agent rng streams), so
+            // the numbers are those of `junction simulate`.
+            let policy = Policy { kind: *kind, go_action };
+            let mut src = InProcess::new(sc)?;
+            let n = src.n_agents();
+            let mut trials = Trials::new(opts.trials.as_ref())?;
+            let (t0, mut steps) = (Instant::now(), 0);
+            let mut actions = vec![0i64; n];
+            for k in 0..opts.episodes {
+                let seed = opts.seed.wrapping_add(k);
+                src.reset(seed)?;
+                let mut rngs: Vec<ChaCha8Rng> =
+                    (0..n).map(|i| Stream::Policy { agent: i as u16 }.rng(seed)).collect();
+                while !src.done() {
+                    for (i, a) in actions.iter_mut().enumerate() {
+                        let env = src.env();
+                        *a = if env.active(i) { policy.act(env.decision(i), &mut rngs[i]) as i64 } else { 0 };
+                    }
+                    src.step(&actions)?;
+                    for (i, m) in src.finished() {
+                        trials.add(k, seed, *i, m)?;
+                    }
+                }
+                steps += src.env_steps();
+                each();
+            }
+            trials.finish(steps, t0)
+        }
+        PolicySpec::Checkpoint(dir) => {
+            let (agent, state) = checkpoint::load(dir)?;
+            let trained = state.scenario()?;
+            let sc = match &opts.scenario {
+                // Another scenario, still paid with the training reward.
+                Some(name) => {
+                    let mut sc = Scenario::load(name)?;
+                    sc.reward = trained.reward;
+                    sc
+                }
+                None => trained,
+            };
+            let mut source = InProcess::new(opts.overrides.apply(sc)?)?;
+            if ObsLayout::from_spec(source.spec())? != agent.layout {
+                bail!("the scenario's observation layout differs from the one the net was trained on");
+            }
+            play_greedy(&agent, &mut source, opts.episodes, opts.seed, opts.trials.as_ref(), &mut each)
+        }
+    }
+}
+
+/// `episodes` trials of the agent's greedy policy (every agent of a scenario shares the net);
+/// with `trials`, one CSV row per trial there.
+pub fn play_greedy(
+    agent: &Agent,
+    source: &mut dyn Source,
+    episodes: u64,
+    seed: u64,
+    trials: Option<&PathBuf>,
+    each: &mut dyn FnMut(),
+) -> Result<Summary> {
+    let (len, na, n) = (agent.layout.obs_len, agent.layout.n_actions, source.n_agents());
+    let mut actions = vec![0i64; n];
+    let mut out = Trials::new(trials)?;
+    let (t0, mut steps) = (Instant::now(), 0);
+    for k in 0..episodes {
+        let episode_seed = seed.wrapping_add(k);
+        source.reset(episode_seed)?;
+        while !source.done() {
+            for (i, a) in actions.iter_mut().enumerate() {
+                let mask = &source.masks()[i * na..(i + 1) * na];
+                *a = if mask.iter().any(|&m| m != 0) {
+                    agent.greedy(&source.observations()[i * len..(i + 1) * len], mask) as i64
+                } else {
+                    0
+                };
+            }
+            source.step(&actions)?;
+            for (i, m) in source.finished() {
+                out.add(k, episode_seed, *i, m)?;
+            }
+        }
+        steps += source.env_steps();
+        each();
+    }
+    out.finish(steps, t0)
+}
