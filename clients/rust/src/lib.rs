@@ -36,10 +36,18 @@ pub use junction_protocol::{
 };
 pub use ndarray;
 
+/// A rendered frame: `rgb` is row-major RGB8, `height × width × 3` bytes.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Frame {
+    pub width: u32,
+    pub height: u32,
+    pub rgb: Vec<u8>,
+}
+
 use bytes::Bytes;
 use junction_protocol::{
     decode, encode, Actions, Bare, BatchReply, Close, ErrorReply, Hello, Make, MakeReply, OkReply, Overrides,
-    Reset, ScenariosReply, Step, PROTOCOL_VERSION,
+    RenderReply, RenderRequest, Reset, ScenariosReply, Step, PROTOCOL_VERSION,
 };
 use serde::de::DeserializeOwned;
 use serde_bytes::ByteBuf;
@@ -276,6 +284,32 @@ impl Client {
         let req = Close { cmd: "close".into(), v: Some(PROTOCOL_VERSION), id: Some(id), handle: envs.handle };
         let _: OkReply = self.request(&req, id)?;
         Ok(())
+    }
+
+    /// A top-down RGB frame of env `env` (row-major, `height × width × 3` bytes); `size` is
+    /// `(width, height)` in pixels, the server's default (600 × 400) when `None`.
+    pub fn render(&mut self, envs: &EnvSet, env: u32, size: Option<(u32, u32)>) -> Result<Frame> {
+        let id = self.id();
+        let req = RenderRequest {
+            cmd: "render".into(),
+            v: Some(PROTOCOL_VERSION),
+            id: Some(id),
+            handle: envs.handle,
+            env,
+            width: size.map(|s| s.0),
+            height: size.map(|s| s.1),
+        };
+        let r: RenderReply = self.request(&req, id)?;
+        let want = r.width as usize * r.height as usize * 3;
+        if r.rgb.len() != want {
+            return Err(Error::Decode(format!(
+                "render: {} bytes for {}x{} RGB",
+                r.rgb.len(),
+                r.width,
+                r.height
+            )));
+        }
+        Ok(Frame { width: r.width, height: r.height, rgb: r.rgb.into_vec() })
     }
 
     /// Escape hatch: sends `payload` as one frame and returns the reply's frame. An error

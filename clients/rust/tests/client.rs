@@ -354,3 +354,16 @@ fn the_random_example_prints_a_summary() {
     assert_eq!(n("successes") + n("collisions") + n("timeouts"), 12);
     assert!(n("env_steps") > 12 * 300, "each episode has a 300-step warm-up");
 }
+
+#[test]
+fn render_returns_an_rgb_frame_and_checks_its_env() {
+    let s = server();
+    let mut c = client(&s);
+    let envs = c.make(&MakeOptions::builtin("t-junction-left").num_envs(2).seed(5)).unwrap();
+    c.reset(&envs, &ResetOptions::default()).unwrap();
+    let f = c.render(&envs, 1, Some((120, 80))).unwrap();
+    assert_eq!((f.width, f.height, f.rgb.len()), (120, 80, 120 * 80 * 3));
+    // A top-down road scene is not one flat colour.
+    assert!(f.rgb.chunks(3).any(|p| p != &f.rgb[..3]));
+    assert_eq!(server_code(c.render(&envs, 2, None)), ErrorCode::Malformed);
+}
