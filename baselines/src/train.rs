@@ -81,7 +81,10 @@ pub fn train(source: &mut dyn Source, opts: &TrainOptions) -> Result<(TrainRepor
             bail!("--resume: the scenario (or reward, z, density) differs from the checkpoint's");
         }
         if state.config != opts.config {
-            bail!("--resume: --config differs from the checkpoint's config.toml");
+            bail!(
+                "--resume: the config differs from the checkpoint's (pass --config {})",
+                opts.out.join("config.toml").display()
+            );
         }
         if state.seed != opts.seed {
             bail!("--resume: --seed {} differs from the checkpoint's {}", opts.seed, state.seed);
