@@ -107,12 +107,12 @@ fn a_go_in_place_of_a_wait_is_caught() {
     let mut env = Env::new(rec.scenario().unwrap()).unwrap();
     env.reset(rec.seed, None).unwrap();
     let mut k = 0;
-    while !env.decision(0).offered(1) {
+    while !env.decision(0).offered(3) {
         env.step(&rec.steps[k].actions).unwrap();
         k += 1;
     }
     let mut tampered = rec.clone();
-    tampered.steps[k].actions = vec![1];
+    tampered.steps[k].actions = vec![3];
     let e = replay(&tampered, |_, _| {}).unwrap_err();
     assert!(matches!(e, RecordingError::Mismatch { step, .. } if step == k + 1), "{e}");
 }
@@ -122,7 +122,7 @@ fn a_go_in_place_of_a_wait_is_caught() {
 #[test]
 fn a_client_style_recording_with_overrides_and_options_replays() {
     let overrides: junction_protocol::Overrides = [("density".to_string(), Value::Float(0.25))].into();
-    let options: junction_protocol::Overrides = [("margin".to_string(), Value::Float(1.0))].into();
+    let options: junction_protocol::Overrides = [("margin".to_string(), Value::Float(8.0))].into();
     let base = Scenario::load("t-junction-left").unwrap();
     let made = base.with_overrides(junction::server::handler::overrides_table(&overrides)).unwrap();
     let mut env = Env::new(made).unwrap();
@@ -142,7 +142,7 @@ fn a_client_style_recording_with_overrides_and_options_replays() {
         outcomes: Vec::new(),
     };
     while !env.done() {
-        let a = if env.decision(0).offered(2) { 2 } else { 0 };
+        let a = if env.decision(0).offered(3) { 3 } else { 0 };
         env.step(&[a]).unwrap();
         rec.steps.push(RecordedStep { actions: vec![a], hash: state_hash(&env) });
     }
