@@ -19,6 +19,8 @@ fn empty_env() -> Env {
     let sc = Scenario::load("t-junction-left").unwrap();
     let mut o = toml::Table::new();
     o.insert("traffic.density".into(), toml::Value::Float(0.0));
+    // A hand-built scene: only the cars a test places, no phantom traffic beyond the range.
+    o.insert("shield.unseen_speed_factor".into(), toml::Value::Float(0.0));
     let mut env = Env::new(sc.with_overrides(o).unwrap()).unwrap();
     env.reset(1, None).unwrap();
     env
