@@ -156,8 +156,8 @@ fn out_of_range_values_name_the_key_and_the_range() {
         ("[traffic]\ndensity = -1", "traffic.density = -1", "[0, 5]"),
         // At most one vehicle per step: 1/dt.
         ("[traffic]\ndensity = 6", "traffic.density = 6", "[0, 5]"),
-        ("[time]\ndt = 0", "time.dt = 0", "(0, 1]"),
-        ("[time]\ndt = -0.2", "time.dt = -0.2", "(0, 1]"),
+        ("[time]\ndt = 0", "time.dt = 0", "[0.01, 1]"),
+        ("[time]\ndt = -0.2", "time.dt = -0.2", "[0.01, 1]"),
         ("[traffic.idm]\nemergency_decel = 3.0", "traffic.idm.emergency_decel = 3", "[4.5, 50]"),
         ("[traffic.idm]\ntau = 0", "traffic.idm.tau = 0", "(0, 10]"),
         ("[traffic]\nimperfection = 1.5", "traffic.imperfection = 1.5", "[0, 1]"),
@@ -236,7 +236,7 @@ fn overrides_are_validated_like_files() {
     let msg = override_one("traffic.densty", toml::Value::Float(0.1)).unwrap_err().to_string();
     assert!(msg.contains("traffic.densty"), "{msg}");
     let msg = override_one("time.dt", toml::Value::Float(0.0)).unwrap_err().to_string();
-    assert!(msg.contains("time.dt = 0") && msg.contains("(0, 1]"), "{msg}");
+    assert!(msg.contains("time.dt = 0") && msg.contains("[0.01, 1]"), "{msg}");
     let msg = override_one("traffic.density", toml::Value::String("high".into())).unwrap_err().to_string();
     assert!(msg.contains("traffic.density"), "{msg}");
 }
