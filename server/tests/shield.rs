@@ -47,13 +47,20 @@ fn a_wider_margin_waits_longer_and_keeps_more_distance() {
     };
     let (narrow, wide) = (run(0.0), run(10.0));
     assert_eq!(narrow.collisions + wide.collisions, 0);
-    assert!(wide.mean_time_to_go > narrow.mean_time_to_go + 0.5, "{narrow:?}\n{wide:?}");
+    // It waits longer: the trial's clock starts at the first offered go, so the extra wait
+    // shows in the steps simulated per episode (with the same warm-up for both), 10 % at least.
+    assert!(wide.env_steps as f64 > narrow.env_steps as f64 * 1.1, "{narrow:?}\n{wide:?}");
     assert!(wide.mean_min_distance > narrow.mean_min_distance + 0.5, "{narrow:?}\n{wide:?}");
 }
 
 /// A runner with an empty road and the ego at its stop line.
 fn empty_road() -> Env {
-    let mut r = Env::new(scenario(&[("traffic.density", toml::Value::Float(0.0))])).unwrap();
+    // Hand-built scenes: only the cars a test places, no phantom traffic beyond the range.
+    let mut r = Env::new(scenario(&[
+        ("traffic.density", toml::Value::Float(0.0)),
+        ("shield.unseen_speed_factor", toml::Value::Float(0.0)),
+    ]))
+    .unwrap();
     r.world.reset(1);
     r.sensors[0].reset();
     r
