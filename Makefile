@@ -1,7 +1,7 @@
 # junction — set-up, the reference experiment, and the test suite.
 #
 #   make setup   venv + Python client (editable, with dev tools) + libtorch + release build of the workspace
-#   make main    set-up, then the reference experiment
+#   make main    set-up, then the reference experiment (a small sweep through the server)
 #   make test    set-up, then the whole test suite (what CI runs: .ci/run)
 #   make bench   simulator throughput (placeholder)
 
@@ -25,8 +25,13 @@ JUNCTION := target/release/junction
 # Only junction-baselines links it; `cargo build -p junction` needs none of this.
 export LIBTORCH := $(HOME)/.cache/junction/libtorch/torch
 
-# The reference experiment run by `make main` (one line; change it here).
-MAIN_CMD ?= $(JUNCTION) simulate --scenario t-junction-left --episodes 200 --policy random --seed 1
+# The reference experiment run by `make main`: a small sweep of the paper's experiment (Net B and
+# Net M for two z, the random and go-when-safe baselines, three densities), every episode played
+# through a `junction serve` that the sweep starts and stops. A rerun resumes (finished cells are
+# skipped). The full-size sweep: docs/sweeps.md.
+MAIN_OUT ?= out/main
+MAIN_CMD ?= target/release/junction-baselines sweep --serve --densities 0.05,0.1,0.2 --z -1,-5 \
+	--episodes 1000 --eval-episodes 200 --config baselines/dqn-quick.toml --out $(MAIN_OUT)
 
 .PHONY: help setup venv rust-tools libtorch build main test bench
 

@@ -49,6 +49,57 @@ pub struct EvalOptions {
     /// Also write one CSV row per trial here.
     pub trials: Option<PathBuf>,
     pub each: Option<Box<dyn FnMut()>>,
+    /// Play through a running `junction serve` at this endpoint instead of in-process.
+    pub via: Option<String>,
+}
+
+/// The scenario's env, in-process or through the server at `via`.
+pub fn open(scenario: Scenario, via: Option<&str>) -> Result<Box<dyn Source>> {
+    Ok(match via {
+        None => Box::new(InProcess::new(scenario)?),
+        Some(endpoint) => crate::remote::connect(endpoint, &scenario)?,
+    })
+}
+
+/// `episodes` trials of a built-in policy, each agent drawing from its own policy stream of the
+/// episode's seed, as `junction::sim::play_episode` does, so the numbers are those of
+/// `junction simulate` (in-process and through the server alike).
+pub fn play_policy(
+    policy: &Policy,
+    source: &mut dyn Source,
+    episodes: u64,
+    seed: u64,
+    trials: Option<&PathBuf>,
+    each: &mut dyn FnMut(),
+) -> Result<Summary> {
+    let (na, n) = (ObsLayout::from_spec(source.spec())?.n_actions, source.n_agents());
+    let mut out = Trials::new(trials)?;
+    let (t0, mut steps) = (Instant::now(), 0);
+    let mut actions = vec![0i64; n];
+    for k in 0..episodes {
+        let episode_seed = seed.wrapping_add(k);
+        source.reset(episode_seed)?;
+        let mut rngs: Vec<ChaCha8Rng> =
+            (0..n).map(|i| Stream::Policy { agent: i as u16 }.rng(episode_seed)).collect();
+        while !source.done() {
+            for (i, (a, rng)) in actions.iter_mut().zip(&mut rngs).enumerate() {
+                let mask = &source.masks()[i * na..(i + 1) * na];
+                // An agent that has finished has nothing offered, and draws nothing.
+                *a = if mask.iter().any(|&m| m != 0) {
+                    policy.act_on(|j| mask[j] != 0, na, rng) as i64
+                } else {
+                    0
+                };
+            }
+            source.step(&actions)?;
+            for (i, m) in source.finished() {
+                out.add(k, episode_seed, *i, m)?;
+            }
+        }
+        steps += source.env_steps();
+        each();
+    }
+    out.finish(steps, t0)
 }
 
 /// Gathers the trials: the summary and the optional CSV.
@@ -114,33 +165,9 @@ pub fn eval(mut opts: EvalOptions) -> Result<Summary> {
                 }
                 None => 1,
             };
-            // As `junction::sim::play_episode` does it (the same per-agent rng streams), so
-            // the numbers are those of `junction simulate`.
             let policy = Policy { kind: *kind, go_action };
-            let mut src = InProcess::new(sc)?;
-            let n = src.n_agents();
-            let mut trials = Trials::new(opts.trials.as_ref())?;
-            let (t0, mut steps) = (Instant::now(), 0);
-            let mut actions = vec![0i64; n];
-            for k in 0..opts.episodes {
-                let seed = opts.seed.wrapping_add(k);
-                src.reset(seed)?;
-                let mut rngs: Vec<ChaCha8Rng> =
-                    (0..n).map(|i| Stream::Policy { agent: i as u16 }.rng(seed)).collect();
-                while !src.done() {
-                    for (i, a) in actions.iter_mut().enumerate() {
-                        let env = src.env();
-                        *a = if env.active(i) { policy.act(env.decision(i), &mut rngs[i]) as i64 } else { 0 };
-                    }
-                    src.step(&actions)?;
-                    for (i, m) in src.finished() {
-                        trials.add(k, seed, *i, m)?;
-                    }
-                }
-                steps += src.env_steps();
-                each();
-            }
-            trials.finish(steps, t0)
+            let mut src = open(sc, opts.via.as_deref())?;
+            play_policy(&policy, src.as_mut(), opts.episodes, opts.seed, opts.trials.as_ref(), &mut each)
         }
         PolicySpec::Checkpoint(dir) => {
             let (agent, state) = checkpoint::load(dir)?;
@@ -154,11 +181,11 @@ pub fn eval(mut opts: EvalOptions) -> Result<Summary> {
                 }
                 None => trained,
             };
-            let mut source = InProcess::new(opts.overrides.apply(sc)?)?;
+            let mut source = open(opts.overrides.apply(sc)?, opts.via.as_deref())?;
             if ObsLayout::from_spec(source.spec())? != agent.layout {
                 bail!("the scenario's observation layout differs from the one the net was trained on");
             }
-            play_greedy(&agent, &mut source, opts.episodes, opts.seed, opts.trials.as_ref(), &mut each)
+            play_greedy(&agent, source.as_mut(), opts.episodes, opts.seed, opts.trials.as_ref(), &mut each)
         }
     }
 }

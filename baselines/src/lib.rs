@@ -3,7 +3,8 @@
 //! in-process or through a running server (DESIGN §6).
 //!
 //! [`config`] (hyper-parameters) → [`net`] (Q nets) → [`replay`] → [`agent`] (masked ε-greedy,
-//! masked Double-DQN target) → [`train`] / [`eval`], over a [`source::Source`] of episodes.
+//! masked Double-DQN target) → [`train`] / [`eval`], over a [`source::Source`] of episodes;
+//! [`sweep`] runs them over densities × z and draws the paper's figures.
 
 pub mod agent;
 pub mod checkpoint;
@@ -18,4 +19,5 @@ pub mod remote;
 pub mod replay;
 pub mod scenario;
 pub mod source;
+pub mod sweep;
 pub mod train;

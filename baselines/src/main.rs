@@ -7,6 +7,9 @@ use junction_baselines::config::DqnConfig;
 use junction_baselines::eval::{eval, EvalOptions, PolicySpec};
 use junction_baselines::scenario::{self, Overrides};
 use junction_baselines::source::{InProcess, Source};
+use junction_baselines::sweep::driver::{self, RunOptions};
+use junction_baselines::sweep::serve::Server;
+use junction_baselines::sweep::{cell, report, Layout, SweepSpec};
 use junction_baselines::train::{train, TrainOptions};
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -92,9 +95,88 @@ enum Command {
         /// Also write one CSV row per trial to this file.
         #[arg(long, value_name = "CSV")]
         trials: Option<PathBuf>,
+        /// Play through a running `junction serve` at this endpoint instead of in-process.
+        #[arg(long, value_name = "ENDPOINT")]
+        via: Option<String>,
         #[arg(long)]
         json: bool,
     },
+    /// Train and evaluate every net, and the baselines, over densities × z (docs/sweeps.md):
+    /// per-cell results, summary.csv, the figures (PNG) and report.md in --out.
+    Sweep(Box<SweepArgs>),
+}
+
+#[derive(clap::Args)]
+struct SweepArgs {
+    /// A sweep file (TOML, the keys of OUT/sweep.toml); the flags below override its values.
+    #[arg(long)]
+    spec: Option<PathBuf>,
+    /// Built-in scenario name or path to a TOML file [default: t-junction-left].
+    #[arg(long)]
+    scenario: Option<String>,
+    /// Traffic densities, vehicles/s per lane [default: 0.05,0.1,0.2].
+    #[arg(long, value_delimiter = ',')]
+    densities: Option<Vec<f64>>,
+    /// Timeout rewards z of Net M, one net each [default: -1,-5,-10].
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+    z: Option<Vec<f64>>,
+    /// Leave out Net B (the braking reward).
+    #[arg(long)]
+    no_braking: bool,
+    /// Shield margins (m) over which go-when-safe is swept [default: 0,2,4,8].
+    #[arg(long, value_delimiter = ',')]
+    margins: Option<Vec<f64>>,
+    /// Training trials per net [default: 20000].
+    #[arg(long)]
+    episodes: Option<u64>,
+    /// Evaluation trials per policy [default: 1000].
+    #[arg(long)]
+    eval_episodes: Option<u64>,
+    /// Training seed [default: 1].
+    #[arg(long)]
+    seed: Option<u64>,
+    /// First evaluation seed [default: 0].
+    #[arg(long)]
+    eval_seed: Option<u64>,
+    /// go-when-safe's go acceleration, m/s² [default: 1.5].
+    #[arg(long)]
+    go_accel: Option<f64>,
+    /// DQN hyper-parameters [default: the built-in baselines/dqn.toml].
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Output folder (a rerun resumes: finished cells are skipped).
+    #[arg(long)]
+    out: PathBuf,
+    /// Cells run at once [default: the number of cores].
+    #[arg(long)]
+    jobs: Option<usize>,
+    /// Play every episode through a running `junction serve` at this endpoint.
+    #[arg(long, value_name = "ENDPOINT")]
+    via: Option<String>,
+    /// Start a `junction serve` for the sweep and play every episode through it.
+    #[arg(long, conflicts_with = "via")]
+    serve: bool,
+    /// Print the cells (index, id, work units) and exit.
+    #[arg(long, conflicts_with_all = ["cell", "merge"])]
+    list_cells: bool,
+    /// Run only this cell (see --list-cells), e.g. one task of a job array.
+    #[arg(long, conflicts_with = "merge")]
+    cell: Option<usize>,
+    /// Only merge the finished cells into summary.csv, the figures and report.md.
+    #[arg(long)]
+    merge: bool,
+    /// Keep each net's replay buffer after training (only a resume needs it).
+    #[arg(long)]
+    keep_replay: bool,
+    /// Machine-readable progress on stdout (used between a sweep and its cells).
+    #[arg(long, hide = true)]
+    progress_lines: bool,
+    /// No progress output.
+    #[arg(long)]
+    quiet: bool,
+    /// Print the result as one JSON object on the last line.
+    #[arg(long)]
+    json: bool,
 }
 
 fn main() -> ExitCode {
@@ -167,11 +249,12 @@ fn run(cmd: Command) -> Result<()> {
                 seed,
                 resume,
                 quiet,
+                on_episode: None,
             };
             let (report, _) = train(source.as_mut(), &opts)?;
             print(&report, json)
         }
-        Command::Eval { policy, scenario, margin, density, go_accel, episodes, seed, trials, json } => {
+        Command::Eval { policy, scenario, margin, density, go_accel, episodes, seed, trials, via, json } => {
             tch::set_num_threads(1);
             let bar = (!json).then(|| indicatif::ProgressBar::new(episodes));
             let tick = bar.clone();
@@ -183,6 +266,7 @@ fn run(cmd: Command) -> Result<()> {
                 episodes,
                 seed,
                 trials,
+                via,
                 each: Some(Box::new(move || {
                     if let Some(b) = &tick {
                         b.inc(1)
@@ -194,5 +278,100 @@ fn run(cmd: Command) -> Result<()> {
             }
             print(&summary, json)
         }
+        Command::Sweep(args) => sweep(*args),
     }
+}
+
+fn sweep_spec(a: &SweepArgs) -> Result<SweepSpec> {
+    let mut s = match &a.spec {
+        Some(p) => SweepSpec::load(p)?,
+        None => SweepSpec::default(),
+    };
+    if let Some(v) = &a.scenario {
+        s.scenario = v.clone();
+    }
+    if let Some(v) = &a.densities {
+        s.densities = v.clone();
+    }
+    if let Some(v) = &a.z {
+        s.z = v.clone();
+    }
+    if a.no_braking {
+        s.braking = false;
+    }
+    if let Some(v) = &a.margins {
+        s.margins = v.clone();
+    }
+    s.train_episodes = a.episodes.unwrap_or(s.train_episodes);
+    s.eval_episodes = a.eval_episodes.unwrap_or(s.eval_episodes);
+    s.seed = a.seed.unwrap_or(s.seed);
+    s.eval_seed = a.eval_seed.unwrap_or(s.eval_seed);
+    s.go_accel = a.go_accel.unwrap_or(s.go_accel);
+    if let Some(p) = &a.config {
+        s.dqn = DqnConfig::load(p)?;
+    }
+    s.validate()?;
+    // The scenario must load (and take the densities) before any cell starts.
+    for &d in &s.densities {
+        scenario::load(&s.scenario, &Overrides { density: Some(d), ..Default::default() })?;
+    }
+    Ok(s)
+}
+
+fn sweep(a: SweepArgs) -> Result<()> {
+    let spec = sweep_spec(&a)?;
+    let layout = Layout { out: a.out.clone() };
+    tch::set_num_threads(spec.dqn.train.threads);
+    tch::set_num_interop_threads(1);
+    if a.list_cells {
+        // The spec file too, for the cells to be run elsewhere with --spec.
+        driver::write_spec(&spec, &layout)?;
+        let cells: Vec<_> = spec
+            .cells()
+            .into_iter()
+            .map(|c| serde_json::json!({"index": c.index, "id": c.id(), "units": cell::units(&spec, &c)}))
+            .collect();
+        if a.json {
+            println!("{}", serde_json::to_string(&cells)?);
+        } else {
+            for c in &cells {
+                println!("{}\t{}\t{}", c["index"], c["id"].as_str().unwrap_or_default(), c["units"]);
+            }
+        }
+        return Ok(());
+    }
+    if let Some(i) = a.cell {
+        let via = a.via.clone();
+        let server = if a.serve { Some(Server::start(1)?) } else { None };
+        let via = server.as_ref().map(|s| s.endpoint.clone()).or(via);
+        let r = driver::run_one(&spec, &layout, i, via.as_deref(), a.keep_replay, a.progress_lines, a.quiet)?;
+        if !a.progress_lines {
+            if a.json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else if !a.quiet {
+                eprintln!("sweep: cell {i} ({}) finished in {}", r.id, layout.cell_dir(&r.cell).display());
+            }
+        }
+        return Ok(());
+    }
+    if !a.merge {
+        let jobs =
+            a.jobs.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
+        driver::run_all(&RunOptions {
+            spec: spec.clone(),
+            layout: layout.clone(),
+            jobs,
+            via: a.via.clone(),
+            serve: a.serve,
+            keep_replay: a.keep_replay,
+            quiet: a.quiet,
+        })?;
+    }
+    let written = report::write(&spec, &layout)?;
+    if a.json {
+        println!("{}", serde_json::to_string(&written)?);
+    } else {
+        println!("sweep: report in {}", written.report.display());
+    }
+    Ok(())
 }

@@ -36,6 +36,8 @@ pub struct TrainOptions {
     pub resume: bool,
     /// No progress bar or status lines.
     pub quiet: bool,
+    /// Called with the number of finished episodes after each one (e.g. a sweep's progress).
+    pub on_episode: Option<Box<dyn Fn(u64)>>,
 }
 
 /// What a finished run reports (also written to `summary.json`).
@@ -195,6 +197,9 @@ pub fn train(source: &mut dyn Source, opts: &TrainOptions) -> Result<(TrainRepor
         state.episodes_done = episode + 1;
         state.gradient_steps = agent.gradient_steps;
         state.epsilon = cfg.explore.epsilon(episode + 1);
+        if let Some(f) = &opts.on_episode {
+            f(state.episodes_done);
+        }
         let (s, c, t) = rates.rates();
         bar.update(
             episode + 1,

@@ -51,6 +51,7 @@ fn options(sc: &Scenario, out: &Path, episodes: u64, seed: u64, resume: bool) ->
         seed,
         resume,
         quiet: true,
+        on_episode: None,
     }
 }
 
@@ -126,6 +127,7 @@ fn short_training_has_no_collisions_and_writes_a_loadable_checkpoint() {
         seed: 0,
         trials: Some(out.join("eval.csv")),
         each: None,
+        via: None,
     })
     .unwrap();
     assert_eq!(std::fs::read_to_string(out.join("eval.csv")).unwrap().lines().count(), 31);
@@ -218,6 +220,7 @@ fn built_in_policies_evaluate_as_junction_simulate_does() {
             seed: 100,
             trials: None,
             each: None,
+            via: None,
         })
         .unwrap();
         let sc = junction_baselines::scenario::load("t-junction-left", &o).unwrap();

@@ -29,19 +29,25 @@ pub struct Policy {
 
 impl Policy {
     pub fn act(&self, d: &Decision, rng: &mut ChaCha8Rng) -> usize {
+        self.act_on(|a| d.mask[a], d.n_actions, rng)
+    }
+
+    /// The same choice from any view of the offered actions (an env's `masks()` row, or a mask
+    /// that came over the wire), drawing from `rng` exactly as [`Policy::act`] does.
+    pub fn act_on(&self, offered: impl Fn(usize) -> bool, n_actions: usize, rng: &mut ChaCha8Rng) -> usize {
         match self.kind {
             PolicyKind::Wait => 0,
             PolicyKind::GoWhenSafe => {
-                if d.offered(self.go_action) {
+                if self.go_action < n_actions && offered(self.go_action) {
                     self.go_action
                 } else {
                     0
                 }
             }
             PolicyKind::Random => {
-                let offered = d.mask[..d.n_actions].iter().filter(|m| **m).count();
-                let pick = rng.random_range(0..offered.max(1));
-                (0..d.n_actions).filter(|&a| d.mask[a]).nth(pick).unwrap_or(0)
+                let n_offered = (0..n_actions).filter(|&a| offered(a)).count();
+                let pick = rng.random_range(0..n_offered.max(1));
+                (0..n_actions).filter(|&a| offered(a)).nth(pick).unwrap_or(0)
             }
         }
     }
@@ -56,7 +62,7 @@ pub enum Outcome {
 }
 
 /// Aggregate over agent trials, with the key names of DESIGN §6.
-#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct Summary {
     pub episodes: u64,
     pub successes: u64,

@@ -1,0 +1,258 @@
+//! One cell of a sweep: train a net and evaluate it greedily, or evaluate the baselines, at one
+//! density. Everything goes into the cell's folder; `cell.json`, written last, marks it done.
+
+use super::{num, Cell, CellKind, Layout, SweepSpec, CELL_FILE};
+use crate::checkpoint::{self, Totals, REPLAY_FILE};
+use crate::eval::{open, play_greedy, play_policy};
+use crate::scenario::Overrides;
+use crate::train::{train, TrainOptions};
+use anyhow::{bail, Context, Result};
+use junction::scenario::{RewardKind, Scenario};
+use junction::sim::{Policy, PolicyKind, Summary};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+use std::rc::Rc;
+use std::time::Instant;
+
+/// The training run's folder inside a net's cell.
+pub const TRAIN_DIR: &str = "train";
+
+/// One policy's evaluation in a cell.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PolicyResult {
+    /// `random`, `go-when-safe`, or the net's label (`net-b`, `net-m-5`).
+    pub policy: String,
+    /// The shield's extra margin it ran with, m.
+    pub margin: f64,
+    pub summary: Summary,
+    /// Its per-trial CSV, relative to the cell's folder.
+    pub trials: String,
+}
+
+/// What a net's training did.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainResult {
+    pub totals: Totals,
+    pub transitions: u64,
+    pub gradient_steps: u64,
+    /// Wall time of the invocation that finished the run (a resumed run counts only its part).
+    pub seconds: f64,
+    /// The per-trial log, relative to the cell's folder.
+    pub log: String,
+}
+
+/// `cell.json`: a finished cell.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CellResult {
+    pub id: String,
+    pub cell: Cell,
+    /// Everything the results depend on; a finished cell is reused only while it is unchanged.
+    pub key: serde_json::Value,
+    pub results: Vec<PolicyResult>,
+    pub train: Option<TrainResult>,
+    pub seconds: f64,
+    /// Where the episodes ran: `in-process` or the server's endpoint.
+    pub ran: String,
+}
+
+/// What a cell's results depend on (values that do not matter to the cell are left out).
+pub fn key(spec: &SweepSpec, cell: &Cell) -> Result<serde_json::Value> {
+    let sc = scenario(spec, cell, None)?;
+    let mut k = serde_json::json!({
+        "cell": cell.kind,
+        "density": cell.density,
+        "scenario_toml": sc.to_toml(),
+        "eval_episodes": spec.eval_episodes,
+        "eval_seed": spec.eval_seed,
+    });
+    match cell.kind {
+        CellKind::Baselines => {
+            k["margins"] = serde_json::json!(spec.margins);
+            k["go_accel"] = serde_json::json!(spec.go_accel);
+        }
+        _ => {
+            k["train_episodes"] = serde_json::json!(spec.train_episodes);
+            k["seed"] = serde_json::json!(spec.seed);
+            k["dqn"] = serde_json::to_value(&spec.dqn)?;
+        }
+    }
+    Ok(k)
+}
+
+/// The cell's scenario: the density, the net's reward and z, and a margin for the baselines.
+fn scenario(spec: &SweepSpec, cell: &Cell, margin: Option<f64>) -> Result<Scenario> {
+    let (reward, z) = match cell.kind {
+        CellKind::Baselines => (None, None),
+        CellKind::NetB => (Some(RewardKind::Braking), None),
+        CellKind::NetM { z } => (Some(RewardKind::Margin), Some(z)),
+    };
+    crate::scenario::load(&spec.scenario, &Overrides { reward, z, density: Some(cell.density), margin })
+        .with_context(|| format!("scenario '{}'", spec.scenario))
+}
+
+/// The cell's work in units (training trials plus evaluation trials), for progress.
+pub fn units(spec: &SweepSpec, cell: &Cell) -> u64 {
+    match cell.kind {
+        CellKind::Baselines => spec.eval_episodes * (1 + spec.margins.len() as u64),
+        _ => spec.train_episodes + spec.eval_episodes,
+    }
+}
+
+/// The finished result in the cell's folder, if there is one and it is still current.
+pub fn finished(spec: &SweepSpec, layout: &Layout, cell: &Cell) -> Result<Option<CellResult>> {
+    let path = layout.cell_dir(cell).join(CELL_FILE);
+    let Ok(text) = std::fs::read_to_string(&path) else { return Ok(None) };
+    let done: CellResult =
+        serde_json::from_str(&text).with_context(|| format!("reading {}", path.display()))?;
+    Ok((done.key == key(spec, cell)?).then_some(done))
+}
+
+/// Runs the cell (unless it is finished and current) and writes its `cell.json`. `progress`
+/// gets the units done so far. `via`: a running server's endpoint (else in-process).
+pub fn run(
+    spec: &SweepSpec,
+    layout: &Layout,
+    cell: &Cell,
+    via: Option<&str>,
+    keep_replay: bool,
+    progress: Rc<dyn Fn(u64)>,
+) -> Result<CellResult> {
+    if let Some(done) = finished(spec, layout, cell)? {
+        progress(units(spec, cell));
+        return Ok(done);
+    }
+    let t0 = Instant::now();
+    let dir = layout.cell_dir(cell);
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let _ = std::fs::remove_file(dir.join(CELL_FILE));
+    let (results, train) = match cell.kind {
+        CellKind::Baselines => (baselines(spec, cell, &dir, via, progress)?, None),
+        _ => net(spec, cell, &dir, via, keep_replay, progress)?,
+    };
+    let result = CellResult {
+        id: cell.id(),
+        cell: *cell,
+        key: key(spec, cell)?,
+        results,
+        train,
+        seconds: t0.elapsed().as_secs_f64(),
+        ran: via.unwrap_or("in-process").to_string(),
+    };
+    checkpoint::write_atomic(&dir.join(CELL_FILE), &serde_json::to_string_pretty(&result)?)?;
+    Ok(result)
+}
+
+/// A counter of evaluation trials that reports through `progress` after each.
+fn ticker(progress: &Rc<dyn Fn(u64)>, start: u64) -> impl FnMut() {
+    let (p, mut n) = (progress.clone(), start);
+    move || {
+        n += 1;
+        p(n)
+    }
+}
+
+fn baselines(
+    spec: &SweepSpec,
+    cell: &Cell,
+    dir: &Path,
+    via: Option<&str>,
+    progress: Rc<dyn Fn(u64)>,
+) -> Result<Vec<PolicyResult>> {
+    let mut runs = vec![(PolicyKind::Random, spec.margins[0])];
+    runs.extend(spec.margins.iter().map(|&m| (PolicyKind::GoWhenSafe, m)));
+    let mut results = Vec::new();
+    for (i, (kind, margin)) in runs.into_iter().enumerate() {
+        let sc = scenario(spec, cell, Some(margin))?;
+        let accels = &sc.ego[0].go_accels;
+        let Some(j) = accels.iter().position(|a| (a - spec.go_accel).abs() < 1e-9) else {
+            bail!("go_accel {} is not one of the scenario's go_accels {accels:?}", spec.go_accel);
+        };
+        let policy = Policy { kind, go_action: j + 1 };
+        let name = match kind {
+            PolicyKind::Random => "random",
+            _ => "go-when-safe",
+        };
+        let file = format!("eval-{name}-m{}.csv", num(margin));
+        let mut source = open(sc, via)?;
+        let mut tick = ticker(&progress, i as u64 * spec.eval_episodes);
+        let summary = play_policy(
+            &policy,
+            source.as_mut(),
+            spec.eval_episodes,
+            spec.eval_seed,
+            Some(&dir.join(&file)),
+            &mut tick,
+        )?;
+        results.push(PolicyResult { policy: name.into(), margin, summary, trials: file });
+    }
+    Ok(results)
+}
+
+fn net(
+    spec: &SweepSpec,
+    cell: &Cell,
+    dir: &Path,
+    via: Option<&str>,
+    keep_replay: bool,
+    progress: Rc<dyn Fn(u64)>,
+) -> Result<(Vec<PolicyResult>, Option<TrainResult>)> {
+    let label = cell.net().unwrap_or_default();
+    let sc = scenario(spec, cell, None)?;
+    let run_dir = dir.join(TRAIN_DIR);
+    // Resume a run left unfinished, unless it is not this cell's run any more.
+    let resume = checkpoint::exists(&run_dir) && {
+        let current = checkpoint::read_state(&run_dir).ok().is_some_and(|s| {
+            s.config == spec.dqn
+                && s.seed == spec.seed
+                && s.episodes_done <= spec.train_episodes
+                && s.scenario().ok().as_ref() == Some(&sc)
+        });
+        if !current {
+            std::fs::remove_dir_all(&run_dir)
+                .with_context(|| format!("removing the stale {}", run_dir.display()))?;
+        }
+        current
+    };
+    let (reward, z) = match cell.kind {
+        CellKind::NetB => (Some(RewardKind::Braking), None),
+        CellKind::NetM { z } => (Some(RewardKind::Margin), Some(z)),
+        CellKind::Baselines => (None, None),
+    };
+    let p = progress.clone();
+    let opts = TrainOptions {
+        scenario: sc.clone(),
+        source: (spec.scenario.clone(), Overrides { reward, z, density: Some(cell.density), margin: None }),
+        config: spec.dqn.clone(),
+        episodes: spec.train_episodes,
+        out: run_dir.clone(),
+        seed: spec.seed,
+        resume,
+        quiet: true,
+        on_episode: Some(Box::new(move |n| p(n))),
+    };
+    tch::set_num_threads(spec.dqn.train.threads);
+    let mut source = open(sc, via)?;
+    let (report, agent) = train(source.as_mut(), &opts).with_context(|| format!("training {label}"))?;
+    if !keep_replay {
+        // Only a resume needs it, and a finished run is not resumed (≈ 65 MB at full capacity).
+        let _ = std::fs::remove_file(run_dir.join(REPLAY_FILE));
+    }
+    let file = format!("eval-{label}.csv");
+    let mut tick = ticker(&progress, spec.train_episodes);
+    let summary = play_greedy(
+        &agent,
+        source.as_mut(),
+        spec.eval_episodes,
+        spec.eval_seed,
+        Some(&dir.join(&file)),
+        &mut tick,
+    )?;
+    let train = TrainResult {
+        totals: report.totals,
+        transitions: report.transitions,
+        gradient_steps: report.gradient_steps,
+        seconds: report.seconds,
+        log: format!("{TRAIN_DIR}/{}", checkpoint::LOG_FILE),
+    };
+    Ok((vec![PolicyResult { policy: label, margin: 0.0, summary, trials: file }], Some(train)))
+}

@@ -1,0 +1,220 @@
+//! Running a sweep's cells: each in its own child process (`sweep --cell I`), up to `jobs` at
+//! once, with one progress bar over all of them. A process per cell keeps every cell exactly
+//! what `--cell I` gives on another machine (torch's global state included), and a failing cell
+//! takes no other down.
+
+use super::cell::{self, CellResult};
+use super::serve::Server;
+use super::{Cell, Layout, SweepSpec};
+use crate::checkpoint::write_atomic;
+use anyhow::{bail, Context, Result};
+use std::collections::HashMap;
+use std::io::{BufRead, BufReader, IsTerminal};
+use std::path::PathBuf;
+use std::process::{Command, Stdio};
+use std::sync::mpsc;
+
+/// The prefix of a child's progress lines on its stdout: `@progress <units>`.
+pub const PROGRESS: &str = "@progress";
+
+pub struct RunOptions {
+    pub spec: SweepSpec,
+    pub layout: Layout,
+    /// Cells run at once.
+    pub jobs: usize,
+    /// A running server to play through; with `serve`, the sweep starts its own.
+    pub via: Option<String>,
+    pub serve: bool,
+    pub keep_replay: bool,
+    pub quiet: bool,
+}
+
+/// Writes the spec file, or checks that the folder's spec is this one.
+pub fn write_spec(spec: &SweepSpec, layout: &Layout) -> Result<PathBuf> {
+    let path = layout.spec_file();
+    std::fs::create_dir_all(&layout.out).with_context(|| format!("creating {}", layout.out.display()))?;
+    write_atomic(&path, &spec.to_toml())?;
+    Ok(path)
+}
+
+enum Event {
+    Progress(usize, u64),
+    Exited(usize, std::io::Result<std::process::ExitStatus>),
+}
+
+/// The last lines of a failed cell's log, for the error message.
+fn tail(path: &std::path::Path, lines: usize) -> String {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    let v: Vec<&str> = text.lines().collect();
+    v[v.len().saturating_sub(lines)..].join("\n    ")
+}
+
+/// Runs every unfinished cell; returns the number run (finished cells are skipped).
+pub fn run_all(opts: &RunOptions) -> Result<usize> {
+    let spec_path = write_spec(&opts.spec, &opts.layout)?;
+    let cells = opts.spec.cells();
+    let mut todo: Vec<Cell> = Vec::new();
+    for c in &cells {
+        if cell::finished(&opts.spec, &opts.layout, c)?.is_none() {
+            todo.push(*c);
+        }
+    }
+    let skipped = cells.len() - todo.len();
+    if !opts.quiet && skipped > 0 {
+        eprintln!("sweep: {skipped} of {} cells already finished, skipped", cells.len());
+    }
+    if todo.is_empty() {
+        return Ok(0);
+    }
+    let server = if opts.serve { Some(Server::start(1)?) } else { None };
+    let via = server.as_ref().map(|s| s.endpoint.clone()).or_else(|| opts.via.clone());
+    if let (Some(s), false) = (&server, opts.quiet) {
+        eprintln!("sweep: started `junction serve` on {}; every cell plays through it", s.endpoint);
+    }
+
+    let total: u64 = todo.iter().map(|c| cell::units(&opts.spec, c)).sum();
+    let bar = (!opts.quiet && std::io::stderr().is_terminal()).then(|| {
+        let style = indicatif::ProgressStyle::with_template(
+            "{bar:30} {percent:>3}% cells {msg} elapsed {elapsed_precise} eta {eta}",
+        )
+        .expect("valid template");
+        indicatif::ProgressBar::new(total).with_style(style)
+    });
+    let exe = std::env::current_exe().context("locating this executable")?;
+    let (tx, rx) = mpsc::channel::<Event>();
+    let mut done_units: HashMap<usize, u64> = HashMap::new();
+    let (mut next, mut running, mut finished, mut failed) = (0usize, 0usize, 0usize, Vec::new());
+    let jobs = opts.jobs.max(1);
+    let mut last_line = std::time::Instant::now();
+    while finished < todo.len() {
+        while running < jobs && next < todo.len() {
+            let c = todo[next];
+            next += 1;
+            let dir = opts.layout.cell_dir(&c);
+            std::fs::create_dir_all(&dir)?;
+            let log = std::fs::File::create(dir.join("log.txt"))?;
+            let mut cmd = Command::new(&exe);
+            cmd.arg("sweep").arg("--spec").arg(&spec_path).arg("--out").arg(&opts.layout.out);
+            cmd.args(["--cell", &c.index.to_string(), "--progress-lines"]);
+            if let Some(v) = &via {
+                cmd.args(["--via", v]);
+            }
+            if opts.keep_replay {
+                cmd.arg("--keep-replay");
+            }
+            let mut child = cmd
+                .stdin(Stdio::null())
+                .stdout(Stdio::piped())
+                .stderr(log)
+                .spawn()
+                .with_context(|| format!("starting {}", exe.display()))?;
+            let stdout = child.stdout.take().context("the child's stdout")?;
+            let (t1, t2, i) = (tx.clone(), tx.clone(), c.index);
+            std::thread::spawn(move || {
+                for line in BufReader::new(stdout).lines().map_while(|l| l.ok()) {
+                    if let Some(n) = line.strip_prefix(PROGRESS).and_then(|r| r.trim().parse().ok()) {
+                        let _ = t1.send(Event::Progress(i, n));
+                    }
+                }
+            });
+            std::thread::spawn(move || {
+                let _ = t2.send(Event::Exited(i, child.wait()));
+            });
+            running += 1;
+        }
+        let Ok(ev) = rx.recv() else { break };
+        match ev {
+            Event::Progress(i, n) => {
+                done_units.insert(i, n);
+            }
+            Event::Exited(i, status) => {
+                running -= 1;
+                finished += 1;
+                let c = cells[i];
+                let ok = matches!(&status, Ok(s) if s.success());
+                if ok {
+                    done_units.insert(i, cell::units(&opts.spec, &c));
+                } else {
+                    let log = opts.layout.cell_dir(&c).join("log.txt");
+                    let why = match status {
+                        Ok(s) => s.to_string(),
+                        Err(e) => e.to_string(),
+                    };
+                    failed.push(format!(
+                        "cell {i} ({}) failed ({why}); {}:\n    {}",
+                        c.id(),
+                        log.display(),
+                        tail(&log, 5)
+                    ));
+                }
+                if !opts.quiet && bar.is_none() {
+                    eprintln!(
+                        "sweep: cell {i} ({}) {} — {finished}/{} done",
+                        c.id(),
+                        if ok { "finished" } else { "FAILED" },
+                        todo.len()
+                    );
+                }
+            }
+        }
+        let units: u64 = done_units.values().sum();
+        if let Some(b) = &bar {
+            b.set_position(units);
+            b.set_message(format!("{finished}/{} ({running} running, {} failed)", todo.len(), failed.len()));
+        } else if !opts.quiet && last_line.elapsed().as_secs() >= 30 {
+            eprintln!("sweep: {:.0}% of the work done", 100.0 * units as f64 / total.max(1) as f64);
+            last_line = std::time::Instant::now();
+        }
+    }
+    if let Some(b) = &bar {
+        b.finish_and_clear();
+    }
+    drop(server);
+    if !failed.is_empty() {
+        bail!(
+            "{} of {} cells failed (the others are kept; run the same command again to retry):\n  {}",
+            failed.len(),
+            todo.len(),
+            failed.join("\n  ")
+        );
+    }
+    Ok(todo.len())
+}
+
+/// Runs one cell in this process (`--cell I`).
+pub fn run_one(
+    spec: &SweepSpec,
+    layout: &Layout,
+    index: usize,
+    via: Option<&str>,
+    keep_replay: bool,
+    progress_lines: bool,
+    quiet: bool,
+) -> Result<CellResult> {
+    let cells = spec.cells();
+    let Some(c) = cells.get(index) else {
+        bail!(
+            "--cell {index}: this sweep has {} cells (0 to {}); see --list-cells",
+            cells.len(),
+            cells.len().saturating_sub(1)
+        );
+    };
+    write_spec(spec, layout)?;
+    let total = cell::units(spec, c);
+    let bar = (!quiet && !progress_lines && std::io::stderr().is_terminal())
+        .then(|| indicatif::ProgressBar::new(total).with_message(c.id()));
+    let b = bar.clone();
+    let progress: std::rc::Rc<dyn Fn(u64)> = std::rc::Rc::new(move |n| {
+        if progress_lines {
+            println!("{PROGRESS} {n}");
+        }
+        if let Some(b) = &b {
+            b.set_position(n);
+        }
+    });
+    let result = cell::run(spec, layout, c, via, keep_replay, progress)?;
+    if let Some(b) = bar {
+        b.finish_and_clear();
+    }
+    Ok(result)
+}

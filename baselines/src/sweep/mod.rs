@@ -1,0 +1,231 @@
+//! `sweep`: the paper's experiment over a grid of traffic densities × timeout penalties z
+//! (and the braking net), cell by cell (DESIGN §6, docs/sweeps.md).
+//!
+//! A sweep is a [`SweepSpec`]; it expands into [`Cell`]s in a fixed order. Each cell is one
+//! training run and its evaluation (or, per density, the rule-based baselines), self-contained
+//! in `OUT/cells/<id>/` and finished when its `cell.json` is written. Cells can therefore run in
+//! any order, in parallel, on other machines (`--cell I`), and be resumed; [`report`] merges
+//! whatever finished cells the spec names into the summary, the figures and `report.md`.
+
+pub mod cell;
+pub mod driver;
+pub mod plots;
+pub mod report;
+pub mod serve;
+
+use crate::config::DqnConfig;
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// The spec file a sweep writes into its output folder (and that `--spec` reads).
+pub const SPEC_FILE: &str = "sweep.toml";
+pub const CELLS_DIR: &str = "cells";
+pub const CELL_FILE: &str = "cell.json";
+
+/// What a sweep runs. Every field has the paper's value as its default.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SweepSpec {
+    /// Built-in scenario name or TOML path.
+    pub scenario: String,
+    /// `traffic.density` values, vehicles per second per lane.
+    pub densities: Vec<f64>,
+    /// Timeout rewards z of the margin reward (one Net M per value).
+    pub z: Vec<f64>,
+    /// Also train Net B (the braking reward) at every density.
+    pub braking: bool,
+    /// The shield's extra margins, m, over which go-when-safe is swept (the first is also the
+    /// margin of the random baseline).
+    pub margins: Vec<f64>,
+    /// go-when-safe's go acceleration, m/s².
+    pub go_accel: f64,
+    /// Training trials per net.
+    pub train_episodes: u64,
+    /// Evaluation trials per policy (seeds `eval_seed ..`, the same traffic for every policy).
+    pub eval_episodes: u64,
+    /// Training seed of every net.
+    pub seed: u64,
+    pub eval_seed: u64,
+    /// The DQN's hyper-parameters (the reference `baselines/dqn.toml` by default).
+    pub dqn: DqnConfig,
+}
+
+impl Default for SweepSpec {
+    fn default() -> Self {
+        Self {
+            scenario: "t-junction-left".into(),
+            densities: vec![0.05, 0.1, 0.2],
+            z: vec![-1.0, -5.0, -10.0],
+            braking: true,
+            margins: vec![0.0, 2.0, 4.0, 8.0],
+            go_accel: 1.5,
+            train_episodes: 20_000,
+            eval_episodes: 1000,
+            seed: 1,
+            eval_seed: 0,
+            dqn: DqnConfig::reference(),
+        }
+    }
+}
+
+/// What a cell does.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", tag = "kind")]
+pub enum CellKind {
+    /// Random inside the shield and go-when-safe over the margins: no training.
+    Baselines,
+    /// Net B: the braking reward.
+    NetB,
+    /// Net M: the margin reward with this timeout reward z.
+    NetM { z: f64 },
+}
+
+/// One unit of work: a density and what to run there.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Cell {
+    pub index: usize,
+    pub density: f64,
+    #[serde(flatten)]
+    pub kind: CellKind,
+}
+
+/// A number as a short, file-name-safe label: 0.1 → "0.1", −5 → "-5".
+pub fn num(x: f64) -> String {
+    format!("{x}")
+}
+
+impl Cell {
+    /// The policy label of a net (`net-b`, `net-m-5`); `None` for the baselines.
+    pub fn net(&self) -> Option<String> {
+        match self.kind {
+            CellKind::Baselines => None,
+            CellKind::NetB => Some("net-b".into()),
+            CellKind::NetM { z } => Some(format!("net-m{}", num(z))),
+        }
+    }
+
+    /// Stable name, also the cell's folder: `d0.1-net-m-5`, `d0.1-baselines`.
+    pub fn id(&self) -> String {
+        format!("d{}-{}", num(self.density), self.net().unwrap_or_else(|| "baselines".into()))
+    }
+}
+
+impl SweepSpec {
+    /// Loads a spec file; keys left out take the defaults.
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        Self::from_toml(&text).with_context(|| format!("in {}", path.display()))
+    }
+
+    pub fn from_toml(text: &str) -> Result<Self> {
+        let mut table: toml::Table = text.parse().context("not valid TOML")?;
+        // The DQN config is all-or-nothing (every key required): absent means the reference.
+        let dqn = match table.remove("dqn") {
+            Some(v) => DqnConfig::from_toml(&toml::to_string(&v)?)?,
+            None => DqnConfig::reference(),
+        };
+        let mut full = toml::Table::try_from(Self { dqn: dqn.clone(), ..Self::default() })?;
+        for (k, v) in table {
+            if !full.contains_key(&k) {
+                bail!("unknown key '{k}' (known: {})", full.keys().cloned().collect::<Vec<_>>().join(", "));
+            }
+            full.insert(k, v);
+        }
+        let text = toml::to_string(&full)?;
+        let de = toml::Deserializer::new(&text);
+        let spec: Self = serde_path_to_error::deserialize(de)
+            .map_err(|e| anyhow::anyhow!("{}: {}", e.path(), e.inner().message()))?;
+        spec.validate()?;
+        Ok(spec)
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).unwrap_or_default()
+    }
+
+    /// Every value in range, all problems at once.
+    pub fn validate(&self) -> Result<()> {
+        let mut bad = Vec::new();
+        if self.densities.is_empty() {
+            bad.push("densities: give at least one".to_string());
+        }
+        if let Some(d) = self.densities.iter().find(|d| !(d.is_finite() && **d > 0.0 && **d <= 1.0)) {
+            bad.push(format!("densities: {d} is outside (0, 1] vehicles/s per lane"));
+        }
+        if let Some(z) = self.z.iter().find(|z| !(z.is_finite() && **z <= 0.0)) {
+            bad.push(format!("z: {z} is not a timeout penalty (a finite number ≤ 0)"));
+        }
+        if self.margins.is_empty() {
+            bad.push("margins: give at least one".to_string());
+        }
+        if let Some(m) = self.margins.iter().find(|m| !(m.is_finite() && **m >= 0.0)) {
+            bad.push(format!("margins: {m} is not a margin in metres (≥ 0)"));
+        }
+        for (what, v) in [("densities", &self.densities), ("z", &self.z), ("margins", &self.margins)] {
+            let mut s: Vec<String> = v.iter().map(|x| num(*x)).collect();
+            s.sort();
+            if s.windows(2).any(|w| w[0] == w[1]) {
+                bad.push(format!("{what}: a value is given twice"));
+            }
+        }
+        if !(self.go_accel.is_finite() && self.go_accel > 0.0) {
+            bad.push(format!("go_accel: {} must be > 0", self.go_accel));
+        }
+        if self.train_episodes == 0 && (self.braking || !self.z.is_empty()) {
+            bad.push("train_episodes: must be ≥ 1 when there are nets to train".to_string());
+        }
+        if self.eval_episodes == 0 {
+            bad.push("eval_episodes: must be ≥ 1".to_string());
+        }
+        if bad.is_empty() {
+            Ok(())
+        } else {
+            bail!("invalid sweep:\n  {}", bad.join("\n  "))
+        }
+    }
+
+    /// The cells in their fixed order: per density, the baselines, Net B, then Net M per z.
+    pub fn cells(&self) -> Vec<Cell> {
+        let mut cells = Vec::new();
+        for &density in &self.densities {
+            let mut push = |kind| cells.push(Cell { index: cells.len(), density, kind });
+            push(CellKind::Baselines);
+            if self.braking {
+                push(CellKind::NetB);
+            }
+            for &z in &self.z {
+                push(CellKind::NetM { z });
+            }
+        }
+        cells
+    }
+
+    /// The nets' labels in order (`net-b`, `net-m-1`, …).
+    pub fn nets(&self) -> Vec<String> {
+        let mut v = Vec::new();
+        if self.braking {
+            v.push("net-b".to_string());
+        }
+        v.extend(self.z.iter().map(|z| format!("net-m{}", num(*z))));
+        v
+    }
+}
+
+/// Where a sweep's files go.
+#[derive(Debug, Clone)]
+pub struct Layout {
+    pub out: PathBuf,
+}
+
+impl Layout {
+    pub fn cell_dir(&self, cell: &Cell) -> PathBuf {
+        self.out.join(CELLS_DIR).join(cell.id())
+    }
+    pub fn spec_file(&self) -> PathBuf {
+        self.out.join(SPEC_FILE)
+    }
+    pub fn figures(&self) -> PathBuf {
+        self.out.join("figures")
+    }
+}

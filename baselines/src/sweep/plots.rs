@@ -1,0 +1,513 @@
+//! The sweep's figures (PNG, plotters): the paper's set, (a)–(e), and (f), every metric against
+//! density, which the paper lacks.
+
+use super::report::{Loaded, Trial};
+use super::{num, CellKind, SweepSpec};
+use anyhow::{anyhow, bail, Context, Result};
+use junction::sim::Outcome;
+use plotters::prelude::*;
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+type R = std::result::Result<(), Box<dyn std::error::Error>>;
+
+/// A written figure and what the report says about it.
+pub struct Figure {
+    pub path: PathBuf,
+    pub title: String,
+    pub caption: String,
+}
+
+const FONT: &str = "sans-serif";
+const DARK_RED: RGBColor = RGBColor(139, 0, 0);
+const PALETTE: [RGBColor; 8] = [
+    RGBColor(31, 119, 180),
+    RGBColor(255, 127, 14),
+    RGBColor(44, 160, 44),
+    RGBColor(214, 39, 40),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(23, 190, 207),
+];
+
+/// Font files tried in order (`$JUNCTION_FONT` first): plotters draws text with ab_glyph from a
+/// TrueType file, and DejaVu Sans is on most Linux machines (Debian: fonts-dejavu-core).
+const FONT_FILES: [&str; 6] = [
+    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/TTF/DejaVuSans.ttf",
+    "/usr/share/fonts/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/truetype/liberation/LiberationSans-Regular.ttf",
+    "/usr/share/fonts/liberation-sans/LiberationSans-Regular.ttf",
+    "/Library/Fonts/Arial.ttf",
+];
+
+fn register_font() -> Result<()> {
+    static DONE: OnceLock<std::result::Result<(), String>> = OnceLock::new();
+    DONE.get_or_init(|| {
+        let mut tried = Vec::new();
+        let candidates =
+            std::env::var("JUNCTION_FONT").into_iter().chain(FONT_FILES.iter().map(|s| s.to_string()));
+        for path in candidates {
+            if let Ok(bytes) = std::fs::read(&path) {
+                let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+                if plotters::style::register_font(FONT, FontStyle::Normal, bytes).is_ok() {
+                    return Ok(());
+                }
+            }
+            tried.push(path);
+        }
+        Err(format!(
+            "the figures need a TrueType font and none was found (tried {}); install one \
+             (Debian: apt-get install fonts-dejavu-core) or set JUNCTION_FONT=/path/to/font.ttf",
+            tried.join(", ")
+        ))
+    })
+    .clone()
+    .map_err(|e| anyhow!(e))
+}
+
+/// The policies of one density in plotting order: random, go-when-safe at the first margin,
+/// then the nets; with their evaluation trials.
+fn policies<'a>(spec: &SweepSpec, cells: &'a [Loaded], density: f64) -> Vec<(String, &'a [Trial])> {
+    let mut v = Vec::new();
+    for l in cells.iter().filter(|l| l.result.cell.density == density) {
+        for (r, trials) in l.result.results.iter().zip(&l.eval) {
+            let first_margin = r.margin == spec.margins[0];
+            let label = match r.policy.as_str() {
+                "random" => format!("random m={}", num(r.margin)),
+                "go-when-safe" if first_margin => format!("go-when-safe m={}", num(r.margin)),
+                "go-when-safe" => continue,
+                net => net.to_string(),
+            };
+            v.push((label, trials.as_slice()));
+        }
+    }
+    v
+}
+
+fn went(t: &[Trial]) -> Vec<f64> {
+    t.iter().filter(|t| t.outcome != Outcome::Timeout).map(|t| t.min_gap).collect()
+}
+
+fn mean(v: &[f64]) -> f64 {
+    if v.is_empty() {
+        0.0
+    } else {
+        v.iter().sum::<f64>() / v.len() as f64
+    }
+}
+
+fn quantile(v: &[f64], q: f64) -> f64 {
+    if v.is_empty() {
+        return 0.0;
+    }
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    let pos = q * (s.len() - 1) as f64;
+    let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
+    s[lo] + (s[hi] - s[lo]) * (pos - lo as f64)
+}
+
+/// Writes every figure into `dir`.
+pub fn all(spec: &SweepSpec, cells: &[Loaded], dir: &Path) -> Result<Vec<Figure>> {
+    register_font()?;
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let mut figs = Vec::new();
+    let mut add = |name: &str, title: &str, caption: String, draw: &dyn Fn(&Path) -> R| -> Result<()> {
+        let path = dir.join(name);
+        draw(&path).map_err(|e| anyhow!("drawing {}: {e}", path.display()))?;
+        figs.push(Figure { path, title: title.into(), caption });
+        Ok(())
+    };
+    let nets: Vec<&Loaded> = cells.iter().filter(|l| l.result.cell.kind != CellKind::Baselines).collect();
+    if !nets.is_empty() {
+        add(
+            "a_training.png",
+            "(a) Minimum gap of every training trial",
+            "One dot per training trial (the first agent's minimum footprint gap, m); timeouts drawn at −1 in \
+             black; dark red: the mean gap over the last 200 trials that went (a timeout has no gap). Rows: \
+             densities; columns: nets."
+                .into(),
+            &|p| training(spec, &nets, p),
+        )?;
+    }
+    add(
+        "b_min_gap.png",
+        "(b) Minimum gap per policy",
+        "Bars: mean minimum gap d of the evaluation trials that went; whiskers: the 25th–75th percentiles. \
+         One panel per density."
+            .into(),
+        &|p| per_policy(spec, cells, p, Metric::Gap),
+    )?;
+    add(
+        "c_braking.png",
+        "(c) Braking time steps per policy",
+        "Bars: mean traffic vehicle-steps with the brake light on per evaluation trial; whiskers: ±1.96 \
+         standard errors. One panel per density."
+            .into(),
+        &|p| per_policy(spec, cells, p, Metric::Braking),
+    )?;
+    if !nets.is_empty() {
+        add(
+            "d_histograms.png",
+            "(d) Minimum gaps before and after training",
+            format!(
+                "Fraction of trials per 2 m bin of minimum gap; the bar at −2 counts timeouts. Grey: the first {} \
+                 training trials (ε near 1, before learning); colour: the trained net's {} greedy evaluation \
+                 trials. Rows: densities; columns: nets.",
+                before_window(spec),
+                spec.eval_episodes
+            ),
+            &|p| histograms(spec, &nets, p),
+        )?;
+    }
+    add(
+        "e_margins.png",
+        "(e) Learned nets against go-when-safe over a sweep of margins",
+        format!(
+            "Timeouts (% of evaluation trials) against the mean minimum gap d: go-when-safe with the shield's \
+             margin widened over {} m (line), random inside the shield, and each net. Up and left is worse. \
+             One panel per density.",
+            spec.margins.iter().map(|m| num(*m)).collect::<Vec<_>>().join(", ")
+        ),
+        &|p| margins(spec, cells, p),
+    )?;
+    add(
+        "f_density.png",
+        "(f) Every metric against traffic density",
+        "Each policy's evaluation metrics against the density (vehicles per second per lane).".into(),
+        &|p| density(spec, cells, p),
+    )?;
+    Ok(figs)
+}
+
+fn before_window(spec: &SweepSpec) -> u64 {
+    (spec.train_episodes / 10).clamp(1, 1000)
+}
+
+fn panel_title(l: &Loaded) -> String {
+    format!("{} at density {}", l.result.cell.net().unwrap_or_default(), num(l.result.cell.density))
+}
+
+/// Rows = densities, columns = nets.
+fn grid(spec: &SweepSpec, nets: &[&Loaded]) -> (usize, usize) {
+    let rows = spec.densities.len();
+    (rows, nets.len().div_ceil(rows.max(1)).max(1))
+}
+
+fn training(spec: &SweepSpec, nets: &[&Loaded], path: &Path) -> R {
+    let (rows, cols) = grid(spec, nets);
+    let root = BitMapBackend::new(path, (420 * cols as u32, 280 * rows as u32)).into_drawing_area();
+    root.fill(&WHITE)?;
+    for (area, l) in root.split_evenly((rows, cols)).iter().zip(nets) {
+        let n = l.train.len().max(1) as f64;
+        let mut chart = ChartBuilder::on(area)
+            .caption(panel_title(l), (FONT, 15))
+            .margin(8)
+            .x_label_area_size(32)
+            .y_label_area_size(40)
+            .build_cartesian_2d(0.0..n, -2.0..52.0)?;
+        chart
+            .configure_mesh()
+            .x_desc("training trial")
+            .y_desc("min gap (m)")
+            .light_line_style(WHITE)
+            .draw()?;
+        let pts = l.train.iter().enumerate().filter(|(_, t)| t.outcome != Outcome::Timeout);
+        chart.draw_series(pts.map(|(i, t)| {
+            let c = if t.outcome == Outcome::Collision { RED } else { PALETTE[0] };
+            Circle::new((i as f64, t.min_gap), 1, c.mix(0.5).filled())
+        }))?;
+        let timeouts = l.train.iter().enumerate().filter(|(_, t)| t.outcome == Outcome::Timeout);
+        chart.draw_series(timeouts.map(|(i, _)| Circle::new((i as f64, -1.0), 1, BLACK.filled())))?;
+        // Mean gap of the trials that went among the last 200.
+        let mut ma = Vec::new();
+        let (mut sum, mut cnt) = (0.0, 0usize);
+        for (i, t) in l.train.iter().enumerate() {
+            if t.outcome != Outcome::Timeout {
+                sum += t.min_gap;
+                cnt += 1;
+            }
+            if i >= 200 {
+                let old = &l.train[i - 200];
+                if old.outcome != Outcome::Timeout {
+                    sum -= old.min_gap;
+                    cnt -= 1;
+                }
+            }
+            if cnt > 0 {
+                ma.push((i as f64, sum / cnt as f64));
+            }
+        }
+        chart.draw_series(LineSeries::new(ma, DARK_RED.stroke_width(2)))?;
+    }
+    root.present()?;
+    Ok(())
+}
+
+#[derive(Clone, Copy)]
+enum Metric {
+    Gap,
+    Braking,
+}
+
+fn per_policy(spec: &SweepSpec, cells: &[Loaded], path: &Path, metric: Metric) -> R {
+    let cols = spec.densities.len();
+    let n_pol = policies(spec, cells, spec.densities[0]).len();
+    let root = BitMapBackend::new(path, (440 * cols as u32, 120 + 34 * n_pol as u32)).into_drawing_area();
+    root.fill(&WHITE)?;
+    for (area, &d) in root.split_evenly((1, cols)).iter().zip(&spec.densities) {
+        let pols = policies(spec, cells, d);
+        // (label, bar, whisker low, whisker high)
+        let bars: Vec<(String, f64, f64, f64)> = pols
+            .iter()
+            .map(|(label, t)| match metric {
+                Metric::Gap => {
+                    let g = went(t);
+                    (label.clone(), mean(&g), quantile(&g, 0.25), quantile(&g, 0.75))
+                }
+                Metric::Braking => {
+                    let b: Vec<f64> = t.iter().map(|t| t.braking_steps).collect();
+                    let m = mean(&b);
+                    let var = b.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (b.len().max(2) - 1) as f64;
+                    let se = (var / b.len().max(1) as f64).sqrt();
+                    (label.clone(), m, (m - 1.96 * se).max(0.0), m + 1.96 * se)
+                }
+            })
+            .collect();
+        let xmax = bars.iter().map(|b| b.3.max(b.1)).fold(1.0, f64::max) * 1.1;
+        let k = bars.len();
+        let labels: Vec<String> = bars.iter().map(|b| b.0.clone()).collect();
+        let mut chart = ChartBuilder::on(area)
+            .caption(format!("density {}", num(d)), (FONT, 15))
+            .margin(8)
+            .x_label_area_size(32)
+            .y_label_area_size(130)
+            .build_cartesian_2d(0.0..xmax, -0.5..(k as f64 - 0.5))?;
+        chart
+            .configure_mesh()
+            .y_labels(k)
+            .y_label_formatter(&|y| {
+                let i = y.round();
+                if (y - i).abs() < 1e-6 && i >= 0.0 && (i as usize) < labels.len() {
+                    labels[i as usize].clone()
+                } else {
+                    String::new()
+                }
+            })
+            .x_desc(match metric {
+                Metric::Gap => "min gap d (m)",
+                Metric::Braking => "braking vehicle-steps per trial",
+            })
+            .light_line_style(WHITE)
+            .draw()?;
+        for (i, b) in bars.iter().enumerate() {
+            let y = i as f64;
+            let c = PALETTE[i % PALETTE.len()];
+            chart.draw_series(std::iter::once(Rectangle::new(
+                [(0.0, y - 0.35), (b.1, y + 0.35)],
+                c.filled(),
+            )))?;
+            chart.draw_series(std::iter::once(PathElement::new(
+                vec![(b.2, y), (b.3, y)],
+                BLACK.stroke_width(2),
+            )))?;
+        }
+    }
+    root.present()?;
+    Ok(())
+}
+
+fn histograms(spec: &SweepSpec, nets: &[&Loaded], path: &Path) -> R {
+    let (rows, cols) = grid(spec, nets);
+    let root = BitMapBackend::new(path, (420 * cols as u32, 280 * rows as u32)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let window = before_window(spec) as usize;
+    // Bin 0: timeouts, drawn at [−3, −1]; then 2 m bins over [0, 50].
+    let bins = |t: &[Trial]| -> Vec<f64> {
+        let mut h = vec![0.0; 26];
+        for x in t {
+            let b = if x.outcome == Outcome::Timeout { 0 } else { 1 + ((x.min_gap / 2.0) as usize).min(24) };
+            h[b] += 1.0;
+        }
+        let n = t.len().max(1) as f64;
+        h.iter().map(|c| c / n).collect()
+    };
+    let x0 = |b: usize| if b == 0 { -3.0 } else { 2.0 * (b - 1) as f64 };
+    for (i, (area, l)) in root.split_evenly((rows, cols)).iter().zip(nets).enumerate() {
+        let before = bins(&l.train[..window.min(l.train.len())]);
+        let after = bins(l.eval.first().map(|v| v.as_slice()).unwrap_or(&[]));
+        let ymax = before.iter().chain(&after).fold(0.05, |a, &b| f64::max(a, b)) * 1.1;
+        let mut chart = ChartBuilder::on(area)
+            .caption(panel_title(l), (FONT, 15))
+            .margin(8)
+            .x_label_area_size(32)
+            .y_label_area_size(44)
+            .build_cartesian_2d(-4.0..51.0, 0.0..ymax)?;
+        chart
+            .configure_mesh()
+            .x_desc("min gap (m); timeouts at −2")
+            .y_desc("fraction of trials")
+            .light_line_style(WHITE)
+            .draw()?;
+        let c = PALETTE[i % PALETTE.len()];
+        chart
+            .draw_series(before.iter().enumerate().map(|(b, &f)| {
+                Rectangle::new([(x0(b), 0.0), (x0(b) + 2.0, f)], RGBColor(160, 160, 160).mix(0.7).filled())
+            }))?
+            .label("before")
+            .legend(|(x, y)| Rectangle::new([(x, y - 4), (x + 12, y + 4)], RGBColor(160, 160, 160).filled()));
+        chart
+            .draw_series(
+                after.iter().enumerate().map(|(b, &f)| {
+                    Rectangle::new([(x0(b) + 0.3, 0.0), (x0(b) + 1.7, f)], c.mix(0.8).filled())
+                }),
+            )?
+            .label("after")
+            .legend(move |(x, y)| Rectangle::new([(x, y - 4), (x + 12, y + 4)], c.filled()));
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .label_font((FONT, 12))
+            .draw()?;
+    }
+    root.present()?;
+    Ok(())
+}
+
+fn margins(spec: &SweepSpec, cells: &[Loaded], path: &Path) -> R {
+    let cols = spec.densities.len();
+    let root = BitMapBackend::new(path, (460 * cols as u32, 360)).into_drawing_area();
+    root.fill(&WHITE)?;
+    for (area, &d) in root.split_evenly((1, cols)).iter().zip(&spec.densities) {
+        // (label, mean d, timeout %, is go-when-safe)
+        let mut pts: Vec<(String, f64, f64, bool)> = Vec::new();
+        for l in cells.iter().filter(|l| l.result.cell.density == d) {
+            for r in &l.result.results {
+                let s = &r.summary;
+                let t = 100.0 * s.timeouts as f64 / s.episodes.max(1) as f64;
+                let gws = r.policy == "go-when-safe";
+                let label = if gws { format!("m={}", num(r.margin)) } else { r.policy.clone() };
+                pts.push((label, s.mean_min_distance, t, gws));
+            }
+        }
+        let (xmin, xmax) = pts.iter().fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.1), b.max(p.1)));
+        let ymax = pts.iter().map(|p| p.2).fold(1.0, f64::max) * 1.2;
+        let pad = ((xmax - xmin) * 0.15).max(1.0);
+        let mut chart = ChartBuilder::on(area)
+            .caption(format!("density {}", num(d)), (FONT, 15))
+            .margin(10)
+            .x_label_area_size(32)
+            .y_label_area_size(44)
+            .build_cartesian_2d((xmin - pad)..(xmax + pad), -0.05 * ymax..ymax)?;
+        chart
+            .configure_mesh()
+            .x_desc("mean min gap d (m)")
+            .y_desc("timeouts (%)")
+            .light_line_style(WHITE)
+            .draw()?;
+        let line: Vec<(f64, f64)> = pts.iter().filter(|p| p.3).map(|p| (p.1, p.2)).collect();
+        chart
+            .draw_series(LineSeries::new(line.clone(), BLACK.stroke_width(1)))?
+            .label("go-when-safe over margins")
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 14, y)], BLACK));
+        chart.draw_series(line.iter().map(|&p| Circle::new(p, 3, BLACK.filled())))?;
+        for (i, p) in pts.iter().filter(|p| !p.3).enumerate() {
+            let c = PALETTE[(i + 1) % PALETTE.len()];
+            chart
+                .draw_series(std::iter::once(TriangleMarker::new((p.1, p.2), 6, c.filled())))?
+                .label(p.0.clone())
+                .legend(move |(x, y)| TriangleMarker::new((x + 6, y), 5, c.filled()));
+        }
+        // Margin labels above their points, alternating height so that neighbours do not overlap.
+        chart.draw_series(pts.iter().filter(|p| p.3).enumerate().map(|(i, p)| {
+            EmptyElement::at((p.1, p.2))
+                + Text::new(p.0.clone(), (-8, if i % 2 == 0 { -16 } else { -28 }), (FONT, 11).into_font())
+        }))?;
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperLeft)
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .label_font((FONT, 11))
+            .draw()?;
+    }
+    root.present()?;
+    Ok(())
+}
+
+fn density(spec: &SweepSpec, cells: &[Loaded], path: &Path) -> R {
+    // Series: one per policy label (go-when-safe at the first margin only).
+    let labels: Vec<String> = policies(spec, cells, spec.densities[0]).into_iter().map(|p| p.0).collect();
+    type Get = fn(&[Trial], &junction::sim::Summary) -> f64;
+    let metrics: [(&str, Get); 6] = [
+        ("mean min gap d (m)", |_, s| s.mean_min_distance),
+        ("mean braking vehicle-steps", |_, s| s.mean_braking_steps),
+        ("timeouts (%)", |_, s| 100.0 * s.timeouts as f64 / s.episodes.max(1) as f64),
+        ("successes (%)", |_, s| 100.0 * s.successes as f64 / s.episodes.max(1) as f64),
+        ("collisions", |_, s| s.collisions as f64),
+        ("mean decision steps", |_, s| s.mean_decision_steps),
+    ];
+    let root = BitMapBackend::new(path, (1320, 700)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let (dmin, dmax) = spec.densities.iter().fold((f64::MAX, f64::MIN), |(a, b), &d| (a.min(d), b.max(d)));
+    let pad = ((dmax - dmin) * 0.08).max(0.01);
+    for (k, (area, (title, get))) in root.split_evenly((2, 3)).iter().zip(metrics).enumerate() {
+        let mut series: Vec<(String, Vec<(f64, f64)>)> =
+            labels.iter().map(|l| (l.clone(), Vec::new())).collect();
+        for &d in &spec.densities {
+            for l in cells.iter().filter(|l| l.result.cell.density == d) {
+                for (r, t) in l.result.results.iter().zip(&l.eval) {
+                    let label = match r.policy.as_str() {
+                        "random" => format!("random m={}", num(r.margin)),
+                        "go-when-safe" => format!("go-when-safe m={}", num(r.margin)),
+                        net => net.to_string(),
+                    };
+                    if let Some(s) = series.iter_mut().find(|s| s.0 == label) {
+                        s.1.push((d, get(t, &r.summary)));
+                    }
+                }
+            }
+        }
+        let ymax = series.iter().flat_map(|s| s.1.iter().map(|p| p.1)).fold(1.0, f64::max) * 1.15;
+        let mut chart = ChartBuilder::on(area)
+            .caption(title, (FONT, 15))
+            .margin(10)
+            .x_label_area_size(32)
+            .y_label_area_size(44)
+            .build_cartesian_2d((dmin - pad)..(dmax + pad), 0.0..ymax)?;
+        chart.configure_mesh().x_desc("density (vehicles/s per lane)").light_line_style(WHITE).draw()?;
+        for (i, (label, pts)) in series.into_iter().enumerate() {
+            let c = PALETTE[i % PALETTE.len()];
+            chart
+                .draw_series(LineSeries::new(pts.clone(), c.stroke_width(2)))?
+                .label(label)
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 14, y)], c.stroke_width(2)));
+            chart.draw_series(pts.into_iter().map(|p| Circle::new(p, 3, c.filled())))?;
+        }
+        // One legend, in the collisions panel (there should be none to hide).
+        if k == 4 {
+            chart
+                .configure_series_labels()
+                .position(SeriesLabelPosition::UpperRight)
+                .background_style(WHITE.mix(0.85))
+                .border_style(BLACK)
+                .label_font((FONT, 12))
+                .draw()?;
+        }
+    }
+    root.present()?;
+    Ok(())
+}
+
+/// Checks a PNG's signature and size (the tests' check that a figure was drawn).
+pub fn png_size(path: &Path) -> Result<(u32, u32)> {
+    let b = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    if b.len() < 24 || &b[..8] != b"\x89PNG\r\n\x1a\n" {
+        bail!("{} is not a PNG", path.display());
+    }
+    let be = |i: usize| u32::from_be_bytes([b[i], b[i + 1], b[i + 2], b[i + 3]]);
+    Ok((be(16), be(20)))
+}
