@@ -2,10 +2,11 @@
 
     .venv/bin/python bench/transport.py [--seconds 3] [--envs 1,16,64,256] [--set K=V] [--json]
 
-Starts `junction serve` and `junction echo` on free loopback ports, steps each batch size with
-uniformly random offered actions for a few seconds, then times echo replies of exactly the
-measured step-reply size. Prints a table (median and p99 latency, env-steps/s, ratio to the echo)
-and, with --json, one JSON object on the last line.
+Starts `junction serve` and `junction echo` on free loopback ports and steps each batch size with
+uniformly random offered actions for a few seconds. Each timed step is followed by a timed echo
+of exactly that reply's size, and by the same step through the `junction_gym` client on a second
+handle, so all three see the same machine load. Prints a table (median and p99 latency,
+env-steps/s, ratios to the echo) and, with --json, one JSON object on the last line.
 """
 
 from __future__ import annotations
@@ -21,6 +22,8 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import zmq
+
+from junction_gym.client import Client
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = ROOT / "target" / "release" / "junction"
@@ -64,8 +67,20 @@ def wait_ready(conn: Conn, cmd: dict[str, object]) -> None:
     raise RuntimeError("server did not answer")
 
 
+def offered(mask: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Uniform over the offered actions, vectorised: argmax of random keys on offered slots."""
+    keys = rng.random(mask.shape) * mask
+    return keys.argmax(axis=1)
+
+
 def bench_steps(
-    conn: Conn, n: int, seconds: float, rng: np.random.Generator, overrides: dict[str, object]
+    conn: Conn,
+    echo: Conn,
+    client: Client,
+    n: int,
+    seconds: float,
+    rng: np.random.Generator,
+    overrides: dict[str, object],
 ) -> dict[str, float]:
     made = conn.call(
         {
@@ -78,14 +93,16 @@ def bench_steps(
     )
     handle = made["handle"]
     reply = conn.call({"cmd": "reset", "handle": handle})
+    other = client.make("t-junction-left", overrides=overrides, num_envs=n, seed=1).handle
+    batch = client.reset(other)
     lat: list[float] = []
+    echo_lat: list[float] = []
+    client_lat: list[float] = []
     sizes: list[int] = []
     t_end = time.perf_counter() + seconds
     while time.perf_counter() < t_end:
         mask = np.frombuffer(reply["mask"], dtype=np.uint8).reshape(reply["mask_shape"])[:, 0, :]
-        # Uniform over the offered actions, vectorised: argmax of random keys on offered slots.
-        keys = rng.random(mask.shape) * mask
-        actions = keys.argmax(axis=1).astype("<i4").tobytes()
+        actions = offered(mask, rng).astype("<i4").tobytes()
         req = msgpack.packb(
             {"cmd": "step", "handle": handle, "actions": actions}, use_bin_type=True
         )
@@ -95,28 +112,36 @@ def bench_steps(
         np.frombuffer(reply["obs"], dtype="<f4")  # what a client does with it: a view
         lat.append(time.perf_counter() - t0)
         sizes.append(len(raw))
+        # The transport's floor for exactly this reply size, under the same load.
+        ereq = msgpack.packb({"cmd": "echo", "size": len(raw)}, use_bin_type=True)
+        t0 = time.perf_counter()
+        msgpack.unpackb(echo.call_raw(ereq), raw=False)
+        echo_lat.append(time.perf_counter() - t0)
+        # The same step through junction_gym's client (its Batch: numpy views, infos).
+        acts = offered(batch.mask[:, 0, :], rng)[:, None]
+        t0 = time.perf_counter()
+        batch = client.step(other, acts)
+        client_lat.append(time.perf_counter() - t0)
     conn.call({"cmd": "close", "handle": handle})
-    arr = np.array(lat)
+    client.close_handle(other)
+    arr, echo_arr, client_arr = np.array(lat), np.array(echo_lat), np.array(client_lat)
+    median = float(np.median(arr) * 1e6)
+    echo_median = float(np.median(echo_arr) * 1e6)
+    client_median = float(np.median(client_arr) * 1e6)
     return {
         "envs": n,
         "requests": len(lat),
         "reply_bytes": float(np.median(sizes)),
-        "median_us": float(np.median(arr) * 1e6),
+        "median_us": median,
         "p99_us": float(np.percentile(arr, 99) * 1e6),
         "env_steps_per_second": n * len(lat) / float(arr.sum()),
+        "echo_median_us": echo_median,
+        "echo_p99_us": float(np.percentile(echo_arr, 99) * 1e6),
+        "ratio_to_echo": median / echo_median,
+        "client_median_us": client_median,
+        "client_ratio_to_echo": client_median / echo_median,
+        "client_env_steps_per_second": n * len(client_lat) / float(client_arr.sum()),
     }
-
-
-def bench_echo(conn: Conn, size: int, count: int) -> dict[str, float]:
-    req = msgpack.packb({"cmd": "echo", "size": size}, use_bin_type=True)
-    lat = []
-    for _ in range(count):
-        t0 = time.perf_counter()
-        raw = conn.call_raw(req)
-        msgpack.unpackb(raw, raw=False)
-        lat.append(time.perf_counter() - t0)
-    arr = np.array(lat)
-    return {"median_us": float(np.median(arr) * 1e6), "p99_us": float(np.percentile(arr, 99) * 1e6)}
 
 
 def main() -> None:
@@ -151,14 +176,11 @@ def main() -> None:
         srv, ech = Conn(f"tcp://127.0.0.1:{sp}"), Conn(f"tcp://127.0.0.1:{ep}")
         wait_ready(srv, {"cmd": "hello"})
         wait_ready(ech, {"cmd": "echo", "size": 1})
+        client = Client(f"tcp://127.0.0.1:{sp}", timeout=60.0)
         rng = np.random.default_rng(0)
         for n in sizes:
-            s = bench_steps(srv, n, args.seconds, rng, overrides)
-            e = bench_echo(ech, int(s["reply_bytes"]), max(200, min(int(s["requests"]), 5000)))
-            s["echo_median_us"] = e["median_us"]
-            s["echo_p99_us"] = e["p99_us"]
-            s["ratio_to_echo"] = s["median_us"] / e["median_us"]
-            rows.append(s)
+            rows.append(bench_steps(srv, ech, client, n, args.seconds, rng, overrides))
+        client.close()
     finally:
         for p in (serve, echo):
             p.terminate()
@@ -172,6 +194,9 @@ def main() -> None:
         ("echo p99", "echo_p99_us", 9, ".1f"),
         ("ratio", "ratio_to_echo", 6, ".2f"),
         ("env-steps/s", "env_steps_per_second", 12, ".0f"),
+        ("gym med", "client_median_us", 9, ".1f"),
+        ("ratio", "client_ratio_to_echo", 6, ".2f"),
+        ("gym steps/s", "client_env_steps_per_second", 12, ".0f"),
     ]
     print(" ".join(f"{title:>{w}}" for title, _, w, _ in cols))
     for r in rows:

@@ -124,10 +124,34 @@ impl Env {
         let base = Arc::new(scenario);
         let road = Arc::new(Road::build(&base));
         let shield = Arc::new(ShieldPlan::new(&base, &road));
+        let spec = Arc::new(spec::build(&base, &road.lanes.iter().map(|l| l.name).collect::<Vec<_>>()));
+        Ok(Self::from_parts(base, road, shield, spec))
+    }
+
+    /// Another env of the same scenario, in its initial state (reset it before use), sharing the
+    /// read-only parts: the road, the shield's precomputed go plans and the spec. A server
+    /// handle of many envs holds those once (they are most of an env's memory).
+    pub fn replica(&self) -> Self {
+        if Arc::ptr_eq(&self.world.scenario, &self.base) {
+            Self::from_parts(
+                self.base.clone(),
+                self.world.road.clone(),
+                self.shield.clone(),
+                self.spec.clone(),
+            )
+        } else {
+            // Rebuilt by per-episode options: the shared parts are of another scenario.
+            let road = Arc::new(Road::build(&self.base));
+            let shield = Arc::new(ShieldPlan::new(&self.base, &road));
+            Self::from_parts(self.base.clone(), road, shield, self.spec.clone())
+        }
+    }
+
+    fn from_parts(base: Arc<Scenario>, road: Arc<Road>, shield: Arc<ShieldPlan>, spec: Arc<EnvSpec>) -> Self {
         let world = World::new(base.clone(), road, 0);
         let mut env = Self {
             sensors: (0..base.ego.len()).map(|i| Sensor::new(&world, i as u16)).collect(),
-            spec: Arc::new(spec::build(&base, &world.road.lanes.iter().map(|l| l.name).collect::<Vec<_>>())),
+            spec,
             grid: Grid { lanes: 0, bins: 0, range: 0.0, speed_limit: 0.0 },
             world,
             shield,
@@ -143,7 +167,7 @@ impl Env {
             base,
         };
         env.size_buffers();
-        Ok(env)
+        env
     }
 
     fn size_buffers(&mut self) {

@@ -38,7 +38,10 @@ impl Track {
 }
 
 /// The ego's sensor and tracker. Tracks are kept in (lane, vehicle) order, which is the order
-/// of vehicles on their lanes, so each step is a merge of two sorted lists without allocation.
+/// of vehicles on their lanes, so each step is a merge of two sorted lists without allocation:
+/// the new list is written after the old one in the same buffer, which then drops the old part.
+/// One buffer, not two, because a server holds thousands of sensors and each allocation costs
+/// resident pages beyond its used part.
 #[derive(Debug, Clone)]
 pub struct Sensor {
     model: CvModel,
@@ -46,7 +49,6 @@ pub struct Sensor {
     noise: f64,
     initial_speed_std: f64,
     pub tracks: Vec<Track>,
-    spare: Vec<Track>,
     /// Whose sensor this is: each ego's detections have their own noise.
     ego: u16,
 }
@@ -67,14 +69,20 @@ fn normal_pair(seed: u64, ego: u16, vehicle: u32, step: u64) -> (f64, f64) {
 impl Sensor {
     pub fn new(world: &World, ego: u16) -> Self {
         let s = &world.scenario.sensing;
-        let cap = world.lanes.iter().map(|l| l.vehicles.capacity()).sum::<usize>();
+        // Room for every vehicle that fits, nearly bumper to bumper, in the sensed stretch of each
+        // lane (±range): tracks never outgrow it in practice, and a handle of many envs does not
+        // hold a whole jammed road's worth per env (a Vec would still grow, once, if they did).
+        let t = &world.scenario.traffic;
+        let spacing = t.length + t.idm.min_gap / 2.0;
+        let in_range = ((2.0 * s.range + t.length) / spacing).ceil() as usize + 1;
+        let cap = world.lanes.iter().map(|l| l.vehicles.capacity().min(in_range)).sum::<usize>();
         Self {
             model: CvModel::new(world.params.dt, s.process_noise, s.position_noise),
             range: s.range,
             noise: s.position_noise,
             initial_speed_std: s.initial_speed_std,
-            tracks: Vec::with_capacity(cap),
-            spare: Vec::with_capacity(cap),
+            // The old list and the new one side by side during `observe`.
+            tracks: Vec::with_capacity(2 * cap),
             ego,
         }
     }
@@ -86,7 +94,7 @@ impl Sensor {
     /// Detects every vehicle in range and updates, creates or drops tracks.
     pub fn observe(&mut self, world: &World) {
         let length = world.scenario.traffic.length;
-        self.spare.clear();
+        let n_old = self.tracks.len();
         let mut old = 0;
         for (lane, traffic) in world.road.lanes.iter().zip(&world.lanes) {
             for v in &traffic.vehicles {
@@ -95,38 +103,37 @@ impl Sensor {
                     continue;
                 }
                 let key = (lane.id, v.id);
-                while old < self.tracks.len() && (self.tracks[old].lane, self.tracks[old].vehicle) < key {
+                while old < n_old && (self.tracks[old].lane, self.tracks[old].vehicle) < key {
                     old += 1; // its vehicle left the range: dropped
                 }
                 let truth = lane.start + lane.dir.scale(centre);
                 let (nx, ny) = normal_pair(world.seed, self.ego, v.id.0, world.step);
                 let z = Vector2::new(truth.x + self.noise * nx, truth.y + self.noise * ny);
-                let track =
-                    if old < self.tracks.len() && (self.tracks[old].lane, self.tracks[old].vehicle) == key {
-                        let mut t = self.tracks[old];
-                        old += 1;
-                        t.filter.predict(&self.model);
-                        t.filter.update(&self.model, z);
-                        t.age += 1;
-                        t
-                    } else {
-                        // Prior: moving along the lane at its speed limit.
-                        let v_prior = lane.dir.scale(lane.speed_limit);
-                        Track {
-                            lane: lane.id,
-                            vehicle: v.id,
-                            filter: Kalman::start(
-                                &self.model,
-                                z,
-                                Vector2::new(v_prior.x, v_prior.y),
-                                self.initial_speed_std,
-                            ),
-                            age: 0,
-                        }
-                    };
-                self.spare.push(track);
+                let track = if old < n_old && (self.tracks[old].lane, self.tracks[old].vehicle) == key {
+                    let mut t = self.tracks[old];
+                    old += 1;
+                    t.filter.predict(&self.model);
+                    t.filter.update(&self.model, z);
+                    t.age += 1;
+                    t
+                } else {
+                    // Prior: moving along the lane at its speed limit.
+                    let v_prior = lane.dir.scale(lane.speed_limit);
+                    Track {
+                        lane: lane.id,
+                        vehicle: v.id,
+                        filter: Kalman::start(
+                            &self.model,
+                            z,
+                            Vector2::new(v_prior.x, v_prior.y),
+                            self.initial_speed_std,
+                        ),
+                        age: 0,
+                    }
+                };
+                self.tracks.push(track);
             }
         }
-        std::mem::swap(&mut self.tracks, &mut self.spare);
+        self.tracks.drain(..n_old);
     }
 }

@@ -1,13 +1,21 @@
 //! A handle's envs: batched reset and step over a worker pool, autoreset, and the reply's
 //! contiguous little-endian blocks.
 
+use super::wire::{put_array_len, put_bin_header, put_bool, put_map_len, put_opt_uint, put_str, put_uint};
 use crate::env::{AgentInfo as EnvAgentInfo, Env, EnvError, EpisodeMetrics};
 use crate::scenario::InvalidAction;
 use crate::sim::Outcome;
+use bytes::{BufMut, BytesMut};
+#[cfg(test)]
+use junction_protocol::encode;
 use junction_protocol::{AgentInfo, Autoreset, BatchReply, EnvInfo, EnvSpec, Episode};
 use rayon::prelude::*;
 use serde_bytes::ByteBuf;
 use std::sync::Arc;
+
+/// Batches smaller than this are stepped and reset on the server's own thread: handing a few
+/// envs to the worker pool costs two thread wake-ups (tens of µs), more than their work.
+pub const PARALLEL_MIN_ENVS: usize = 8;
 
 /// One env of a handle and its place in its seed sequence.
 pub struct Slot {
@@ -78,10 +86,28 @@ fn f32_bytes(values: impl Iterator<Item = f32>, out: &mut Vec<u8>) {
     }
 }
 
+/// Writes `values` as little-endian f32 into `dst` (exactly `4 · values.len()` bytes).
+fn put_f32s(dst: &mut [u8], values: impl ExactSizeIterator<Item = f32>) {
+    debug_assert_eq!(dst.len(), 4 * values.len());
+    for (d, v) in dst.chunks_exact_mut(4).zip(values) {
+        d.copy_from_slice(&v.to_le_bytes());
+    }
+}
+
+/// Appends a `bin` of `len` bytes to `out` and returns those bytes to be filled in.
+fn bin_block(out: &mut BytesMut, len: usize) -> &mut [u8] {
+    put_bin_header(out, len);
+    let start = out.len();
+    out.resize(start + len, 0);
+    &mut out[start..]
+}
+
 pub struct Batch {
     pub slots: Vec<Slot>,
     pub spec: Arc<EnvSpec>,
     pub autoreset: Autoreset,
+    /// What each env adds to the next reply (reused from request to request).
+    reports: Vec<SlotReport>,
 }
 
 /// Why a batched request was refused (nothing was changed).
@@ -97,6 +123,15 @@ impl Refusal {
 }
 
 impl Batch {
+    pub fn new(slots: Vec<Slot>, spec: Arc<EnvSpec>, autoreset: Autoreset) -> Self {
+        let reports = (0..slots.len()).map(|_| SlotReport::default()).collect();
+        Self { slots, spec, autoreset, reports }
+    }
+
+    fn parallel(&self, pool: &rayon::ThreadPool) -> bool {
+        self.slots.len() >= PARALLEL_MIN_ENVS && pool.current_num_threads() > 1
+    }
+
     pub fn n_agents(&self) -> usize {
         self.spec.agents.len()
     }
@@ -145,7 +180,7 @@ impl Batch {
             }
             Ok(())
         };
-        if n > 1 && pool.current_num_threads() > 1 {
+        if self.parallel(pool) {
             pool.install(|| self.slots.par_iter_mut().zip(plan.par_iter()).try_for_each(run))?;
         } else {
             self.slots.iter_mut().zip(plan.iter()).try_for_each(run)?;
@@ -214,13 +249,34 @@ impl Batch {
         Ok(())
     }
 
-    /// Steps every env (actions already checked) and applies the autoreset mode.
-    pub fn step(&mut self, pool: &rayon::ThreadPool, actions: &[i64]) -> Result<Vec<SlotReport>, EnvError> {
+    /// The infos of a reset reply: `chosen` envs report their new episode's seed.
+    pub fn set_reset_reports(&mut self, chosen: &[usize]) {
+        self.reports.clear();
+        self.reports.resize_with(self.slots.len(), SlotReport::default);
+        for &i in chosen {
+            let s = &self.slots[i];
+            self.reports[i].info = Some(EnvInfo {
+                env: i as u32,
+                agents: Vec::new(),
+                reset: true,
+                seed: Some(episode_seed(s.seed, s.episode)),
+                final_obs: None,
+                final_mask: None,
+            });
+        }
+    }
+
+    /// Steps every env (actions already checked) and applies the autoreset mode; what the
+    /// reply needs beyond the envs' arrays is kept for [`Batch::write_reply`].
+    pub fn step(&mut self, pool: &rayon::ThreadPool, actions: &[i64]) -> Result<(), EnvError> {
         let na = self.n_agents();
         let mode = self.autoreset;
-        let spec = self.spec.clone();
-        let run = |(e, slot): (usize, &mut Slot)| -> Result<SlotReport, EnvError> {
-            let mut rep = SlotReport::default();
+        let obs_len = self.spec.obs_len;
+        let parallel = self.parallel(pool);
+        let n = self.slots.len();
+        self.reports.resize_with(n, SlotReport::default);
+        let run = |((e, slot), rep): ((usize, &mut Slot), &mut SlotReport)| -> Result<(), EnvError> {
+            *rep = SlotReport::default();
             if slot.done {
                 // Next-step autoreset: this step only resets (Disabled never gets here).
                 slot.episode += 1;
@@ -234,7 +290,7 @@ impl Batch {
                     final_obs: None,
                     final_mask: None,
                 });
-                return Ok(rep);
+                return Ok(());
             }
             slot.env.step(&actions[e * na..(e + 1) * na])?;
             let infos = slot.env.infos();
@@ -252,7 +308,7 @@ impl Batch {
             if slot.env.done() {
                 slot.done = true;
                 if mode == Autoreset::SameStep {
-                    let mut obs = Vec::with_capacity(na * spec.obs_len * 4);
+                    let mut obs = Vec::with_capacity(na * obs_len * 4);
                     f32_bytes(slot.env.observations().iter().copied(), &mut obs);
                     let mask = slot.env.masks().to_vec();
                     let info = rep.info.get_or_insert_with(|| EnvInfo {
@@ -279,17 +335,94 @@ impl Batch {
                     info.seed = Some(seed);
                 }
             }
-            Ok(rep)
+            Ok(())
         };
-        if self.slots.len() > 1 && pool.current_num_threads() > 1 {
-            pool.install(|| self.slots.par_iter_mut().enumerate().map(run).collect())
+        let (slots, reports) = (&mut self.slots, &mut self.reports);
+        if parallel {
+            pool.install(|| slots.par_iter_mut().enumerate().zip(reports.par_iter_mut()).try_for_each(run))
         } else {
-            self.slots.iter_mut().enumerate().map(run).collect()
+            slots.iter_mut().enumerate().zip(reports.iter_mut()).try_for_each(run)
         }
     }
 
-    /// The whole batch as one reply; `reports` (from `step`) carry infos and kept outputs.
-    pub fn reply(&self, id: Option<u64>, handle: u64, reports: Vec<SlotReport>) -> BatchReply {
+    /// Writes the batch reply (the kept infos of the last [`Batch::step`] or
+    /// [`Batch::set_reset_reports`]) to `out`: the bytes `encode(&self.reply(..))` gives,
+    /// written in place without the intermediate arrays.
+    pub fn write_reply(&self, id: Option<u64>, handle: u64, out: &mut BytesMut) {
+        let (n, na) = (self.slots.len(), self.n_agents());
+        let (obs_len, n_actions) = (self.spec.obs_len, self.spec.n_actions);
+        let flat = n * na;
+        out.reserve(160 + flat * (obs_len * 4 + n_actions + 7));
+        put_map_len(out, 14);
+        put_str(out, "ok");
+        put_bool(out, true);
+        put_str(out, "id");
+        put_opt_uint(out, id);
+        put_str(out, "handle");
+        put_uint(out, handle);
+        put_str(out, "num_envs");
+        put_uint(out, n as u64);
+        put_str(out, "num_agents");
+        put_uint(out, na as u64);
+        put_str(out, "obs");
+        let block = bin_block(out, flat * obs_len * 4);
+        for (slot, dst) in self.slots.iter().zip(block.chunks_exact_mut(na * obs_len * 4)) {
+            put_f32s(dst, slot.env.observations().iter().copied());
+        }
+        let shape = |out: &mut BytesMut, last: usize| {
+            put_array_len(out, 3);
+            for d in [n, na, last] {
+                put_uint(out, d as u64);
+            }
+        };
+        put_str(out, "obs_shape");
+        shape(out, obs_len);
+        put_str(out, "mask");
+        put_bin_header(out, flat * n_actions);
+        for slot in &self.slots {
+            out.put_slice(slot.env.masks());
+        }
+        put_str(out, "mask_shape");
+        shape(out, n_actions);
+        // The finishing step's outputs where a same-step autoreset replaced the env's own.
+        let outputs = |e: usize| -> (&[f64], &[bool], &[bool]) {
+            let env = &self.slots[e].env;
+            match self.reports.get(e).and_then(|r| r.kept.as_ref()) {
+                Some(k) => (&k.reward[..], &k.terminated[..], &k.truncated[..]),
+                None => (env.rewards(), env.terminated(), env.truncated()),
+            }
+        };
+        put_str(out, "reward");
+        let block = bin_block(out, flat * 4);
+        for (e, dst) in block.chunks_exact_mut(na * 4).enumerate() {
+            put_f32s(dst, outputs(e).0.iter().map(|&x| x as f32));
+        }
+        put_str(out, "terminated");
+        put_bin_header(out, flat);
+        for e in 0..n {
+            out.extend(outputs(e).1.iter().map(|&x| x as u8));
+        }
+        put_str(out, "truncated");
+        put_bin_header(out, flat);
+        for e in 0..n {
+            out.extend(outputs(e).2.iter().map(|&x| x as u8));
+        }
+        put_str(out, "active");
+        put_bin_header(out, flat);
+        for slot in &self.slots {
+            out.extend((0..na).map(|a| slot.env.active(a) as u8));
+        }
+        put_str(out, "infos");
+        let infos = || self.reports.iter().take(n).filter_map(|r| r.info.as_ref());
+        put_array_len(out, infos().count());
+        let mut w = out.writer();
+        for info in infos() {
+            rmp_serde::encode::write_named(&mut w, info).expect("protocol types always serialise");
+        }
+    }
+
+    /// The whole batch as one reply value (what [`Batch::write_reply`] encodes).
+    pub fn reply(&self, id: Option<u64>, handle: u64) -> BatchReply {
         let (n, na) = (self.slots.len(), self.n_agents());
         let (obs_len, n_actions) = (self.spec.obs_len, self.spec.n_actions);
         let mut obs = Vec::with_capacity(n * na * obs_len * 4);
@@ -299,13 +432,13 @@ impl Batch {
         let mut truncated = Vec::with_capacity(n * na);
         let mut active = Vec::with_capacity(n * na);
         let mut infos = Vec::new();
-        let mut reports = reports.into_iter();
+        let mut reports = self.reports.iter();
         for slot in &self.slots {
             let env = &slot.env;
             f32_bytes(env.observations().iter().copied(), &mut obs);
             mask.extend_from_slice(env.masks());
-            let rep = reports.next().unwrap_or_default();
-            let (r, t, u) = match &rep.kept {
+            let rep = reports.next();
+            let (r, t, u) = match rep.and_then(|r| r.kept.as_ref()) {
                 Some(k) => (&k.reward[..], &k.terminated[..], &k.truncated[..]),
                 None => (env.rewards(), env.terminated(), env.truncated()),
             };
@@ -313,7 +446,7 @@ impl Batch {
             terminated.extend(t.iter().map(|&x| x as u8));
             truncated.extend(u.iter().map(|&x| x as u8));
             active.extend((0..na).map(|a| env.active(a) as u8));
-            infos.extend(rep.info);
+            infos.extend(rep.and_then(|r| r.info.clone()));
         }
         BatchReply {
             ok: true,
@@ -331,5 +464,76 @@ impl Batch {
             active: ByteBuf::from(active),
             infos,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scenario::Scenario;
+
+    fn batch(name: &str, n: usize, autoreset: Autoreset, overrides: &[(&str, toml::Value)]) -> Batch {
+        let mut o = toml::Table::new();
+        for (k, v) in overrides {
+            o.insert(k.to_string(), v.clone());
+        }
+        let sc = Scenario::load(name).unwrap().with_overrides(o).unwrap();
+        let slots: Vec<Slot> = (0..n)
+            .map(|i| Slot {
+                env: Env::new(sc.clone()).unwrap(),
+                seed: 11 + i as u64,
+                episode: 0,
+                done: false,
+                started: false,
+            })
+            .collect();
+        let spec = slots[0].env.spec().clone();
+        Batch::new(slots, spec, autoreset)
+    }
+
+    fn written(b: &Batch, id: Option<u64>, handle: u64) -> Vec<u8> {
+        let mut out = BytesMut::new();
+        b.write_reply(id, handle, &mut out);
+        out.to_vec()
+    }
+
+    /// The in-place reply is byte for byte the serde encoding of the reply value, through
+    /// resets, steps with replaced actions, finished episodes and every autoreset mode.
+    #[test]
+    fn written_replies_are_the_serde_encoding() {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
+        let cont = [("env.traffic", toml::Value::String("continue".into()))];
+        let cases = [
+            ("t-junction-left", 3, Autoreset::NextStep, &[][..]),
+            ("t-junction-left", 9, Autoreset::SameStep, &cont[..]),
+            ("t-junction-two-egos", 2, Autoreset::SameStep, &[][..]),
+            ("t-junction-two-egos", 10, Autoreset::NextStep, &cont[..]),
+            ("t-junction-right", 2, Autoreset::Disabled, &[][..]),
+        ];
+        let mut infos_seen = 0;
+        for (name, n, mode, overrides) in cases {
+            let mut b = batch(name, n, mode, overrides);
+            let chosen = b.reset(&pool, None, None, None).unwrap();
+            b.set_reset_reports(&chosen);
+            assert_eq!(written(&b, Some(3), 1), encode(&b.reply(Some(3), 1)), "{name} reset");
+            for step in 0..40u64 {
+                if b.slots.iter().all(|s| s.done) {
+                    break;
+                }
+                if mode == Autoreset::Disabled && b.slots.iter().any(|s| s.done) {
+                    break;
+                }
+                // Every action in turn, offered or not (not offered ones are replaced by wait).
+                let na = b.n_agents();
+                let actions: Vec<i64> =
+                    (0..n * na).map(|k| ((k as u64 + step) % b.spec.n_actions as u64) as i64).collect();
+                b.check_actions(&actions).map_err(|r| r.message).unwrap();
+                b.step(&pool, &actions).unwrap();
+                infos_seen += b.reports.iter().filter(|r| r.info.is_some()).count();
+                let id = (step % 2 == 0).then_some(step * 1000);
+                assert_eq!(written(&b, id, 1 << 33), encode(&b.reply(id, 1 << 33)), "{name} step {step}");
+            }
+        }
+        assert!(infos_seen > 0, "the cases exercise infos");
     }
 }

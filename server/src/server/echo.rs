@@ -21,15 +21,21 @@ struct EchoReply<'a> {
 }
 
 pub fn echo(endpoint: &str) -> Result<()> {
-    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
+    // The runtime `serve` runs on (one thread): a second thread would add a hand-off to every
+    // reply, and the floor would not be the floor.
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
     rt.block_on(async {
         let mut socket = zeromq::RouterSocket::new();
         socket.bind(endpoint).await.with_context(|| format!("binding {endpoint}"))?;
         let zeros = vec![0u8; 64 << 20];
+        // One signal listener for the whole loop (registering one per request costs more than
+        // the rest of the echo).
+        let ctrl_c = tokio::signal::ctrl_c();
+        tokio::pin!(ctrl_c);
         loop {
             let msg = tokio::select! {
                 m = socket.recv() => m,
-                _ = tokio::signal::ctrl_c() => break,
+                _ = &mut ctrl_c => break,
             };
             let Ok(msg) = msg else { continue };
             let mut frames = msg.into_vecdeque();

@@ -1,13 +1,15 @@
 //! Commands: decode a request, check it, act on the state, encode the reply. Nothing a client
 //! sends can panic this code or touch another client's handles.
 
-use super::batch::{episode_seed, Batch, Refusal, Slot, SlotReport};
+use super::batch::{Batch, Refusal, Slot};
+use super::wire;
 use crate::env::{Env, EnvError};
 use crate::scenario::{builtin, builtin_names, Scenario, ScenarioError};
+use bytes::{Bytes, BytesMut};
 use junction_protocol::{
-    encode, Actions, Bare, Close, EnvInfo, ErrorCode, ErrorReply, Header, Hello, HelloReply, Limits, Make,
-    MakeReply, OkReply, Overrides, RenderReply, RenderRequest, Reset, ScenarioInfo, ScenariosReply, Step,
-    Value, PROTOCOL_VERSION,
+    encode, Actions, Bare, Close, ErrorCode, ErrorReply, Header, Hello, HelloReply, Limits, Make, MakeReply,
+    OkReply, Overrides, RenderReply, RenderRequest, Reset, ScenarioInfo, ScenariosReply, Step, Value,
+    PROTOCOL_VERSION,
 };
 use serde::de::DeserializeOwned;
 use std::collections::{HashMap, HashSet};
@@ -37,9 +39,25 @@ pub struct State {
     handles: HashMap<u64, Handle>,
     next_handle: u64,
     envs_total: u64,
+    /// Batch replies are written here; its storage is reused once the last reply was sent.
+    out: BytesMut,
+    /// The current step's actions, decoded (reused from request to request).
+    actions: Vec<i64>,
 }
 
-type Reply = Result<Vec<u8>, ErrorReply>;
+/// A reply: encoded by itself, or a batch reply waiting in `State::out`.
+enum Answer {
+    Encoded(Vec<u8>),
+    Batch,
+}
+
+type Reply = Result<Answer, ErrorReply>;
+
+impl From<Vec<u8>> for Answer {
+    fn from(v: Vec<u8>) -> Self {
+        Answer::Encoded(v)
+    }
+}
 
 fn err(id: Option<u64>, code: ErrorCode, msg: impl Into<String>) -> ErrorReply {
     ErrorReply::new(id, code, msg)
@@ -105,6 +123,8 @@ impl State {
             handles: HashMap::new(),
             next_handle: 1,
             envs_total: 0,
+            out: BytesMut::new(),
+            actions: Vec::new(),
         })
     }
 
@@ -135,8 +155,32 @@ impl State {
 
     /// Answers one request from `peer`. Always returns a reply.
     pub fn handle(&mut self, peer: &[u8], payload: &[u8]) -> Vec<u8> {
+        self.respond(peer, payload).to_vec()
+    }
+
+    /// [`State::handle`] without copying the reply: batch replies are written into a buffer
+    /// that is reused once the previous reply has been sent (and dropped).
+    pub fn respond(&mut self, peer: &[u8], payload: &[u8]) -> Bytes {
+        self.out.clear();
+        match self.answer(peer, payload) {
+            Answer::Encoded(v) => Bytes::from(v),
+            Answer::Batch => self.out.split().freeze(),
+        }
+    }
+
+    fn seen(&mut self, peer: &[u8]) {
+        let now = Instant::now();
+        match self.last_seen.get_mut(peer) {
+            Some(t) => *t = now,
+            None => {
+                self.last_seen.insert(peer.to_vec(), now);
+            }
+        }
+    }
+
+    fn answer(&mut self, peer: &[u8], payload: &[u8]) -> Answer {
         if payload.len() as u64 > self.config.limits.max_message_bytes {
-            return encode(&err(
+            return Answer::Encoded(encode(&err(
                 None,
                 ErrorCode::MessageTooLarge,
                 format!(
@@ -144,35 +188,30 @@ impl State {
                     payload.len(),
                     self.config.limits.max_message_bytes
                 ),
-            ));
+            )));
+        }
+        // The hot path: a plain step request, read without serde (same checks, same order).
+        if let Some(s) = wire::read_step(payload) {
+            self.seen(peer);
+            let result = self
+                .admit(peer, "step", s.id, s.v)
+                .and_then(|()| self.step_bin(peer, s.id, s.handle, s.actions));
+            return result.unwrap_or_else(|e| Answer::Encoded(encode(&e)));
         }
         let header: Header = match decode_map(payload) {
             Ok(h) => h,
             Err(e) => {
-                return encode(&err(
+                return Answer::Encoded(encode(&err(
                     None,
                     ErrorCode::Malformed,
                     format!("a request is one MessagePack map with a string field 'cmd': {e}"),
-                ))
+                )))
             }
         };
         let id = header.id;
-        self.last_seen.insert(peer.to_vec(), Instant::now());
-        if self.token.is_some() && header.cmd != "hello" && !self.authorized.contains(peer) {
-            return encode(&err(
-                id,
-                ErrorCode::Unauthorized,
-                "this server requires a token: send it in 'hello' first",
-            ));
-        }
-        if let Some(v) = header.v {
-            if v != PROTOCOL_VERSION {
-                return encode(&err(
-                    id,
-                    ErrorCode::UnsupportedVersion,
-                    format!("protocol version {v} is not supported; this server speaks {PROTOCOL_VERSION}"),
-                ));
-            }
+        self.seen(peer);
+        if let Err(e) = self.admit(peer, &header.cmd, id, header.v) {
+            return Answer::Encoded(encode(&e));
         }
         let result = match header.cmd.as_str() {
             "hello" => self.hello(peer, payload, id),
@@ -190,7 +229,28 @@ impl State {
                 ),
             )),
         };
-        result.unwrap_or_else(|e| encode(&e))
+        result.unwrap_or_else(|e| Answer::Encoded(encode(&e)))
+    }
+
+    /// The token and the protocol version.
+    fn admit(&self, peer: &[u8], cmd: &str, id: Option<u64>, v: Option<u32>) -> Result<(), ErrorReply> {
+        if self.token.is_some() && cmd != "hello" && !self.authorized.contains(peer) {
+            return Err(err(
+                id,
+                ErrorCode::Unauthorized,
+                "this server requires a token: send it in 'hello' first",
+            ));
+        }
+        if let Some(v) = v {
+            if v != PROTOCOL_VERSION {
+                return Err(err(
+                    id,
+                    ErrorCode::UnsupportedVersion,
+                    format!("protocol version {v} is not supported; this server speaks {PROTOCOL_VERSION}"),
+                ));
+            }
+        }
+        Ok(())
     }
 
     /// Drops every handle of a peer (its envs are freed).
@@ -232,14 +292,14 @@ impl State {
             }
             self.authorized.insert(peer.to_vec());
         }
-        Ok(encode(&HelloReply {
+        Ok(Answer::Encoded(encode(&HelloReply {
             ok: true,
             id: h.id,
             protocol: PROTOCOL_VERSION,
             server: format!("junction {}", env!("CARGO_PKG_VERSION")),
             limits: self.config.limits,
             threads: self.config.threads as u32,
-        }))
+        })))
     }
 
     fn scenarios(&mut self, payload: &[u8], id: Option<u64>) -> Reply {
@@ -253,7 +313,7 @@ impl State {
                 agents: sc.ego.iter().map(|e| e.name.clone()).collect(),
             });
         }
-        Ok(encode(&ScenariosReply { ok: true, id: b.id, scenarios }))
+        Ok(encode(&ScenariosReply { ok: true, id: b.id, scenarios }).into())
     }
 
     fn make(&mut self, peer: &[u8], payload: &[u8], id: Option<u64>) -> Reply {
@@ -320,28 +380,18 @@ impl State {
         }
         let first = Env::new(scenario).map_err(|e| env_error(id, e, ErrorCode::BadScenario))?;
         let spec = first.spec().clone();
-        let base = first.base_scenario().as_ref().clone();
+        let replicas: Vec<Env> = (1..n).map(|_| first.replica()).collect();
         let mut slots = Vec::with_capacity(n as usize);
         slots.push(Slot { env: first, seed: m.seed, episode: 0, done: false, started: false });
-        for i in 1..n {
-            let env = Env::new(base.clone()).map_err(|e| env_error(id, e, ErrorCode::BadScenario))?;
-            slots.push(Slot {
-                env,
-                seed: m.seed.wrapping_add(i as u64),
-                episode: 0,
-                done: false,
-                started: false,
-            });
+        for (i, env) in (1u64..).zip(replicas) {
+            slots.push(Slot { env, seed: m.seed.wrapping_add(i), episode: 0, done: false, started: false });
         }
         let handle = self.next_handle;
         self.next_handle += 1;
         self.envs_total += n as u64;
         self.handles.insert(
             handle,
-            Handle {
-                owner: peer.to_vec(),
-                batch: Batch { slots, spec: spec.clone(), autoreset: m.autoreset },
-            },
+            Handle { owner: peer.to_vec(), batch: Batch::new(slots, spec.clone(), m.autoreset) },
         );
         Ok(encode(&MakeReply {
             ok: true,
@@ -350,7 +400,8 @@ impl State {
             num_envs: n,
             autoreset: m.autoreset,
             spec: (*spec).clone(),
-        }))
+        })
+        .into())
     }
 
     fn reset(&mut self, peer: &[u8], payload: &[u8], id: Option<u64>) -> Reply {
@@ -401,53 +452,55 @@ impl State {
             .batch
             .reset(pool, r.envs.as_deref(), seeds, options.as_ref())
             .map_err(|e| env_error(id, e, ErrorCode::BadOverride))?;
-        let mut reports: Vec<SlotReport> = (0..n).map(|_| SlotReport::default()).collect();
-        for i in chosen {
-            let s = &h.batch.slots[i];
-            reports[i].info = Some(EnvInfo {
-                env: i as u32,
-                agents: Vec::new(),
-                reset: true,
-                seed: Some(episode_seed(s.seed, s.episode)),
-                final_obs: None,
-                final_mask: None,
-            });
-        }
-        let reply = h.batch.reply(id, r.handle, reports);
-        Ok(encode(&reply))
+        h.batch.set_reset_reports(&chosen);
+        h.batch.write_reply(id, r.handle, &mut self.out);
+        Ok(Answer::Batch)
     }
 
     fn step(&mut self, peer: &[u8], payload: &[u8], id: Option<u64>) -> Reply {
         let s: Step = Self::parse(payload, id, "step")?;
-        let id = s.id;
-        let actions: Vec<i64> = match &s.actions {
-            Actions::List(l) => l.clone(),
-            Actions::Bytes(b) => {
-                if b.len() % 4 != 0 {
-                    return Err(err(
-                        id,
-                        ErrorCode::BadAction,
-                        format!("actions: {} bytes is not a whole number of int32", b.len()),
-                    ));
-                }
-                b.chunks_exact(4).map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]) as i64).collect()
+        match &s.actions {
+            Actions::List(l) => {
+                let mut actions = std::mem::take(&mut self.actions);
+                actions.clear();
+                actions.extend_from_slice(l);
+                let result = self.step_actions(peer, s.id, s.handle, &actions);
+                self.actions = actions;
+                result
             }
-        };
+            Actions::Bytes(b) => self.step_bin(peer, s.id, s.handle, b),
+        }
+    }
+
+    /// `step` with the actions as int32 LE bytes.
+    fn step_bin(&mut self, peer: &[u8], id: Option<u64>, handle: u64, bytes: &[u8]) -> Reply {
+        if !bytes.len().is_multiple_of(4) {
+            return Err(err(
+                id,
+                ErrorCode::BadAction,
+                format!("actions: {} bytes is not a whole number of int32", bytes.len()),
+            ));
+        }
+        let mut actions = std::mem::take(&mut self.actions);
+        actions.clear();
+        actions.extend(bytes.chunks_exact(4).map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]) as i64));
+        let result = self.step_actions(peer, id, handle, &actions);
+        self.actions = actions;
+        result
+    }
+
+    fn step_actions(&mut self, peer: &[u8], id: Option<u64>, handle: u64, actions: &[i64]) -> Reply {
         let pool = &self.pool;
-        let h = match self.handles.get_mut(&s.handle) {
+        let h = match self.handles.get_mut(&handle) {
             Some(h) if h.owner == peer => h,
             _ => {
-                return Err(err(
-                    id,
-                    ErrorCode::UnknownHandle,
-                    format!("no handle {} for this client", s.handle),
-                ))
+                return Err(err(id, ErrorCode::UnknownHandle, format!("no handle {handle} for this client")))
             }
         };
-        h.batch.check_actions(&actions).map_err(|Refusal { code, message }| err(id, code, message))?;
-        let reports =
-            h.batch.step(pool, &actions).map_err(|e| err(id, ErrorCode::Internal, e.to_string()))?;
-        Ok(encode(&h.batch.reply(id, s.handle, reports)))
+        h.batch.check_actions(actions).map_err(|Refusal { code, message }| err(id, code, message))?;
+        h.batch.step(pool, actions).map_err(|e| err(id, ErrorCode::Internal, e.to_string()))?;
+        h.batch.write_reply(id, handle, &mut self.out);
+        Ok(Answer::Batch)
     }
 
     fn render(&mut self, peer: &[u8], payload: &[u8], id: Option<u64>) -> Reply {
@@ -474,7 +527,8 @@ impl State {
             width: frame.width,
             height: frame.height,
             rgb: serde_bytes::ByteBuf::from(frame.rgb),
-        }))
+        })
+        .into())
     }
 
     fn close(&mut self, peer: &[u8], payload: &[u8], id: Option<u64>) -> Reply {
@@ -483,6 +537,6 @@ impl State {
         if let Some(h) = self.handles.remove(&c.handle) {
             self.envs_total -= h.batch.slots.len() as u64;
         }
-        Ok(encode(&OkReply { ok: true, id: c.id }))
+        Ok(encode(&OkReply { ok: true, id: c.id }).into())
     }
 }

@@ -7,6 +7,7 @@
 pub mod batch;
 pub mod echo;
 pub mod handler;
+pub mod wire;
 
 use anyhow::{bail, Context, Result};
 use bytes::Bytes;
@@ -150,14 +151,14 @@ async fn run(opts: ServeOptions) -> Result<()> {
         let Some((peer, delimited, payload)) = split(msg) else { continue };
         // Input never panics the handler (fuzzed); should a bug do so anyway, this request gets
         // an `internal` error and the server, and every other client's envs, live on.
-        let reply = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| state.handle(&peer, &payload)))
+        let reply = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| state.respond(&peer, &payload)))
             .unwrap_or_else(|_| {
                 tracing::error!("a request panicked the handler; answered with an internal error");
-                junction_protocol::encode(&junction_protocol::ErrorReply::new(
+                Bytes::from(junction_protocol::encode(&junction_protocol::ErrorReply::new(
                     None,
                     junction_protocol::ErrorCode::Internal,
                     "the server hit a bug answering this request; please report it",
-                ))
+                )))
             });
         let mut out = ZmqMessage::from(reply);
         if delimited {

@@ -16,8 +16,9 @@ import enum
 import itertools
 import time
 from collections.abc import Mapping, Sequence
-from typing import Any, Final, Literal, Protocol
+from typing import Any, Final, Literal, Protocol, cast
 
+import msgpack
 import numpy as np
 import zmq
 from numpy.typing import ArrayLike, NDArray
@@ -32,7 +33,6 @@ from junction_gym.protocol import (
     MakeInfo,
     OverrideValue,
     ScenarioInfo,
-    pack,
     unpack,
 )
 
@@ -42,6 +42,7 @@ DEFAULT_TIMEOUT = 60.0
 """Seconds a request waits for its reply unless told otherwise."""
 
 _POLL_SLICE_MS = 200
+_I32 = np.dtype("<i4")
 
 
 class _Default(enum.Enum):
@@ -97,17 +98,21 @@ class Client:
         self._watch = watch
         self._ids = itertools.count(1)
         self._socket: zmq.Socket[Any] | None = None
+        # One packer per client (a client is used by one thread): no packer made per request.
+        self._pack = msgpack.Packer(use_bin_type=True).pack
         ctx = context if context is not None else zmq.Context.instance()
         sock = ctx.socket(zmq.DEALER)
         sock.setsockopt(zmq.LINGER, 0)
+        # Replies are waited for by a blocking recv in slices of at most this many ms (one call
+        # into libzmq per reply, not a poll and then a recv).
+        sock.setsockopt(zmq.RCVTIMEO, _POLL_SLICE_MS)
+        self._rcvtimeo = _POLL_SLICE_MS
         try:
             sock.connect(endpoint)
         except zmq.ZMQError as err:
             sock.close(linger=0)
             raise ValueError(f"cannot connect to {endpoint!r}: {err}") from err
         self._socket = sock
-        self._poller = zmq.Poller()
-        self._poller.register(sock, zmq.POLLIN)
         if hello:
             try:
                 self.hello()
@@ -141,7 +146,7 @@ class Client:
         if fields:
             message.update(fields)
         deadline = None if wait is None else time.monotonic() + wait
-        self._send(sock, pack(message), cmd, deadline)
+        self._send(sock, self._pack(message), cmd, deadline)
         while True:
             frame = self._receive(sock, cmd, deadline, wait)
             try:
@@ -191,9 +196,13 @@ class Client:
                         f"within {wait:g} s (is it running, and reachable there?)"
                     )
                 slice_ms = min(_POLL_SLICE_MS, max(1, int(left * 1000) + 1))
-            if self._poller.poll(slice_ms):
-                return sock.recv(copy=True)
-            self._check_watch()
+            if slice_ms != self._rcvtimeo:
+                sock.setsockopt(zmq.RCVTIMEO, slice_ms)
+                self._rcvtimeo = slice_ms
+            try:
+                return cast(bytes, sock.recv(copy=True))
+            except zmq.Again:
+                self._check_watch()
 
     def _check_watch(self) -> None:
         if self._watch is not None:
@@ -203,7 +212,6 @@ class Client:
         """Closes the socket (the server drops nothing by itself: close handles first)."""
         sock, self._socket = self._socket, None
         if sock is not None:
-            self._poller.unregister(sock)
             sock.close(linger=0)
 
     def __enter__(self) -> Client:
@@ -304,7 +312,7 @@ class Client:
 
     def step(self, handle: int, actions: ArrayLike) -> Batch:
         """One step of every env: ``actions`` ``[num_envs, num_agents]`` (sent as int32 bytes)."""
-        raw = np.ascontiguousarray(actions, dtype="<i4").tobytes()
+        raw = np.asarray(actions, dtype=_I32).tobytes()  # C order, whatever the input's layout
         return Batch.from_reply(self.request("step", {"handle": int(handle), "actions": raw}))
 
     def render(

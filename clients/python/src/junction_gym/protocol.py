@@ -286,9 +286,58 @@ class Batch:
 
     @classmethod
     def from_reply(cls, reply: Mapping[str, Any]) -> Batch:
+        # The per-step path, kept lean: every array is one ``np.ndarray`` over the reply's bytes
+        # (no copy), made only after every length has been checked against its shape.
         e, a = int(reply["num_envs"]), int(reply["num_agents"])
-        obs_shape = tuple(int(s) for s in reply["obs_shape"])
-        mask_shape = tuple(int(s) for s in reply["mask_shape"])
+        obs_shape = tuple(map(int, reply["obs_shape"]))
+        mask_shape = tuple(map(int, reply["mask_shape"]))
+        obs, mask, reward = reply["obs"], reply["mask"], reply["reward"]
+        terminated, truncated, active = reply["terminated"], reply["truncated"], reply["active"]
+        flat = e * a
+        if (
+            len(obs_shape) != 3
+            or len(mask_shape) != 3
+            or type(obs) is not bytes
+            or len(obs) != 4 * obs_shape[0] * obs_shape[1] * obs_shape[2]
+            or type(mask) is not bytes
+            or len(mask) != mask_shape[0] * mask_shape[1] * mask_shape[2]
+            or type(reward) is not bytes
+            or len(reward) != 4 * flat
+            or type(terminated) is not bytes
+            or len(terminated) != flat
+            or type(truncated) is not bytes
+            or len(truncated) != flat
+            or type(active) is not bytes
+            or len(active) != flat
+            or min(obs_shape + mask_shape + (e, a)) < 0
+        ):
+            return cls._checked(reply, e, a, obs_shape, mask_shape)
+        batch = _new(cls)
+        # A frozen dataclass: its fields are set once, here, as its generated __init__ would.
+        batch.__dict__.update(
+            handle=int(reply["handle"]),
+            num_envs=e,
+            num_agents=a,
+            obs=_ndarray(obs_shape, _F32, obs),
+            mask=_ndarray(mask_shape, _U8, mask),
+            reward=_ndarray((e, a), _F32, reward),
+            terminated=_ndarray((e, a), _BOOL, terminated),
+            truncated=_ndarray((e, a), _BOOL, truncated),
+            active=_ndarray((e, a), _BOOL, active),
+            infos=reply["infos"],
+        )
+        return batch
+
+    @classmethod
+    def _checked(
+        cls,
+        reply: Mapping[str, Any],
+        e: int,
+        a: int,
+        obs_shape: tuple[int, ...],
+        mask_shape: tuple[int, ...],
+    ) -> Batch:
+        """:meth:`from_reply` for anything unusual: each field checked, the first bad one named."""
         return cls(
             handle=int(reply["handle"]),
             num_envs=e,
@@ -315,6 +364,10 @@ class Batch:
         if raw is None:
             return None
         return _view(raw, _U8, (self.num_agents, self.mask.shape[2]), "final_mask")
+
+
+_new = object.__new__
+_ndarray = np.ndarray  # np.ndarray(shape, dtype, raw): np.frombuffer(raw, dtype).reshape(shape)
 
 
 def _view(raw: bytes, dtype: np.dtype[Any], shape: tuple[int, ...], name: str) -> NDArray[Any]:

@@ -1,0 +1,290 @@
+//! The hot path's MessagePack by hand: a batch reply written straight into the outgoing buffer
+//! (the same bytes `rmp_serde::to_vec_named` gives, with the same compact markers), and a
+//! `step` request read without serde's buffering of the untagged `actions` field.
+//!
+//! The reader is only a fast path: it accepts the plain shape every client sends (a map of
+//! `cmd`, `v`, `id`, `handle` and `actions` as `bin`, each at most once, nothing after it) and
+//! answers `None` for anything else, which then goes through the serde decoders and gets their
+//! exact answers and error messages.
+
+use bytes::BufMut;
+
+/// `nil`
+pub fn put_nil(out: &mut impl BufMut) {
+    out.put_u8(0xc0);
+}
+
+pub fn put_bool(out: &mut impl BufMut, v: bool) {
+    out.put_u8(if v { 0xc3 } else { 0xc2 });
+}
+
+/// An unsigned integer in its smallest encoding (as `rmp::encode::write_uint`).
+pub fn put_uint(out: &mut impl BufMut, v: u64) {
+    if v < 128 {
+        out.put_u8(v as u8);
+    } else if v < 256 {
+        out.put_u8(0xcc);
+        out.put_u8(v as u8);
+    } else if v < 65_536 {
+        out.put_u8(0xcd);
+        out.put_u16(v as u16);
+    } else if v < 4_294_967_296 {
+        out.put_u8(0xce);
+        out.put_u32(v as u32);
+    } else {
+        out.put_u8(0xcf);
+        out.put_u64(v);
+    }
+}
+
+pub fn put_opt_uint(out: &mut impl BufMut, v: Option<u64>) {
+    match v {
+        Some(v) => put_uint(out, v),
+        None => put_nil(out),
+    }
+}
+
+pub fn put_str(out: &mut impl BufMut, s: &str) {
+    let len = s.len();
+    if len < 32 {
+        out.put_u8(0xa0 | len as u8);
+    } else if len < 256 {
+        out.put_u8(0xd9);
+        out.put_u8(len as u8);
+    } else if len < 65_536 {
+        out.put_u8(0xda);
+        out.put_u16(len as u16);
+    } else {
+        out.put_u8(0xdb);
+        out.put_u32(len as u32);
+    }
+    out.put_slice(s.as_bytes());
+}
+
+/// The marker and length of a `bin` of `len` bytes (the bytes follow).
+pub fn put_bin_header(out: &mut impl BufMut, len: usize) {
+    if len < 256 {
+        out.put_u8(0xc4);
+        out.put_u8(len as u8);
+    } else if len < 65_536 {
+        out.put_u8(0xc5);
+        out.put_u16(len as u16);
+    } else {
+        out.put_u8(0xc6);
+        out.put_u32(len as u32);
+    }
+}
+
+pub fn put_array_len(out: &mut impl BufMut, len: usize) {
+    if len < 16 {
+        out.put_u8(0x90 | len as u8);
+    } else if len < 65_536 {
+        out.put_u8(0xdc);
+        out.put_u16(len as u16);
+    } else {
+        out.put_u8(0xdd);
+        out.put_u32(len as u32);
+    }
+}
+
+pub fn put_map_len(out: &mut impl BufMut, len: usize) {
+    if len < 16 {
+        out.put_u8(0x80 | len as u8);
+    } else if len < 65_536 {
+        out.put_u8(0xde);
+        out.put_u16(len as u16);
+    } else {
+        out.put_u8(0xdf);
+        out.put_u32(len as u32);
+    }
+}
+
+/// A `step` request in its plain shape (see the module docs).
+#[derive(Debug, PartialEq, Eq)]
+pub struct StepRequest<'a> {
+    pub v: Option<u32>,
+    pub id: Option<u64>,
+    pub handle: u64,
+    /// The `bin` of int32 LE actions, as sent (its length is not checked here).
+    pub actions: &'a [u8],
+}
+
+struct Reader<'a> {
+    buf: &'a [u8],
+}
+
+impl<'a> Reader<'a> {
+    fn take(&mut self, n: usize) -> Option<&'a [u8]> {
+        if self.buf.len() < n {
+            return None;
+        }
+        let (head, rest) = self.buf.split_at(n);
+        self.buf = rest;
+        Some(head)
+    }
+    fn u8(&mut self) -> Option<u8> {
+        Some(self.take(1)?[0])
+    }
+    fn be(&mut self, n: usize) -> Option<u64> {
+        Some(self.take(n)?.iter().fold(0u64, |acc, &b| (acc << 8) | b as u64))
+    }
+    fn map_len(&mut self) -> Option<usize> {
+        match self.u8()? {
+            m @ 0x80..=0x8f => Some((m & 0x0f) as usize),
+            0xde => Some(self.be(2)? as usize),
+            0xdf => Some(self.be(4)? as usize),
+            _ => None,
+        }
+    }
+    fn str(&mut self) -> Option<&'a [u8]> {
+        let len = match self.u8()? {
+            m @ 0xa0..=0xbf => (m & 0x1f) as usize,
+            0xd9 => self.be(1)? as usize,
+            0xda => self.be(2)? as usize,
+            0xdb => self.be(4)? as usize,
+            _ => return None,
+        };
+        self.take(len)
+    }
+    fn bin(&mut self) -> Option<&'a [u8]> {
+        let len = match self.u8()? {
+            0xc4 => self.be(1)? as usize,
+            0xc5 => self.be(2)? as usize,
+            0xc6 => self.be(4)? as usize,
+            _ => return None,
+        };
+        self.take(len)
+    }
+    /// An unsigned integer (unsigned markers only).
+    fn uint(&mut self) -> Option<u64> {
+        match self.u8()? {
+            m @ 0x00..=0x7f => Some(m as u64),
+            0xcc => self.be(1),
+            0xcd => self.be(2),
+            0xce => self.be(4),
+            0xcf => self.be(8),
+            _ => None,
+        }
+    }
+    /// `nil` or an unsigned integer.
+    fn opt_uint(&mut self) -> Option<Option<u64>> {
+        if self.buf.first() == Some(&0xc0) {
+            self.buf = &self.buf[1..];
+            return Some(None);
+        }
+        self.uint().map(Some)
+    }
+}
+
+/// Reads a `step` request in its plain shape; `None` for anything else (including requests
+/// that are not `step`), which the serde path then answers.
+pub fn read_step(payload: &[u8]) -> Option<StepRequest<'_>> {
+    let mut r = Reader { buf: payload };
+    let n = r.map_len()?;
+    if n > 5 {
+        return None;
+    }
+    let (mut cmd, mut v, mut id, mut handle, mut actions) = (false, None, None, None, None);
+    for _ in 0..n {
+        match r.str()? {
+            b"cmd" if !cmd => {
+                if r.str()? != b"step" {
+                    return None;
+                }
+                cmd = true;
+            }
+            b"v" if v.is_none() => {
+                let value = match r.opt_uint()? {
+                    Some(x) => Some(u32::try_from(x).ok()?),
+                    None => None,
+                };
+                v = Some(value);
+            }
+            b"id" if id.is_none() => id = Some(r.opt_uint()?),
+            b"handle" if handle.is_none() => handle = Some(r.uint()?),
+            b"actions" if actions.is_none() => actions = Some(r.bin()?),
+            _ => return None,
+        }
+    }
+    if !cmd || !r.buf.is_empty() {
+        return None;
+    }
+    Some(StepRequest { v: v.flatten(), id: id.flatten(), handle: handle?, actions: actions? })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use junction_protocol::{encode, Actions, Step};
+    use serde_bytes::ByteBuf;
+
+    fn step(v: Option<u32>, id: Option<u64>, handle: u64, actions: Actions) -> Vec<u8> {
+        encode(&Step { cmd: "step".into(), v, id, handle, actions })
+    }
+
+    #[test]
+    fn reads_what_clients_send() {
+        for (v, id, handle) in [(None, None, 1), (Some(1), Some(7), 300), (Some(1), Some(1 << 40), u64::MAX)]
+        {
+            let raw = step(v, id, handle, Actions::Bytes(ByteBuf::from(vec![1, 0, 0, 0])));
+            let got = read_step(&raw).expect("plain step");
+            assert_eq!(got, StepRequest { v, id, handle, actions: &[1, 0, 0, 0] });
+        }
+        // As Python's msgpack writes it: only some fields, any order.
+        let mut raw = vec![0x83];
+        raw.extend_from_slice(b"\xa7actions\xc4\x00\xa6handle\x05\xa3cmd\xa4step");
+        assert_eq!(read_step(&raw), Some(StepRequest { v: None, id: None, handle: 5, actions: &[] }));
+    }
+
+    #[test]
+    fn leaves_everything_else_to_serde() {
+        let list = step(None, None, 1, Actions::List(vec![0]));
+        assert_eq!(read_step(&list), None);
+        let mut trailing = step(None, None, 1, Actions::Bytes(ByteBuf::from(vec![0; 4])));
+        trailing.push(0xc0);
+        assert_eq!(read_step(&trailing), None);
+        let hello = encode(&junction_protocol::Bare { cmd: "hello".into(), v: None, id: None });
+        assert_eq!(read_step(&hello), None);
+        // A duplicated key, an unknown key, a signed integer, a v beyond u32, a missing field.
+        let dup = b"\x84\xa3cmd\xa4step\xa6handle\x01\xa6handle\x01\xa7actions\xc4\x00";
+        let unknown = b"\x84\xa3cmd\xa4step\xa6handle\x01\xa1x\x01\xa7actions\xc4\x00";
+        let signed = b"\x83\xa3cmd\xa4step\xa6handle\xd0\x01\xa7actions\xc4\x00";
+        let big_v =
+            b"\x84\xa3cmd\xa4step\xa1v\xcf\x00\x00\x00\x01\x00\x00\x00\x00\xa6handle\x01\xa7actions\xc4\x00";
+        let missing = b"\x82\xa3cmd\xa4step\xa6handle\x01";
+        let short = b"\x83\xa3cmd\xa4step\xa6handle\x01\xa7actions\xc4\x09";
+        for raw in [&dup[..], unknown, signed, big_v, missing, short, b"", b"\x80"] {
+            assert_eq!(read_step(raw), None, "{raw:?}");
+        }
+    }
+
+    #[test]
+    fn writes_what_rmp_serde_writes() {
+        for v in [0u64, 1, 127, 128, 255, 256, 65_535, 65_536, u32::MAX as u64, 1 << 32, u64::MAX] {
+            let mut out = Vec::new();
+            put_uint(&mut out, v);
+            assert_eq!(out, rmp_serde::to_vec(&v).unwrap(), "{v}");
+        }
+        for len in [0usize, 31, 32, 255, 256, 65_535, 65_536] {
+            let s = "x".repeat(len);
+            let mut out = Vec::new();
+            put_str(&mut out, &s);
+            assert_eq!(out, rmp_serde::to_vec(&s).unwrap(), "str {len}");
+            let b = ByteBuf::from(vec![7u8; len]);
+            let mut out = Vec::new();
+            put_bin_header(&mut out, len);
+            out.extend_from_slice(&b);
+            assert_eq!(out, rmp_serde::to_vec(&b).unwrap(), "bin {len}");
+            let a = vec![1u8; len];
+            let mut out = Vec::new();
+            put_array_len(&mut out, len);
+            out.extend_from_slice(&a);
+            assert_eq!(out, rmp_serde::to_vec(&a).unwrap(), "array {len}");
+        }
+        let mut out = Vec::new();
+        put_bool(&mut out, true);
+        put_bool(&mut out, false);
+        put_opt_uint(&mut out, None);
+        assert_eq!(out, rmp_serde::to_vec(&(true, false, None::<u64>)).unwrap()[1..]);
+    }
+}
