@@ -3,7 +3,7 @@
 #   make setup   venv + Python client (editable, with dev tools) + libtorch + release build of the workspace
 #   make main    set-up, then the reference experiment (a small sweep through the server)
 #   make test    set-up, then the whole test suite (what CI runs: .ci/run)
-#   make bench   simulator throughput (placeholder)
+#   make bench   set-up, then the benchmark suite: rewrites docs/benchmarks.md (BENCH_ARGS=--quick: smoke run)
 
 SHELL := bash
 .SHELLFLAGS := -euo pipefail -c
@@ -39,7 +39,7 @@ help:
 	@echo "make main    # set-up on a fresh machine, then the reference experiment"
 	@echo "make test    # set-up, then the whole test suite (what CI runs)"
 	@echo "make setup   # only the set-up (venv, Python client, release build)"
-	@echo "make bench   # simulator throughput (placeholder)"
+	@echo "make bench   # benchmark suite, rewrites docs/benchmarks.md (BENCH_ARGS=--quick for a smoke run)"
 
 setup: venv rust-tools libtorch build
 
@@ -89,9 +89,13 @@ test: setup
 	cargo fmt --all -- --check
 	cargo clippy --workspace --all-targets --release -- -D warnings
 	cargo test --workspace --release
+	cargo bench -p junction --benches --no-run
 	$(VENV)/bin/ruff check clients/python tests bench
 	$(VENV)/bin/ruff format --check clients/python tests bench
 	$(VENV)/bin/pytest -q tests clients/python/tests
 
+# The whole suite (bench/suite.py): in-process, ZeroMQ, peers (installed into .venv-peers), memory,
+# DQN training and a callgrind profile; raw results in bench/results/latest.json.
+BENCH_ARGS ?=
 bench: setup
-	$(JUNCTION) bench --sim-only
+	$(VPY) bench/suite.py $(BENCH_ARGS)

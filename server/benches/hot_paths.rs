@@ -1,5 +1,6 @@
 //! Criterion benchmarks of the per-step hot functions: IDM step, Kalman update, shield check,
-//! observation encode, and whole world / env steps. `cargo bench -p junction --bench hot_paths`.
+//! observation encode, the sensor's detections and track updates, and whole world / env steps and
+//! an env reset (the warm-up every episode restart pays). `cargo bench -p junction --bench hot_paths`.
 
 use criterion::{black_box, criterion_group, criterion_main, Criterion};
 use junction::env::observe::{encode, EgoFeatures, Grid};
@@ -48,6 +49,12 @@ fn shield(c: &mut Criterion) {
     c.bench_function("shield_decide_density_0.3", |b| b.iter(|| black_box(dense.decide(EgoId(0)))));
 }
 
+fn sensor(c: &mut Criterion) {
+    let env = warm_env(0.1);
+    let mut s = env.sensors[0].clone();
+    c.bench_function("sensor_observe_density_0.1", |b| b.iter(|| s.observe(black_box(&env.world))));
+}
+
 fn observation(c: &mut Criterion) {
     let env = warm_env(0.2);
     let sc = env.scenario();
@@ -74,5 +81,16 @@ fn steps(c: &mut Criterion) {
     });
 }
 
-criterion_group!(benches, idm, kalman, shield, observation, steps);
+fn reset(c: &mut Criterion) {
+    let mut env = warm_env(0.1);
+    let mut seed = 10;
+    c.bench_function("env_reset_density_0.1", |b| {
+        b.iter(|| {
+            seed += 1;
+            env.reset(seed, None).unwrap();
+        })
+    });
+}
+
+criterion_group!(benches, idm, kalman, shield, sensor, observation, steps, reset);
 criterion_main!(benches);

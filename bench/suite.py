@@ -1,0 +1,1060 @@
+"""The benchmark suite behind `make bench`: measures, then (re)writes docs/benchmarks.md.
+
+    .venv/bin/python bench/suite.py                 # the full run (~15 min on 2 cores)
+    .venv/bin/python bench/suite.py --quick         # a smoke run (~2 min), 1,000-trial training
+    .venv/bin/python bench/suite.py --skip-train --skip-peers --repeats 5
+
+Every measurement runs as a subprocess that prints one JSON object on its last line; the suite
+gathers them into bench/results/latest.json (raw, with every repeat) and renders
+docs/benchmarks.md from bench/benchmarks.template.md. Figures are medians over --repeats, with the
+smallest and largest repeat beside them. Progress lines go to stderr.
+
+Measurements (see the rendered page for what each one times):
+  in-process   target/release/junction bench --stage world|shield|env, 1 thread and all cores
+  by vehicles  the same with --by-vehicles: per-step µs binned by vehicles in sensing range
+  ZeroMQ       clients/rust/examples/bench.rs, bench/transport.py, each beside `junction echo`
+               (from Rust: clients/rust/examples/echo.rs; from Python: transport.py's own echo)
+  peers        highway-env intersection-v0, EnvPool Intersection-v0, SUMO (libsumo) on a
+               T-junction, installed into .venv-peers (bench/peers/)
+  memory       RSS of `junction serve` with 1, 1,000 and 10,000 envs made
+  training     junction-baselines train --reward braking --episodes 20000
+  profile      valgrind --tool=callgrind of the env step, summarised with callgrind_annotate
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import os
+import platform
+import re
+import shutil
+import socket
+import statistics
+import string
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import zmq
+
+ROOT = Path(__file__).resolve().parents[1]
+BENCH = ROOT / "bench"
+JUNCTION = ROOT / "target" / "release" / "junction"
+RUST_BENCH = ROOT / "target" / "release" / "examples" / "bench"
+RUST_ECHO = ROOT / "target" / "release" / "examples" / "echo"
+BASELINES = ROOT / "target" / "release" / "junction-baselines"
+PEERS_VENV = ROOT / ".venv-peers"
+PEERS_PY = PEERS_VENV / "bin" / "python"
+OUT = ROOT / "out" / "bench"
+DENSITIES = [0.05, 0.1, 0.2, 0.3]
+BATCHES = [1, 16, 64, 256]
+MEMORY_ENVS = [1, 1000, 10_000]
+STAGES = ["world", "shield", "env"]
+LIBTORCH = Path.home() / ".cache" / "junction" / "libtorch" / "torch"
+
+Json = dict[str, Any]
+T0 = time.monotonic()
+
+
+def log(msg: str) -> None:
+    load = " ".join(Path("/proc/loadavg").read_text().split()[:3])
+    print(f"[bench {time.monotonic() - T0:6.0f} s, load {load}] {msg}", file=sys.stderr, flush=True)
+
+
+def loadavg() -> list[float]:
+    return [float(x) for x in Path("/proc/loadavg").read_text().split()[:3]]
+
+
+def run(
+    cmd: Sequence[str | Path],
+    *,
+    timeout: float = 900,
+    env: dict[str, str] | None = None,
+    check: bool = True,
+) -> subprocess.CompletedProcess[str]:
+    args = [str(c) for c in cmd]
+    done = subprocess.run(
+        args,
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        stdin=subprocess.DEVNULL,
+        env={**os.environ, **(env or {})},
+        check=False,
+    )
+    if check and done.returncode != 0:
+        raise RuntimeError(
+            f"{' '.join(args)}: exit {done.returncode}\n"
+            f"{done.stdout[-2000:]}\n{done.stderr[-4000:]}"
+        )
+    return done
+
+
+def last_json(out: str) -> Json:
+    for line in reversed(out.strip().splitlines()):
+        if line.startswith("{"):
+            value: Json = json.loads(line)
+            return value
+    raise ValueError(f"no JSON line in output:\n{out[-2000:]}")
+
+
+def run_json(cmd: Sequence[str | Path], **kw: Any) -> Json:
+    return last_json(run(cmd, **kw).stdout)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def stats(values: Sequence[float]) -> Json:
+    return {
+        "median": statistics.median(values),
+        "min": min(values),
+        "max": max(values),
+        "n": len(values),
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# Set-up
+
+
+def machine() -> Json:
+    cpu = "unknown"
+    mhz = ""
+    for line in Path("/proc/cpuinfo").read_text().splitlines():
+        if line.startswith("model name") and cpu == "unknown":
+            cpu = line.split(":", 1)[1].strip()
+        if line.startswith("cpu MHz") and not mhz:
+            mhz = line.split(":", 1)[1].strip()
+    mem_kb = int(Path("/proc/meminfo").read_text().split()[1])
+
+    def version(cmd: list[str]) -> str:
+        try:
+            return run(cmd, check=False).stdout.strip().splitlines()[0]
+        except (OSError, IndexError):
+            return "unknown"
+
+    return {
+        "cpu": cpu,
+        "cpu_mhz": mhz,
+        "nproc": os.cpu_count() or 1,
+        "memory_gib": round(mem_kb / 2**20, 1),
+        "kernel": platform.release(),
+        "rustc": version(["rustc", "--version"]),
+        "python": platform.python_version(),
+        "git": version(["git", "rev-parse", "--short", "HEAD"]),
+        "git_dirty": bool(run(["git", "status", "--porcelain"], check=False).stdout.strip()),
+        "date": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+    }
+
+
+def build() -> None:
+    log("building: cargo build --release -p junction, junction-client examples")
+    run(["cargo", "build", "--release", "-p", "junction"], timeout=3600)
+    run(["cargo", "build", "--release", "-p", "junction-client", "--examples"], timeout=3600)
+
+
+def peers_venv() -> Json:
+    """Creates .venv-peers and installs the peers once (a stamp keyed by the requirements)."""
+    reqs = (BENCH / "peers" / "requirements.txt").read_text()
+    stamp = PEERS_VENV / ".stamp"
+    status: Json = {}
+    if stamp.exists() and stamp.read_text() == reqs:
+        log("peers: .venv-peers is current")
+        return json.loads((PEERS_VENV / ".install.json").read_text())  # type: ignore[no-any-return]
+    if not PEERS_PY.exists():
+        log("peers: creating .venv-peers")
+        base = getattr(sys, "_base_executable", sys.executable)
+        run([base, "-m", "venv", PEERS_VENV])
+        run([PEERS_PY, "-m", "pip", "install", "-q", "--upgrade", "pip"], timeout=600)
+    pip = [PEERS_PY, "-m", "pip", "install", "-q", "--progress-bar", "off"]
+    for line in reqs.splitlines():
+        spec = line.split("#", 1)[0].strip()
+        if not spec:
+            continue
+        name = re.split(r"[=<>~ ]", spec, maxsplit=1)[0]
+        log(f"peers: pip install {spec}")
+        done = run([*pip, spec], timeout=1200, check=False)
+        if done.returncode != 0 and spec != name:
+            log(f"peers: {spec} did not install; trying the newest {name}")
+            done = run([*pip, name], timeout=1200, check=False)
+        status[name] = (
+            "installed"
+            if done.returncode == 0
+            else "did not install: " + (done.stderr.strip().splitlines() or ["?"])[-1][:300]
+        )
+    (PEERS_VENV / ".install.json").write_text(json.dumps(status))
+    stamp.write_text(reqs)
+    return status
+
+
+# --------------------------------------------------------------------------------------------
+# Measurements
+
+
+def inprocess(args: argparse.Namespace, nproc: int) -> Json:
+    res: Json = {}
+    dens = ",".join(str(d) for d in DENSITIES)
+    for stage in STAGES:
+        for threads in sorted({1, nproc}):
+            key = f"{stage}-t{threads}"
+            res[key] = []
+            for r in range(args.repeats):
+                log(f"in-process: --stage {stage} --threads {threads} (repeat {r + 1})")
+                cmd = [JUNCTION, "bench", "--stage", stage, "--densities", dens]
+                cmd += ["--seconds", str(args.seconds), "--threads", str(threads), "--json"]
+                res[key].append(run_json(cmd))
+    res["env-continue-t1"] = []
+    for r in range(args.repeats):
+        log(f"in-process: --stage env --set env.traffic=continue (repeat {r + 1})")
+        cmd = [JUNCTION, "bench", "--stage", "env", "--densities", dens, "--seconds"]
+        cmd += [str(args.seconds), "--set", "env.traffic=continue", "--json"]
+        res["env-continue-t1"].append(run_json(cmd))
+    for stage in STAGES:
+        log(f"in-process: --stage {stage} --by-vehicles")
+        cmd = [JUNCTION, "bench", "--stage", stage, "--densities", dens, "--seconds"]
+        cmd += [str(args.seconds), "--by-vehicles", "--json"]
+        res[f"{stage}-by-vehicles"] = run_json(cmd)
+    # The server's work for bench/transport.py's 256-env batch, in-process on all cores.
+    res["env-256-all"] = []
+    for r in range(args.repeats):
+        log(f"in-process: --stage env --envs 256 --threads {nproc} (repeat {r + 1})")
+        cmd = [JUNCTION, "bench", "--stage", "env", "--densities", "0.1", "--envs", "256"]
+        cmd += ["--threads", str(nproc), "--seconds", str(args.seconds), "--json"]
+        res["env-256-all"].append(run_json(cmd))
+    return res
+
+
+def rust_echo(sizes: list[int], count: int) -> Json:
+    port = free_port()
+    echo = subprocess.Popen(
+        [str(JUNCTION), "echo", "--endpoint", f"tcp://127.0.0.1:{port}"],
+        stdout=subprocess.DEVNULL,
+    )
+    try:
+        out = run_json(
+            [RUST_ECHO, f"tcp://127.0.0.1:{port}", ",".join(map(str, sizes)), str(count)],
+            timeout=600,
+        )
+    finally:
+        echo.terminate()
+        echo.wait(timeout=10)
+    return out
+
+
+def transport(args: argparse.Namespace) -> Json:
+    batches = ",".join(map(str, BATCHES))
+    res: Json = {"python": [], "rust": [], "rust_echo": []}
+    for r in range(args.repeats):
+        log(f"ZeroMQ: bench/transport.py (Python), envs {batches} (repeat {r + 1})")
+        py = run_json(
+            [sys.executable, BENCH / "transport.py", "--seconds", str(args.seconds), "--envs"]
+            + [batches, "--set", "env.fast_forward=false", "--json"],
+            timeout=900,
+        )
+        res["python"].append(py)
+        log(f"ZeroMQ: clients/rust/examples/bench.rs (Rust) (repeat {r + 1})")
+        rs = run_json(
+            [RUST_BENCH, "--seconds", str(args.seconds), "--envs", batches]
+            + ["--latency-steps", str(args.latency_steps)],
+            timeout=900,
+        )
+        res["rust"].append(rs)
+        sizes = [int(row["reply_bytes"]) for row in py["rows"]]
+        log(f"ZeroMQ: echo from Rust (examples/echo.rs), sizes {sizes} (repeat {r + 1})")
+        res["rust_echo"].append(rust_echo(sizes, args.latency_steps))
+    return res
+
+
+def peers(args: argparse.Namespace) -> Json:
+    res: Json = {"install": peers_venv()}
+    env = {"PATH": f"{PEERS_VENV / 'bin'}:{os.environ.get('PATH', '')}"}
+    for impl in ("highway-env", "envpool"):
+        res[impl] = []
+        if not res["install"].get(impl, "").startswith("installed"):
+            res[impl] = {"error": res["install"].get(impl, "not installed")}
+            continue
+        for r in range(args.repeats):
+            log(f"peers: {impl} (repeat {r + 1})")
+            done = run(
+                [PEERS_PY, BENCH / "peers" / "highway.py", "--impl", impl, "--json"]
+                + ["--seconds", str(max(args.seconds, 2.0))],
+                env=env,
+                check=False,
+                timeout=600,
+            )
+            if done.returncode != 0:
+                res[impl] = {"error": (done.stderr.strip().splitlines() or ["?"])[-1][:300]}
+                break
+            res[impl].append(last_json(done.stdout))
+    res["sumo"] = []
+    if not res["install"].get("libsumo", "").startswith("installed"):
+        res["sumo"] = {"error": res["install"].get("libsumo", "not installed")}
+        return res
+    for r in range(args.repeats):
+        log(f"peers: SUMO libsumo T-junction (repeat {r + 1})")
+        done = run(
+            [PEERS_PY, BENCH / "peers" / "sumo_tjunction.py", "--json", "--densities"]
+            + [",".join(map(str, DENSITIES)), "--seconds", str(args.seconds)],
+            env=env,
+            check=False,
+            timeout=600,
+        )
+        if done.returncode != 0:
+            res["sumo"] = {"error": (done.stderr.strip().splitlines() or ["?"])[-1][:300]}
+            break
+        res["sumo"].append(last_json(done.stdout))
+    return res
+
+
+def rss_kib(pid: int) -> dict[str, int]:
+    out = {}
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        key, _, value = line.partition(":")
+        if key in ("VmRSS", "VmHWM"):
+            out[key] = int(value.split()[0])
+    return out
+
+
+def call(sock: zmq.Socket[bytes], msg: Json, timeout_ms: int = 120_000) -> Json:
+    sock.send(msgpack.packb(msg, use_bin_type=True))
+    if not sock.poll(timeout_ms):
+        raise TimeoutError(f"no reply to {msg['cmd']}")
+    reply: Json = msgpack.unpackb(sock.recv(), raw=False)
+    if reply.get("ok") is False:
+        raise RuntimeError(f"{msg['cmd']}: {reply}")
+    return reply
+
+
+def memory() -> list[Json]:
+    rows = []
+    for n in MEMORY_ENVS:
+        log(f"memory: junction serve, {n} envs")
+        port = free_port()
+        endpoint = f"tcp://127.0.0.1:{port}"
+        serve = subprocess.Popen(
+            [str(JUNCTION), "serve", "--endpoint", endpoint, "--threads", "1", "--log-level"]
+            + ["warn", "--max-envs-per-handle", str(max(MEMORY_ENVS))],
+            stdout=subprocess.DEVNULL,
+        )
+        sock = zmq.Context.instance().socket(zmq.DEALER)
+        sock.setsockopt(zmq.LINGER, 0)
+        sock.connect(endpoint)
+
+        try:
+            for _ in range(100):
+                sock.send(msgpack.packb({"cmd": "hello"}, use_bin_type=True))
+                if sock.poll(200):
+                    sock.recv()
+                    break
+            while sock.poll(300):
+                sock.recv()
+            idle = rss_kib(serve.pid)
+            made = call(
+                sock, {"cmd": "make", "scenario": "t-junction-left", "num_envs": n, "seed": 1}
+            )
+            after_make = rss_kib(serve.pid)
+            handle = made["handle"]
+            call(sock, {"cmd": "reset", "handle": handle})
+            actions = bytes(4 * n * len(made.get("agents", [0])))
+            for _ in range(10):
+                call(sock, {"cmd": "step", "handle": handle, "actions": actions})
+            stepped = rss_kib(serve.pid)
+            rows.append(
+                {
+                    "envs": n,
+                    "idle_rss_kib": idle["VmRSS"],
+                    "made_rss_kib": after_make["VmRSS"],
+                    "rss_kib": stepped["VmRSS"],
+                    "hwm_kib": stepped["VmHWM"],
+                    "per_env_kib": (stepped["VmRSS"] - idle["VmRSS"]) / n,
+                }
+            )
+        finally:
+            sock.close()
+            serve.terminate()
+            serve.wait(timeout=10)
+    return rows
+
+
+def train(args: argparse.Namespace) -> Json:
+    episodes = args.train_episodes
+    if not BASELINES.exists():
+        log("training: building junction-baselines (libtorch)")
+        run(
+            ["cargo", "build", "--release", "-p", "junction-baselines"],
+            env={"LIBTORCH": os.environ.get("LIBTORCH", str(LIBTORCH))},
+            timeout=3600,
+        )
+    out = OUT / "train"
+    shutil.rmtree(out, ignore_errors=True)
+    log(f"training: junction-baselines train --reward braking --episodes {episodes}")
+    before = loadavg()
+    t = time.perf_counter()
+    summary = run_json(
+        [BASELINES, "train", "--reward", "braking", "--episodes", str(episodes), "--out", out]
+        + ["--quiet", "--json"],
+        timeout=3600,
+    )
+    return {
+        "episodes": episodes,
+        "wall_seconds": time.perf_counter() - t,
+        "load_before": before,
+        "load_after": loadavg(),
+        "summary": summary,
+    }
+
+
+def callgrind_top(path: Path, limit: int) -> tuple[int, list[tuple[str, int]]]:
+    """Total Ir and the functions with the most exclusive Ir (inlined lines merged by function)."""
+    out = run(["callgrind_annotate", "--auto=no", "--threshold=100", path]).stdout
+    total = 0
+    per_fn: dict[str, int] = {}
+    pat = re.compile(r"^\s*([\d,]+) \(\s*[\d.]+%\)\s+(.*)$")
+    for line in out.splitlines():
+        m = pat.match(line)
+        if not m:
+            continue
+        ir = int(m.group(1).replace(",", ""))
+        rest = m.group(2)
+        if rest.startswith("PROGRAM TOTALS"):
+            total = ir
+            continue
+        rest = re.sub(r" \[[^\]]*\]$", "", rest)
+        fn = rest.split(":", 1)[1] if re.match(r"^[^:]*:[^:]", rest) else rest
+        per_fn[fn] = per_fn.get(fn, 0) + ir
+    top = sorted(per_fn.items(), key=lambda kv: -kv[1])[:limit]
+    return total, [(short_name(fn), ir) for fn, ir in top]
+
+
+def short_name(fn: str) -> str:
+    """A readable function name: nalgebra's operator impls collapsed, generics dropped."""
+    if fn.startswith("nalgebra::") and "::arith::" in fn:
+        op = fn.rsplit("::", 1)[-1]
+        return f"nalgebra::{op} (matrix arithmetic)"
+    return fn if len(fn) <= 90 else fn[:87] + "…"
+
+
+def callgrind_inclusive(path: Path, names: list[str]) -> dict[str, int]:
+    out = run(
+        ["callgrind_annotate", "--auto=no", "--inclusive=yes", "--threshold=100", path]
+    ).stdout
+    found: dict[str, int] = {}
+    for line in out.splitlines():
+        m = re.match(r"^\s*([\d,]+) \(\s*[\d.]+%\)\s+(.*)$", line)
+        if not m:
+            continue
+        ir = int(m.group(1).replace(",", ""))
+        for name in names:
+            # The function's own entry ends with "[object]"; inlined copies do not.
+            if re.search(rf":{re.escape(name)} \[", m.group(2)):
+                found[name] = max(found.get(name, 0), ir)
+    return found
+
+
+def profile(args: argparse.Namespace) -> Json:
+    if not shutil.which("valgrind") or not shutil.which("callgrind_annotate"):
+        return {"error": "valgrind is not installed (apt-get install valgrind)"}
+    steps = args.profile_steps
+    OUT.mkdir(parents=True, exist_ok=True)
+    res: Json = {"steps": steps}
+    base = [JUNCTION, "bench", "--stage", "env", "--densities", "0.1", "--steps", str(steps)]
+    for key, extra in (
+        ("whole", []),
+        ("step", ["--toggle-collect=junction::env::Env::step"]),
+    ):
+        path = OUT / f"callgrind.{key}.out"
+        log(f"profile: valgrind --tool=callgrind ({key}), {steps} env steps at density 0.1")
+        run(
+            [
+                "valgrind",
+                "--tool=callgrind",
+                f"--callgrind-out-file={path}",
+                *extra,
+                *base,
+                "--json",
+            ],
+            timeout=1800,
+        )
+        total, top = callgrind_top(path, 15)
+        res[key] = {"file": str(path.relative_to(ROOT)), "total_ir": total, "top": top}
+        if key == "whole":
+            res[key]["inclusive"] = callgrind_inclusive(
+                path,
+                ["junction::env::Env::step", "junction::env::Env::next_episode"],
+            )
+    return res
+
+
+# --------------------------------------------------------------------------------------------
+# Rendering
+
+
+def fmt_int(x: float) -> str:
+    return f"{x:,.0f}"
+
+
+def fmt_sig(x: float) -> str:
+    """Three significant figures, thousands separated."""
+    if x == 0:
+        return "0"
+    digits = max(0, 2 - int(f"{abs(x):e}".split("e")[1]))
+    return f"{x:,.{digits}f}" if digits else f"{round(x, digits):,.0f}"
+
+
+def spread(values: Sequence[float], f: Callable[[float], str] = fmt_sig) -> str:
+    s = stats(values)
+    if s["n"] == 1:
+        return f(s["median"])
+    return f"{f(s['median'])} ({f(s['min'])}–{f(s['max'])})"
+
+
+def row_values(runs: list[Json], density: float, key: str) -> list[float]:
+    out = []
+    for r in runs:
+        for row in r["rows"]:
+            if abs(row["density"] - density) < 1e-9:
+                out.append(float(row[key]))
+    return out
+
+
+def md_table(header: list[str], rows: list[list[str]], align: str | None = None) -> str:
+    align = align or "l" + "r" * (len(header) - 1)
+    sep = ["---" if a == "l" else "---:" for a in align]
+    lines = ["| " + " | ".join(header) + " |", "| " + " | ".join(sep) + " |"]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def render(res: Json, args: argparse.Namespace) -> str:
+    m = res["machine"]
+    nproc = m["nproc"]
+    ip = res.get("inprocess", {})
+    v: dict[str, str] = {}
+    v["date"] = m["date"]
+    v["machine"] = (
+        f"{m['cpu']} ({m['cpu_mhz']} MHz), `nproc` = {nproc}, {m['memory_gib']} GiB, Linux "
+        f"{m['kernel']}, {m['rustc']}, Python {m['python']}; commit {m['git']}"
+        + (" with local changes" if m["git_dirty"] else "")
+    )
+    loads = res["load"]
+    v["load"] = (
+        f"load average (1/5/15 min) {' '.join(map(str, loads['start']))} at the start, "
+        f"{' '.join(map(str, loads['end']))} at the end"
+    )
+    loaded = loads["start"][0] > 0.5 or args.loaded
+    v["loaded_note"] = (
+        "**Figures from a loaded machine**: other work shared the cores during this run (see the "
+        "load averages), so treat them as lower bounds with wide spread."
+        if loaded
+        else ""
+    )
+    mode = []
+    if args.quick:
+        mode.append("`--quick` (a smoke run: short measurements, one repeat, a short training)")
+    v["run_mode"] = (
+        f"{args.repeats} repeat{'s' if args.repeats > 1 else ''} of {args.seconds} s per figure"
+        + (", " + ", ".join(mode) if mode else "")
+        + f"; command `{res['command']}`"
+    )
+
+    # ---- in-process
+    def stage_table(stage: str) -> str:
+        rows = []
+        for d in DENSITIES:
+            r = [str(d)]
+            for t in sorted({1, nproc}):
+                runs = ip[f"{stage}-t{t}"]
+                r.append(spread(row_values(runs, d, "steps_per_second")))
+                if stage == "env":
+                    r.append(spread(row_values(runs, d, "steps_per_second_excluding_resets")))
+            r.append(f"{statistics.median(row_values(ip[f'{stage}-t1'], d, 'mean_vehicles')):.1f}")
+            rows.append(r)
+        head = ["density"]
+        for t in sorted({1, nproc}):
+            where = "one core" if t == 1 else f"{t} threads"
+            if stage == "env":
+                head += [f"steps/s, {where} (restarts included)", f"steps/s, {where} (steps only)"]
+            else:
+                head += [f"steps/s, {where}"]
+        head.append("vehicles on the road")
+        return md_table(head, rows)
+
+    if ip:
+        v["world_table"] = stage_table("world")
+        v["shield_table"] = stage_table("shield")
+        v["env_table"] = stage_table("env")
+        rows = []
+        for d in DENSITIES:
+            runs = ip["env-continue-t1"]
+            rows.append(
+                [
+                    str(d),
+                    spread(row_values(runs, d, "steps_per_second")),
+                    spread(row_values(runs, d, "steps_per_second_excluding_resets")),
+                ]
+            )
+        v["continue_table"] = md_table(
+            ["density", "env steps/s, one core (restarts included)", "steps only"], rows
+        )
+        # by vehicles in range: merge the densities, per stage
+        bins: dict[str, dict[int, tuple[int, float]]] = {}
+        dens_rows = []
+        for stage in STAGES:
+            b: dict[int, tuple[int, float]] = {}
+            for row in ip[f"{stage}-by-vehicles"]["rows"]:
+                for x in row["by_vehicles_in_range"]:
+                    n, us = b.get(x["vehicles_in_range"], (0, 0.0))
+                    b[x["vehicles_in_range"]] = (n + x["steps"], us + x["steps"] * x["mean_us"])
+            bins[stage] = b
+        excl = "steps_per_second_excluding_resets"
+        for i, row in enumerate(ip["env-by-vehicles"]["rows"]):
+            dens_rows.append(
+                [str(row["density"]), f"{row['mean_vehicles_in_range']:.1f}"]
+                + [f"{1e6 / ip[f'{s}-by-vehicles']['rows'][i][excl]:.2f}" for s in STAGES]
+            )
+        v["density_vehicles_table"] = md_table(
+            ["density", "vehicles in sensing range (mean)", "world µs/step", "world+shield µs/step"]
+            + ["env µs/step (steps only)"],
+            dens_rows,
+        )
+        total = sum(n for n, _ in bins["env"].values())
+        rows = []
+        for k in sorted(bins["env"]):
+            n, _ = bins["env"][k]
+            if n < max(50, total // 2000):
+                continue
+            cells = [str(k)]
+            for s in STAGES:
+                bn, bus = bins[s].get(k, (0, 0.0))
+                cells.append(f"{bus / bn:.2f}" if bn >= 50 else "–")
+            cells.append(fmt_int(n))
+            rows.append(cells)
+        v["bins_table"] = md_table(
+            ["vehicles in range", "world µs", "world+shield µs", "env µs", "env steps binned"], rows
+        )
+        xs = [k for k in sorted(bins["env"]) if bins["env"][k][0] >= 50]
+        ys = [bins["env"][k][1] / bins["env"][k][0] for k in xs]
+        if len(xs) >= 2:
+            slope, icpt = statistics.linear_regression(xs, ys, proportional=False)
+            v["bins_fit"] = (
+                f"A least-squares line through the env rows: **{icpt:.2f} µs + {slope:.3f} µs per "
+                f"vehicle in range** (per step, restarts excluded)."
+            )
+        else:
+            v["bins_fit"] = ""
+    # ---- ZeroMQ
+    tr = res.get("transport")
+    if tr:
+        py_runs, rs_runs, re_runs = tr["python"], tr["rust"], tr["rust_echo"]
+
+        def py_vals(n: int, key: str) -> list[float]:
+            return [float(r[key]) for run_ in py_runs for r in run_["rows"] if r["envs"] == n]
+
+        rows = []
+        for n in BATCHES:
+            rows.append(
+                [
+                    str(n),
+                    fmt_int(statistics.median(py_vals(n, "reply_bytes"))),
+                    spread(py_vals(n, "median_us")),
+                    spread(py_vals(n, "p99_us")),
+                    spread(py_vals(n, "echo_median_us")),
+                    spread(py_vals(n, "ratio_to_echo"), lambda x: f"{x:.2f}"),
+                    spread(py_vals(n, "env_steps_per_second")),
+                ]
+            )
+        v["python_table"] = md_table(
+            ["envs", "reply bytes", "step median µs", "step p99 µs", "echo median µs"]
+            + ["step / echo", "env steps/s"],
+            rows,
+        )
+        lat = [
+            ("`hello`", "hello_latency"),
+            ("`step` (wait)", "step_latency"),
+            ("`step` that autoresets", "autoreset_step_latency"),
+        ]
+        rows = []
+        for name, key in lat:
+            rows.append(
+                [name]
+                + [
+                    spread([float(r[key][q]) for r in rs_runs])
+                    for q in ("median_us", "p99_us", "mean_us")
+                ]
+            )
+        echo1 = [float(e["rows"][0]["median_us"]) for e in re_runs]
+        rows.append(
+            [f"echo of a 1-env step reply ({int(re_runs[0]['rows'][0]['size'])} B)"]
+            + [
+                spread([float(e["rows"][0][q]) for e in re_runs])
+                for q in ("median_us", "p99_us", "mean_us")
+            ]
+        )
+        v["rust_latency_table"] = md_table(
+            ["round trip, 1 env", "median µs", "p99 µs", "mean µs"], rows
+        )
+        rows = []
+        for i, n in enumerate(BATCHES):
+            rps = [
+                float(t["requests_per_second"])
+                for r in rs_runs
+                for t in r["throughput"]
+                if t["envs"] == n
+            ]
+            eps = [
+                float(t["env_steps_per_second"])
+                for r in rs_runs
+                for t in r["throughput"]
+                if t["envs"] == n
+            ]
+            echo = [float(e["rows"][i]["mean_us"]) for e in re_runs]
+            mean_rt = [1e6 / x for x in rps]
+            rows.append(
+                [
+                    str(n),
+                    spread(mean_rt),
+                    spread(echo),
+                    f"{statistics.median(mean_rt) / statistics.median(echo):.2f}",
+                    spread(eps),
+                ]
+            )
+        v["rust_throughput_table"] = md_table(
+            [
+                "envs",
+                "mean round trip µs",
+                "echo mean µs (same size)",
+                "step / echo",
+                "env steps/s",
+            ],
+            rows,
+        )
+        rs_step = statistics.median([float(r["step_latency"]["median_us"]) for r in rs_runs])
+        rs_ratio = rs_step / statistics.median(echo1)
+    # ---- memory
+    mem = res.get("memory")
+    if mem:
+        rows = [
+            [
+                fmt_int(r["envs"]),
+                f"{r['idle_rss_kib'] / 1024:.1f}",
+                f"{r['rss_kib'] / 1024:.1f}",
+                f"{r['hwm_kib'] / 1024:.1f}",
+                f"{r['per_env_kib']:.1f}",
+            ]
+            for r in mem
+        ]
+        v["memory_table"] = md_table(
+            ["envs made", "idle RSS MB", "RSS MB", "peak RSS (VmHWM) MB", "KiB per env"], rows
+        )
+    # ---- peers
+    pe = res.get("peers")
+    peer_rows = []
+    env1 = statistics.median(row_values(ip["env-t1"], 0.1, "steps_per_second")) if ip else 0.0
+    if pe:
+        for impl, title in (
+            ("highway-env", "highway-env `intersection-v0` (Python)"),
+            ("envpool", "EnvPool `Intersection-v0` (C++ port)"),
+        ):
+            runs = pe.get(impl)
+            if isinstance(runs, dict) or not runs:
+                err = runs.get("error", "not run") if isinstance(runs, dict) else "not run"
+                peer_rows.append([title, "–", "full env step", "–", f"not measured: {err}"])
+                continue
+            sps = [float(r["steps_per_second"]) for r in runs]
+            sim = float(runs[0]["simulated_seconds_per_step"])
+            med = statistics.median(sps)
+            subs = runs[0]["simulation_frequency"]
+            per_sim = env1 * 0.2 / (med * sim)
+            peer_rows.append(
+                [
+                    f"{title} {runs[0]['version']}",
+                    spread(sps),
+                    f"full env step ({sim:g} s simulated, {subs} sub-steps)",
+                    f"{fmt_sig(env1)} (env, one core)",
+                    f"**{env1 / med:,.0f}×** per step, {per_sim:,.0f}× per simulated second",
+                ]
+            )
+        su = pe.get("sumo")
+        if isinstance(su, dict) or not su:
+            err = su.get("error", "not run") if isinstance(su, dict) else "not run"
+            peer_rows.append(["SUMO libsumo", "–", "traffic step", "–", f"not measured: {err}"])
+        elif ip:
+            for d in DENSITIES:
+                sps = [
+                    float(r["steps_per_second"]) for x in su for r in x["rows"] if r["density"] == d
+                ]
+                veh = [
+                    float(r["mean_vehicles"]) for x in su for r in x["rows"] if r["density"] == d
+                ]
+                w = statistics.median(row_values(ip["world-t1"], d, "steps_per_second"))
+                peer_rows.append(
+                    [
+                        f"SUMO {su[0]['version']} libsumo, T-junction, density {d} "
+                        f"({statistics.median(veh):.1f} vehicles)",
+                        spread(sps),
+                        "traffic step, 0.2 s (IDM)",
+                        f"{fmt_sig(w)} (world, one core)",
+                        f"**{w / statistics.median(sps):,.0f}×**",
+                    ]
+                )
+        inst = pe.get("install", {})
+        v["peers_install"] = ", ".join(f"{k}: {s}" for k, s in inst.items())
+    v["peers_table"] = (
+        md_table(
+            [
+                "peer",
+                "its steps/s",
+                "what a step is",
+                "junction steps/s (density 0.1 unless said)",
+                "junction's lead",
+            ],
+            peer_rows,
+            "lrlrl",
+        )
+        if peer_rows
+        else "_Not measured in this run (`--skip-peers`)._"
+    )
+    v.setdefault("peers_install", "not installed in this run")
+    # ---- training
+    trn = res.get("train")
+    if trn and "wall_seconds" in trn:
+        s = trn["summary"]
+        v["train_table"] = md_table(
+            ["run", "trials", "transitions", "gradient steps", "wall time", "load before → after"],
+            [
+                [
+                    "Net B (`--reward braking`)",
+                    fmt_int(trn["episodes"]),
+                    fmt_int(float(s.get("transitions", s.get("env_steps", 0)) or 0)),
+                    fmt_int(float(s.get("gradient_steps", s.get("updates", 0)) or 0)),
+                    f"**{trn['wall_seconds']:.0f} s**",
+                    " ".join(map(str, trn["load_before"]))
+                    + " → "
+                    + " ".join(map(str, trn["load_after"])),
+                ]
+            ],
+            "lrrrrl",
+        )
+    else:
+        v["train_table"] = "_Not run in this run_ (" + (trn or {}).get("skipped", "skipped") + ")."
+    # ---- profile
+    pr = res.get("profile")
+    if pr and "whole" in pr:
+        n = pr["steps"]
+        whole, step = pr["whole"], pr["step"]
+        inc = whole.get("inclusive", {})
+        reset_ir = inc.get("junction::env::Env::next_episode", 0)
+        v["profile_summary"] = (
+            f"{fmt_int(n)} env steps at density 0.1 (restarts included, as in the tables): "
+            f"{fmt_int(whole['total_ir'] / n)} instructions per step in all; "
+            f"`Env::step` {fmt_int(inc.get('junction::env::Env::step', 0) / n)} per step, "
+            f"`Env::next_episode` (the restarts: warm-up of a fresh road, wait for the first "
+            f"offered go) {fmt_int(reset_ir / n)} per step "
+            f"({100 * reset_ir / max(whole['total_ir'], 1):.0f} %)."
+        )
+
+        def top_table(part: Json) -> str:
+            rows = [
+                [f"`{fn[:110]}`", fmt_int(ir / n), f"{100 * ir / max(part['total_ir'], 1):.1f} %"]
+                for fn, ir in part["top"]
+            ]
+            return md_table(
+                [
+                    "function (exclusive: its own instructions, inlined code included)",
+                    "Ir per step",
+                    "share",
+                ],
+                rows,
+            )
+
+        v["profile_whole_table"] = top_table(whole)
+        v["profile_step_table"] = top_table(step)
+        v["profile_step_total"] = fmt_int(step["total_ir"] / n)
+    else:
+        msg = (pr or {}).get("error", "skipped")
+        v["profile_summary"] = f"_Not profiled in this run ({msg})._"
+        v["profile_whole_table"] = v["profile_step_table"] = ""
+        v["profile_step_total"] = "–"
+
+    # ---- goals
+    goals = []
+
+    def goal(name: str, ok: bool | None, figure: str) -> None:
+        mark = "–" if ok is None else ("**met**" if ok else "**not met**")
+        goals.append([name, mark, figure])
+
+    if ip:
+        e01 = row_values(ip["env-t1"], 0.1, "steps_per_second_excluding_resets")
+        with_restarts = spread(row_values(ip["env-t1"], 0.1, "steps_per_second"))
+        goal(
+            "full env step ≥ 250,000/s per core at density 0.1",
+            statistics.median(e01) >= 250_000,
+            f"{spread(e01)} steps only; {with_restarts} "
+            "with episode restarts (60 s warm-up each) included",
+        )
+    if tr:
+        r1 = py_vals(1, "ratio_to_echo")
+        goal(
+            "one-env round trip ≤ 1.5× the echo (Python)",
+            statistics.median(r1) <= 1.5,
+            f"{spread(r1, lambda x: f'{x:.2f}')}× "
+            f"({fmt_sig(statistics.median(py_vals(1, 'median_us')))} µs vs "
+            f"{fmt_sig(statistics.median(py_vals(1, 'echo_median_us')))} µs)",
+        )
+        goal(
+            "one-env round trip ≤ 1.5× the echo (Rust)",
+            rs_ratio <= 1.5,
+            f"{rs_ratio:.2f}× ({fmt_sig(rs_step)} µs vs {fmt_sig(statistics.median(echo1))} µs)",
+        )
+        p256 = py_vals(256, "env_steps_per_second")
+        inproc256 = [float(r["rows"][0]["steps_per_second"]) for r in ip.get("env-256-all", [])]
+        share = statistics.median(p256) / statistics.median(inproc256) if inproc256 else 0.0
+        goal(
+            "256-env batch from Python ≥ 200,000 env steps/s",
+            statistics.median(p256) >= 200_000,
+            f"{spread(p256)} env steps/s",
+        )
+        goal(
+            "… and ≥ 80 % of in-process",
+            share >= 0.8 if inproc256 else None,
+            f"{100 * share:.0f} % of {fmt_sig(statistics.median(inproc256)) if inproc256 else '–'} "
+            f"(in-process, 256 envs on {nproc} threads, same work)",
+        )
+    if mem:
+        big = mem[-1]
+        goal(
+            f"≤ 200 MB RSS at {big['envs']:,} envs",
+            big["rss_kib"] / 1024 <= 200,
+            f"{big['rss_kib'] / 1024:.0f} MB ({big['per_env_kib']:.1f} KiB per env)",
+        )
+    if trn and "wall_seconds" in trn:
+        full = trn["episodes"] >= 20_000
+        goal(
+            "20,000-episode DQN training ≤ 10 minutes",
+            (trn["wall_seconds"] <= 600) if full else None,
+            f"{trn['wall_seconds']:.0f} s for {trn['episodes']:,} episodes"
+            + ("" if full else " (smoke run, not judged)"),
+        )
+    else:
+        goal(
+            "20,000-episode DQN training ≤ 10 minutes",
+            None,
+            "not run (" + (trn or {}).get("skipped", "skipped") + ")",
+        )
+    v["goals_table"] = md_table(["goal", "", "figure (median, range over repeats)"], goals, "lll")
+
+    text = (BENCH / "benchmarks.template.md").read_text()
+    for key in re.findall(r"\$([a-z_]+)", text):
+        v.setdefault(key, "_Not measured in this run._")
+    return string.Template(text).substitute(v)
+
+
+# --------------------------------------------------------------------------------------------
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument(
+        "--quick", action="store_true", help="smoke run: 0.5 s, 1 repeat, 1000-episode training"
+    )
+    ap.add_argument("--repeats", type=int, default=None, help="repeats of each figure (default 3)")
+    ap.add_argument("--seconds", type=float, default=None, help="seconds per figure (default 3)")
+    ap.add_argument(
+        "--latency-steps", type=int, default=None, help="timed round trips (default 5000)"
+    )
+    ap.add_argument(
+        "--train-episodes", type=int, default=None, help="default 20000 (--quick: 1000, not judged)"
+    )
+    ap.add_argument("--profile-steps", type=int, default=None, help="env steps under callgrind")
+    ap.add_argument("--skip-build", action="store_true")
+    ap.add_argument("--skip-train", action="store_true")
+    ap.add_argument("--skip-peers", action="store_true")
+    ap.add_argument("--skip-profile", action="store_true")
+    ap.add_argument(
+        "--loaded", action="store_true", help="mark the figures as from a loaded machine"
+    )
+    ap.add_argument("--results", type=Path, default=BENCH / "results" / "latest.json")
+    ap.add_argument("--doc", type=Path, default=ROOT / "docs" / "benchmarks.md")
+    ap.add_argument(
+        "--render-only", action="store_true", help="re-render --doc from --results, measure nothing"
+    )
+    args = ap.parse_args()
+    q = args.quick
+    args.repeats = args.repeats or (1 if q else 3)
+    args.seconds = args.seconds or (0.5 if q else 3.0)
+    args.latency_steps = args.latency_steps or (1000 if q else 5000)
+    args.profile_steps = args.profile_steps or (5000 if q else 20_000)
+    args.train_episodes = args.train_episodes or (1000 if q else 20_000)
+    if args.render_only:
+        res = json.loads(args.results.read_text())
+        args.doc.write_text(render(res, argparse.Namespace(**res["args"])))
+        log(f"wrote {args.doc.relative_to(ROOT)}")
+        return
+
+    res: Json = {
+        "command": "make bench"
+        + (f" BENCH_ARGS='{' '.join(sys.argv[1:])}'" if sys.argv[1:] else ""),
+        "args": {k: (str(x) if isinstance(x, Path) else x) for k, x in vars(args).items()},
+        "load": {"start": loadavg()},
+    }
+    if not args.skip_build:
+        build()
+    res["machine"] = machine()
+    nproc = res["machine"]["nproc"]
+    log(f"machine: {res['machine']['cpu']}, {nproc} cores")
+
+    def section(name: str, f: Callable[[], Any]) -> None:
+        t = time.perf_counter()
+        start = loadavg()
+        try:
+            res[name] = f()
+        except Exception as e:  # a failed section is reported, the rest still runs
+            log(f"{name} FAILED: {e}")
+            res[name] = {"error": str(e)[:2000]}
+        res["load"][name] = {"start": start, "end": loadavg(), "seconds": time.perf_counter() - t}
+
+    section("inprocess", lambda: inprocess(args, nproc))
+    section("transport", lambda: transport(args))
+    section("memory", memory)
+    if args.skip_peers:
+        res["peers"] = None
+    else:
+        section("peers", lambda: peers(args))
+    if args.skip_profile:
+        res["profile"] = {"error": "--skip-profile"}
+    else:
+        section("profile", lambda: profile(args))
+    if args.skip_train:
+        res["train"] = {"skipped": "--skip-train"}
+    else:
+        section("train", lambda: train(args))
+    res["load"]["end"] = loadavg()
+    failed = [k for k, x in res.items() if isinstance(x, dict) and "error" in x and k != "profile"]
+    res["errors"] = {k: res[k]["error"] for k in failed}
+    for k in failed:
+        res[k] = None
+    args.results.parent.mkdir(parents=True, exist_ok=True)
+    args.results.write_text(json.dumps(res, indent=1))
+    log(f"wrote {args.results.relative_to(ROOT)}")
+    args.doc.write_text(render(res, args))
+    log(f"wrote {args.doc.relative_to(ROOT)}")
+    if failed:
+        log(f"sections that failed (left out of the page): {', '.join(failed)}")
+        sys.exit(1)
+
+
+if __name__ == "__main__":
+    main()
