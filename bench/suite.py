@@ -71,6 +71,23 @@ def loadavg() -> list[float]:
     return [float(x) for x in Path("/proc/loadavg").read_text().split()[:3]]
 
 
+def busy_fraction(seconds: float = 3.0) -> float:
+    """Share of all cores busy over `seconds` while the suite itself idles (from /proc/stat).
+
+    The load average cannot tell: its 1-minute figure still carries the build that `make bench`
+    runs just before, long after the build has ended."""
+
+    def sample() -> tuple[int, int]:
+        fields = [int(x) for x in Path("/proc/stat").read_text().split("\n")[0].split()[1:]]
+        idle = fields[3] + fields[4]  # idle + iowait
+        return idle, sum(fields[:8])
+
+    idle0, total0 = sample()
+    time.sleep(seconds)
+    idle1, total1 = sample()
+    return 1.0 - (idle1 - idle0) / max(1, total1 - total0)
+
+
 def run(
     cmd: Sequence[str | Path],
     *,
@@ -552,11 +569,15 @@ def render(res: Json, args: argparse.Namespace) -> str:
         f"load average (1/5/15 min) {' '.join(map(str, loads['start']))} at the start, "
         f"{' '.join(map(str, loads['end']))} at the end"
     )
-    loaded = loads["start"][0] > 0.5 or args.loaded
+    busy = res.get("busy_at_start")
+    loaded = args.loaded or (loads["start"][0] > 0.5 if busy is None else busy > 0.15)
+    busy_text = "" if busy is None else f" ({100 * busy:.0f} % of the cores busy at the start)."
     v["loaded_note"] = (
-        "**Figures from a loaded machine**: other work shared the cores during this run (see the "
-        "load averages), so treat them as lower bounds with wide spread."
+        "**Figures from a loaded machine**: other work shared the cores during this run"
+        f"{busy_text or '.'} Treat them as lower bounds with wide spread."
         if loaded
+        else f"The machine was otherwise idle at the start ({100 * busy:.0f} % of the cores busy)."
+        if busy is not None
         else ""
     )
     mode = []
@@ -1013,6 +1034,7 @@ def main() -> None:
     if not args.skip_build:
         build()
     res["machine"] = machine()
+    res["busy_at_start"] = busy_fraction()
     nproc = res["machine"]["nproc"]
     log(f"machine: {res['machine']['cpu']}, {nproc} cores")
 

@@ -177,7 +177,7 @@ enum Command {
         /// ZeroMQ endpoint to bind (tcp://HOST:PORT or ipc://PATH).
         #[arg(long, default_value = "tcp://127.0.0.1:5555")]
         endpoint: String,
-        /// Worker threads for stepping a handle's envs (default: all cores).
+        /// Threads stepping a handle's envs, the server's own included (default: all cores).
         #[arg(long)]
         threads: Option<usize>,
         /// Largest request accepted, bytes.

@@ -9,9 +9,8 @@ use bytes::{BufMut, BytesMut};
 #[cfg(test)]
 use junction_protocol::encode;
 use junction_protocol::{AgentInfo, Autoreset, BatchReply, EnvInfo, EnvSpec, Episode};
-use rayon::prelude::*;
 use serde_bytes::ByteBuf;
-use std::sync::Arc;
+use std::sync::{Arc, Mutex, PoisonError};
 
 /// Batches smaller than this are stepped and reset on the server's own thread: handing a few
 /// envs to the worker pool costs two thread wake-ups (tens of µs), more than their work.
@@ -122,14 +121,76 @@ impl Refusal {
     }
 }
 
+/// The threads that step a handle's envs: the server's own thread and `threads − 1` pool
+/// workers. The server's thread starts on the envs at once and the workers join as they wake,
+/// taking small chunks from a shared cursor: a step waits neither for a sleeping worker to
+/// start (tens of µs on an idle VM) nor for one thread's unlucky run of episode resets while
+/// another idles. Which thread runs an env changes nothing: every env is independent, so the
+/// results are the same for any thread count.
+pub struct Workers {
+    pool: rayon::ThreadPool,
+    threads: usize,
+}
+
+/// Envs taken at a time from the shared cursor: one, because an episode reset (a fresh road's
+/// warm-up) costs hundreds of steps, and a thread holding a chunk of several is what the others
+/// wait for at the end of a step.
+const CHUNK: usize = 1;
+
+impl Workers {
+    pub fn new(threads: usize) -> Result<Self, rayon::ThreadPoolBuildError> {
+        let threads = threads.max(1);
+        let pool = rayon::ThreadPoolBuilder::new().num_threads((threads - 1).max(1)).build()?;
+        Ok(Self { pool, threads })
+    }
+
+    /// Runs `f(index, slot, item)` for every slot, on `threads` threads when there are enough
+    /// envs to share; the error of the lowest-indexed env that failed, if any.
+    fn for_each<T: Send>(
+        &self,
+        slots: &mut [Slot],
+        items: &mut [T],
+        f: impl Fn(usize, &mut Slot, &mut T) -> Result<(), EnvError> + Sync,
+    ) -> Result<(), EnvError> {
+        if self.threads < 2 || slots.len() < PARALLEL_MIN_ENVS {
+            for (i, (slot, item)) in slots.iter_mut().zip(items.iter_mut()).enumerate() {
+                f(i, slot, item)?;
+            }
+            return Ok(());
+        }
+        let cursor = Mutex::new(slots.chunks_mut(CHUNK).zip(items.chunks_mut(CHUNK)).enumerate());
+        let failed: Mutex<Option<(usize, EnvError)>> = Mutex::new(None);
+        let drain = || loop {
+            let next = cursor.lock().unwrap_or_else(PoisonError::into_inner).next();
+            let Some((c, (slots, items))) = next else { return };
+            for (k, (slot, item)) in slots.iter_mut().zip(items.iter_mut()).enumerate() {
+                let i = c * CHUNK + k;
+                if let Err(e) = f(i, slot, item) {
+                    let mut first = failed.lock().unwrap_or_else(PoisonError::into_inner);
+                    if first.as_ref().is_none_or(|(j, _)| i < *j) {
+                        *first = Some((i, e));
+                    }
+                    break;
+                }
+            }
+        };
+        self.pool.in_place_scope(|s| {
+            for _ in 1..self.threads {
+                s.spawn(|_| drain());
+            }
+            drain();
+        });
+        match failed.into_inner().unwrap_or_else(PoisonError::into_inner) {
+            Some((_, e)) => Err(e),
+            None => Ok(()),
+        }
+    }
+}
+
 impl Batch {
     pub fn new(slots: Vec<Slot>, spec: Arc<EnvSpec>, autoreset: Autoreset) -> Self {
         let reports = (0..slots.len()).map(|_| SlotReport::default()).collect();
         Self { slots, spec, autoreset, reports }
-    }
-
-    fn parallel(&self, pool: &rayon::ThreadPool) -> bool {
-        self.slots.len() >= PARALLEL_MIN_ENVS && pool.current_num_threads() > 1
     }
 
     pub fn n_agents(&self) -> usize {
@@ -140,7 +201,7 @@ impl Batch {
     /// env's next episode in its own sequence.
     pub fn reset(
         &mut self,
-        pool: &rayon::ThreadPool,
+        workers: &Workers,
         which: Option<&[u32]>,
         seeds: Option<Vec<u64>>,
         options: Option<&toml::Table>,
@@ -165,7 +226,7 @@ impl Batch {
                 None => (s.seed, 0),
             });
         }
-        let run = |(slot, p): (&mut Slot, &Option<(u64, u64)>)| -> Result<(), EnvError> {
+        let run = |_: usize, slot: &mut Slot, p: &mut Option<(u64, u64)>| -> Result<(), EnvError> {
             if let Some((seed, k)) = *p {
                 let continues = k > 0 && options.is_none_or(|o| o.is_empty());
                 if continues {
@@ -180,11 +241,7 @@ impl Batch {
             }
             Ok(())
         };
-        if self.parallel(pool) {
-            pool.install(|| self.slots.par_iter_mut().zip(plan.par_iter()).try_for_each(run))?;
-        } else {
-            self.slots.iter_mut().zip(plan.iter()).try_for_each(run)?;
-        }
+        workers.for_each(&mut self.slots, &mut plan, run)?;
         Ok(chosen)
     }
 
@@ -268,14 +325,13 @@ impl Batch {
 
     /// Steps every env (actions already checked) and applies the autoreset mode; what the
     /// reply needs beyond the envs' arrays is kept for [`Batch::write_reply`].
-    pub fn step(&mut self, pool: &rayon::ThreadPool, actions: &[i64]) -> Result<(), EnvError> {
+    pub fn step(&mut self, workers: &Workers, actions: &[i64]) -> Result<(), EnvError> {
         let na = self.n_agents();
         let mode = self.autoreset;
         let obs_len = self.spec.obs_len;
-        let parallel = self.parallel(pool);
         let n = self.slots.len();
         self.reports.resize_with(n, SlotReport::default);
-        let run = |((e, slot), rep): ((usize, &mut Slot), &mut SlotReport)| -> Result<(), EnvError> {
+        let run = |e: usize, slot: &mut Slot, rep: &mut SlotReport| -> Result<(), EnvError> {
             *rep = SlotReport::default();
             if slot.done {
                 // Next-step autoreset: this step only resets (Disabled never gets here).
@@ -337,12 +393,7 @@ impl Batch {
             }
             Ok(())
         };
-        let (slots, reports) = (&mut self.slots, &mut self.reports);
-        if parallel {
-            pool.install(|| slots.par_iter_mut().enumerate().zip(reports.par_iter_mut()).try_for_each(run))
-        } else {
-            slots.iter_mut().enumerate().zip(reports.iter_mut()).try_for_each(run)
-        }
+        workers.for_each(&mut self.slots, &mut self.reports, run)
     }
 
     /// Writes the batch reply (the kept infos of the last [`Batch::step`] or
@@ -501,7 +552,7 @@ mod tests {
     /// resets, steps with replaced actions, finished episodes and every autoreset mode.
     #[test]
     fn written_replies_are_the_serde_encoding() {
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
+        let pool = Workers::new(2).unwrap();
         let cont = [("env.traffic", toml::Value::String("continue".into()))];
         let cases = [
             ("t-junction-left", 3, Autoreset::NextStep, &[][..]),

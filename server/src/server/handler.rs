@@ -1,7 +1,7 @@
 //! Commands: decode a request, check it, act on the state, encode the reply. Nothing a client
 //! sends can panic this code or touch another client's handles.
 
-use super::batch::{Batch, Refusal, Slot};
+use super::batch::{Batch, Refusal, Slot, Workers};
 use super::wire;
 use crate::env::{Env, EnvError};
 use crate::scenario::{builtin, builtin_names, Scenario, ScenarioError};
@@ -35,7 +35,7 @@ pub struct State {
     /// Peers silent for longer lose their handles (see [`State::expire_idle`]).
     idle_timeout: Option<Duration>,
     last_seen: HashMap<Vec<u8>, Instant>,
-    pool: rayon::ThreadPool,
+    pool: Workers,
     handles: HashMap<u64, Handle>,
     next_handle: u64,
     envs_total: u64,
@@ -112,7 +112,7 @@ fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
 
 impl State {
     pub fn new(config: Config) -> Result<Self, rayon::ThreadPoolBuildError> {
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(config.threads.max(1)).build()?;
+        let pool = Workers::new(config.threads)?;
         Ok(Self {
             config,
             token: None,
