@@ -249,6 +249,14 @@ def inprocess(args: argparse.Namespace, nproc: int) -> Json:
         cmd = [JUNCTION, "bench", "--stage", "env", "--densities", "0.1", "--envs", "256"]
         cmd += ["--threads", str(nproc), "--seconds", str(args.seconds), "--json"]
         res["env-256-all"].append(run_json(cmd))
+    # The same with the traffic kept running between episodes (what a trainer that sets
+    # env.traffic = continue pays): restarts then cost only the wait for a gap.
+    res["env-256-all-continue"] = []
+    for r in range(args.repeats):
+        log(f"in-process: --stage env --envs 256 --threads {nproc} continue (repeat {r + 1})")
+        cmd = [JUNCTION, "bench", "--stage", "env", "--densities", "0.1", "--envs", "256"]
+        cmd += ["--threads", str(nproc), "--seconds", str(args.seconds), "--json"]
+        res["env-256-all-continue"].append(run_json(cmd + ["--set", "env.traffic=continue"]))
     return res
 
 
@@ -271,8 +279,17 @@ def rust_echo(sizes: list[int], count: int) -> Json:
 
 def transport(args: argparse.Namespace) -> Json:
     batches = ",".join(map(str, BATCHES))
-    res: Json = {"python": [], "rust": [], "rust_echo": []}
+    res: Json = {"python": [], "python_continue": [], "rust": [], "rust_echo": []}
     for r in range(args.repeats):
+        log(f"ZeroMQ: bench/transport.py (Python), 256 envs, continue (repeat {r + 1})")
+        res["python_continue"].append(
+            run_json(
+                [sys.executable, BENCH / "transport.py", "--seconds", str(args.seconds)]
+                + ["--envs", "256", "--set", "env.fast_forward=false"]
+                + ["--set", "env.traffic=continue", "--json"],
+                timeout=900,
+            )
+        )
         log(f"ZeroMQ: bench/transport.py (Python), envs {batches} (repeat {r + 1})")
         py = run_json(
             [sys.executable, BENCH / "transport.py", "--seconds", str(args.seconds), "--envs"]
@@ -952,6 +969,25 @@ def render(res: Json, args: argparse.Namespace) -> str:
             f"{100 * share:.0f} % of {fmt_sig(statistics.median(inproc256)) if inproc256 else '–'} "
             f"(in-process, 256 envs on {nproc} threads, same work)",
         )
+        pc = [
+            float(r["env_steps_per_second"])
+            for run_ in tr.get("python_continue", [])
+            for r in run_["rows"]
+        ]
+        ipc = [float(r["rows"][0]["steps_per_second"]) for r in ip.get("env-256-all-continue", [])]
+        if pc and ipc:
+            share_c = statistics.median(pc) / statistics.median(ipc)
+            goal(
+                "256-env batch from Python ≥ 200,000 env steps/s, `env.traffic = continue`",
+                statistics.median(pc) >= 200_000,
+                f"{spread(pc)} env steps/s",
+            )
+            goal(
+                "… and ≥ 80 % of in-process, `env.traffic = continue`",
+                share_c >= 0.8,
+                f"{100 * share_c:.0f} % of {fmt_sig(statistics.median(ipc))} "
+                f"(in-process, 256 envs on {nproc} threads, same work)",
+            )
     if mem:
         big = mem[-1]
         goal(
