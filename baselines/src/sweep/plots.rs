@@ -210,6 +210,8 @@ fn training(spec: &SweepSpec, nets: &[&Loaded], path: &Path) -> R {
             .build_cartesian_2d(0.0..n, -2.0..52.0)?;
         chart
             .configure_mesh()
+            .x_labels(5)
+            .x_label_formatter(&|x| format!("{x:.0}"))
             .x_desc("training trial")
             .y_desc("min gap (m)")
             .light_line_style(WHITE)
@@ -421,10 +423,10 @@ fn margins(spec: &SweepSpec, cells: &[Loaded], path: &Path) -> R {
                 .label(p.0.clone())
                 .legend(move |(x, y)| TriangleMarker::new((x + 6, y), 5, c.filled()));
         }
-        // Margin labels above their points, alternating height so that neighbours do not overlap.
+        // Margin labels above their points, at staggered heights so that neighbours do not overlap.
         chart.draw_series(pts.iter().filter(|p| p.3).enumerate().map(|(i, p)| {
             EmptyElement::at((p.1, p.2))
-                + Text::new(p.0.clone(), (-8, if i % 2 == 0 { -16 } else { -28 }), (FONT, 11).into_font())
+                + Text::new(p.0.clone(), (-8, -16 - 12 * (i as i32 % 4)), (FONT, 11).into_font())
         }))?;
         chart
             .configure_series_labels()
