@@ -72,21 +72,46 @@ pub fn play_policy(
     trials: Option<&PathBuf>,
     each: &mut dyn FnMut(),
 ) -> Result<Summary> {
-    let (na, n) = (ObsLayout::from_spec(source.spec())?.n_actions, source.n_agents());
+    let na = ObsLayout::from_spec(source.spec())?.n_actions;
+    play(
+        source,
+        episodes,
+        seed,
+        trials,
+        each,
+        |episode_seed, n| -> Vec<ChaCha8Rng> {
+            (0..n).map(|i| Stream::Policy { agent: i as u16 }.rng(episode_seed)).collect()
+        },
+        |rngs, i, _, mask| policy.act_on(|j| mask[j] != 0, na, &mut rngs[i]),
+    )
+}
+
+/// Plays `episodes` trials, trial k from seed `seed + k`: `start(seed, agents)` at each reset
+/// gives the trial's policy state, then `act(state, agent, obs, mask)` for every agent with something offered (a finished agent has
+/// nothing offered, acts 0 and draws nothing); with `trials`, one CSV row per trial there.
+fn play<S>(
+    source: &mut dyn Source,
+    episodes: u64,
+    seed: u64,
+    trials: Option<&PathBuf>,
+    each: &mut dyn FnMut(),
+    mut start: impl FnMut(u64, usize) -> S,
+    mut act: impl FnMut(&mut S, usize, &[f32], &[u8]) -> usize,
+) -> Result<Summary> {
+    let layout = ObsLayout::from_spec(source.spec())?;
+    let (len, na, n) = (layout.obs_len, layout.n_actions, source.n_agents());
     let mut out = Trials::new(trials)?;
     let (t0, mut steps) = (Instant::now(), 0);
     let mut actions = vec![0i64; n];
     for k in 0..episodes {
         let episode_seed = seed.wrapping_add(k);
         source.reset(episode_seed)?;
-        let mut rngs: Vec<ChaCha8Rng> =
-            (0..n).map(|i| Stream::Policy { agent: i as u16 }.rng(episode_seed)).collect();
+        let mut state = start(episode_seed, n);
         while !source.done() {
-            for (i, (a, rng)) in actions.iter_mut().zip(&mut rngs).enumerate() {
+            for (i, a) in actions.iter_mut().enumerate() {
                 let mask = &source.masks()[i * na..(i + 1) * na];
-                // An agent that has finished has nothing offered, and draws nothing.
                 *a = if mask.iter().any(|&m| m != 0) {
-                    policy.act_on(|j| mask[j] != 0, na, rng) as i64
+                    act(&mut state, i, &source.observations()[i * len..(i + 1) * len], mask) as i64
                 } else {
                     0
                 };
@@ -200,29 +225,5 @@ pub fn play_greedy(
     trials: Option<&PathBuf>,
     each: &mut dyn FnMut(),
 ) -> Result<Summary> {
-    let (len, na, n) = (agent.layout.obs_len, agent.layout.n_actions, source.n_agents());
-    let mut actions = vec![0i64; n];
-    let mut out = Trials::new(trials)?;
-    let (t0, mut steps) = (Instant::now(), 0);
-    for k in 0..episodes {
-        let episode_seed = seed.wrapping_add(k);
-        source.reset(episode_seed)?;
-        while !source.done() {
-            for (i, a) in actions.iter_mut().enumerate() {
-                let mask = &source.masks()[i * na..(i + 1) * na];
-                *a = if mask.iter().any(|&m| m != 0) {
-                    agent.greedy(&source.observations()[i * len..(i + 1) * len], mask) as i64
-                } else {
-                    0
-                };
-            }
-            source.step(&actions)?;
-            for (i, m) in source.finished() {
-                out.add(k, episode_seed, *i, m)?;
-            }
-        }
-        steps += source.env_steps();
-        each();
-    }
-    out.finish(steps, t0)
+    play(source, episodes, seed, trials, each, |_, _| (), |_, _, obs, mask| agent.greedy(obs, mask))
 }

@@ -18,6 +18,16 @@ pub fn outcome_name(o: Outcome) -> &'static str {
     }
 }
 
+/// The inverse of [`outcome_name`] (the server's outcome strings are the same).
+pub fn parse_outcome(s: &str) -> anyhow::Result<Outcome> {
+    Ok(match s {
+        "success" => Outcome::Success,
+        "collision" => Outcome::Collision,
+        "timeout" => Outcome::Timeout,
+        other => anyhow::bail!("unknown outcome '{other}'"),
+    })
+}
+
 pub struct TrialLog {
     out: BufWriter<File>,
 }

@@ -2,10 +2,9 @@
 //! each episode started by an explicit seeded reset (so the seeds match the in-process run).
 
 use crate::source::Source;
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use junction::env::{EnvSpec, EpisodeMetrics};
 use junction::scenario::Scenario;
-use junction::sim::Outcome;
 use junction_client::{Autoreset, Batch, Client, EnvSet, Episode, MakeOptions, ResetOptions};
 use std::time::Duration;
 
@@ -33,12 +32,7 @@ pub fn connect(endpoint: &str, scenario: &Scenario) -> Result<Box<dyn Source>> {
 }
 
 fn metrics(e: &Episode) -> Result<EpisodeMetrics> {
-    let outcome = match e.outcome.as_str() {
-        "success" => Outcome::Success,
-        "collision" => Outcome::Collision,
-        "timeout" => Outcome::Timeout,
-        other => bail!("unknown outcome '{other}' from the server"),
-    };
+    let outcome = crate::log::parse_outcome(&e.outcome).context("in a reply from the server")?;
     Ok(EpisodeMetrics {
         outcome,
         min_distance: e.min_distance,

@@ -79,14 +79,18 @@ pub fn key(spec: &SweepSpec, cell: &Cell) -> Result<serde_json::Value> {
     Ok(k)
 }
 
-/// The cell's scenario: the density, the net's reward and z, and a margin for the baselines.
-fn scenario(spec: &SweepSpec, cell: &Cell, margin: Option<f64>) -> Result<Scenario> {
+/// The cell's changes to the scenario: the density, the net's reward and z, a baseline's margin.
+fn overrides(cell: &Cell, margin: Option<f64>) -> Overrides {
     let (reward, z) = match cell.kind {
         CellKind::Baselines => (None, None),
         CellKind::NetB => (Some(RewardKind::Braking), None),
         CellKind::NetM { z } => (Some(RewardKind::Margin), Some(z)),
     };
-    crate::scenario::load(&spec.scenario, &Overrides { reward, z, density: Some(cell.density), margin })
+    Overrides { reward, z, density: Some(cell.density), margin }
+}
+
+fn scenario(spec: &SweepSpec, cell: &Cell, margin: Option<f64>) -> Result<Scenario> {
+    crate::scenario::load(&spec.scenario, &overrides(cell, margin))
         .with_context(|| format!("scenario '{}'", spec.scenario))
 }
 
@@ -213,15 +217,10 @@ fn net(
         }
         current
     };
-    let (reward, z) = match cell.kind {
-        CellKind::NetB => (Some(RewardKind::Braking), None),
-        CellKind::NetM { z } => (Some(RewardKind::Margin), Some(z)),
-        CellKind::Baselines => (None, None),
-    };
     let p = progress.clone();
     let opts = TrainOptions {
         scenario: sc.clone(),
-        source: (spec.scenario.clone(), Overrides { reward, z, density: Some(cell.density), margin: None }),
+        source: (spec.scenario.clone(), overrides(cell, None)),
         config: spec.dqn.clone(),
         episodes: spec.train_episodes,
         out: run_dir.clone(),

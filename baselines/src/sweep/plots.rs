@@ -1,6 +1,7 @@
 //! The sweep's figures (PNG, plotters): the paper's set, (a)–(e), and (f), every metric against
 //! density, which the paper lacks.
 
+use super::cell::PolicyResult;
 use super::report::{Loaded, Trial};
 use super::{num, CellKind, SweepSpec};
 use anyhow::{anyhow, bail, Context, Result};
@@ -73,17 +74,21 @@ fn policies<'a>(spec: &SweepSpec, cells: &'a [Loaded], density: f64) -> Vec<(Str
     let mut v = Vec::new();
     for l in cells.iter().filter(|l| l.result.cell.density == density) {
         for (r, trials) in l.result.results.iter().zip(&l.eval) {
-            let first_margin = r.margin == spec.margins[0];
-            let label = match r.policy.as_str() {
-                "random" => format!("random m={}", num(r.margin)),
-                "go-when-safe" if first_margin => format!("go-when-safe m={}", num(r.margin)),
-                "go-when-safe" => continue,
-                net => net.to_string(),
-            };
-            v.push((label, trials.as_slice()));
+            if r.policy == "go-when-safe" && r.margin != spec.margins[0] {
+                continue;
+            }
+            v.push((label(r), trials.as_slice()));
         }
     }
     v
+}
+
+/// A policy's name in the legends: the baselines with their margin, a net by its label.
+fn label(r: &PolicyResult) -> String {
+    match r.policy.as_str() {
+        "random" | "go-when-safe" => format!("{} m={}", r.policy, num(r.margin)),
+        net => net.to_string(),
+    }
 }
 
 fn went(t: &[Trial]) -> Vec<f64> {
@@ -462,12 +467,7 @@ fn density(spec: &SweepSpec, cells: &[Loaded], path: &Path) -> R {
         for &d in &spec.densities {
             for l in cells.iter().filter(|l| l.result.cell.density == d) {
                 for (r, t) in l.result.results.iter().zip(&l.eval) {
-                    let label = match r.policy.as_str() {
-                        "random" => format!("random m={}", num(r.margin)),
-                        "go-when-safe" => format!("go-when-safe m={}", num(r.margin)),
-                        net => net.to_string(),
-                    };
-                    if let Some(s) = series.iter_mut().find(|s| s.0 == label) {
+                    if let Some(s) = series.iter_mut().find(|s| s.0 == label(r)) {
                         s.1.push((d, get(t, &r.summary)));
                     }
                 }

@@ -49,16 +49,6 @@ pub struct Written {
     pub figures: Vec<PathBuf>,
 }
 
-fn outcome(s: &str) -> Result<junction::sim::Outcome> {
-    use junction::sim::Outcome::*;
-    Ok(match s {
-        "success" => Success,
-        "collision" => Collision,
-        "timeout" => Timeout,
-        _ => bail!("unknown outcome '{s}'"),
-    })
-}
-
 /// Reads the outcome, min gap and braking columns of a trial CSV (by header names).
 fn read_trials(path: &Path, gap: &str) -> Result<Vec<Trial>> {
     let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
@@ -78,7 +68,7 @@ fn read_trials(path: &Path, gap: &str) -> Result<Vec<Trial>> {
             f.get(i).copied().with_context(|| format!("{}: line {} is short", path.display(), n + 2))
         };
         v.push(Trial {
-            outcome: outcome(field(o)?)?,
+            outcome: crate::log::parse_outcome(field(o)?)?,
             min_gap: field(g)?.parse().with_context(|| format!("{}: line {}", path.display(), n + 2))?,
             braking_steps: field(b)?
                 .parse()

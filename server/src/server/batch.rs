@@ -399,7 +399,12 @@ impl Batch {
     /// Writes the batch reply (the kept infos of the last [`Batch::step`] or
     /// [`Batch::set_reset_reports`]) to `out`: the bytes `encode(&self.reply(..))` gives,
     /// written in place without the intermediate arrays.
-    pub fn write_reply(&self, id: Option<u64>, handle: u64, out: &mut BytesMut) {
+    pub fn write_reply(
+        &self,
+        id: Option<u64>,
+        handle: u64,
+        out: &mut BytesMut,
+    ) -> Result<(), rmp_serde::encode::Error> {
         let (n, na) = (self.slots.len(), self.n_agents());
         let (obs_len, n_actions) = (self.spec.obs_len, self.spec.n_actions);
         let flat = n * na;
@@ -468,8 +473,9 @@ impl Batch {
         put_array_len(out, infos().count());
         let mut w = out.writer();
         for info in infos() {
-            rmp_serde::encode::write_named(&mut w, info).expect("protocol types always serialise");
+            rmp_serde::encode::write_named(&mut w, info)?;
         }
+        Ok(())
     }
 
     /// The whole batch as one reply value (what [`Batch::write_reply`] encodes).
@@ -544,7 +550,7 @@ mod tests {
 
     fn written(b: &Batch, id: Option<u64>, handle: u64) -> Vec<u8> {
         let mut out = BytesMut::new();
-        b.write_reply(id, handle, &mut out);
+        b.write_reply(id, handle, &mut out).unwrap();
         out.to_vec()
     }
 

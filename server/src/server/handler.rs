@@ -453,7 +453,10 @@ impl State {
             .reset(pool, r.envs.as_deref(), seeds, options.as_ref())
             .map_err(|e| env_error(id, e, ErrorCode::BadOverride))?;
         h.batch.set_reset_reports(&chosen);
-        h.batch.write_reply(id, r.handle, &mut self.out);
+        if let Err(e) = h.batch.write_reply(id, r.handle, &mut self.out) {
+            self.out.clear();
+            return Err(err(id, ErrorCode::Internal, format!("encoding the reply: {e}")));
+        }
         Ok(Answer::Batch)
     }
 
@@ -499,7 +502,10 @@ impl State {
         };
         h.batch.check_actions(actions).map_err(|Refusal { code, message }| err(id, code, message))?;
         h.batch.step(pool, actions).map_err(|e| err(id, ErrorCode::Internal, e.to_string()))?;
-        h.batch.write_reply(id, handle, &mut self.out);
+        if let Err(e) = h.batch.write_reply(id, handle, &mut self.out) {
+            self.out.clear();
+            return Err(err(id, ErrorCode::Internal, format!("encoding the reply: {e}")));
+        }
         Ok(Answer::Batch)
     }
 
