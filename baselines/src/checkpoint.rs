@@ -138,9 +138,45 @@ pub fn load(dir: &Path) -> Result<(Agent, RunState)> {
     Ok((agent, state))
 }
 
+/// Writes `path` whole or not at all. The temporary name is unique to this process and call, so
+/// that processes writing the same file at once (a sweep's cells all write its spec) never
+/// rename each other's half-written file away.
 pub fn write_atomic(path: &Path, text: &str) -> Result<()> {
-    let tmp = PathBuf::from(format!("{}.tmp", path.display()));
+    static CALLS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let n = CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let tmp = PathBuf::from(format!("{}.{}-{n}.tmp", path.display(), std::process::id()));
     std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| {
+        let _ = std::fs::remove_file(&tmp);
+        format!("renaming {} to {}", tmp.display(), path.display())
+    })?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::write_atomic;
+
+    #[test]
+    fn writers_racing_on_one_file_all_succeed_and_leave_one_whole_file() {
+        let dir = std::env::temp_dir().join(format!("junction-atomic-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("spec.toml");
+        let texts: Vec<String> = (0..4).map(|i| format!("writer = {i}\n").repeat(2000)).collect();
+        std::thread::scope(|s| {
+            for t in &texts {
+                let path = &path;
+                s.spawn(move || {
+                    for _ in 0..50 {
+                        write_atomic(path, t).unwrap();
+                    }
+                });
+            }
+        });
+        let left = std::fs::read_to_string(&path).unwrap();
+        assert!(texts.contains(&left), "the file is one writer's whole text");
+        let names: Vec<_> = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().file_name()).collect();
+        assert_eq!(names, ["spec.toml"], "no temporary file is left behind");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

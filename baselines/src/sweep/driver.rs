@@ -33,7 +33,11 @@ pub struct RunOptions {
 pub fn write_spec(spec: &SweepSpec, layout: &Layout) -> Result<PathBuf> {
     let path = layout.spec_file();
     std::fs::create_dir_all(&layout.out).with_context(|| format!("creating {}", layout.out.display()))?;
-    write_atomic(&path, &spec.to_toml())?;
+    let text = spec.to_toml();
+    // Every cell of a running sweep checks the file; only a changed spec rewrites it.
+    if std::fs::read_to_string(&path).ok().as_deref() != Some(text.as_str()) {
+        write_atomic(&path, &text)?;
+    }
     Ok(path)
 }
 
