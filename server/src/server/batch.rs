@@ -10,6 +10,7 @@ use bytes::{BufMut, BytesMut};
 use junction_protocol::encode;
 use junction_protocol::{AgentInfo, Autoreset, BatchReply, EnvInfo, EnvSpec, Episode};
 use serde_bytes::ByteBuf;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, PoisonError};
 
 /// Batches smaller than this are stepped and reset on the server's own thread: handing a few
@@ -93,12 +94,84 @@ fn put_f32s(dst: &mut [u8], values: impl ExactSizeIterator<Item = f32>) {
     }
 }
 
-/// Appends a `bin` of `len` bytes to `out` and returns those bytes to be filled in.
-fn bin_block(out: &mut BytesMut, len: usize) -> &mut [u8] {
+/// Appends a `bin` of `len` zero bytes to `out`; returns where its bytes start.
+fn bin_space(out: &mut BytesMut, len: usize) -> usize {
     put_bin_header(out, len);
     let start = out.len();
     out.resize(start + len, 0);
-    &mut out[start..]
+    start
+}
+
+/// Where the per-env blocks of a batch reply start in its buffer: env `e`'s part of each is
+/// the `e`-th of equal parts.
+#[derive(Clone, Copy)]
+struct Blocks {
+    obs: usize,
+    mask: usize,
+    reward: usize,
+    terminated: usize,
+    truncated: usize,
+    active: usize,
+    na: usize,
+    obs_len: usize,
+    n_actions: usize,
+}
+
+/// A batch reply's buffer while its blocks are filled in, one env at a time and possibly from
+/// several threads at once: each env writes only its own parts of the blocks.
+struct ReplyBlocks {
+    base: *mut u8,
+    len: usize,
+    at: Blocks,
+}
+
+// SAFETY: threads write through `fill` only, each for distinct envs, whose byte ranges are
+// disjoint.
+unsafe impl Sync for ReplyBlocks {}
+
+impl ReplyBlocks {
+    fn new(out: &mut BytesMut, at: Blocks) -> Self {
+        Self { base: out.as_mut_ptr(), len: out.len(), at }
+    }
+
+    /// Env `e`'s `width` bytes of the block starting at `start`.
+    ///
+    /// # Safety
+    /// No other reference to those bytes is alive (each env is filled by one thread).
+    #[allow(clippy::mut_from_ref)]
+    unsafe fn part(&self, start: usize, width: usize, e: usize) -> &mut [u8] {
+        let from = start + e * width;
+        assert!(from + width <= self.len, "a block part inside the reply");
+        // SAFETY: in bounds (checked), and exclusive by this function's contract.
+        unsafe { std::slice::from_raw_parts_mut(self.base.add(from), width) }
+    }
+
+    /// Writes env `e`'s observations, masks, outputs and active flags (the finishing step's
+    /// outputs where a same-step autoreset replaced the env's own).
+    ///
+    /// # Safety
+    /// Called at most once at a time for each `e` (the envs' parts are disjoint).
+    unsafe fn fill(&self, e: usize, env: &Env, kept: Option<&Kept>) {
+        let Blocks { na, obs_len, n_actions, .. } = self.at;
+        let (reward, terminated, truncated) = match kept {
+            Some(k) => (&k.reward[..], &k.terminated[..], &k.truncated[..]),
+            None => (env.rewards(), env.terminated(), env.truncated()),
+        };
+        // SAFETY: each part is env `e`'s own, and `e` is filled by this call alone.
+        unsafe {
+            put_f32s(self.part(self.at.obs, na * obs_len * 4, e), env.observations().iter().copied());
+            self.part(self.at.mask, na * n_actions, e).copy_from_slice(env.masks());
+            put_f32s(self.part(self.at.reward, na * 4, e), reward.iter().map(|&x| x as f32));
+            let flags = |start: usize, values: &mut dyn Iterator<Item = bool>| {
+                for (d, v) in self.part(start, na, e).iter_mut().zip(values) {
+                    *d = v as u8;
+                }
+            };
+            flags(self.at.terminated, &mut terminated.iter().copied());
+            flags(self.at.truncated, &mut truncated.iter().copied());
+            flags(self.at.active, &mut (0..na).map(|a| env.active(a)));
+        }
+    }
 }
 
 pub struct Batch {
@@ -107,6 +180,17 @@ pub struct Batch {
     pub autoreset: Autoreset,
     /// What each env adds to the next reply (reused from request to request).
     reports: Vec<SlotReport>,
+    /// The order the workers take the envs in (reused from request to request).
+    order: Vec<u32>,
+}
+
+/// Why a step failed after its actions were accepted (a bug: an env or the reply's encoding).
+#[derive(Debug, thiserror::Error)]
+pub enum StepError {
+    #[error(transparent)]
+    Env(#[from] EnvError),
+    #[error("encoding the reply: {0}")]
+    Encode(#[from] rmp_serde::encode::Error),
 }
 
 /// Why a batched request was refused (nothing was changed).
@@ -123,19 +207,15 @@ impl Refusal {
 
 /// The threads that step a handle's envs: the server's own thread and `threads − 1` pool
 /// workers. The server's thread starts on the envs at once and the workers join as they wake,
-/// taking small chunks from a shared cursor: a step waits neither for a sleeping worker to
-/// start (tens of µs on an idle VM) nor for one thread's unlucky run of episode resets while
-/// another idles. Which thread runs an env changes nothing: every env is independent, so the
-/// results are the same for any thread count.
+/// taking one env at a time from a shared cursor, the costly ones (episode resets: a fresh
+/// road's warm-up costs hundreds of steps) first: a step waits neither for a sleeping worker to
+/// start (tens of µs on an idle VM) nor for one thread's late reset while another idles. Which
+/// thread runs an env changes nothing: every env is independent, so the results are the same
+/// for any thread count.
 pub struct Workers {
     pool: rayon::ThreadPool,
     threads: usize,
 }
-
-/// Envs taken at a time from the shared cursor: one, because an episode reset (a fresh road's
-/// warm-up) costs hundreds of steps, and a thread holding a chunk of several is what the others
-/// wait for at the end of a step.
-const CHUNK: usize = 1;
 
 impl Workers {
     pub fn new(threads: usize) -> Result<Self, rayon::ThreadPoolBuildError> {
@@ -144,42 +224,59 @@ impl Workers {
         Ok(Self { pool, threads })
     }
 
-    /// Runs `f(index, slot, item)` for every slot, on `threads` threads when there are enough
-    /// envs to share; the error of the lowest-indexed env that failed, if any.
+    /// Calls `f(index, slot, item)` exactly once for every slot, on `threads` threads when
+    /// there are enough envs to share. The slots `costly` picks are handed out first, so that
+    /// no thread is left with one at the end while the others idle; `order` is the reused
+    /// buffer for that order. Returns the error of the lowest-indexed env that failed, if any
+    /// (the other envs are still stepped).
     fn for_each<T: Send>(
         &self,
         slots: &mut [Slot],
         items: &mut [T],
+        order: &mut Vec<u32>,
+        costly: impl Fn(&Slot) -> bool,
         f: impl Fn(usize, &mut Slot, &mut T) -> Result<(), EnvError> + Sync,
     ) -> Result<(), EnvError> {
-        if self.threads < 2 || slots.len() < PARALLEL_MIN_ENVS {
-            for (i, (slot, item)) in slots.iter_mut().zip(items.iter_mut()).enumerate() {
-                f(i, slot, item)?;
-            }
-            return Ok(());
+        assert_eq!(slots.len(), items.len());
+        // Every index exactly once: the costly ones, then the others, each part in index order.
+        order.clear();
+        for pick in [true, false] {
+            let part = slots.iter().enumerate().filter(|(_, s)| costly(s) == pick);
+            order.extend(part.map(|(i, _)| i as u32));
         }
-        let cursor = Mutex::new(slots.chunks_mut(CHUNK).zip(items.chunks_mut(CHUNK)).enumerate());
         let failed: Mutex<Option<(usize, EnvError)>> = Mutex::new(None);
-        let drain = || loop {
-            let next = cursor.lock().unwrap_or_else(PoisonError::into_inner).next();
-            let Some((c, (slots, items))) = next else { return };
-            for (k, (slot, item)) in slots.iter_mut().zip(items.iter_mut()).enumerate() {
-                let i = c * CHUNK + k;
-                if let Err(e) = f(i, slot, item) {
-                    let mut first = failed.lock().unwrap_or_else(PoisonError::into_inner);
-                    if first.as_ref().is_none_or(|(j, _)| i < *j) {
-                        *first = Some((i, e));
-                    }
-                    break;
+        let run = |i: usize, slot: &mut Slot, item: &mut T| {
+            if let Err(e) = f(i, slot, item) {
+                let mut first = failed.lock().unwrap_or_else(PoisonError::into_inner);
+                if first.as_ref().is_none_or(|(j, _)| i < *j) {
+                    *first = Some((i, e));
                 }
             }
         };
-        self.pool.in_place_scope(|s| {
-            for _ in 1..self.threads {
-                s.spawn(|_| drain());
+        if self.threads < 2 || slots.len() < PARALLEL_MIN_ENVS {
+            for &i in order.iter() {
+                let i = i as usize;
+                run(i, &mut slots[i], &mut items[i]);
             }
-            drain();
-        });
+        } else {
+            let shared = Disjoint { slots: slots.as_mut_ptr(), items: items.as_mut_ptr() };
+            let cursor = AtomicUsize::new(0);
+            let order = &order[..];
+            let drain = || loop {
+                let Some(&i) = order.get(cursor.fetch_add(1, Ordering::Relaxed)) else { return };
+                // SAFETY: `order` holds every index of `slots` (and `items`, as long) exactly
+                // once, and each of its positions is taken by exactly one thread, so no two
+                // threads ever hold the same slot or item; both outlive the scope.
+                let (slot, item) = unsafe { shared.get(i as usize) };
+                run(i as usize, slot, item);
+            };
+            self.pool.in_place_scope(|s| {
+                for _ in 1..self.threads {
+                    s.spawn(|_| drain());
+                }
+                drain();
+            });
+        }
         match failed.into_inner().unwrap_or_else(PoisonError::into_inner) {
             Some((_, e)) => Err(e),
             None => Ok(()),
@@ -187,10 +284,29 @@ impl Workers {
     }
 }
 
+/// The slots and items of one [`Workers::for_each`], shared by its threads, each of which takes
+/// distinct indices.
+struct Disjoint<T> {
+    slots: *mut Slot,
+    items: *mut T,
+}
+
+// SAFETY: the threads only reach the slots and items through `get`, with distinct indices.
+unsafe impl<T: Send> Sync for Disjoint<T> {}
+
+impl<T> Disjoint<T> {
+    /// # Safety
+    /// `i` is in bounds, and no other reference to slot or item `i` is alive.
+    #[allow(clippy::mut_from_ref)]
+    unsafe fn get(&self, i: usize) -> (&mut Slot, &mut T) {
+        unsafe { (&mut *self.slots.add(i), &mut *self.items.add(i)) }
+    }
+}
+
 impl Batch {
     pub fn new(slots: Vec<Slot>, spec: Arc<EnvSpec>, autoreset: Autoreset) -> Self {
         let reports = (0..slots.len()).map(|_| SlotReport::default()).collect();
-        Self { slots, spec, autoreset, reports }
+        Self { slots, spec, autoreset, reports, order: Vec::new() }
     }
 
     pub fn n_agents(&self) -> usize {
@@ -241,7 +357,7 @@ impl Batch {
             }
             Ok(())
         };
-        workers.for_each(&mut self.slots, &mut plan, run)?;
+        workers.for_each(&mut self.slots, &mut plan, &mut self.order, |_| false, run)?;
         Ok(chosen)
     }
 
@@ -323,15 +439,25 @@ impl Batch {
         }
     }
 
-    /// Steps every env (actions already checked) and applies the autoreset mode; what the
-    /// reply needs beyond the envs' arrays is kept for [`Batch::write_reply`].
-    pub fn step(&mut self, workers: &Workers, actions: &[i64]) -> Result<(), EnvError> {
+    /// Steps every env (actions already checked), applies the autoreset mode and writes the
+    /// batch reply to `out`: each env's part of the reply's blocks is written by the thread that
+    /// stepped it, while its data is in that core's cache. On an error `out` holds no reply.
+    pub fn step(
+        &mut self,
+        workers: &Workers,
+        actions: &[i64],
+        id: Option<u64>,
+        handle: u64,
+        out: &mut BytesMut,
+    ) -> Result<(), StepError> {
         let na = self.n_agents();
         let mode = self.autoreset;
         let obs_len = self.spec.obs_len;
         let n = self.slots.len();
         self.reports.resize_with(n, SlotReport::default);
-        let run = |e: usize, slot: &mut Slot, rep: &mut SlotReport| -> Result<(), EnvError> {
+        let at = self.begin_reply(id, handle, out);
+        let blocks = ReplyBlocks::new(out, at);
+        let advance = |e: usize, slot: &mut Slot, rep: &mut SlotReport| -> Result<(), EnvError> {
             *rep = SlotReport::default();
             if slot.done {
                 // Next-step autoreset: this step only resets (Disabled never gets here).
@@ -393,7 +519,19 @@ impl Batch {
             }
             Ok(())
         };
-        workers.for_each(&mut self.slots, &mut self.reports, run)
+        let run = |e: usize, slot: &mut Slot, rep: &mut SlotReport| -> Result<(), EnvError> {
+            advance(e, slot, rep)?;
+            // SAFETY: `for_each` runs each env once.
+            unsafe { blocks.fill(e, &slot.env, rep.kept.as_ref()) };
+            Ok(())
+        };
+        // The envs this step resets (next-step autoreset) are the costly ones.
+        let stepped = workers.for_each(&mut self.slots, &mut self.reports, &mut self.order, |s| s.done, run);
+        if let Err(e) = stepped.map_err(StepError::from).and_then(|()| Ok(self.finish_reply(out)?)) {
+            out.clear();
+            return Err(e);
+        }
+        Ok(())
     }
 
     /// Writes the batch reply (the kept infos of the last [`Batch::step`] or
@@ -405,10 +543,22 @@ impl Batch {
         handle: u64,
         out: &mut BytesMut,
     ) -> Result<(), rmp_serde::encode::Error> {
+        let at = self.begin_reply(id, handle, out);
+        let blocks = ReplyBlocks::new(out, at);
+        for (e, slot) in self.slots.iter().enumerate() {
+            // SAFETY: one thread, each env once.
+            unsafe { blocks.fill(e, &slot.env, self.reports.get(e).and_then(|r| r.kept.as_ref())) };
+        }
+        self.finish_reply(out)
+    }
+
+    /// Writes a batch reply's fields up to its infos, with the per-env blocks zeroed, for
+    /// [`ReplyBlocks::fill`] to fill in.
+    fn begin_reply(&self, id: Option<u64>, handle: u64, out: &mut BytesMut) -> Blocks {
         let (n, na) = (self.slots.len(), self.n_agents());
         let (obs_len, n_actions) = (self.spec.obs_len, self.spec.n_actions);
         let flat = n * na;
-        out.reserve(160 + flat * (obs_len * 4 + n_actions + 7));
+        out.reserve(256 + flat * (obs_len * 4 + n_actions + 7));
         put_map_len(out, 14);
         put_str(out, "ok");
         put_bool(out, true);
@@ -420,56 +570,35 @@ impl Batch {
         put_uint(out, n as u64);
         put_str(out, "num_agents");
         put_uint(out, na as u64);
-        put_str(out, "obs");
-        let block = bin_block(out, flat * obs_len * 4);
-        for (slot, dst) in self.slots.iter().zip(block.chunks_exact_mut(na * obs_len * 4)) {
-            put_f32s(dst, slot.env.observations().iter().copied());
-        }
         let shape = |out: &mut BytesMut, last: usize| {
             put_array_len(out, 3);
             for d in [n, na, last] {
                 put_uint(out, d as u64);
             }
         };
+        put_str(out, "obs");
+        let obs = bin_space(out, flat * obs_len * 4);
         put_str(out, "obs_shape");
         shape(out, obs_len);
         put_str(out, "mask");
-        put_bin_header(out, flat * n_actions);
-        for slot in &self.slots {
-            out.put_slice(slot.env.masks());
-        }
+        let mask = bin_space(out, flat * n_actions);
         put_str(out, "mask_shape");
         shape(out, n_actions);
-        // The finishing step's outputs where a same-step autoreset replaced the env's own.
-        let outputs = |e: usize| -> (&[f64], &[bool], &[bool]) {
-            let env = &self.slots[e].env;
-            match self.reports.get(e).and_then(|r| r.kept.as_ref()) {
-                Some(k) => (&k.reward[..], &k.terminated[..], &k.truncated[..]),
-                None => (env.rewards(), env.terminated(), env.truncated()),
-            }
-        };
         put_str(out, "reward");
-        let block = bin_block(out, flat * 4);
-        for (e, dst) in block.chunks_exact_mut(na * 4).enumerate() {
-            put_f32s(dst, outputs(e).0.iter().map(|&x| x as f32));
-        }
+        let reward = bin_space(out, flat * 4);
         put_str(out, "terminated");
-        put_bin_header(out, flat);
-        for e in 0..n {
-            out.extend(outputs(e).1.iter().map(|&x| x as u8));
-        }
+        let terminated = bin_space(out, flat);
         put_str(out, "truncated");
-        put_bin_header(out, flat);
-        for e in 0..n {
-            out.extend(outputs(e).2.iter().map(|&x| x as u8));
-        }
+        let truncated = bin_space(out, flat);
         put_str(out, "active");
-        put_bin_header(out, flat);
-        for slot in &self.slots {
-            out.extend((0..na).map(|a| slot.env.active(a) as u8));
-        }
+        let active = bin_space(out, flat);
+        Blocks { obs, mask, reward, terminated, truncated, active, na, obs_len, n_actions }
+    }
+
+    /// Appends the infos, the last field of a batch reply.
+    fn finish_reply(&self, out: &mut BytesMut) -> Result<(), rmp_serde::encode::Error> {
         put_str(out, "infos");
-        let infos = || self.reports.iter().take(n).filter_map(|r| r.info.as_ref());
+        let infos = || self.reports.iter().take(self.slots.len()).filter_map(|r| r.info.as_ref());
         put_array_len(out, infos().count());
         let mut w = out.writer();
         for info in infos() {
@@ -555,13 +684,15 @@ mod tests {
     }
 
     /// The in-place reply is byte for byte the serde encoding of the reply value, through
-    /// resets, steps with replaced actions, finished episodes and every autoreset mode.
+    /// resets, steps with replaced actions, finished episodes and every autoreset mode, on one
+    /// thread (small batches) and on several.
     #[test]
     fn written_replies_are_the_serde_encoding() {
         let pool = Workers::new(2).unwrap();
         let cont = [("env.traffic", toml::Value::String("continue".into()))];
         let cases = [
             ("t-junction-left", 3, Autoreset::NextStep, &[][..]),
+            ("t-junction-left", 24, Autoreset::NextStep, &[][..]),
             ("t-junction-left", 9, Autoreset::SameStep, &cont[..]),
             ("t-junction-two-egos", 2, Autoreset::SameStep, &[][..]),
             ("t-junction-two-egos", 10, Autoreset::NextStep, &cont[..]),
@@ -585,10 +716,16 @@ mod tests {
                 let actions: Vec<i64> =
                     (0..n * na).map(|k| ((k as u64 + step) % b.spec.n_actions as u64) as i64).collect();
                 b.check_actions(&actions).map_err(|r| r.message).unwrap();
-                b.step(&pool, &actions).unwrap();
-                infos_seen += b.reports.iter().filter(|r| r.info.is_some()).count();
                 let id = (step % 2 == 0).then_some(step * 1000);
-                assert_eq!(written(&b, id, 1 << 33), encode(&b.reply(id, 1 << 33)), "{name} step {step}");
+                // Filled in by the threads that stepped the envs, into a buffer still holding
+                // the previous reply's bytes.
+                let mut out = BytesMut::from(&written(&b, Some(1), 2)[..]);
+                out.clear();
+                b.step(&pool, &actions, id, 1 << 33, &mut out).unwrap();
+                infos_seen += b.reports.iter().filter(|r| r.info.is_some()).count();
+                let expected = encode(&b.reply(id, 1 << 33));
+                assert_eq!(out.to_vec(), expected, "{name} step {step}");
+                assert_eq!(written(&b, id, 1 << 33), expected, "{name} step {step}, written afterwards");
             }
         }
         assert!(infos_seen > 0, "the cases exercise infos");

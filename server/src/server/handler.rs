@@ -501,11 +501,9 @@ impl State {
             }
         };
         h.batch.check_actions(actions).map_err(|Refusal { code, message }| err(id, code, message))?;
-        h.batch.step(pool, actions).map_err(|e| err(id, ErrorCode::Internal, e.to_string()))?;
-        if let Err(e) = h.batch.write_reply(id, handle, &mut self.out) {
-            self.out.clear();
-            return Err(err(id, ErrorCode::Internal, format!("encoding the reply: {e}")));
-        }
+        h.batch
+            .step(pool, actions, id, handle, &mut self.out)
+            .map_err(|e| err(id, ErrorCode::Internal, e.to_string()))?;
         Ok(Answer::Batch)
     }
 
