@@ -286,14 +286,14 @@ def transport(args: argparse.Namespace) -> Json:
             run_json(
                 [sys.executable, BENCH / "transport.py", "--seconds", str(args.seconds)]
                 + ["--envs", "256", "--set", "env.fast_forward=false"]
-                + ["--set", "env.traffic=continue", "--json"],
+                + ["--set", "env.traffic=continue", "--pipelined", "256", "--json"],
                 timeout=900,
             )
         )
         log(f"ZeroMQ: bench/transport.py (Python), envs {batches} (repeat {r + 1})")
         py = run_json(
             [sys.executable, BENCH / "transport.py", "--seconds", str(args.seconds), "--envs"]
-            + [batches, "--set", "env.fast_forward=false", "--json"],
+            + [batches, "--set", "env.fast_forward=false", "--pipelined", "256", "--json"],
             timeout=900,
         )
         res["python"].append(py)
@@ -712,6 +712,28 @@ def render(res: Json, args: argparse.Namespace) -> str:
                     spread(py_vals(n, "env_steps_per_second")),
                 ]
             )
+        piped = [r["pipelined"] for r in py_runs if r.get("pipelined")]
+        piped_c = [r["pipelined"] for r in tr.get("python_continue", []) if r.get("pipelined")]
+
+        def rates(runs: list[Json], key: str) -> str:
+            return spread([float(p[key]) for p in runs])
+
+        v["pipelined"] = ""
+        if piped:
+            v["pipelined"] = (
+                "**Two batches in flight** (`--pipelined 256`: two 256-env handles, the actions "
+                "for one chosen while the server steps the other, as `JunctionVectorEnv."
+                "step_async` / `step_wait` on two vector envs; throughput over the loop's wall "
+                "time, action choice included): "
+                f"{rates(piped, 'env_steps_per_second')} env steps/s with pyzmq + msgpack, "
+                f"{rates(piped, 'client_env_steps_per_second')} through `junction_gym`"
+            )
+            if piped_c:
+                v["pipelined"] += (
+                    f"; with `env.traffic = continue` {rates(piped_c, 'env_steps_per_second')} "
+                    f"and {rates(piped_c, 'client_env_steps_per_second')}"
+                )
+            v["pipelined"] += "."
         v["python_table"] = md_table(
             ["envs", "reply bytes", "step median µs", "step p99 µs", "echo median µs"]
             + ["step / echo", "env steps/s"],
@@ -955,39 +977,48 @@ def render(res: Json, args: argparse.Namespace) -> str:
             rs_ratio <= 1.5,
             f"{rs_ratio:.2f}× ({fmt_sig(rs_step)} µs vs {fmt_sig(statistics.median(echo1))} µs)",
         )
-        p256 = py_vals(256, "env_steps_per_second")
+
+        def batch_goals(runs: list[Json], inproc: list[float], label: str) -> None:
+            """The 256-env goals of one workload: one request in flight, and two."""
+            rows_ = [r for run_ in runs for r in run_["rows"] if r["envs"] == 256]
+            if not rows_ or not inproc:
+                return
+            sync = [float(r["env_steps_per_second"]) for r in rows_]
+            ref = statistics.median(inproc)
+            same = f"in-process, 256 envs on {nproc} threads, same work"
+            goal(
+                f"256-env batch from Python ≥ 200,000 env steps/s{label}",
+                statistics.median(sync) >= 200_000,
+                f"{spread(sync)} env steps/s",
+            )
+            # With one request in flight the cores idle for the echo's round trip of the reply
+            # at every step: the most any server could reach.
+            step_us = [256e6 / x for x in inproc]
+            echo_us = statistics.median([float(r["echo_median_us"]) for r in rows_])
+            ceiling = statistics.median(step_us) / (statistics.median(step_us) + echo_us)
+            reply_bytes = statistics.median([float(r["reply_bytes"]) for r in rows_])
+            goal(
+                f"… and ≥ 80 % of in-process, one request in flight{label}",
+                statistics.median(sync) / ref >= 0.8,
+                f"{100 * statistics.median(sync) / ref:.0f} % of {fmt_sig(ref)} ({same}); "
+                f"the echo of its {fmt_int(reply_bytes)} B reply alone ({fmt_sig(echo_us)} µs) "
+                f"caps this at {100 * ceiling:.0f} %",
+            )
+            piped = [
+                float(r["pipelined"]["env_steps_per_second"]) for r in runs if r.get("pipelined")
+            ]
+            if piped:
+                goal(
+                    f"… and ≥ 80 % of in-process, two batches in flight{label}",
+                    statistics.median(piped) / ref >= 0.8,
+                    f"{100 * statistics.median(piped) / ref:.0f} % ({spread(piped)} env steps/s, "
+                    "actions chosen while the other batch steps)",
+                )
+
         inproc256 = [float(r["rows"][0]["steps_per_second"]) for r in ip.get("env-256-all", [])]
-        share = statistics.median(p256) / statistics.median(inproc256) if inproc256 else 0.0
-        goal(
-            "256-env batch from Python ≥ 200,000 env steps/s",
-            statistics.median(p256) >= 200_000,
-            f"{spread(p256)} env steps/s",
-        )
-        goal(
-            "… and ≥ 80 % of in-process",
-            share >= 0.8 if inproc256 else None,
-            f"{100 * share:.0f} % of {fmt_sig(statistics.median(inproc256)) if inproc256 else '–'} "
-            f"(in-process, 256 envs on {nproc} threads, same work)",
-        )
-        pc = [
-            float(r["env_steps_per_second"])
-            for run_ in tr.get("python_continue", [])
-            for r in run_["rows"]
-        ]
+        batch_goals(tr["python"], inproc256, "")
         ipc = [float(r["rows"][0]["steps_per_second"]) for r in ip.get("env-256-all-continue", [])]
-        if pc and ipc:
-            share_c = statistics.median(pc) / statistics.median(ipc)
-            goal(
-                "256-env batch from Python ≥ 200,000 env steps/s, `env.traffic = continue`",
-                statistics.median(pc) >= 200_000,
-                f"{spread(pc)} env steps/s",
-            )
-            goal(
-                "… and ≥ 80 % of in-process, `env.traffic = continue`",
-                share_c >= 0.8,
-                f"{100 * share_c:.0f} % of {fmt_sig(statistics.median(ipc))} "
-                f"(in-process, 256 envs on {nproc} threads, same work)",
-            )
+        batch_goals(tr.get("python_continue", []), ipc, ", `env.traffic = continue`")
     if mem:
         big = mem[-1]
         goal(
@@ -1058,7 +1089,7 @@ def main() -> None:
     if args.render_only:
         res = json.loads(args.results.read_text())
         args.doc.write_text(render(res, argparse.Namespace(**res["args"])))
-        log(f"wrote {args.doc.relative_to(ROOT)}")
+        log(f"wrote {args.doc}")
         return
 
     res: Json = {

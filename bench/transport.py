@@ -1,12 +1,16 @@
 """Server step round trips from Python beside a bare ZeroMQ + MessagePack echo of the same sizes.
 
-    .venv/bin/python bench/transport.py [--seconds 3] [--envs 1,16,64,256] [--set K=V] [--json]
+    .venv/bin/python bench/transport.py [--seconds 3] [--envs 1,16,64,256] [--set K=V]
+        [--pipelined 256] [--json]
 
 Starts `junction serve` and `junction echo` on free loopback ports and steps each batch size with
 uniformly random offered actions for a few seconds. Each timed step is followed by a timed echo
 of exactly that reply's size, and by the same step through the `junction_gym` client on a second
 handle, so all three see the same machine load. Prints a table (median and p99 latency,
-env-steps/s, ratios to the echo) and, with --json, one JSON object on the last line.
+env-steps/s, ratios to the echo) and, with --json, one JSON object on the last line. With
+--pipelined N it also measures two N-env handles kept in flight (double buffering: the actions
+for one batch are chosen while the server steps the other), as a trainer with two vector envs
+does (JunctionVectorEnv.step_async / step_wait).
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ import socket
 import subprocess
 import time
 from pathlib import Path
+from typing import Any, cast
 
 import msgpack
 import numpy as np
@@ -144,6 +149,90 @@ def bench_steps(
     }
 
 
+def bench_pipelined(
+    conn: Conn,
+    client: Client,
+    n: int,
+    seconds: float,
+    rng: np.random.Generator,
+    overrides: dict[str, object],
+) -> dict[str, float]:
+    """Two n-env handles with a step always in flight (double buffering): the actions for one
+    batch are chosen while the server steps the other. Throughput over the loop's wall time,
+    action choice included; once with plain pyzmq + msgpack, once through junction_gym."""
+
+    def make_two(make: Any) -> list[int]:
+        return [make(seed) for seed in (1, 2)]
+
+    def raw_make(seed: int) -> int:
+        made = conn.call(
+            {
+                "cmd": "make",
+                "scenario": "t-junction-left",
+                "num_envs": n,
+                "seed": seed,
+                "overrides": overrides,
+            }
+        )
+        return int(cast(int, made["handle"]))
+
+    handles = make_two(raw_make)
+    masks = []
+    for h in handles:
+        reply = conn.call({"cmd": "reset", "handle": h})
+        masks.append(np.frombuffer(cast(bytes, reply["mask"]), np.uint8).reshape(n, -1))
+
+    def send(h: int, mask: np.ndarray) -> None:
+        actions = offered(mask, rng).astype("<i4").tobytes()
+        conn.sock.send(
+            msgpack.packb({"cmd": "step", "handle": h, "actions": actions}, use_bin_type=True)
+        )
+
+    def recv() -> np.ndarray:
+        reply = msgpack.unpackb(conn.sock.recv(), raw=False)
+        np.frombuffer(reply["obs"], dtype="<f4")
+        return np.frombuffer(reply["mask"], np.uint8).reshape(n, -1)
+
+    for h, m in zip(handles, masks, strict=True):
+        send(h, m)
+    steps, t0 = 0, time.perf_counter()
+    while (elapsed := time.perf_counter() - t0) < seconds:
+        for h in handles:  # replies come in request order: handle 0's, then handle 1's
+            send(h, recv())
+            steps += 1
+    raw_rate = n * steps / elapsed
+    for _ in handles:
+        recv()
+    for h in handles:
+        conn.call({"cmd": "close", "handle": h})
+
+    ours = make_two(
+        lambda seed: (
+            client.make("t-junction-left", overrides=overrides, num_envs=n, seed=seed).handle
+        )
+    )
+    pending = []
+    for h in ours:
+        batch = client.reset(h)
+        pending.append(client.step_async(h, offered(batch.mask[:, 0, :], rng)[:, None]))
+    steps, t0 = 0, time.perf_counter()
+    while (elapsed := time.perf_counter() - t0) < seconds:
+        for k, h in enumerate(ours):
+            batch = client.step_wait(pending[k])
+            pending[k] = client.step_async(h, offered(batch.mask[:, 0, :], rng)[:, None])
+            steps += 1
+    client_rate = n * steps / elapsed
+    for k, h in enumerate(ours):
+        client.step_wait(pending[k])
+        client.close_handle(h)
+    return {
+        "envs": n,
+        "in_flight": 2,
+        "env_steps_per_second": raw_rate,
+        "client_env_steps_per_second": client_rate,
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--seconds", type=float, default=3.0)
@@ -154,6 +243,13 @@ def main() -> None:
         default=[],
         metavar="KEY=VALUE",
         help="scenario override, e.g. env.traffic=continue or env.fast_forward=false",
+    )
+    ap.add_argument(
+        "--pipelined",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also measure two N-env batches kept in flight (double buffering)",
     )
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
@@ -180,6 +276,11 @@ def main() -> None:
         rng = np.random.default_rng(0)
         for n in sizes:
             rows.append(bench_steps(srv, ech, client, n, args.seconds, rng, overrides))
+        pipelined = (
+            bench_pipelined(srv, client, args.pipelined, args.seconds, rng, overrides)
+            if args.pipelined
+            else None
+        )
         client.close()
     finally:
         for p in (serve, echo):
@@ -201,8 +302,14 @@ def main() -> None:
     print(" ".join(f"{title:>{w}}" for title, _, w, _ in cols))
     for r in rows:
         print(" ".join(f"{float(r[key]):>{w}{fmt}}" for _, key, w, fmt in cols))
+    if pipelined is not None:
+        print(
+            f"two {pipelined['envs']:.0f}-env batches in flight: "
+            f"{pipelined['env_steps_per_second']:,.0f} env-steps/s (pyzmq + msgpack), "
+            f"{pipelined['client_env_steps_per_second']:,.0f} (junction_gym)"
+        )
     if args.json:
-        print(json.dumps({"rows": rows}))
+        print(json.dumps({"rows": rows, "pipelined": pipelined}))
 
 
 if __name__ == "__main__":

@@ -216,3 +216,36 @@ def test_closed_client_refuses_requests(server: Server) -> None:
     assert client.closed
     with pytest.raises(RuntimeError, match="closed"):
         client.scenarios()
+
+
+def test_requests_in_flight_are_answered_in_any_wait_order(client: Client) -> None:
+    """Steps of two handles sent back to back and waited for in reverse order: each wait gets
+    its own batch (the other's reply is kept), equal to the one a one-at-a-time client gets."""
+    handles = [client.make("t-junction-left", num_envs=4, seed=s).handle for s in (3, 4)]
+    for h in handles:
+        client.reset(h)
+    zeros = np.zeros((4, 1), dtype=np.int32)
+    pending = [client.step_async(h, zeros) for h in handles]
+    # An error in flight between them raises at its own wait and disturbs neither.
+    bad = client.step_async(handles[0], np.zeros((3, 1), dtype=np.int32))
+    later = client.step_async(handles[1], zeros)
+    with pytest.raises(JunctionError) as info:
+        client.step_wait(bad)
+    assert _code(info) == "bad_action"
+    batches = [client.step_wait(p) for p in reversed(pending)][::-1]
+    second = client.step_wait(later)
+    with pytest.raises(ValueError, match="no request"):
+        client.step_wait(pending[0])  # each reply is waited for once
+    for h in handles:
+        client.close_handle(h)
+    # The same steps one at a time.
+    for k, s in enumerate((3, 4)):
+        h = client.make("t-junction-left", num_envs=4, seed=s).handle
+        client.reset(h)
+        one = client.step(h, zeros)
+        assert np.array_equal(one.obs, batches[k].obs)
+        assert np.array_equal(one.reward, batches[k].reward)
+        if k == 1:
+            two = client.step(h, zeros)
+            assert np.array_equal(two.obs, second.obs)
+        client.close_handle(h)

@@ -231,6 +231,58 @@ def test_same_seed_same_observations_single_and_vector(server: Server) -> None:
             env.close()
 
 
+def test_two_vector_envs_in_flight_step_as_one_at_a_time(server: Server) -> None:
+    """Double buffering: each of two vector envs has its step in flight while the other's
+    results are used; both see exactly what the same env stepped synchronously sees."""
+    pipelined = [JunctionVectorEnv(N, server=server) for _ in range(2)]
+    plain = JunctionVectorEnv(N, server=server)
+    seeds, steps = (11, 12), 60
+    try:
+        rngs = [np.random.default_rng(s) for s in seeds]
+        firsts = [env.reset(seed=s) for env, s in zip(pipelined, seeds, strict=True)]
+        for env, (_, info), rng in zip(pipelined, firsts, rngs, strict=True):
+            env.step_async(_policy(info["action_mask"], rng))
+        got: list[list[tuple[np.ndarray, ...]]] = [[], []]
+        for k in range(steps):
+            i = k % 2  # env i's results are used while env 1 - i's step is in flight
+            o, r, term, trunc, info = pipelined[i].step_wait()
+            got[i].append((o.copy(), r, term, trunc))
+            if k < steps - 2:
+                pipelined[i].step_async(_policy(info["action_mask"], rngs[i]))
+        for i, s in enumerate(seeds):
+            rng = np.random.default_rng(s)
+            obs, info = plain.reset(seed=s)
+            assert np.array_equal(obs, firsts[i][0])
+            for expected in got[i]:
+                o, r, term, trunc, info = plain.step(_policy(info["action_mask"], rng))
+                for x, y in zip((o, r, term, trunc), expected, strict=True):
+                    assert np.array_equal(x, y)
+        assert sum(int((s[2] | s[3]).sum()) for s in got[0]) >= 2, "episodes ended"
+    finally:
+        for env in (*pipelined, plain):
+            env.close()
+
+
+def test_async_calls_out_of_order_are_refused(server: Server) -> None:
+    from gymnasium.error import AlreadyPendingCallError, NoAsyncCallError
+
+    venv = JunctionVectorEnv(N, server=server)
+    try:
+        venv.reset(seed=1)
+        with pytest.raises(NoAsyncCallError):
+            venv.step_wait()
+        venv.step_async(np.zeros(N, dtype=np.int64))
+        with pytest.raises(AlreadyPendingCallError):
+            venv.step_async(np.zeros(N, dtype=np.int64))
+        with pytest.raises(AlreadyPendingCallError):
+            venv.reset(seed=1)
+        obs, *_ = venv.step_wait()
+        assert obs.shape == (N, venv.single_observation_space.shape[0])
+        venv.step(np.zeros(N, dtype=np.int64))  # and the env goes on normally
+    finally:
+        venv.close()
+
+
 def test_make_vec(server: Server) -> None:
     for vectorization_mode in (None, "vector_entry_point"):
         env = gym.make_vec(

@@ -1,5 +1,6 @@
-"""A small synchronous client for ``junction serve``: one ZeroMQ DEALER socket, one request
-at a time.
+"""A small client for ``junction serve``: one ZeroMQ DEALER socket; a request at a time, or
+several in flight (:meth:`Client.send` / :meth:`Client.wait`, :meth:`Client.step_async` /
+:meth:`Client.step_wait`).
 
 Every request carries the protocol version and an ``id``; the reply with the same ``id`` is the
 answer (a late reply to an earlier, timed-out request is dropped). Waiting is done in short
@@ -97,6 +98,10 @@ class Client:
         self._token = token
         self._watch = watch
         self._ids = itertools.count(1)
+        # Requests sent and not yet waited for (id -> command), and replies to them that
+        # arrived while another reply was awaited.
+        self._pending: dict[int, str] = {}
+        self._early: dict[int, dict[str, Any]] = {}
         self._socket: zmq.Socket[Any] | None = None
         # One packer per client (a client is used by one thread): no packer made per request.
         self._pack = msgpack.Packer(use_bin_type=True).pack
@@ -137,9 +142,17 @@ class Client:
             RequestTimeout: no reply within ``timeout`` seconds (default: :attr:`timeout`).
             ServerGone: the watched server process has exited.
         """
-        sock = self._socket
-        if sock is None:
-            raise RuntimeError("this junction client is closed")
+        return self.wait(self.send(cmd, fields, timeout=timeout), timeout=timeout)
+
+    def send(
+        self, cmd: str, fields: Mapping[str, Any] | None = None, *, timeout: Timeout = DEFAULT
+    ) -> int:
+        """Sends a request without waiting for its reply; returns its ``id`` for :meth:`wait`.
+
+        Several requests may be in flight at once (the server answers them in order); this is
+        how a trainer keeps the server busy while it works on the previous batch.
+        """
+        sock = self._live_socket()
         wait = self.timeout if timeout is DEFAULT else timeout
         request_id = next(self._ids)
         message: dict[str, Any] = {"cmd": cmd, "v": PROTOCOL_VERSION, "id": request_id}
@@ -147,6 +160,44 @@ class Client:
             message.update(fields)
         deadline = None if wait is None else time.monotonic() + wait
         self._send(sock, self._pack(message), cmd, deadline)
+        self._pending[request_id] = cmd
+        return request_id
+
+    def wait(self, request_id: int, *, timeout: Timeout = DEFAULT) -> dict[str, Any]:
+        """The ``ok`` reply to the request :meth:`send` returned ``request_id`` for.
+
+        Replies to other requests in flight that arrive first are kept for their own
+        :meth:`wait`. Raises as :meth:`request` does; after a timeout the request is forgotten
+        (a late reply to it is dropped).
+        """
+        cmd = self._pending.get(request_id)
+        if cmd is None:
+            raise ValueError(f"no request {request_id} is waiting for its reply")
+        try:
+            reply = self._early.pop(request_id, None)
+            if reply is None:
+                reply = self._await(request_id, cmd, timeout)
+        finally:
+            del self._pending[request_id]
+        if reply.get("ok") is True:
+            return reply
+        error = reply.get("error")
+        if isinstance(error, Mapping):
+            raise JunctionError(str(error.get("code")), str(error.get("message")), cmd)
+        raise JunctionError(
+            "malformed", f"the server's reply has neither ok nor error: {reply}", cmd
+        )
+
+    def _live_socket(self) -> zmq.Socket[Any]:
+        sock = self._socket
+        if sock is None:
+            raise RuntimeError("this junction client is closed")
+        return sock
+
+    def _await(self, request_id: int, cmd: str, timeout: Timeout) -> dict[str, Any]:
+        sock = self._live_socket()
+        wait = self.timeout if timeout is DEFAULT else timeout
+        deadline = None if wait is None else time.monotonic() + wait
         while True:
             frame = self._receive(sock, cmd, deadline, wait)
             try:
@@ -156,16 +207,11 @@ class Client:
                     "malformed", f"undecodable reply from the server: {err}", cmd
                 ) from err
             reply_id = reply.get("id")
-            if reply_id is not None and reply_id != request_id:
-                continue  # a late answer to an earlier request that timed out
-            if reply.get("ok") is True:
+            if reply_id is None or reply_id == request_id:
                 return reply
-            error = reply.get("error")
-            if isinstance(error, Mapping):
-                raise JunctionError(str(error.get("code")), str(error.get("message")), cmd)
-            raise JunctionError(
-                "malformed", f"the server's reply has neither ok nor error: {reply}", cmd
-            )
+            if reply_id in self._pending:
+                self._early[reply_id] = reply  # another request in flight: keep it for its wait
+            # else: a late answer to an earlier request that timed out
 
     def _send(self, sock: zmq.Socket[Any], frame: bytes, cmd: str, deadline: float | None) -> None:
         while True:
@@ -211,6 +257,8 @@ class Client:
     def close(self) -> None:
         """Closes the socket (the server drops nothing by itself: close handles first)."""
         sock, self._socket = self._socket, None
+        self._pending.clear()
+        self._early.clear()
         if sock is not None:
             sock.close(linger=0)
 
@@ -312,8 +360,16 @@ class Client:
 
     def step(self, handle: int, actions: ArrayLike) -> Batch:
         """One step of every env: ``actions`` ``[num_envs, num_agents]`` (sent as int32 bytes)."""
+        return self.step_wait(self.step_async(handle, actions))
+
+    def step_async(self, handle: int, actions: ArrayLike) -> int:
+        """Sends a step without waiting (see :meth:`send`); :meth:`step_wait` gets its batch."""
         raw = np.asarray(actions, dtype=_I32).tobytes()  # C order, whatever the input's layout
-        return Batch.from_reply(self.request("step", {"handle": int(handle), "actions": raw}))
+        return self.send("step", {"handle": int(handle), "actions": raw})
+
+    def step_wait(self, request_id: int, *, timeout: Timeout = DEFAULT) -> Batch:
+        """The batch of the step :meth:`step_async` returned ``request_id`` for."""
+        return Batch.from_reply(self.wait(request_id, timeout=timeout))
 
     def render(
         self,

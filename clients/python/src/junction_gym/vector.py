@@ -17,12 +17,13 @@ from typing import Any
 
 import numpy as np
 from gymnasium import spaces
+from gymnasium.error import AlreadyPendingCallError, NoAsyncCallError
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 from numpy.typing import ArrayLike, NDArray
 
 from junction_gym._connection import Connection, reset_overrides, scenario_overrides
-from junction_gym.client import DEFAULT_TIMEOUT, Client
+from junction_gym.client import DEFAULT, DEFAULT_TIMEOUT, Client, Timeout
 from junction_gym.env import (
     RENDER_MODES,
     check_render_mode,
@@ -162,6 +163,7 @@ class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.int64], NDArra
         self._obs_len = spec.obs_len
         self._mask = np.zeros((self.num_envs, spec.n_actions), dtype=np.int8)
         self._seeded = False
+        self._pending: int | None = None
 
     @property
     def client(self) -> Client:
@@ -175,6 +177,10 @@ class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.int64], NDArra
         seed: int | Sequence[int | None] | None = None,
         options: dict[str, Any] | None = None,
     ) -> tuple[NDArray[np.float32], dict[str, Any]]:
+        if self._pending is not None:
+            raise AlreadyPendingCallError(
+                "reset was called while a step is pending: call step_wait first", "step"
+            )
         n = self.num_envs
         envs: list[int] | None = None
         if options is not None and "reset_mask" in options:
@@ -223,11 +229,41 @@ class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.int64], NDArra
         NDArray[np.bool_],
         dict[str, Any],
     ]:
+        self.step_async(actions)
+        return self.step_wait()
+
+    def step_async(self, actions: ArrayLike) -> None:
+        """Sends the step and returns at once; :meth:`step_wait` returns what :meth:`step` does.
+
+        As ``gymnasium.vector.AsyncVectorEnv``'s: a trainer with two vector envs (on one server)
+        works on one's batch while the server steps the other's.
+        """
+        if self._pending is not None:
+            raise AlreadyPendingCallError(
+                "step_async was called while a step is pending: call step_wait first", "step"
+            )
         n = self.num_envs
         acts = np.asarray(actions)
         if acts.shape != (n,):
             acts = acts.reshape(n)
-        batch = self._conn.client.step(self.handle, acts.reshape(n, 1))
+        self._pending = self._conn.client.step_async(self.handle, acts.reshape(n, 1))
+
+    def step_wait(
+        self, timeout: Timeout = DEFAULT
+    ) -> tuple[
+        NDArray[np.float32],
+        NDArray[np.float64],
+        NDArray[np.bool_],
+        NDArray[np.bool_],
+        dict[str, Any],
+    ]:
+        """The results of the step :meth:`step_async` sent (``timeout``: seconds; by default the
+        client's)."""
+        pending, self._pending = self._pending, None
+        if pending is None:
+            raise NoAsyncCallError("step_wait was called without a step_async", "step")
+        batch = self._conn.client.step_wait(pending, timeout=timeout)
+        n = self.num_envs
         obs = self._observations(batch)
         rewards = batch.reward.reshape(n).astype(np.float64)
         terminated = batch.terminated.reshape(n).copy()
