@@ -51,6 +51,7 @@ use junction_protocol::{
 };
 use serde::de::DeserializeOwned;
 use serde_bytes::ByteBuf;
+use std::collections::{HashMap, HashSet};
 use std::time::Duration;
 use zeromq::{DealerSocket, Socket, SocketRecv, SocketSend, ZmqMessage};
 
@@ -165,13 +166,24 @@ impl EnvSet {
     }
 }
 
-/// One connection to a server. Not `Sync`: one request at a time, as the protocol has it.
+/// A step sent by [`Client::step_async`] whose batch [`Client::step_wait`] collects.
+#[must_use = "a step in flight is collected with Client::step_wait"]
+#[derive(Debug, PartialEq, Eq)]
+pub struct PendingStep {
+    id: u64,
+}
+
+/// One connection to a server. Not `Sync`: one thread drives it. Requests go one at a time, or
+/// several steps in flight ([`Client::step_async`]; the server answers in order).
 pub struct Client {
     /// Declared before `rt`, so it is dropped while its runtime still exists.
     socket: DealerSocket,
     rt: tokio::runtime::Runtime,
     timeout: Duration,
     next_id: u64,
+    /// Ids of the steps in flight, and replies to them that came while another was awaited.
+    pending: HashSet<u64>,
+    early: HashMap<u64, (bool, Bytes)>,
 }
 
 impl Client {
@@ -191,7 +203,7 @@ impl Client {
             Ok(Err(e)) => return Err(Error::Transport(e)),
             Err(_) => return Err(Error::Timeout { after: timeout }),
         }
-        Ok(Self { socket, rt, timeout, next_id: 1 })
+        Ok(Self { socket, rt, timeout, next_id: 1, pending: HashSet::new(), early: HashMap::new() })
     }
 
     pub fn timeout(&self) -> Duration {
@@ -266,6 +278,13 @@ impl Client {
     /// env-major (`[num_envs, num_agents]`; 0 = wait). The server checks them: a wrong count
     /// or an action outside `Discrete(n)` is refused with `bad_action` and nothing moves.
     pub fn step(&mut self, envs: &EnvSet, actions: &[i32]) -> Result<Batch> {
+        let pending = self.step_async(envs, actions)?;
+        self.step_wait(pending)
+    }
+
+    /// Sends a step without waiting for its batch: a trainer with two handles chooses one's
+    /// actions while the server steps the other. Collect it with [`Client::step_wait`].
+    pub fn step_async(&mut self, envs: &EnvSet, actions: &[i32]) -> Result<PendingStep> {
         let id = self.id();
         let bytes: Vec<u8> = actions.iter().flat_map(|a| a.to_le_bytes()).collect();
         let req = Step {
@@ -275,7 +294,22 @@ impl Client {
             handle: envs.handle,
             actions: Actions::Bytes(ByteBuf::from(bytes)),
         };
-        Batch::from_reply(self.request::<_, BatchReply>(&req, id)?)
+        self.send(encode(&req))?;
+        self.pending.insert(id);
+        Ok(PendingStep { id })
+    }
+
+    /// The batch of a step [`Client::step_async`] sent, whatever order the waits come in
+    /// (replies to other steps in flight that arrive first are kept for their own wait). After
+    /// an error or a timeout the step is forgotten: a late reply to it is dropped.
+    pub fn step_wait(&mut self, step: PendingStep) -> Result<Batch> {
+        let got = match self.early.remove(&step.id) {
+            Some(frame) => Ok(frame),
+            None => self.receive(Some(step.id)),
+        };
+        self.pending.remove(&step.id);
+        let frame = Self::checked(got?)?;
+        Batch::from_reply(decode::<BatchReply>(&frame)?)
     }
 
     /// Frees the handle's envs on the server.
@@ -330,31 +364,52 @@ impl Client {
     }
 
     /// Sends one frame and waits for the reply carrying `id` (or the next reply when `None`),
-    /// all within the timeout. Replies with another id are late answers to requests that timed
-    /// out, and are dropped. An error reply becomes [`Error::Server`].
+    /// each within the timeout. An error reply becomes [`Error::Server`].
     fn exchange(&mut self, payload: Vec<u8>, id: Option<u64>) -> Result<Bytes> {
+        self.send(payload)?;
+        Self::checked(self.receive(id)?)
+    }
+
+    fn send(&mut self, payload: Vec<u8>) -> Result<()> {
         let timeout = self.timeout;
         let socket = &mut self.socket;
+        self.rt
+            .block_on(async { tokio::time::timeout(timeout, socket.send(ZmqMessage::from(payload))).await })
+            .map_err(|_| Error::Timeout { after: timeout })?
+            .map_err(Error::Transport)
+    }
+
+    /// The reply carrying `id` (the next reply when `None`). Replies to other steps in flight
+    /// are kept for their waits; replies with any other id are late answers to requests that
+    /// timed out, and are dropped.
+    fn receive(&mut self, id: Option<u64>) -> Result<(bool, Bytes)> {
+        let timeout = self.timeout;
+        let (socket, pending, early) = (&mut self.socket, &self.pending, &mut self.early);
         let work = async move {
-            socket.send(ZmqMessage::from(payload)).await.map_err(Error::Transport)?;
             loop {
                 let msg = socket.recv().await.map_err(Error::Transport)?;
                 if msg.len() != 1 {
                     return Err(Error::Decode(format!("a reply is one frame, got {}", msg.len())));
                 }
-                let frame = msg.into_vec().pop().expect("one frame");
+                let Some(frame) = msg.into_vec().pop() else { continue };
                 // Every reply has `ok` and `id`; the rest is decoded once it is known to be ours.
                 let head: OkReply = decode(&frame)?;
                 // An error before the server read the id (malformed, too large) has none.
                 if id.is_none() || head.id.is_none() || head.id == id {
                     return Ok((head.ok, frame));
                 }
+                if let Some(other) = head.id.filter(|i| pending.contains(i)) {
+                    early.insert(other, (head.ok, frame));
+                }
             }
         };
-        let (ok, frame) = self
-            .rt
+        self.rt
             .block_on(async { tokio::time::timeout(timeout, work).await })
-            .map_err(|_| Error::Timeout { after: timeout })??;
+            .map_err(|_| Error::Timeout { after: timeout })?
+    }
+
+    /// The frame of an `ok` reply, or the error reply as [`Error::Server`].
+    fn checked((ok, frame): (bool, Bytes)) -> Result<Bytes> {
         if !ok {
             let e: ErrorReply = decode(&frame)?;
             return Err(Error::Server { code: e.error.code, message: e.error.message });

@@ -179,6 +179,35 @@ fn reset_seed_is_reproducible() {
 }
 
 #[test]
+fn steps_in_flight_come_back_to_their_own_wait() {
+    let srv = server();
+    let mut c = client(&srv);
+    let make = |c: &mut Client, seed| {
+        let envs = c.make(&MakeOptions::builtin("t-junction-left").num_envs(4).seed(seed)).unwrap();
+        c.reset(&envs, &ResetOptions::default()).unwrap();
+        envs
+    };
+    let (a, b) = (make(&mut c, 5), make(&mut c, 6));
+    let wait = vec![0; 4];
+    // Two steps in flight and a refused one between them; waited for in reverse order.
+    let pa = c.step_async(&a, &wait).unwrap();
+    let bad = c.step_async(&a, &[0; 3]).unwrap();
+    let pb = c.step_async(&b, &wait).unwrap();
+    let got_b = c.step_wait(pb).unwrap();
+    assert_eq!(server_code(c.step_wait(bad)), ErrorCode::BadAction);
+    let got_a = c.step_wait(pa).unwrap();
+    // The same steps one at a time, on fresh handles with the same seeds.
+    for (seed, got) in [(5, &got_a), (6, &got_b)] {
+        let envs = make(&mut c, seed);
+        let one = c.step(&envs, &wait).unwrap();
+        assert_eq!(one.observations(), got.observations());
+        assert_eq!(one.rewards(), got.rewards());
+    }
+    // Requests one at a time go on normally afterwards.
+    assert!(c.hello().unwrap().ok);
+}
+
+#[test]
 fn every_error_class_comes_back_typed() {
     let srv = server();
     let mut c = client(&srv);
