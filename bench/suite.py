@@ -242,21 +242,6 @@ def inprocess(args: argparse.Namespace, nproc: int) -> Json:
         cmd = [JUNCTION, "bench", "--stage", stage, "--densities", dens, "--seconds"]
         cmd += [str(args.seconds), "--by-vehicles", "--json"]
         res[f"{stage}-by-vehicles"] = run_json(cmd)
-    # The server's work for bench/transport.py's 256-env batch, in-process on all cores.
-    res["env-256-all"] = []
-    for r in range(args.repeats):
-        log(f"in-process: --stage env --envs 256 --threads {nproc} (repeat {r + 1})")
-        cmd = [JUNCTION, "bench", "--stage", "env", "--densities", "0.1", "--envs", "256"]
-        cmd += ["--threads", str(nproc), "--seconds", str(args.seconds), "--json"]
-        res["env-256-all"].append(run_json(cmd))
-    # The same with the traffic kept running between episodes (what a trainer that sets
-    # env.traffic = continue pays): restarts then cost only the wait for a gap.
-    res["env-256-all-continue"] = []
-    for r in range(args.repeats):
-        log(f"in-process: --stage env --envs 256 --threads {nproc} continue (repeat {r + 1})")
-        cmd = [JUNCTION, "bench", "--stage", "env", "--densities", "0.1", "--envs", "256"]
-        cmd += ["--threads", str(nproc), "--seconds", str(args.seconds), "--json"]
-        res["env-256-all-continue"].append(run_json(cmd + ["--set", "env.traffic=continue"]))
     return res
 
 
@@ -277,10 +262,23 @@ def rust_echo(sizes: list[int], count: int) -> Json:
     return out
 
 
-def transport(args: argparse.Namespace) -> Json:
+def inprocess_256(args: argparse.Namespace, nproc: int, continue_traffic: bool) -> Json:
+    """The server's work for bench/transport.py's 256-env batch, in-process on `nproc` cores."""
+    what = " continue" if continue_traffic else ""
+    log(f"in-process: --stage env --envs 256 --threads {nproc}{what}")
+    cmd = [JUNCTION, "bench", "--stage", "env", "--densities", "0.1", "--envs", "256"]
+    cmd += ["--threads", str(nproc), "--seconds", str(args.seconds), "--json"]
+    return run_json(cmd + (["--set", "env.traffic=continue"] if continue_traffic else []))
+
+
+def transport(args: argparse.Namespace, nproc: int) -> Json:
     batches = ",".join(map(str, BATCHES))
     res: Json = {"python": [], "python_continue": [], "rust": [], "rust_echo": []}
+    # The in-process reference of each Python batch run is measured right before it, so that
+    # the machine's drift over the minutes of a run cannot pass for a ratio.
+    res["inprocess_256"], res["inprocess_256_continue"] = [], []
     for r in range(args.repeats):
+        res["inprocess_256_continue"].append(inprocess_256(args, nproc, True))
         log(f"ZeroMQ: bench/transport.py (Python), 256 envs, continue (repeat {r + 1})")
         res["python_continue"].append(
             run_json(
@@ -290,6 +288,7 @@ def transport(args: argparse.Namespace) -> Json:
                 timeout=900,
             )
         )
+        res["inprocess_256"].append(inprocess_256(args, nproc, False))
         log(f"ZeroMQ: bench/transport.py (Python), envs {batches} (repeat {r + 1})")
         py = run_json(
             [sys.executable, BENCH / "transport.py", "--seconds", str(args.seconds), "--envs"]
@@ -304,6 +303,20 @@ def transport(args: argparse.Namespace) -> Json:
             timeout=900,
         )
         res["rust"].append(rs)
+        if nproc > 1:
+            # The server on all cores but one, so that the client has a core of its own.
+            res.setdefault("inprocess_256_own_core", []).append(
+                inprocess_256(args, nproc - 1, False)
+            )
+            log(f"ZeroMQ: bench/transport.py, server --threads {nproc - 1} (repeat {r + 1})")
+            res.setdefault("python_own_core", []).append(
+                run_json(
+                    [sys.executable, BENCH / "transport.py", "--seconds", str(args.seconds)]
+                    + ["--envs", "256", "--set", "env.fast_forward=false", "--pipelined", "256"]
+                    + ["--threads", str(nproc - 1), "--json"],
+                    timeout=900,
+                )
+            )
         sizes = [int(row["reply_bytes"]) for row in py["rows"]]
         log(f"ZeroMQ: echo from Rust (examples/echo.rs), sizes {sizes} (repeat {r + 1})")
         res["rust_echo"].append(rust_echo(sizes, args.latency_steps))
@@ -978,47 +991,77 @@ def render(res: Json, args: argparse.Namespace) -> str:
             f"{rs_ratio:.2f}× ({fmt_sig(rs_step)} µs vs {fmt_sig(statistics.median(echo1))} µs)",
         )
 
-        def batch_goals(runs: list[Json], inproc: list[float], label: str) -> None:
-            """The 256-env goals of one workload: one request in flight, and two."""
-            rows_ = [r for run_ in runs for r in run_["rows"] if r["envs"] == 256]
-            if not rows_ or not inproc:
+        def batch_goals(
+            runs: list[Json],
+            inproc_runs: list[Json],
+            label: str,
+            threads: int = nproc,
+            absolute: bool = True,
+        ) -> None:
+            """The 256-env goals of one workload, each repeat against the in-process run
+            measured just before it: one request in flight, and two."""
+            pairs = [
+                (next(r for r in run_["rows"] if r["envs"] == 256), run_, ref)
+                for run_, ref in zip(runs, inproc_runs, strict=False)
+                if any(r["envs"] == 256 for r in run_["rows"])
+            ]
+            if not pairs:
                 return
-            sync = [float(r["env_steps_per_second"]) for r in rows_]
-            ref = statistics.median(inproc)
-            same = f"in-process, 256 envs on {nproc} threads, same work"
-            goal(
-                f"256-env batch from Python ≥ 200,000 env steps/s{label}",
-                statistics.median(sync) >= 200_000,
-                f"{spread(sync)} env steps/s",
-            )
+            refs = [float(ref["rows"][0]["steps_per_second"]) for _, _, ref in pairs]
+            sync = [float(row["env_steps_per_second"]) for row, _, _ in pairs]
+            shares = [x / y for x, y in zip(sync, refs, strict=True)]
+            on = f"{threads} thread{'s' if threads > 1 else ''}"
+            same = f"in-process, 256 envs on {on}, same work, measured just before"
+            if absolute:
+                goal(
+                    f"256-env batch from Python ≥ 200,000 env steps/s{label}",
+                    statistics.median(sync) >= 200_000,
+                    f"{spread(sync)} env steps/s",
+                )
             # With one request in flight the cores idle for the echo's round trip of the reply
             # at every step: the most any server could reach.
-            step_us = [256e6 / x for x in inproc]
-            echo_us = statistics.median([float(r["echo_median_us"]) for r in rows_])
-            ceiling = statistics.median(step_us) / (statistics.median(step_us) + echo_us)
-            reply_bytes = statistics.median([float(r["reply_bytes"]) for r in rows_])
+            ceilings = [
+                (256e6 / ref) / (256e6 / ref + float(row["echo_median_us"]))
+                for (row, _, _), ref in zip(pairs, refs, strict=True)
+            ]
+            echo_us = statistics.median([float(row["echo_median_us"]) for row, _, _ in pairs])
+            reply_bytes = statistics.median([float(row["reply_bytes"]) for row, _, _ in pairs])
+            pct = lambda x: f"{100 * x:.0f}"  # noqa: E731
             goal(
-                f"… and ≥ 80 % of in-process, one request in flight{label}",
-                statistics.median(sync) / ref >= 0.8,
-                f"{100 * statistics.median(sync) / ref:.0f} % of {fmt_sig(ref)} ({same}); "
-                f"the echo of its {fmt_int(reply_bytes)} B reply alone ({fmt_sig(echo_us)} µs) "
-                f"caps this at {100 * ceiling:.0f} %",
+                f"{'… and' if absolute else '256-env batch from Python'} ≥ 80 % of in-process, "
+                f"one request in flight{label}",
+                statistics.median(shares) >= 0.8,
+                f"{spread(shares, pct)} % of {spread(refs)} ({same}); the echo of its "
+                f"{fmt_int(reply_bytes)} B reply alone ({fmt_sig(echo_us)} µs) caps this at "
+                f"{spread(ceilings, pct)} %",
             )
             piped = [
-                float(r["pipelined"]["env_steps_per_second"]) for r in runs if r.get("pipelined")
+                (float(run_["pipelined"]["env_steps_per_second"]), ref)
+                for (_, run_, _), ref in zip(pairs, refs, strict=True)
+                if run_.get("pipelined")
             ]
             if piped:
                 goal(
                     f"… and ≥ 80 % of in-process, two batches in flight{label}",
-                    statistics.median(piped) / ref >= 0.8,
-                    f"{100 * statistics.median(piped) / ref:.0f} % ({spread(piped)} env steps/s, "
-                    "actions chosen while the other batch steps)",
+                    statistics.median([x / y for x, y in piped]) >= 0.8,
+                    f"{spread([x / y for x, y in piped], pct)} % "
+                    f"({spread([x for x, _ in piped])} env steps/s, actions chosen while the "
+                    "other batch steps)",
                 )
 
-        inproc256 = [float(r["rows"][0]["steps_per_second"]) for r in ip.get("env-256-all", [])]
-        batch_goals(tr["python"], inproc256, "")
-        ipc = [float(r["rows"][0]["steps_per_second"]) for r in ip.get("env-256-all-continue", [])]
-        batch_goals(tr.get("python_continue", []), ipc, ", `env.traffic = continue`")
+        batch_goals(tr["python"], tr.get("inprocess_256", []), "")
+        batch_goals(
+            tr.get("python_continue", []),
+            tr.get("inprocess_256_continue", []),
+            ", `env.traffic = continue`",
+        )
+        batch_goals(
+            tr.get("python_own_core", []),
+            tr.get("inprocess_256_own_core", []),
+            f", server `--threads {nproc - 1}`, the client on a core of its own",
+            nproc - 1,
+            absolute=False,
+        )
     if mem:
         big = mem[-1]
         goal(
@@ -1116,7 +1159,7 @@ def main() -> None:
         res["load"][name] = {"start": start, "end": loadavg(), "seconds": time.perf_counter() - t}
 
     section("inprocess", lambda: inprocess(args, nproc))
-    section("transport", lambda: transport(args))
+    section("transport", lambda: transport(args, nproc))
     section("memory", memory)
     if args.skip_peers:
         res["peers"] = None
@@ -1137,9 +1180,9 @@ def main() -> None:
         res[k] = None
     args.results.parent.mkdir(parents=True, exist_ok=True)
     args.results.write_text(json.dumps(res, indent=1))
-    log(f"wrote {args.results.relative_to(ROOT)}")
+    log(f"wrote {args.results}")
     args.doc.write_text(render(res, args))
-    log(f"wrote {args.doc.relative_to(ROOT)}")
+    log(f"wrote {args.doc}")
     if failed:
         log(f"sections that failed (left out of the page): {', '.join(failed)}")
         sys.exit(1)

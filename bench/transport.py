@@ -251,6 +251,9 @@ def main() -> None:
         metavar="N",
         help="also measure two N-env batches kept in flight (double buffering)",
     )
+    ap.add_argument(
+        "--threads", type=int, default=0, help="the server's --threads (default: all cores)"
+    )
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     sizes = [int(x) for x in args.envs.split(",")]
@@ -265,6 +268,7 @@ def main() -> None:
     sp, ep = free_port(), free_port()
     serve = subprocess.Popen(
         [str(BIN), "serve", "--endpoint", f"tcp://127.0.0.1:{sp}", "--log-level", "warn"]
+        + (["--threads", str(args.threads)] if args.threads else [])
     )
     echo = subprocess.Popen([str(BIN), "echo", "--endpoint", f"tcp://127.0.0.1:{ep}"])
     rows = []
