@@ -87,9 +87,14 @@ pub const TARGET_FILE: &str = "target.ot";
 pub const OPTIM_FILE: &str = "optim.ot";
 
 impl Agent {
-    /// Fresh nets (initialised from torch's global rng: seed it first) with the target equal
-    /// to the online net.
-    pub fn new(config: DqnConfig, layout: ObsLayout) -> Result<Self> {
+    /// Fresh nets, initialised from torch's global rng seeded with `seed`, with the target
+    /// equal to the online net. Seeding and initialising hold one process-wide lock: torch's
+    /// rng is global, and two agents made at once on two threads (tests, embedding trainers)
+    /// would otherwise draw from each other's sequence.
+    pub fn new(config: DqnConfig, layout: ObsLayout, seed: u64) -> Result<Self> {
+        static TORCH_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+        let _held = TORCH_RNG.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        tch::manual_seed(seed as i64);
         let vs = nn::VarStore::new(Device::Cpu);
         let q = QNet::new(&vs.root(), &config.net, layout)?;
         let mut target_vs = nn::VarStore::new(Device::Cpu);
@@ -255,5 +260,37 @@ mod tests {
         );
         let double = td_target(&next_target, Some(&online), &mask, &reward, &terminal, 0.5);
         assert_eq!(Vec::<f32>::try_from(&double).unwrap(), vec![0.25, 2.5, 0.5, -1.0]);
+    }
+}
+
+#[cfg(test)]
+mod seeding {
+    use super::*;
+    use junction::env::Env;
+    use junction::scenario::Scenario;
+
+    /// Agents made at once on two threads get the weights of their own seed: torch's global
+    /// rng is seeded and drawn from under one lock.
+    #[test]
+    fn agents_made_on_two_threads_get_their_own_seeds_weights() {
+        tch::set_num_threads(1);
+        let env = Env::new(Scenario::load("t-junction-left").unwrap()).unwrap();
+        let layout = ObsLayout::from_spec(env.spec()).unwrap();
+        let obs: Vec<f32> = (0..layout.obs_len).map(|i| (i % 7) as f32 * 0.1).collect();
+        let config = DqnConfig::reference();
+        let alone = |seed| Agent::new(config.clone(), layout, seed).unwrap().q_values(&obs);
+        let want = [alone(1), alone(2)];
+        assert_ne!(want[0], want[1]);
+        std::thread::scope(|s| {
+            for (seed, want) in [(1, &want[0]), (2, &want[1])] {
+                let (config, obs) = (&config, &obs);
+                s.spawn(move || {
+                    for _ in 0..40 {
+                        let got = Agent::new(config.clone(), layout, seed).unwrap().q_values(obs);
+                        assert_eq!(&got, want, "seed {seed}");
+                    }
+                });
+            }
+        });
     }
 }

@@ -132,7 +132,8 @@ pub fn read_state(dir: &Path) -> Result<RunState> {
 /// The agent and state saved in `dir`.
 pub fn load(dir: &Path) -> Result<(Agent, RunState)> {
     let state = read_state(dir)?;
-    let mut agent = Agent::new(state.config.clone(), state.layout)?;
+    // The weights are loaded over the fresh ones: the initialising seed does not matter.
+    let mut agent = Agent::new(state.config.clone(), state.layout, state.seed)?;
     agent.load_weights(dir)?;
     agent.gradient_steps = state.gradient_steps;
     Ok((agent, state))

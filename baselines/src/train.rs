@@ -97,8 +97,7 @@ pub fn train(source: &mut dyn Source, opts: &TrainOptions) -> Result<(TrainRepor
             bail!("{} already holds a checkpoint: pass --resume, or another --out", opts.out.display());
         }
         std::fs::create_dir_all(&opts.out)?;
-        tch::manual_seed(opts.seed as i64);
-        let agent = Agent::new(opts.config.clone(), layout)?;
+        let agent = Agent::new(opts.config.clone(), layout, opts.seed)?;
         (
             agent,
             RunState::new(
