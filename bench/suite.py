@@ -1026,7 +1026,10 @@ def render(res: Json, args: argparse.Namespace) -> str:
             ]
             echo_us = statistics.median([float(row["echo_median_us"]) for row, _, _ in pairs])
             reply_bytes = statistics.median([float(row["reply_bytes"]) for row, _, _ in pairs])
-            pct = lambda x: f"{100 * x:.1f}"  # noqa: E731
+
+            def pct(x: float) -> str:
+                return f"{100 * x:.1f}"
+
             goal(
                 f"{'… and' if absolute else '256-env batch from Python'} ≥ 80 % of in-process, "
                 f"one request in flight{label}",

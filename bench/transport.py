@@ -78,6 +78,20 @@ def offered(mask: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return keys.argmax(axis=1)
 
 
+def make_raw(conn: Conn, n: int, seed: int, overrides: dict[str, object]) -> int:
+    """A handle of n envs of t-junction-left, made with plain pyzmq + msgpack."""
+    made = conn.call(
+        {
+            "cmd": "make",
+            "scenario": "t-junction-left",
+            "num_envs": n,
+            "seed": seed,
+            "overrides": overrides,
+        }
+    )
+    return int(cast(int, made["handle"]))
+
+
 def bench_steps(
     conn: Conn,
     echo: Conn,
@@ -87,16 +101,7 @@ def bench_steps(
     rng: np.random.Generator,
     overrides: dict[str, object],
 ) -> dict[str, float]:
-    made = conn.call(
-        {
-            "cmd": "make",
-            "scenario": "t-junction-left",
-            "num_envs": n,
-            "seed": 1,
-            "overrides": overrides,
-        }
-    )
-    handle = made["handle"]
+    handle = make_raw(conn, n, 1, overrides)
     reply = conn.call({"cmd": "reset", "handle": handle})
     other = client.make("t-junction-left", overrides=overrides, num_envs=n, seed=1).handle
     batch = client.reset(other)
@@ -164,19 +169,7 @@ def bench_pipelined(
     def make_two(make: Any) -> list[int]:
         return [make(seed) for seed in (1, 2)]
 
-    def raw_make(seed: int) -> int:
-        made = conn.call(
-            {
-                "cmd": "make",
-                "scenario": "t-junction-left",
-                "num_envs": n,
-                "seed": seed,
-                "overrides": overrides,
-            }
-        )
-        return int(cast(int, made["handle"]))
-
-    handles = make_two(raw_make)
+    handles = make_two(lambda seed: make_raw(conn, n, seed, overrides))
     masks = []
     for h in handles:
         reply = conn.call({"cmd": "reset", "handle": h})

@@ -12,9 +12,26 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+
+
+def timed(step: Callable[[], bool], seconds: float) -> tuple[int, int, float]:
+    """Steps (`step` says whether an episode ended) for up to 1 s of warm-up, then for
+    `seconds`; returns the measured steps, episodes ended and wall time."""
+
+    def loop(secs: float) -> tuple[int, int, float]:
+        steps = episodes = 0
+        t0 = time.perf_counter()
+        while time.perf_counter() - t0 < secs:
+            episodes += step()
+            steps += 1
+        return steps, episodes, time.perf_counter() - t0
+
+    loop(min(1.0, seconds))
+    return loop(seconds)
 
 
 def run_highway(seconds: float) -> dict[str, Any]:
@@ -27,19 +44,13 @@ def run_highway(seconds: float) -> dict[str, Any]:
     rng = np.random.default_rng(0)
     n_actions = int(env.action_space.n)
 
-    def loop(secs: float) -> tuple[int, int, float]:
-        steps = episodes = 0
-        t0 = time.perf_counter()
-        while time.perf_counter() - t0 < secs:
-            _, _, term, trunc, _ = env.step(int(rng.integers(n_actions)))
-            steps += 1
-            if term or trunc:
-                env.reset()
-                episodes += 1
-        return steps, episodes, time.perf_counter() - t0
+    def step() -> bool:
+        _, _, term, trunc, _ = env.step(int(rng.integers(n_actions)))
+        if term or trunc:
+            env.reset()
+        return bool(term or trunc)
 
-    loop(min(1.0, seconds))
-    steps, episodes, wall = loop(seconds)
+    steps, episodes, wall = timed(step, seconds)
     return {
         "impl": "highway-env",
         "version": version("highway-env"),
@@ -61,18 +72,12 @@ def run_envpool(seconds: float) -> dict[str, Any]:
     rng = np.random.default_rng(0)
     n_actions = int(env.action_space.n)
 
-    def loop(secs: float) -> tuple[int, int, float]:
-        steps = episodes = 0
-        t0 = time.perf_counter()
-        while time.perf_counter() - t0 < secs:
-            # EnvPool resets a finished env itself on the next step (that step is counted too).
-            _, _, term, trunc, _ = env.step(rng.integers(n_actions, size=1))
-            steps += 1
-            episodes += int(term[0] or trunc[0])
-        return steps, episodes, time.perf_counter() - t0
+    def step() -> bool:
+        # EnvPool resets a finished env itself on the next step (that step is counted too).
+        _, _, term, trunc, _ = env.step(rng.integers(n_actions, size=1))
+        return bool(term[0] or trunc[0])
 
-    loop(min(1.0, seconds))
-    steps, episodes, wall = loop(seconds)
+    steps, episodes, wall = timed(step, seconds)
     cfg = env.spec.config
     return {
         "impl": "envpool",

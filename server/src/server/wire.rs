@@ -44,59 +44,43 @@ pub fn put_opt_uint(out: &mut impl BufMut, v: Option<u64>) {
     }
 }
 
-pub fn put_str(out: &mut impl BufMut, s: &str) {
-    let len = s.len();
-    if len < 32 {
-        out.put_u8(0xa0 | len as u8);
-    } else if len < 256 {
-        out.put_u8(0xd9);
-        out.put_u8(len as u8);
-    } else if len < 65_536 {
-        out.put_u8(0xda);
-        out.put_u16(len as u16);
-    } else {
-        out.put_u8(0xdb);
-        out.put_u32(len as u32);
+/// A length in its format's smallest form: inside the marker (`fix`: its base and the
+/// lengths below which it applies), else an 8-bit (where the format has one), 16- or 32-bit
+/// length after its marker.
+fn put_len(out: &mut impl BufMut, len: usize, fix: Option<(u8, usize)>, m8: Option<u8>, m16: u8, m32: u8) {
+    match (fix, m8) {
+        (Some((base, below)), _) if len < below => out.put_u8(base | len as u8),
+        (_, Some(m)) if len < 256 => {
+            out.put_u8(m);
+            out.put_u8(len as u8);
+        }
+        _ if len < 65_536 => {
+            out.put_u8(m16);
+            out.put_u16(len as u16);
+        }
+        _ => {
+            out.put_u8(m32);
+            out.put_u32(len as u32);
+        }
     }
+}
+
+pub fn put_str(out: &mut impl BufMut, s: &str) {
+    put_len(out, s.len(), Some((0xa0, 32)), Some(0xd9), 0xda, 0xdb);
     out.put_slice(s.as_bytes());
 }
 
 /// The marker and length of a `bin` of `len` bytes (the bytes follow).
 pub fn put_bin_header(out: &mut impl BufMut, len: usize) {
-    if len < 256 {
-        out.put_u8(0xc4);
-        out.put_u8(len as u8);
-    } else if len < 65_536 {
-        out.put_u8(0xc5);
-        out.put_u16(len as u16);
-    } else {
-        out.put_u8(0xc6);
-        out.put_u32(len as u32);
-    }
+    put_len(out, len, None, Some(0xc4), 0xc5, 0xc6);
 }
 
 pub fn put_array_len(out: &mut impl BufMut, len: usize) {
-    if len < 16 {
-        out.put_u8(0x90 | len as u8);
-    } else if len < 65_536 {
-        out.put_u8(0xdc);
-        out.put_u16(len as u16);
-    } else {
-        out.put_u8(0xdd);
-        out.put_u32(len as u32);
-    }
+    put_len(out, len, Some((0x90, 16)), None, 0xdc, 0xdd);
 }
 
 pub fn put_map_len(out: &mut impl BufMut, len: usize) {
-    if len < 16 {
-        out.put_u8(0x80 | len as u8);
-    } else if len < 65_536 {
-        out.put_u8(0xde);
-        out.put_u16(len as u16);
-    } else {
-        out.put_u8(0xdf);
-        out.put_u32(len as u32);
-    }
+    put_len(out, len, Some((0x80, 16)), None, 0xde, 0xdf);
 }
 
 /// A `step` request in its plain shape (see the module docs).
@@ -265,7 +249,7 @@ mod tests {
             put_uint(&mut out, v);
             assert_eq!(out, rmp_serde::to_vec(&v).unwrap(), "{v}");
         }
-        for len in [0usize, 31, 32, 255, 256, 65_535, 65_536] {
+        for len in [0usize, 15, 16, 31, 32, 255, 256, 65_535, 65_536] {
             let s = "x".repeat(len);
             let mut out = Vec::new();
             put_str(&mut out, &s);
@@ -280,6 +264,14 @@ mod tests {
             put_array_len(&mut out, len);
             out.extend_from_slice(&a);
             assert_eq!(out, rmp_serde::to_vec(&a).unwrap(), "array {len}");
+            let m: std::collections::BTreeMap<u32, u8> = (0..len as u32).map(|k| (k, 0)).collect();
+            let mut out = Vec::new();
+            put_map_len(&mut out, len);
+            for k in 0..len as u64 {
+                put_uint(&mut out, k);
+                put_uint(&mut out, 0);
+            }
+            assert_eq!(out, rmp_serde::to_vec(&m).unwrap(), "map {len}");
         }
         let mut out = Vec::new();
         put_bool(&mut out, true);

@@ -77,6 +77,12 @@ def autoreset_mode(mode: AutoresetMode | str) -> AutoresetMode:
         raise ValueError(f"autoreset_mode must be one of {names}, not {mode!r}") from None
 
 
+StepResult = tuple[
+    NDArray[np.float32], NDArray[np.float64], NDArray[np.bool_], NDArray[np.bool_], dict[str, Any]
+]
+"""What ``step`` (and ``step_wait``) return: observations, rewards, terminated, truncated, infos."""
+
+
 class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.int64], NDArray[Any]]):
     """``num_envs`` copies of a single-agent junction scenario, stepped in one request.
 
@@ -220,15 +226,7 @@ class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.int64], NDArra
         info["seed"], info["_seed"] = seed_arr, reset
         return self._observations(batch), info
 
-    def step(
-        self, actions: ArrayLike
-    ) -> tuple[
-        NDArray[np.float32],
-        NDArray[np.float64],
-        NDArray[np.bool_],
-        NDArray[np.bool_],
-        dict[str, Any],
-    ]:
+    def step(self, actions: ArrayLike) -> StepResult:
         self.step_async(actions)
         return self.step_wait()
 
@@ -243,20 +241,10 @@ class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.int64], NDArra
                 "step_async was called while a step is pending: call step_wait first", "step"
             )
         n = self.num_envs
-        acts = np.asarray(actions)
-        if acts.shape != (n,):
-            acts = acts.reshape(n)
-        self._pending = self._conn.client.step_async(self.handle, acts.reshape(n, 1))
+        acts = np.asarray(actions).reshape(n, 1)
+        self._pending = self._conn.client.step_async(self.handle, acts)
 
-    def step_wait(
-        self, timeout: Timeout = DEFAULT
-    ) -> tuple[
-        NDArray[np.float32],
-        NDArray[np.float64],
-        NDArray[np.bool_],
-        NDArray[np.bool_],
-        dict[str, Any],
-    ]:
+    def step_wait(self, timeout: Timeout = DEFAULT) -> StepResult:
         """The results of the step :meth:`step_async` sent (``timeout``: seconds; by default the
         client's)."""
         pending, self._pending = self._pending, None
