@@ -7,6 +7,7 @@ a client written from the spec alone would.
 
 from __future__ import annotations
 
+import contextlib
 import random
 import re
 import signal
@@ -1264,6 +1265,54 @@ def test_many_clients_at_once(server: str, connect: Callable[..., Client]) -> No
                     seen += 1
         assert not pending, f"step {step}: no reply for clients {sorted(pending)}"
     assert seen == 16 * 200
+
+
+def test_a_peer_that_never_reads_delays_the_others_once(
+    start_server: Callable[..., Server],
+    ctx: zmq.Context[zmq.Socket[bytes]],
+    connect: Callable[..., Client],
+) -> None:
+    """§1.5: a peer that floods requests and never reads fills its send queue (the zeromq
+    crate's 100,000 messages); the server waits --send-timeout once, frees its handles, then
+    drops its replies at once, so a working client's steps keep coming back. Once the peer
+    reads again it is answered again."""
+    srv = start_server("--threads", "1", "--send-timeout", "0.2")
+    good = connect(srv.endpoint)
+    good.sock.setsockopt(zmq.RCVTIMEO, 3000)
+    handle, _ = good.make(num_envs=1, seed=3)
+    good.reset(handle)
+    deaf = ctx.socket(zmq.DEALER)
+    deaf.setsockopt(zmq.LINGER, 0)
+    deaf.setsockopt(zmq.RCVHWM, 1)
+    deaf.setsockopt(zmq.RCVBUF, 4096)
+    deaf.setsockopt(zmq.SNDHWM, 0)
+    deaf.setsockopt(zmq.RCVTIMEO, 5000)
+    deaf.connect(srv.endpoint)
+    try:
+        deaf.send(pack({"cmd": "make", "v": 1, "scenario": "t-junction-left"}))
+        deaf_handle = unpack(deaf.recv())["handle"]
+        for _ in range(200_000):
+            deaf.send(b"\xc1")  # malformed: each gets a small error reply it never reads
+        for _ in range(30):
+            b = Batch.of(good.request(step_msg(handle, [0])))
+            assert b.obs.shape == (1, 1, 160)
+            if b.terminated.any() or b.truncated.any():
+                good.reset(handle)
+            for _ in range(40):
+                deaf.send(b"\xc1")
+        # One wait of --send-timeout in all, not one per request the peer sent after it.
+        assert srv.output().count("not reading its replies") == 1, srv.output()[-2000:]
+        # The peer reads its backlog, then is answered again; its handle was freed.
+        with contextlib.suppress(zmq.Again):
+            deaf.setsockopt(zmq.RCVTIMEO, 500)
+            while True:
+                deaf.recv()
+        deaf.setsockopt(zmq.RCVTIMEO, 5000)
+        deaf.send(pack(step_msg(deaf_handle, [0])))
+        reply = unpack(deaf.recv())
+        assert reply["ok"] is False and reply["error"]["code"] == "unknown_handle", reply
+    finally:
+        deaf.close(linger=0)
 
 
 # ------------------------------------------------------------------------------------------------

@@ -2,7 +2,8 @@
 //!
 //! One loop receives a request, answers it (batched env work runs on a worker pool) and queues
 //! the reply. A peer that does not read its replies cannot stall the others: a reply that
-//! cannot be queued within `send_timeout` is dropped and the peer's handles are freed.
+//! cannot be queued within `send_timeout` is dropped and the peer's handles are freed, and its
+//! later replies are dropped at once until its queue has room again.
 
 pub mod batch;
 pub mod echo;
@@ -11,8 +12,9 @@ pub mod wire;
 
 use anyhow::{bail, Context, Result};
 use bytes::Bytes;
-use futures_util::StreamExt;
+use futures_util::{FutureExt, StreamExt};
 use handler::{Config, State};
+use std::collections::HashSet;
 use std::time::Duration;
 use zeromq::{Socket, SocketRecv, SocketSend, ZmqMessage};
 
@@ -113,6 +115,8 @@ async fn run(opts: ServeOptions) -> Result<()> {
     let mut expiry = tokio::time::interval(Duration::from_secs(1));
     // A peer that disconnects can never reach its handles again: free them at once.
     let mut events = socket.monitor();
+    // Peers whose send queue was found full (see below); at most one entry per connected peer.
+    let mut deaf: HashSet<Bytes> = HashSet::new();
     tracing::info!(endpoint = %bound, threads = opts.config.threads, "junction serve: listening");
     let shutdown = shutdown_signal();
     tokio::pin!(shutdown);
@@ -129,6 +133,7 @@ async fn run(opts: ServeOptions) -> Result<()> {
             Some(event) = events.next() => {
                 if let zeromq::SocketEvent::Disconnected(peer) = event {
                     let peer: Bytes = peer.into();
+                    deaf.remove(&peer);
                     let freed = state.forget_peer(&peer);
                     if freed > 0 {
                         tracing::info!(freed, "peer disconnected; its handles were freed");
@@ -165,6 +170,22 @@ async fn run(opts: ServeOptions) -> Result<()> {
             out.push_front(Bytes::new());
         }
         out.push_front(peer.clone());
+        if deaf.contains(&peer) {
+            // Its queue was full: a reply goes out only if there is room now, else it is
+            // dropped at once, so that its backlog of requests costs the others no more waits.
+            match socket.send(out).now_or_never() {
+                Some(Ok(())) => {
+                    deaf.remove(&peer);
+                    tracing::info!("peer reads its replies again");
+                }
+                Some(Err(e)) => {
+                    deaf.remove(&peer);
+                    tracing::warn!(error = %e, "reply could not be sent");
+                }
+                None => tracing::debug!("peer is still not reading; reply dropped"),
+            }
+            continue;
+        }
         match tokio::time::timeout(opts.send_timeout, socket.send(out)).await {
             Ok(Ok(())) => {}
             Ok(Err(e)) => {
@@ -173,7 +194,12 @@ async fn run(opts: ServeOptions) -> Result<()> {
             }
             Err(_) => {
                 let freed = state.forget_peer(&peer);
-                tracing::warn!(freed, "peer is not reading its replies; reply dropped and its handles freed");
+                deaf.insert(peer);
+                tracing::warn!(
+                    freed,
+                    "peer is not reading its replies; reply dropped, its handles freed, and its \
+                     replies dropped until its queue has room"
+                );
             }
         }
     }
