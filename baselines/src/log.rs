@@ -2,7 +2,7 @@
 
 use anyhow::{Context, Result};
 use junction::env::EpisodeMetrics;
-use junction::sim::Outcome;
+use junction::env::Outcome;
 use std::fs::{File, OpenOptions};
 use std::io::{BufRead, BufReader, BufWriter, Write};
 use std::path::Path;

@@ -1,6 +1,6 @@
 //! Running outcome rates for the progress bar (or, without a terminal, periodic lines).
 
-use junction::sim::Outcome;
+use junction::env::Outcome;
 use std::collections::VecDeque;
 use std::io::IsTerminal;
 

@@ -1,7 +1,7 @@
 //! Whole episodes with a built-in policy, through the env (sensing, shield, rewards), and their
 //! summary with the key names of DESIGN §6.
 
-use crate::env::{Env, EnvError, EpisodeMetrics};
+use crate::env::{Env, EnvError, EpisodeMetrics, Moment, Outcome};
 use crate::scenario::Scenario;
 use crate::shield::Decision;
 use crate::world::rng::Stream;
@@ -51,14 +51,6 @@ impl Policy {
             }
         }
     }
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Outcome {
-    Success,
-    Collision,
-    Timeout,
 }
 
 /// Aggregate over agent trials, with the key names of DESIGN §6.
@@ -114,17 +106,6 @@ impl Summary {
         self.seconds = seconds;
         self.env_steps_per_second = if seconds > 0.0 { env_steps as f64 / seconds } else { 0.0 };
     }
-}
-
-/// A moment of an episode at which an observer sees the env.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Moment<'a> {
-    /// The episode's first decision (after the reset).
-    Reset,
-    /// A world step inside a decision step (a fast-forwarded go spans many).
-    World,
-    /// A decision step has ended, after these actions (one per agent).
-    Decision { actions: &'a [i64] },
 }
 
 /// Plays one episode to its end; every agent uses `policy` with its own random stream.

@@ -5,10 +5,10 @@
 //! It lives here, not in the client crate, so that the client never has the simulator even as a
 //! dev-dependency (`cargo tree -p junction-client` shows no server crate).
 
+use junction::env::Outcome;
 use junction::env::{Env, EpisodeMetrics};
 use junction::scenario::Scenario;
 use junction::server::batch::episode_seed;
-use junction::sim::Outcome;
 use junction_client::local::LocalServer;
 use junction_client::ndarray::s;
 use junction_client::{Autoreset, Batch, Client, Episode, MakeOptions, ResetOptions, Value};

@@ -4,11 +4,11 @@
 //! step. Fixed seeds throughout; no timing.
 
 use junction::env::observe::{encode, normalised_heading, EgoFeatures, Grid};
+use junction::env::Outcome;
 use junction::env::{Env, EnvError, EpisodeMetrics};
 use junction::scenario::{RewardKind, Scenario};
 use junction::sensing::kalman::Kalman;
 use junction::sensing::Track;
-use junction::sim::Outcome;
 use junction::world::ego::EgoMotion;
 use junction::world::road::{EgoId, LaneId};
 use junction::world::traffic::{brakes, Vehicle, VehicleId};

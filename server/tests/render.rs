@@ -271,9 +271,9 @@ fn a_film_has_a_frame_per_decision_or_per_world_step() {
             |e, m| {
                 film.observe(e, m);
                 match m {
-                    junction::sim::Moment::Reset => start = e.world.step,
-                    junction::sim::Moment::World => world += 1,
-                    junction::sim::Moment::Decision { .. } => decisions += 1,
+                    junction::env::Moment::Reset => start = e.world.step,
+                    junction::env::Moment::World => world += 1,
+                    junction::env::Moment::Decision { .. } => decisions += 1,
                 }
             },
         )

@@ -5,7 +5,7 @@ use super::cell::PolicyResult;
 use super::report::{Loaded, Trial};
 use super::{num, CellKind, SweepSpec};
 use anyhow::{anyhow, bail, Context, Result};
-use junction::sim::Outcome;
+use junction::env::Outcome;
 use plotters::prelude::*;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;

@@ -26,7 +26,7 @@ pub struct Row {
 /// One evaluation or training trial, as the figures need it.
 #[derive(Debug, Clone, Copy)]
 pub struct Trial {
-    pub outcome: junction::sim::Outcome,
+    pub outcome: junction::env::Outcome,
     pub min_gap: f64,
     pub braking_steps: f64,
 }

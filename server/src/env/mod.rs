@@ -7,6 +7,7 @@
 //! ran out while waiting); all three are `terminated`. A finished agent leaves; the episode ends
 //! when every agent has finished.
 
+mod episode;
 pub mod observe;
 pub mod reward;
 pub mod spec;
@@ -14,10 +15,10 @@ pub mod spec;
 use crate::scenario::{InvalidAction, Scenario, ScenarioError, TrafficBetweenEpisodes};
 use crate::sensing::Sensor;
 use crate::shield::{Decision, ShieldPlan, MAX_ACTIONS};
-use crate::sim::Outcome;
 use crate::world::ego::EgoMotion;
 use crate::world::road::{EgoId, Road};
 use crate::world::World;
+pub use episode::{Moment, Outcome};
 use observe::{encode, EgoFeatures, Grid};
 use serde::Serialize;
 pub use spec::EnvSpec;

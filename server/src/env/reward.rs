@@ -1,8 +1,8 @@
 //! The paper's two rewards, paid in the step where each part happens; per trial they sum to
 //! the paper's reward.
 
+use crate::env::Outcome;
 use crate::scenario::{RewardKind, RewardSpec};
-use crate::sim::Outcome;
 
 /// Reward for one world step of a trial in which `braking` traffic vehicles were braking.
 pub fn per_step(spec: &RewardSpec, braking: u32) -> f64 {

@@ -6,9 +6,9 @@
 pub mod hash;
 
 use crate::env::{Env, EnvError};
+use crate::env::{Moment, Outcome};
 use crate::scenario::{builtin, builtin_names, Scenario};
 use crate::server::handler::overrides_table;
-use crate::sim::{Moment, Outcome};
 pub use hash::{state_hash, StateHash};
 use junction_protocol::Overrides;
 use serde::{Deserialize, Serialize};

@@ -2,7 +2,7 @@
 
 use super::{render, Frame, RenderError, RenderOptions};
 use crate::env::Env;
-use crate::sim::Moment;
+use crate::env::Moment;
 
 /// Watches an episode (through [`crate::sim::play_episode_with`] or
 /// [`crate::recording::replay`]) and hands each frame to `sink` in order, so an animation is

@@ -2,9 +2,9 @@
 //! contiguous little-endian blocks.
 
 use super::wire::{put_array_len, put_bin_header, put_bool, put_map_len, put_opt_uint, put_str, put_uint};
+use crate::env::Outcome;
 use crate::env::{AgentInfo as EnvAgentInfo, Env, EnvError, EpisodeMetrics};
 use crate::scenario::InvalidAction;
-use crate::sim::Outcome;
 use bytes::{BufMut, BytesMut};
 #[cfg(test)]
 use junction_protocol::encode;
