@@ -11,7 +11,7 @@ use anyhow::{bail, Result};
 use clap::ValueEnum;
 use junction::env::EpisodeMetrics;
 use junction::scenario::Scenario;
-use junction::sim::{Policy, PolicyKind, Summary};
+use junction::study::play::{Policy, PolicyKind, Summary};
 use junction::world::rng::Stream;
 use rand_chacha::ChaCha8Rng;
 use std::io::Write;
@@ -62,7 +62,7 @@ pub fn open(scenario: Scenario, via: Option<&str>) -> Result<Box<dyn Source>> {
 }
 
 /// `episodes` trials of a built-in policy, each agent drawing from its own policy stream of the
-/// episode's seed, as `junction::sim::play_episode` does, so the numbers are those of
+/// episode's seed, as `junction::study::play::play_episode` does, so the numbers are those of
 /// `junction simulate` (in-process and through the server alike).
 pub fn play_policy(
     policy: &Policy,

@@ -17,7 +17,7 @@ use anyhow::{bail, Result};
 use junction::env::Outcome;
 use junction::scenario::Scenario;
 use junction::server::batch::episode_seed;
-use junction::sim::Summary;
+use junction::study::play::Summary;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;

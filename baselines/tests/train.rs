@@ -2,7 +2,7 @@
 //! checkpoints that load and act the same, determinism, resume, and the --via path.
 
 use junction::scenario::{RewardKind, Scenario};
-use junction::sim::{Policy, PolicyKind};
+use junction::study::play::{Policy, PolicyKind};
 use junction_baselines::agent::Agent;
 use junction_baselines::checkpoint::{self, LOG_FILE};
 use junction_baselines::config::DqnConfig;
@@ -225,7 +225,7 @@ fn built_in_policies_evaluate_as_junction_simulate_does() {
         .unwrap();
         let sc = junction_baselines::scenario::load("t-junction-left", &o).unwrap();
         let mut expected =
-            junction::sim::simulate(sc, &Policy { kind, go_action: 3 }, 40, 100, || {}).unwrap();
+            junction::study::play::simulate(sc, &Policy { kind, go_action: 3 }, 40, 100, || {}).unwrap();
         let mut got = report;
         (got.seconds, got.env_steps_per_second, expected.seconds, expected.env_steps_per_second) =
             (0.0, 0.0, 0.0, 0.0);

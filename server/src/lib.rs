@@ -2,7 +2,7 @@
 //!
 //! The modules follow the data flow of DESIGN.md §4: [`scenario`] → [`world`] (the truth) →
 //! [`sensing`] (what the ego believes) → [`shield`] (the action mask and its δ) → [`env`] (observations, rewards,
-//! episodes) → [`server`] (ZeroMQ + MessagePack). [`sim`] plays built-in policies;
+//! episodes) → [`server`] (ZeroMQ + MessagePack). [`study`] plays built-in policies;
 //! [`render`] draws frames and [`recording`] saves and replays episodes.
 
 pub mod env;
@@ -12,6 +12,6 @@ pub mod scenario;
 pub mod sensing;
 pub mod server;
 pub mod shield;
-pub mod sim;
+pub mod study;
 pub mod validation;
 pub mod world;

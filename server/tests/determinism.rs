@@ -3,7 +3,7 @@
 //! of them drives does not shift the others.
 
 use junction::scenario::Scenario;
-use junction::sim::world_for;
+use junction::study::play::world_for;
 use junction::world::World;
 use std::collections::HashSet;
 

@@ -7,7 +7,7 @@
 //! The statistical bounds are ±4σ of the exact binomial / geometric laws, with fixed seeds.
 
 use junction::scenario::Scenario;
-use junction::sim::world_for;
+use junction::study::play::world_for;
 use junction::world::World;
 use std::collections::HashSet;
 

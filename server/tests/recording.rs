@@ -4,7 +4,7 @@ use junction::env::Env;
 use junction::env::Moment;
 use junction::recording::{replay, state_hash, RecordedStep, Recorder, Recording, RecordingError, StateHash};
 use junction::scenario::{builtin_names, Scenario};
-use junction::sim::{play_episode_with, Policy, PolicyKind};
+use junction::study::play::{play_episode_with, Policy, PolicyKind};
 use junction_protocol::Value;
 
 fn record(scenario: &str, policy: PolicyKind, seed: u64, set: &[(&str, toml::Value)]) -> Recording {

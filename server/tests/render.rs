@@ -8,7 +8,7 @@ use junction::render::palette::{self, gif_palette, quantise};
 use junction::render::{render, render_scene, Film, Frame, RenderError, RenderOptions, Scene, View};
 use junction::scenario::Scenario;
 use junction::server::handler::{Config, State};
-use junction::sim::{play_episode_with, Policy, PolicyKind};
+use junction::study::play::{play_episode_with, Policy, PolicyKind};
 use junction::world::geometry::Vec2;
 use junction::world::road::EgoId;
 use junction::world::traffic::{Vehicle, VehicleId};

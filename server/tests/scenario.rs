@@ -3,7 +3,7 @@
 //! key (and the allowed range); every number of the world stage comes from the scenario.
 
 use junction::scenario::{Route, Scenario, ScenarioError};
-use junction::sim::world_for;
+use junction::study::play::world_for;
 use junction::world::road::Road;
 use std::collections::hash_map::DefaultHasher;
 use std::collections::BTreeSet;

@@ -3,7 +3,7 @@
 use junction::env::Env;
 use junction::scenario::Scenario;
 use junction::shield::certificate::{kappa_n, union_delta};
-use junction::sim::{simulate, Policy, PolicyKind};
+use junction::study::play::{simulate, Policy, PolicyKind};
 use junction::world::road::EgoId;
 use junction::world::traffic::{Vehicle, VehicleId};
 

@@ -5,7 +5,7 @@
 
 use junction::scenario::Scenario;
 use junction::shield::audit::{audit, AuditReport};
-use junction::sim::{Policy, PolicyKind};
+use junction::study::play::{Policy, PolicyKind};
 
 const DENSITIES: [f64; 4] = [0.05, 0.1, 0.2, 0.3];
 const RANDOM: Policy = Policy { kind: PolicyKind::Random, go_action: 1 };

@@ -3,7 +3,7 @@
 //! rule, and traffic braking for an ego that is on its lane.
 
 use junction::scenario::{BrakeLightSpec, Scenario};
-use junction::sim::world_for;
+use junction::study::play::world_for;
 use junction::world::idm::{Idm, Leader};
 use junction::world::road::EgoId;
 use junction::world::traffic::{brakes, Vehicle, VehicleId};

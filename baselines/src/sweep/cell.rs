@@ -8,7 +8,7 @@ use crate::scenario::Overrides;
 use crate::train::{train, TrainOptions};
 use anyhow::{bail, Context, Result};
 use junction::scenario::{RewardKind, Scenario};
-use junction::sim::{Policy, PolicyKind, Summary};
+use junction::study::play::{Policy, PolicyKind, Summary};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 use std::rc::Rc;

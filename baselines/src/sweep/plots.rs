@@ -448,7 +448,7 @@ fn margins(spec: &SweepSpec, cells: &[Loaded], path: &Path) -> R {
 fn density(spec: &SweepSpec, cells: &[Loaded], path: &Path) -> R {
     // Series: one per policy label (go-when-safe at the first margin only).
     let labels: Vec<String> = policies(spec, cells, spec.densities[0]).into_iter().map(|p| p.0).collect();
-    type Get = fn(&[Trial], &junction::sim::Summary) -> f64;
+    type Get = fn(&[Trial], &junction::study::play::Summary) -> f64;
     let metrics: [(&str, Get); 6] = [
         ("mean min gap d (m)", |_, s| s.mean_min_distance),
         ("mean braking vehicle-steps", |_, s| s.mean_braking_steps),

@@ -6,7 +6,7 @@ use super::cell::{self, CellResult};
 use super::{num, plots, Layout, SweepSpec};
 use crate::checkpoint::write_atomic;
 use anyhow::{bail, Context, Result};
-use junction::sim::Summary;
+use junction::study::play::Summary;
 use serde::Serialize;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};

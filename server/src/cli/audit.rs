@@ -5,7 +5,7 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use junction::scenario::Scenario;
 use junction::shield::audit::{audit, AuditReport};
-use junction::sim::{Policy, PolicyKind};
+use junction::study::play::{Policy, PolicyKind};
 use serde::Serialize;
 use std::process::ExitCode;
 

@@ -4,7 +4,7 @@
 use anyhow::{Context, Result};
 use junction::env::Env;
 use junction::scenario::Scenario;
-use junction::sim::{Policy, PolicyKind};
+use junction::study::play::{Policy, PolicyKind};
 use junction::world::rng::Stream;
 use junction::world::road::EgoId;
 use junction::world::World;

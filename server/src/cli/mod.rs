@@ -3,7 +3,7 @@ use clap::{Parser, Subcommand};
 use junction::scenario::{builtin, builtin_names, Scenario};
 use junction::shield::calibrate::calibrate;
 use junction::shield::certificate::certificate;
-use junction::sim::{simulate, Policy, PolicyKind};
+use junction::study::play::{simulate, Policy, PolicyKind};
 use junction::validation::{read_trajectory, replay, ReplayParams};
 use junction::world::idm::IdmParams;
 use std::process::ExitCode;
@@ -266,16 +266,16 @@ fn simulate_recorded(
     seed: u64,
     dir: &std::path::Path,
     mut each: impl FnMut(),
-) -> Result<junction::sim::Summary> {
+) -> Result<junction::study::play::Summary> {
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     let mut env = junction::env::Env::new(scenario.clone())?;
-    let mut summary = junction::sim::Summary::default();
+    let mut summary = junction::study::play::Summary::default();
     let mut steps = 0;
     let t0 = std::time::Instant::now();
     for i in 0..episodes {
         let s = seed.wrapping_add(i);
         let mut rec = junction::recording::Recorder::new(&scenario, s)?;
-        steps += junction::sim::play_episode_with(
+        steps += junction::study::play::play_episode_with(
             &mut env,
             policy,
             s,

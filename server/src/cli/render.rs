@@ -6,7 +6,7 @@ use junction::env::Env;
 use junction::recording::{replay, Recorder, Recording, RecordingError};
 use junction::render::encode::{png, GifWriter};
 use junction::render::{Film, Frame, RenderOptions, DEFAULT_HEIGHT, DEFAULT_WIDTH};
-use junction::sim::{play_episode_with, Policy, PolicyKind};
+use junction::study::play::{play_episode_with, Policy, PolicyKind};
 use std::fs::File;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};

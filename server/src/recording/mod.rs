@@ -155,7 +155,7 @@ impl Recording {
     }
 }
 
-/// Builds a recording from the moments of an episode (see [`crate::sim::play_episode_with`]).
+/// Builds a recording from the moments of an episode (see [`crate::study::play::play_episode_with`]).
 pub struct Recorder {
     rec: Recording,
 }

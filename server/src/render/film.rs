@@ -4,7 +4,7 @@ use super::{render, Frame, RenderError, RenderOptions};
 use crate::env::Env;
 use crate::env::Moment;
 
-/// Watches an episode (through [`crate::sim::play_episode_with`] or
+/// Watches an episode (through [`crate::study::play::play_episode_with`] or
 /// [`crate::recording::replay`]) and hands each frame to `sink` in order, so an animation is
 /// written as it is played rather than held in memory.
 pub struct Film<F: FnMut(&Frame)> {

@@ -24,7 +24,7 @@ use super::certificate::{kappa_n, union_delta};
 use super::Decision;
 use crate::env::{Env, EnvError, EpisodeMetrics, Moment, Outcome};
 use crate::scenario::Scenario;
-use crate::sim::{play_episode_with, Policy};
+use crate::study::play::{play_episode_with, Policy};
 use crate::world::ego::EgoMotion;
 use crate::world::traffic::VehicleId;
 use rayon::prelude::*;

@@ -1,0 +1,5 @@
+//! Studies: whole episodes played offline, downstream of the env. Built-in policies and the
+//! episode loop ([`play`]), and the experiments built on them. Nothing upstream imports this
+//! module; the server does not either.
+
+pub mod play;
