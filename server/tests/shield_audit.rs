@@ -4,7 +4,7 @@
 //! states.
 
 use junction::scenario::Scenario;
-use junction::shield::audit::{audit, AuditReport};
+use junction::study::audit::{audit, AuditReport};
 use junction::study::play::{Policy, PolicyKind};
 
 const DENSITIES: [f64; 4] = [0.05, 0.1, 0.2, 0.3];

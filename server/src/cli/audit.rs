@@ -1,10 +1,10 @@
-//! `junction audit`: the shield audit at scale (junction::shield::audit) over a density sweep,
+//! `junction audit`: the shield audit at scale (junction::study::audit) over a density sweep,
 //! as a table or JSON. Exit status 1 if any trial collided: the shield promises none.
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use junction::scenario::Scenario;
-use junction::shield::audit::{audit, AuditReport};
+use junction::study::audit::{audit, AuditReport};
 use junction::study::play::{Policy, PolicyKind};
 use serde::Serialize;
 use std::process::ExitCode;

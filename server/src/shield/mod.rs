@@ -7,7 +7,6 @@
 //! `ego_quadratic(t)`. The check runs at every step until the ego completes the manoeuvre
 //! (past every conflict zone at its target speed).
 
-pub mod audit;
 pub mod calibrate;
 pub mod certificate;
 pub mod overlap;
@@ -50,7 +49,7 @@ pub struct GoPlan {
     /// Steps until the manoeuvre is complete; `None` if it cannot complete within the horizon.
     pub steps: Option<u32>,
     /// Per lane, the steps at which the ego covers it.
-    lane_steps: Vec<Vec<LaneStep>>,
+    pub(crate) lane_steps: Vec<Vec<LaneStep>>,
     /// The ego's inflated footprint at each step 1..=steps (for checks against other egos).
     footprints: Vec<Footprint>,
     /// Smallest k = margin / σ_M over the steps in conflict (∞ if σ_M is 0 there).

@@ -2,4 +2,5 @@
 //! episode loop ([`play`]), and the experiments built on them. Nothing upstream imports this
 //! module; the server does not either.
 
+pub mod audit;
 pub mod play;

@@ -20,10 +20,10 @@
 //! `shield.acceleration_allowance` > 0, or where another committed ego obstructs a vehicle, the
 //! shield checks a wider region than this envelope, so the audit is stricter than the shield.
 
-use super::certificate::{kappa_n, union_delta};
-use super::Decision;
 use crate::env::{Env, EnvError, EpisodeMetrics, Moment, Outcome};
 use crate::scenario::Scenario;
+use crate::shield::certificate::{kappa_n, union_delta};
+use crate::shield::Decision;
 use crate::study::play::{play_episode_with, Policy};
 use crate::world::ego::EgoMotion;
 use crate::world::traffic::VehicleId;
