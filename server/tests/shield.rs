@@ -181,7 +181,7 @@ fn shipped_quadratic_is_what_calibrate_prints() {
     let road = junction::world::road::Road::build(&sc);
     let plan = junction::shield::ShieldPlan::new(&sc, &road);
     let horizon = plan.plans.iter().flatten().filter_map(|p| p.steps).max().unwrap();
-    let cal = junction::shield::calibrate::calibrate(&sc, 1000, 300, horizon, 0);
+    let cal = junction::study::calibrate::calibrate(&sc, 1000, 300, horizon, 0);
     for (fit, shipped) in cal.quadratic.iter().zip(sc.shield.traffic_quadratic) {
         assert!(
             (fit - shipped).abs() <= 5e-5,

@@ -1,8 +1,8 @@
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 use junction::scenario::{builtin, builtin_names, Scenario};
-use junction::shield::calibrate::calibrate;
 use junction::shield::certificate::certificate;
+use junction::study::calibrate::calibrate;
 use junction::study::play::{simulate, Policy, PolicyKind};
 use junction::validation::{read_trajectory, replay, ReplayParams};
 use junction::world::idm::IdmParams;

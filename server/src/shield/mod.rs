@@ -7,7 +7,6 @@
 //! `ego_quadratic(t)`. The check runs at every step until the ego completes the manoeuvre
 //! (past every conflict zone at its target speed).
 
-pub mod calibrate;
 pub mod certificate;
 pub mod overlap;
 

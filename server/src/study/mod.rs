@@ -3,4 +3,5 @@
 //! module; the server does not either.
 
 pub mod audit;
+pub mod calibrate;
 pub mod play;
