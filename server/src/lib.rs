@@ -13,5 +13,4 @@ pub mod sensing;
 pub mod server;
 pub mod shield;
 pub mod study;
-pub mod validation;
 pub mod world;

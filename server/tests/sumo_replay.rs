@@ -3,7 +3,7 @@
 //! floating-point rounding, brake lights included; and the check is sharp enough to fail.
 
 use junction::scenario::BrakeLightSpec;
-use junction::validation::{read_trajectory, replay, ReplayParams, ReplayReport, Row};
+use junction::study::car_following::{read_trajectory, replay, ReplayParams, ReplayReport, Row};
 use junction::world::idm::IdmParams;
 
 fn reference_text() -> String {

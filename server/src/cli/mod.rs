@@ -3,8 +3,8 @@ use clap::{Parser, Subcommand};
 use junction::scenario::{builtin, builtin_names, Scenario};
 use junction::shield::certificate::certificate;
 use junction::study::calibrate::calibrate;
+use junction::study::car_following::{read_trajectory, replay, ReplayParams};
 use junction::study::play::{simulate, Policy, PolicyKind};
-use junction::validation::{read_trajectory, replay, ReplayParams};
 use junction::world::idm::IdmParams;
 use std::process::ExitCode;
 

@@ -4,4 +4,5 @@
 
 pub mod audit;
 pub mod calibrate;
+pub mod car_following;
 pub mod play;
