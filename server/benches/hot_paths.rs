@@ -5,9 +5,10 @@
 use criterion::{black_box, criterion_group, criterion_main, Criterion};
 use junction::env::observe::{encode, EgoFeatures, Grid};
 use junction::env::Env;
+use junction::scenario::IdmParams;
 use junction::scenario::Scenario;
 use junction::sensing::kalman::{CvModel, Kalman};
-use junction::world::idm::{Idm, IdmParams, Leader};
+use junction::world::idm::{Idm, Leader};
 use junction::world::road::EgoId;
 use nalgebra::Vector2;
 

@@ -125,9 +125,9 @@ fn a_client_style_recording_with_overrides_and_options_replays() {
     let overrides: junction_protocol::Overrides = [("density".to_string(), Value::Float(0.25))].into();
     let options: junction_protocol::Overrides = [("margin".to_string(), Value::Float(8.0))].into();
     let base = Scenario::load("t-junction-left").unwrap();
-    let made = base.with_overrides(junction::server::handler::overrides_table(&overrides)).unwrap();
+    let made = base.with_overrides(junction::scenario::overrides_table(&overrides)).unwrap();
     let mut env = Env::new(made).unwrap();
-    env.reset(77, Some(&junction::server::handler::overrides_table(&options))).unwrap();
+    env.reset(77, Some(&junction::scenario::overrides_table(&options))).unwrap();
     let mut rec = Recording {
         format: junction::recording::FORMAT.into(),
         version: junction::recording::VERSION,

@@ -3,8 +3,8 @@
 //! floating-point rounding, brake lights included; and the check is sharp enough to fail.
 
 use junction::scenario::BrakeLightSpec;
+use junction::scenario::IdmParams;
 use junction::study::car_following::{read_trajectory, replay, ReplayParams, ReplayReport, Row};
-use junction::world::idm::IdmParams;
 
 fn reference_text() -> String {
     let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/reference/sumo/idm_follow_brake8.csv");

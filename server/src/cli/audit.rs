@@ -24,7 +24,7 @@ pub struct AuditArgs {
     #[arg(long, value_enum, default_value = "random")]
     policy: PolicyKind,
     /// Override any scenario field: --set traffic.imperfection=0 (repeatable).
-    #[arg(long = "set", value_name = "KEY=VALUE", value_parser = super::parse_override)]
+    #[arg(long = "set", value_name = "KEY=VALUE", value_parser = junction::scenario::parse_override)]
     set: Vec<(String, toml::Value)>,
     /// First episode seed of each density; episode i uses seed + i.
     #[arg(long, default_value_t = 0)]

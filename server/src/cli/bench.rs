@@ -53,7 +53,7 @@ pub struct BenchArgs {
     #[arg(long)]
     by_vehicles: bool,
     /// Override any scenario field: --set env.traffic=continue (repeatable).
-    #[arg(long = "set", value_name = "KEY=VALUE", value_parser = super::parse_override)]
+    #[arg(long = "set", value_name = "KEY=VALUE", value_parser = junction::scenario::parse_override)]
     set: Vec<(String, toml::Value)>,
     #[arg(long)]
     json: bool,

@@ -1,11 +1,11 @@
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
+use junction::scenario::IdmParams;
 use junction::scenario::{builtin, builtin_names, Scenario};
 use junction::shield::certificate::certificate;
 use junction::study::calibrate::calibrate;
 use junction::study::car_following::{read_trajectory, replay, ReplayParams};
 use junction::study::play::{simulate, Policy, PolicyKind};
-use junction::world::idm::IdmParams;
 use std::process::ExitCode;
 
 fn progress(n: u64, what: &str) -> Result<indicatif::ProgressBar> {
@@ -61,7 +61,7 @@ enum Command {
         #[arg(long)]
         margin: Option<f64>,
         /// Override any scenario field: --set traffic.imperfection=0 (repeatable).
-        #[arg(long = "set", value_name = "KEY=VALUE", value_parser = parse_override)]
+        #[arg(long = "set", value_name = "KEY=VALUE", value_parser = junction::scenario::parse_override)]
         set: Vec<(String, toml::Value)>,
         /// First episode seed; episode i uses seed + i.
         #[arg(long, default_value_t = 0)]
@@ -226,17 +226,6 @@ pub fn main() -> ExitCode {
             ExitCode::FAILURE
         }
     }
-}
-
-/// `KEY=VALUE` with VALUE read as a TOML value, or as a string if it is not one.
-pub fn parse_override(s: &str) -> Result<(String, toml::Value), String> {
-    let (k, v) = s.split_once('=').ok_or_else(|| format!("'{s}' is not KEY=VALUE"))?;
-    let value = format!("v = {v}")
-        .parse::<toml::Table>()
-        .ok()
-        .and_then(|mut t| t.remove("v"))
-        .unwrap_or_else(|| toml::Value::String(v.to_string()));
-    Ok((junction::scenario::resolve_alias(k.trim()).to_string(), value))
 }
 
 /// Loads a scenario and applies the command line's overrides (dotted key, value).

@@ -57,7 +57,7 @@ pub struct RenderArgs {
     #[arg(long, default_value_t = 1.5)]
     go_accel: f64,
     /// Override any scenario field: --set traffic.density=0.3 (repeatable).
-    #[arg(long = "set", value_name = "KEY=VALUE", value_parser = super::parse_override)]
+    #[arg(long = "set", value_name = "KEY=VALUE", value_parser = junction::scenario::parse_override)]
     set: Vec<(String, toml::Value)>,
     /// FILE.png (one frame: the first decision, or the last with --last) or FILE.gif.
     #[arg(long)]

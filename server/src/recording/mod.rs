@@ -7,8 +7,8 @@ pub mod hash;
 
 use crate::env::{Env, EnvError};
 use crate::env::{Moment, Outcome};
+use crate::scenario::overrides_table;
 use crate::scenario::{builtin, builtin_names, Scenario};
-use crate::server::handler::overrides_table;
 pub use hash::{state_hash, StateHash};
 use junction_protocol::Overrides;
 use serde::{Deserialize, Serialize};

@@ -5,10 +5,11 @@
 
 mod builtin;
 mod check;
+mod overrides;
 
 pub use builtin::{builtin, builtin_names, BUILTIN};
+pub use overrides::{overrides_table, parse_override, resolve_alias, ALIASES};
 
-use crate::world::idm::IdmParams;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
@@ -114,6 +115,40 @@ pub struct EnvSpecToml {
     /// Single agent: after a go, simulate to the outcome inside the same step.
     pub fast_forward: bool,
     pub traffic: TrafficBetweenEpisodes,
+}
+
+/// Car-following parameters of one vehicle type (SUMO's names and defaults).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct IdmParams {
+    /// Maximum acceleration `a`, m/s².
+    pub accel: f64,
+    /// Comfortable deceleration `b`, m/s².
+    pub decel: f64,
+    /// Emergency deceleration, m/s²: the hardest a vehicle can brake.
+    pub emergency_decel: f64,
+    /// Desired time headway `τ`, s.
+    pub tau: f64,
+    /// Standstill gap, m.
+    pub min_gap: f64,
+    /// Acceleration exponent `δ`.
+    pub delta: f64,
+    /// SUMO's `idmStepping`, s: the IDM is integrated in `max(1, round(dt / stepping))` sub-steps.
+    pub stepping: f64,
+}
+
+impl Default for IdmParams {
+    fn default() -> Self {
+        Self {
+            accel: 2.6,
+            decel: 4.5,
+            emergency_decel: 9.0,
+            tau: 1.0,
+            min_gap: 2.5,
+            delta: 4.0,
+            stepping: 0.25,
+        }
+    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -339,7 +374,7 @@ impl Scenario {
         let mut table = toml::Table::try_from(self).map_err(|e| ScenarioError::Syntax(e.to_string()))?;
         for (key, value) in overrides {
             let mut nested = toml::Table::new();
-            insert_dotted(&mut nested, resolve_alias(&key), value);
+            overrides::insert_dotted(&mut nested, resolve_alias(&key), value);
             merge(&mut table, nested);
         }
         Self::from_table(table)
@@ -354,20 +389,6 @@ impl Scenario {
     }
 }
 
-/// Short names for the overrides people sweep most (`density=0.2`, `reward=margin`, `z=-5`,
-/// `margin=2`), accepted wherever dotted keys are.
-pub const ALIASES: &[(&str, &str)] = &[
-    ("density", "traffic.density"),
-    ("reward", "reward.kind"),
-    ("z", "reward.margin.timeout"),
-    ("margin", "shield.extra_margin"),
-];
-
-/// The dotted key an override name stands for.
-pub fn resolve_alias(key: &str) -> &str {
-    ALIASES.iter().find(|(a, _)| *a == key).map_or(key, |(_, k)| k)
-}
-
 /// Deep-merges `over` into `base`: tables merge key by key, everything else replaces.
 fn merge(base: &mut toml::Table, over: toml::Table) {
     for (k, v) in over {
@@ -375,21 +396,6 @@ fn merge(base: &mut toml::Table, over: toml::Table) {
             (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
             (_, v) => {
                 base.insert(k, v);
-            }
-        }
-    }
-}
-
-fn insert_dotted(table: &mut toml::Table, key: &str, value: toml::Value) {
-    match key.split_once('.') {
-        None => {
-            table.insert(key.to_string(), value);
-        }
-        Some((head, rest)) => {
-            let entry =
-                table.entry(head.to_string()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
-            if let toml::Value::Table(t) = entry {
-                insert_dotted(t, rest, value);
             }
         }
     }

@@ -4,12 +4,11 @@
 use super::batch::{Batch, Refusal, Slot, Workers};
 use super::wire;
 use crate::env::{Env, EnvError};
-use crate::scenario::{builtin, builtin_names, Scenario, ScenarioError};
+use crate::scenario::{builtin, builtin_names, overrides_table, Scenario, ScenarioError};
 use bytes::{Bytes, BytesMut};
 use junction_protocol::{
     encode, Actions, Bare, Close, ErrorCode, ErrorReply, Header, Hello, HelloReply, Limits, Make, MakeReply,
-    OkReply, Overrides, RenderReply, RenderRequest, Reset, ScenarioInfo, ScenariosReply, Step, Value,
-    PROTOCOL_VERSION,
+    OkReply, RenderReply, RenderRequest, Reset, ScenarioInfo, ScenariosReply, Step, PROTOCOL_VERSION,
 };
 use serde::de::DeserializeOwned;
 use std::collections::{HashMap, HashSet};
@@ -61,21 +60,6 @@ impl From<Vec<u8>> for Answer {
 
 fn err(id: Option<u64>, code: ErrorCode, msg: impl Into<String>) -> ErrorReply {
     ErrorReply::new(id, code, msg)
-}
-
-fn to_toml(v: &Value) -> toml::Value {
-    match v {
-        Value::Bool(b) => toml::Value::Boolean(*b),
-        Value::Int(i) => toml::Value::Integer(*i),
-        Value::Float(f) => toml::Value::Float(*f),
-        Value::Str(s) => toml::Value::String(s.clone()),
-        Value::List(l) => toml::Value::Array(l.iter().map(to_toml).collect()),
-    }
-}
-
-/// Protocol overrides (`make`'s `overrides`, `reset`'s `options`) as a TOML table of dotted keys.
-pub fn overrides_table(o: &Overrides) -> toml::Table {
-    o.iter().map(|(k, v)| (k.clone(), to_toml(v))).collect()
 }
 
 fn env_error(id: Option<u64>, e: EnvError, code_for_scenario: ErrorCode) -> ErrorReply {

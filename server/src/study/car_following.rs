@@ -2,7 +2,8 @@
 //! (`junction validate-car-following`).
 
 use crate::scenario::BrakeLightSpec;
-use crate::world::idm::{Idm, IdmParams, Leader};
+use crate::scenario::IdmParams;
+use crate::world::idm::{Idm, Leader};
 use crate::world::traffic::brakes;
 
 #[derive(Debug, thiserror::Error)]

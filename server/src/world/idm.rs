@@ -3,41 +3,7 @@
 //! Reference behaviour: DESIGN.md §3 "What SUMO does"; checked against a recorded SUMO 1.28
 //! trajectory by `junction validate-car-following` and the tests in `tests/sumo_replay.rs`.
 
-use serde::{Deserialize, Serialize};
-
-/// Car-following parameters of one vehicle type (SUMO's names and defaults).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct IdmParams {
-    /// Maximum acceleration `a`, m/s².
-    pub accel: f64,
-    /// Comfortable deceleration `b`, m/s².
-    pub decel: f64,
-    /// Emergency deceleration, m/s²: the hardest a vehicle can brake.
-    pub emergency_decel: f64,
-    /// Desired time headway `τ`, s.
-    pub tau: f64,
-    /// Standstill gap, m.
-    pub min_gap: f64,
-    /// Acceleration exponent `δ`.
-    pub delta: f64,
-    /// SUMO's `idmStepping`, s: the IDM is integrated in `max(1, round(dt / stepping))` sub-steps.
-    pub stepping: f64,
-}
-
-impl Default for IdmParams {
-    fn default() -> Self {
-        Self {
-            accel: 2.6,
-            decel: 4.5,
-            emergency_decel: 9.0,
-            tau: 1.0,
-            min_gap: 2.5,
-            delta: 4.0,
-            stepping: 0.25,
-        }
-    }
-}
+use crate::scenario::IdmParams;
 
 /// What a follower sees ahead: the net bumper-to-bumper gap and the leader's speed.
 #[derive(Debug, Clone, Copy, PartialEq)]
