@@ -584,9 +584,34 @@ def md_table(header: list[str], rows: list[list[str]], align: str | None = None)
 
 
 def render(res: Json, args: argparse.Namespace) -> str:
+    """docs/benchmarks.md from one run's results: each section fills its template variables."""
+    ip = res.get("inprocess", {})
+    tr = res.get("transport")
+    mem = res.get("memory")
+    trn = res.get("train")
+    nproc = res["machine"]["nproc"]
+    v = page_header(res, args)
+    if ip:
+        v |= page_inprocess(ip, nproc)
+    if tr:
+        v |= page_transport(tr)
+    if mem:
+        v |= page_memory(mem)
+    v |= page_peers(res.get("peers"), ip)
+    v |= page_train(trn)
+    v |= page_profile(res.get("profile"))
+    v["goals_table"] = page_goals(ip, tr, mem, trn, nproc)
+
+    text = (BENCH / "benchmarks.template.md").read_text()
+    for key in re.findall(r"\$([a-z_]+)", text):
+        v.setdefault(key, "_Not measured in this run._")
+    return string.Template(text).substitute(v)
+
+
+def page_header(res: Json, args: argparse.Namespace) -> dict[str, str]:
+    """The run: date, machine, load, mode."""
     m = res["machine"]
     nproc = m["nproc"]
-    ip = res.get("inprocess", {})
     v: dict[str, str] = {}
     v["date"] = m["date"]
     v["machine"] = (
@@ -618,8 +643,13 @@ def render(res: Json, args: argparse.Namespace) -> str:
         + (", " + ", ".join(mode) if mode else "")
         + f"; command `{res['command']}`"
     )
+    return v
 
-    # ---- in-process
+
+def page_inprocess(ip: Json, nproc: int) -> dict[str, str]:
+    """In-process throughput per stage, with continued traffic, and by vehicles in range."""
+    v: dict[str, str] = {}
+
     def stage_table(stage: str) -> str:
         rows = []
         for d in DENSITIES:
@@ -641,197 +671,211 @@ def render(res: Json, args: argparse.Namespace) -> str:
         head.append("vehicles on the road")
         return md_table(head, rows)
 
-    if ip:
-        v["world_table"] = stage_table("world")
-        v["shield_table"] = stage_table("shield")
-        v["env_table"] = stage_table("env")
-        rows = []
-        for d in DENSITIES:
-            runs = ip["env-continue-t1"]
-            rows.append(
-                [
-                    str(d),
-                    spread(row_values(runs, d, "steps_per_second")),
-                    spread(row_values(runs, d, "steps_per_second_excluding_resets")),
-                ]
-            )
-        v["continue_table"] = md_table(
-            ["density", "env steps/s, one core (restarts included)", "steps only"], rows
-        )
-        # by vehicles in range: merge the densities, per stage
-        bins: dict[str, dict[int, tuple[int, float]]] = {}
-        dens_rows = []
-        for stage in STAGES:
-            b: dict[int, tuple[int, float]] = {}
-            for row in ip[f"{stage}-by-vehicles"]["rows"]:
-                for x in row["by_vehicles_in_range"]:
-                    n, us = b.get(x["vehicles_in_range"], (0, 0.0))
-                    b[x["vehicles_in_range"]] = (n + x["steps"], us + x["steps"] * x["mean_us"])
-            bins[stage] = b
-        excl = "steps_per_second_excluding_resets"
-        for i, row in enumerate(ip["env-by-vehicles"]["rows"]):
-            dens_rows.append(
-                [str(row["density"]), f"{row['mean_vehicles_in_range']:.1f}"]
-                + [f"{1e6 / ip[f'{s}-by-vehicles']['rows'][i][excl]:.2f}" for s in STAGES]
-            )
-        v["density_vehicles_table"] = md_table(
-            ["density", "vehicles in sensing range (mean)", "world µs/step", "world+shield µs/step"]
-            + ["env µs/step (steps only)"],
-            dens_rows,
-        )
-        total = sum(n for n, _ in bins["env"].values())
-        rows = []
-        for k in sorted(bins["env"]):
-            n, _ = bins["env"][k]
-            if n < max(50, total // 2000):
-                continue
-            cells = [str(k)]
-            for s in STAGES:
-                bn, bus = bins[s].get(k, (0, 0.0))
-                cells.append(f"{bus / bn:.2f}" if bn >= 50 else "–")
-            cells.append(fmt_int(n))
-            rows.append(cells)
-        v["bins_table"] = md_table(
-            ["vehicles in range", "world µs", "world+shield µs", "env µs", "env steps binned"], rows
-        )
-        xs = [k for k in sorted(bins["env"]) if bins["env"][k][0] >= 50]
-        ys = [bins["env"][k][1] / bins["env"][k][0] for k in xs]
-        if len(xs) >= 2:
-            slope, icpt = statistics.linear_regression(xs, ys, proportional=False)
-            v["bins_fit"] = (
-                f"A least-squares line through the env rows: **{icpt:.2f} µs + {slope:.3f} µs per "
-                f"vehicle in range** (per step, restarts excluded)."
-            )
-        else:
-            v["bins_fit"] = ""
-    # ---- ZeroMQ
-    tr = res.get("transport")
-    if tr:
-        py_runs, rs_runs, re_runs = tr["python"], tr["rust"], tr["rust_echo"]
-
-        def py_vals(n: int, key: str) -> list[float]:
-            return [float(r[key]) for run_ in py_runs for r in run_["rows"] if r["envs"] == n]
-
-        rows = []
-        for n in BATCHES:
-            rows.append(
-                [
-                    str(n),
-                    fmt_int(statistics.median(py_vals(n, "reply_bytes"))),
-                    spread(py_vals(n, "median_us")),
-                    spread(py_vals(n, "p99_us")),
-                    spread(py_vals(n, "echo_median_us")),
-                    spread(py_vals(n, "ratio_to_echo"), lambda x: f"{x:.2f}"),
-                    spread(py_vals(n, "env_steps_per_second")),
-                ]
-            )
-        piped = [r["pipelined"] for r in py_runs if r.get("pipelined")]
-        piped_c = [r["pipelined"] for r in tr.get("python_continue", []) if r.get("pipelined")]
-
-        def rates(runs: list[Json], key: str) -> str:
-            return spread([float(p[key]) for p in runs])
-
-        v["pipelined"] = ""
-        if piped:
-            v["pipelined"] = (
-                "**Two batches in flight** (`--pipelined 256`: two 256-env handles, the actions "
-                "for one chosen while the server steps the other, as `JunctionVectorEnv."
-                "step_async` / `step_wait` on two vector envs; throughput over the loop's wall "
-                "time, action choice included): "
-                f"{rates(piped, 'env_steps_per_second')} env steps/s with pyzmq + msgpack, "
-                f"{rates(piped, 'client_env_steps_per_second')} through `junction_gym`"
-            )
-            if piped_c:
-                v["pipelined"] += (
-                    f"; with `env.traffic = continue` {rates(piped_c, 'env_steps_per_second')} "
-                    f"and {rates(piped_c, 'client_env_steps_per_second')}"
-                )
-            v["pipelined"] += "."
-        v["python_table"] = md_table(
-            ["envs", "reply bytes", "step median µs", "step p99 µs", "echo median µs"]
-            + ["step / echo", "env steps/s"],
-            rows,
-        )
-        lat = [
-            ("`hello`", "hello_latency"),
-            ("`step` (wait)", "step_latency"),
-            ("`step` that autoresets", "autoreset_step_latency"),
-        ]
-        rows = []
-        for name, key in lat:
-            rows.append(
-                [name]
-                + [
-                    spread([float(r[key][q]) for r in rs_runs])
-                    for q in ("median_us", "p99_us", "mean_us")
-                ]
-            )
-        echo1 = [float(e["rows"][0]["median_us"]) for e in re_runs]
+    v["world_table"] = stage_table("world")
+    v["shield_table"] = stage_table("shield")
+    v["env_table"] = stage_table("env")
+    rows = []
+    for d in DENSITIES:
+        runs = ip["env-continue-t1"]
         rows.append(
-            [f"echo of a 1-env step reply ({int(re_runs[0]['rows'][0]['size'])} B)"]
+            [
+                str(d),
+                spread(row_values(runs, d, "steps_per_second")),
+                spread(row_values(runs, d, "steps_per_second_excluding_resets")),
+            ]
+        )
+    v["continue_table"] = md_table(
+        ["density", "env steps/s, one core (restarts included)", "steps only"], rows
+    )
+    # by vehicles in range: merge the densities, per stage
+    bins: dict[str, dict[int, tuple[int, float]]] = {}
+    dens_rows = []
+    for stage in STAGES:
+        b: dict[int, tuple[int, float]] = {}
+        for row in ip[f"{stage}-by-vehicles"]["rows"]:
+            for x in row["by_vehicles_in_range"]:
+                n, us = b.get(x["vehicles_in_range"], (0, 0.0))
+                b[x["vehicles_in_range"]] = (n + x["steps"], us + x["steps"] * x["mean_us"])
+        bins[stage] = b
+    excl = "steps_per_second_excluding_resets"
+    for i, row in enumerate(ip["env-by-vehicles"]["rows"]):
+        dens_rows.append(
+            [str(row["density"]), f"{row['mean_vehicles_in_range']:.1f}"]
+            + [f"{1e6 / ip[f'{s}-by-vehicles']['rows'][i][excl]:.2f}" for s in STAGES]
+        )
+    v["density_vehicles_table"] = md_table(
+        ["density", "vehicles in sensing range (mean)", "world µs/step", "world+shield µs/step"]
+        + ["env µs/step (steps only)"],
+        dens_rows,
+    )
+    total = sum(n for n, _ in bins["env"].values())
+    rows = []
+    for k in sorted(bins["env"]):
+        n, _ = bins["env"][k]
+        if n < max(50, total // 2000):
+            continue
+        cells = [str(k)]
+        for s in STAGES:
+            bn, bus = bins[s].get(k, (0, 0.0))
+            cells.append(f"{bus / bn:.2f}" if bn >= 50 else "–")
+        cells.append(fmt_int(n))
+        rows.append(cells)
+    v["bins_table"] = md_table(
+        ["vehicles in range", "world µs", "world+shield µs", "env µs", "env steps binned"], rows
+    )
+    xs = [k for k in sorted(bins["env"]) if bins["env"][k][0] >= 50]
+    ys = [bins["env"][k][1] / bins["env"][k][0] for k in xs]
+    if len(xs) >= 2:
+        slope, icpt = statistics.linear_regression(xs, ys, proportional=False)
+        v["bins_fit"] = (
+            f"A least-squares line through the env rows: **{icpt:.2f} µs + {slope:.3f} µs per "
+            f"vehicle in range** (per step, restarts excluded)."
+        )
+    else:
+        v["bins_fit"] = ""
+    return v
+
+
+def py_vals(tr: Json, n: int, key: str) -> list[float]:
+    """One figure of the Python transport runs at `n` envs, over the repeats."""
+    return [float(r[key]) for run_ in tr["python"] for r in run_["rows"] if r["envs"] == n]
+
+
+def rust_step_and_echo(tr: Json) -> tuple[float, float]:
+    """Median one-env `step` round trip from Rust, and the echo of a reply of its size, µs."""
+    rs_step = statistics.median([float(r["step_latency"]["median_us"]) for r in tr["rust"]])
+    echo1 = statistics.median([float(e["rows"][0]["median_us"]) for e in tr["rust_echo"]])
+    return rs_step, echo1
+
+
+def page_transport(tr: Json) -> dict[str, str]:
+    """ZeroMQ: the Python batch table, two batches in flight, the Rust latency and throughput."""
+    v: dict[str, str] = {}
+    py_runs, rs_runs, re_runs = tr["python"], tr["rust"], tr["rust_echo"]
+    rows = []
+    for n in BATCHES:
+        rows.append(
+            [
+                str(n),
+                fmt_int(statistics.median(py_vals(tr, n, "reply_bytes"))),
+                spread(py_vals(tr, n, "median_us")),
+                spread(py_vals(tr, n, "p99_us")),
+                spread(py_vals(tr, n, "echo_median_us")),
+                spread(py_vals(tr, n, "ratio_to_echo"), lambda x: f"{x:.2f}"),
+                spread(py_vals(tr, n, "env_steps_per_second")),
+            ]
+        )
+    piped = [r["pipelined"] for r in py_runs if r.get("pipelined")]
+    piped_c = [r["pipelined"] for r in tr.get("python_continue", []) if r.get("pipelined")]
+
+    def rates(runs: list[Json], key: str) -> str:
+        return spread([float(p[key]) for p in runs])
+
+    v["pipelined"] = ""
+    if piped:
+        v["pipelined"] = (
+            "**Two batches in flight** (`--pipelined 256`: two 256-env handles, the actions "
+            "for one chosen while the server steps the other, as `JunctionVectorEnv."
+            "step_async` / `step_wait` on two vector envs; throughput over the loop's wall "
+            "time, action choice included): "
+            f"{rates(piped, 'env_steps_per_second')} env steps/s with pyzmq + msgpack, "
+            f"{rates(piped, 'client_env_steps_per_second')} through `junction_gym`"
+        )
+        if piped_c:
+            v["pipelined"] += (
+                f"; with `env.traffic = continue` {rates(piped_c, 'env_steps_per_second')} "
+                f"and {rates(piped_c, 'client_env_steps_per_second')}"
+            )
+        v["pipelined"] += "."
+    v["python_table"] = md_table(
+        ["envs", "reply bytes", "step median µs", "step p99 µs", "echo median µs"]
+        + ["step / echo", "env steps/s"],
+        rows,
+    )
+    lat = [
+        ("`hello`", "hello_latency"),
+        ("`step` (wait)", "step_latency"),
+        ("`step` that autoresets", "autoreset_step_latency"),
+    ]
+    rows = []
+    for name, key in lat:
+        rows.append(
+            [name]
             + [
-                spread([float(e["rows"][0][q]) for e in re_runs])
+                spread([float(r[key][q]) for r in rs_runs])
                 for q in ("median_us", "p99_us", "mean_us")
             ]
         )
-        v["rust_latency_table"] = md_table(
-            ["round trip, 1 env", "median µs", "p99 µs", "mean µs"], rows
-        )
-        rows = []
-        for i, n in enumerate(BATCHES):
-            rps = [
-                float(t["requests_per_second"])
-                for r in rs_runs
-                for t in r["throughput"]
-                if t["envs"] == n
-            ]
-            eps = [
-                float(t["env_steps_per_second"])
-                for r in rs_runs
-                for t in r["throughput"]
-                if t["envs"] == n
-            ]
-            echo = [float(e["rows"][i]["mean_us"]) for e in re_runs]
-            mean_rt = [1e6 / x for x in rps]
-            rows.append(
-                [
-                    str(n),
-                    spread(mean_rt),
-                    spread(echo),
-                    f"{statistics.median(mean_rt) / statistics.median(echo):.2f}",
-                    spread(eps),
-                ]
-            )
-        v["rust_throughput_table"] = md_table(
-            [
-                "envs",
-                "mean round trip µs",
-                "echo mean µs (same size)",
-                "step / echo",
-                "env steps/s",
-            ],
-            rows,
-        )
-        rs_step = statistics.median([float(r["step_latency"]["median_us"]) for r in rs_runs])
-        rs_ratio = rs_step / statistics.median(echo1)
-    # ---- memory
-    mem = res.get("memory")
-    if mem:
-        rows = [
-            [
-                fmt_int(r["envs"]),
-                f"{r['idle_rss_kib'] / 1024:.1f}",
-                f"{r['rss_kib'] / 1024:.1f}",
-                f"{r['hwm_kib'] / 1024:.1f}",
-                f"{r['per_env_kib']:.1f}",
-            ]
-            for r in mem
+    rows.append(
+        [f"echo of a 1-env step reply ({int(re_runs[0]['rows'][0]['size'])} B)"]
+        + [
+            spread([float(e["rows"][0][q]) for e in re_runs])
+            for q in ("median_us", "p99_us", "mean_us")
         ]
-        v["memory_table"] = md_table(
+    )
+    v["rust_latency_table"] = md_table(
+        ["round trip, 1 env", "median µs", "p99 µs", "mean µs"], rows
+    )
+    rows = []
+    for i, n in enumerate(BATCHES):
+        rps = [
+            float(t["requests_per_second"])
+            for r in rs_runs
+            for t in r["throughput"]
+            if t["envs"] == n
+        ]
+        eps = [
+            float(t["env_steps_per_second"])
+            for r in rs_runs
+            for t in r["throughput"]
+            if t["envs"] == n
+        ]
+        echo = [float(e["rows"][i]["mean_us"]) for e in re_runs]
+        mean_rt = [1e6 / x for x in rps]
+        rows.append(
+            [
+                str(n),
+                spread(mean_rt),
+                spread(echo),
+                f"{statistics.median(mean_rt) / statistics.median(echo):.2f}",
+                spread(eps),
+            ]
+        )
+    v["rust_throughput_table"] = md_table(
+        [
+            "envs",
+            "mean round trip µs",
+            "echo mean µs (same size)",
+            "step / echo",
+            "env steps/s",
+        ],
+        rows,
+    )
+    return v
+
+
+def page_memory(mem: list[Json]) -> dict[str, str]:
+    """Server RSS by envs made."""
+    rows = [
+        [
+            fmt_int(r["envs"]),
+            f"{r['idle_rss_kib'] / 1024:.1f}",
+            f"{r['rss_kib'] / 1024:.1f}",
+            f"{r['hwm_kib'] / 1024:.1f}",
+            f"{r['per_env_kib']:.1f}",
+        ]
+        for r in mem
+    ]
+    return {
+        "memory_table": md_table(
             ["envs made", "idle RSS MB", "RSS MB", "peak RSS (VmHWM) MB", "KiB per env"], rows
         )
-    # ---- peers
-    pe = res.get("peers")
+    }
+
+
+def page_peers(pe: Json | None, ip: Json) -> dict[str, str]:
+    """The peers beside junction's in-process figures."""
+    v: dict[str, str] = {}
     peer_rows = []
     env1 = statistics.median(row_values(ip["env-t1"], 0.1, "steps_per_second")) if ip else 0.0
     if pe:
@@ -899,11 +943,14 @@ def render(res: Json, args: argparse.Namespace) -> str:
         else "_Not measured in this run (`--skip-peers`)._"
     )
     v.setdefault("peers_install", "not installed in this run")
-    # ---- training
-    trn = res.get("train")
+    return v
+
+
+def page_train(trn: Json | None) -> dict[str, str]:
+    """The DQN training run."""
     if trn and "wall_seconds" in trn:
         s = trn["summary"]
-        v["train_table"] = md_table(
+        table = md_table(
             ["run", "trials", "transitions", "gradient steps", "wall time", "load before → after"],
             [
                 [
@@ -920,9 +967,13 @@ def render(res: Json, args: argparse.Namespace) -> str:
             "lrrrrl",
         )
     else:
-        v["train_table"] = "_Not run in this run_ (" + (trn or {}).get("skipped", "skipped") + ")."
-    # ---- profile
-    pr = res.get("profile")
+        table = "_Not run in this run_ (" + (trn or {}).get("skipped", "skipped") + ")."
+    return {"train_table": table}
+
+
+def page_profile(pr: Json | None) -> dict[str, str]:
+    """The callgrind profile of the env step."""
+    v: dict[str, str] = {}
     if pr and "whole" in pr:
         n = pr["steps"]
         whole, step = pr["whole"], pr["step"]
@@ -959,8 +1010,13 @@ def render(res: Json, args: argparse.Namespace) -> str:
         v["profile_summary"] = f"_Not profiled in this run ({msg})._"
         v["profile_whole_table"] = v["profile_step_table"] = ""
         v["profile_step_total"] = "–"
+    return v
 
-    # ---- goals
+
+def page_goals(
+    ip: Json, tr: Json | None, mem: list[Json] | None, trn: Json | None, nproc: int
+) -> str:
+    """The goals table: each goal met, not met, or not judged, with its figure."""
     goals = []
 
     def goal(name: str, ok: bool | None, figure: str) -> None:
@@ -977,18 +1033,20 @@ def render(res: Json, args: argparse.Namespace) -> str:
             "with episode restarts (60 s warm-up each) included",
         )
     if tr:
-        r1 = py_vals(1, "ratio_to_echo")
+        r1 = py_vals(tr, 1, "ratio_to_echo")
         goal(
             "one-env round trip ≤ 1.5× the echo (Python)",
             statistics.median(r1) <= 1.5,
             f"{spread(r1, lambda x: f'{x:.2f}')}× "
-            f"({fmt_sig(statistics.median(py_vals(1, 'median_us')))} µs vs "
-            f"{fmt_sig(statistics.median(py_vals(1, 'echo_median_us')))} µs)",
+            f"({fmt_sig(statistics.median(py_vals(tr, 1, 'median_us')))} µs vs "
+            f"{fmt_sig(statistics.median(py_vals(tr, 1, 'echo_median_us')))} µs)",
         )
+        rs_step, echo1 = rust_step_and_echo(tr)
+        rs_ratio = rs_step / echo1
         goal(
             "one-env round trip ≤ 1.5× the echo (Rust)",
             rs_ratio <= 1.5,
-            f"{rs_ratio:.2f}× ({fmt_sig(rs_step)} µs vs {fmt_sig(statistics.median(echo1))} µs)",
+            f"{rs_ratio:.2f}× ({fmt_sig(rs_step)} µs vs {fmt_sig(echo1)} µs)",
         )
 
         def batch_goals(
@@ -1086,12 +1144,7 @@ def render(res: Json, args: argparse.Namespace) -> str:
             None,
             "not run (" + (trn or {}).get("skipped", "skipped") + ")",
         )
-    v["goals_table"] = md_table(["goal", "", "figure (median, range over repeats)"], goals, "lll")
-
-    text = (BENCH / "benchmarks.template.md").read_text()
-    for key in re.findall(r"\$([a-z_]+)", text):
-        v.setdefault(key, "_Not measured in this run._")
-    return string.Template(text).substitute(v)
+    return md_table(["goal", "", "figure (median, range over repeats)"], goals, "lll")
 
 
 # --------------------------------------------------------------------------------------------
