@@ -8,7 +8,7 @@ use junction_baselines::eval::{eval, EvalOptions, PolicySpec};
 use junction_baselines::scenario::{self, Overrides};
 use junction_baselines::source::{InProcess, Source};
 use junction_baselines::sweep::driver::{self, RunOptions};
-use junction_baselines::sweep::serve::Server;
+use junction_baselines::sweep::serve;
 use junction_baselines::sweep::{cell, report, Layout, SweepSpec};
 use junction_baselines::train::{train, TrainOptions};
 use std::path::PathBuf;
@@ -342,8 +342,8 @@ fn sweep(a: SweepArgs) -> Result<()> {
     }
     if let Some(i) = a.cell {
         let via = a.via.clone();
-        let server = if a.serve { Some(Server::start(1)?) } else { None };
-        let via = server.as_ref().map(|s| s.endpoint.clone()).or(via);
+        let server = if a.serve { Some(serve::start(1)?) } else { None };
+        let via = server.as_ref().map(|s| s.endpoint().to_string()).or(via);
         let r = driver::run_one(&spec, &layout, i, via.as_deref(), a.keep_replay, a.progress_lines, a.quiet)?;
         if !a.progress_lines {
             if a.json {

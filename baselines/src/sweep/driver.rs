@@ -4,7 +4,7 @@
 //! takes no other down.
 
 use super::cell::{self, CellResult};
-use super::serve::Server;
+use super::serve;
 use super::{Cell, Layout, SweepSpec};
 use crate::checkpoint::write_atomic;
 use anyhow::{bail, Context, Result};
@@ -70,10 +70,10 @@ pub fn run_all(opts: &RunOptions) -> Result<usize> {
     if todo.is_empty() {
         return Ok(0);
     }
-    let server = if opts.serve { Some(Server::start(1)?) } else { None };
-    let via = server.as_ref().map(|s| s.endpoint.clone()).or_else(|| opts.via.clone());
+    let server = if opts.serve { Some(serve::start(1)?) } else { None };
+    let via = server.as_ref().map(|s| s.endpoint().to_string()).or_else(|| opts.via.clone());
     if let (Some(s), false) = (&server, opts.quiet) {
-        eprintln!("sweep: started `junction serve` on {}; every cell plays through it", s.endpoint);
+        eprintln!("sweep: started `junction serve` on {}; every cell plays through it", s.endpoint());
     }
 
     let total: u64 = todo.iter().map(|c| cell::units(&opts.spec, c)).sum();

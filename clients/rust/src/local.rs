@@ -9,7 +9,8 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 /// The server binary: `$JUNCTION_BIN`, else `junction` in the workspace's target folder
-/// (`$CARGO_TARGET_DIR` or `target/`, release before debug).
+/// (`$CARGO_TARGET_DIR` or `target/`, release before debug), else beside the running executable
+/// (or its parent folder, for a test binary in `deps/`), else on `PATH`.
 pub fn find_binary() -> Option<PathBuf> {
     if let Some(p) = std::env::var_os("JUNCTION_BIN") {
         return Some(PathBuf::from(p));
@@ -17,7 +18,12 @@ pub fn find_binary() -> Option<PathBuf> {
     let workspace = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
     let targets =
         std::env::var_os("CARGO_TARGET_DIR").map(PathBuf::from).into_iter().chain([workspace.join("target")]);
-    targets.flat_map(|t| [t.join("release/junction"), t.join("debug/junction")]).find(|p| p.is_file())
+    let built = targets.flat_map(|t| [t.join("release/junction"), t.join("debug/junction")]);
+    let exe = std::env::current_exe().ok();
+    let beside = exe.iter().flat_map(|e| e.ancestors().skip(1).take(2)).map(|d| d.join("junction"));
+    let path = std::env::var_os("PATH").unwrap_or_default();
+    let on_path = std::env::split_paths(&path).map(|d| d.join("junction")).collect::<Vec<_>>();
+    built.chain(beside).chain(on_path).find(|p| p.is_file())
 }
 
 /// A running server, killed when dropped.
