@@ -58,6 +58,12 @@ MEMORY_ENVS = [1, 1000, 10_000]
 STAGES = ["world", "shield", "env"]
 LIBTORCH = Path.home() / ".cache" / "junction" / "libtorch" / "torch"
 
+# First key of bench/results/latest.json: where the file comes from.
+GENERATED_BY = (
+    "bench/suite.py (make bench): raw results of one run; docs/benchmarks.md is rendered from "
+    "them (bench/suite.py --render-only)"
+)
+
 Json = dict[str, Any]
 T0 = time.monotonic()
 
@@ -1192,6 +1198,7 @@ def main() -> None:
         return
 
     res: Json = {
+        "generated_by": GENERATED_BY,
         "command": "make bench"
         + (f" BENCH_ARGS='{' '.join(sys.argv[1:])}'" if sys.argv[1:] else ""),
         "args": {k: (str(x) if isinstance(x, Path) else x) for k, x in vars(args).items()},
