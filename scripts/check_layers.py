@@ -8,8 +8,9 @@ other. Inside a module, no two sibling files import each other either. Paths are
 `crate::` and `super::` references outside comments; the binary (`main.rs`, `cli/`) sits above
 every stage and is not checked.
 
-Usage: scripts/check_layers.py [SRC_DIR]   (default: server/src next to this script)
-Exit status 0 when the flow holds, 1 with one line per offending reference otherwise.
+Usage: scripts/check_layers.py [--graph] [SRC_DIR]   (default: server/src next to this script)
+Exit status 0 when the flow holds, 1 with one line per offending reference otherwise. With
+--graph it prints the module graph instead (each module and the modules it uses).
 """
 
 from __future__ import annotations
@@ -180,12 +181,30 @@ def check(src: Path) -> list[str]:
     return list(dict.fromkeys(problems))
 
 
+def graph(src: Path) -> dict[str, set[str]]:
+    """Each top-level module and the other top-level modules it uses."""
+    out: dict[str, set[str]] = {m: set() for stage in LAYERS for m in stage}
+    for f in library_files(src):
+        for e in edges(src, f):
+            mine, theirs = e.source[0], e.target[0]
+            if mine in out and theirs in RANK and theirs != mine:
+                out[mine].add(theirs)
+    return out
+
+
 def main(argv: list[str]) -> int:
+    args = argv[1:]
+    show_graph = "--graph" in args
+    args = [a for a in args if a != "--graph"]
     default = Path(__file__).resolve().parents[1] / "server" / "src"
-    src = Path(argv[1]) if len(argv) > 1 else default
+    src = Path(args[0]) if args else default
     if not (src / "lib.rs").is_file():
         print(f"{src} has no lib.rs", file=sys.stderr)
         return 2
+    if show_graph:
+        for m, uses in graph(src).items():
+            print(f"{m:<10} uses {', '.join(sorted(uses, key=RANK.get)) or '-'}")
+        return 0
     problems = check(src)
     for p in problems:
         print(p)
