@@ -3,6 +3,9 @@
 //! protocol's, so the clients read exactly this).
 
 use crate::scenario::Scenario;
+/// The wire's types, re-exported rather than mirrored: the env declares its spaces in exactly
+/// the type `make` sends, so no conversion can drift. (The scenario's `[env]` section is
+/// another thing, [`EnvRules`](crate::scenario::EnvRules).)
 pub use junction_protocol::{EnvSpec, ObsField};
 
 /// Channels of an occupied grid bin, in order.

@@ -40,7 +40,7 @@ pub struct Scenario {
     pub shield: ShieldSpec,
     pub observation: ObservationSpec,
     pub reward: RewardSpec,
-    pub env: EnvSpecToml,
+    pub env: EnvRules,
     pub metrics: MetricsSpec,
 }
 
@@ -108,9 +108,12 @@ pub enum TrafficBetweenEpisodes {
     Continue,
 }
 
+/// The scenario's `[env]` section: the rules the env follows when an agent acts and between
+/// episodes. Not the spaces the env declares, which are [`junction_protocol::EnvSpec`] (built by
+/// `env::spec::build`, sent as is by `make`).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct EnvSpecToml {
+pub struct EnvRules {
     pub invalid_action: InvalidAction,
     /// Single agent: after a go, simulate to the outcome inside the same step.
     pub fast_forward: bool,
