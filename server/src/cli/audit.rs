@@ -27,6 +27,8 @@ pub struct AuditArgs {
     #[arg(long = "set", value_name = "KEY=VALUE", value_parser = junction::scenario::parse_override)]
     set: Vec<(String, toml::Value)>,
     /// First episode seed of each density; episode i uses seed + i.
+    /// The same episodes as `reset(seed = seed + i)` through the server; an env that the server
+    /// resets itself (autoreset) follows `episode_seed` instead (docs/architecture.md, Seeds).
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Worker threads (default: all cores); the result does not depend on it.

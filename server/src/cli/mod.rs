@@ -64,6 +64,8 @@ enum Command {
         #[arg(long = "set", value_name = "KEY=VALUE", value_parser = junction::scenario::parse_override)]
         set: Vec<(String, toml::Value)>,
         /// First episode seed; episode i uses seed + i.
+        /// The same episodes as `reset(seed = seed + i)` through the server; an env that the server
+        /// resets itself (autoreset) follows `episode_seed` instead (docs/architecture.md, Seeds).
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Print the summary as one JSON object on the last line.

@@ -49,6 +49,8 @@ pub struct RenderArgs {
     #[arg(long, default_value = "t-junction-left")]
     scenario: String,
     /// Episode seed (episode i of --episodes uses seed + i).
+    /// The same episodes as `reset(seed = seed + i)` through the server; an env that the server
+    /// resets itself (autoreset) follows `episode_seed` instead (docs/architecture.md, Seeds).
     #[arg(long, default_value_t = 0)]
     seed: u64,
     #[arg(long, value_enum, default_value = "go-when-safe")]
