@@ -14,7 +14,7 @@ pub enum TrajectoryError {
     Format(String),
 }
 
-/// One recorded step (columns of `shared/reference/sumo/*.csv`).
+/// One recorded step: one row of a SUMO trajectory CSV.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Row {
     pub t: f64,
