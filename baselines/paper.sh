@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The paper's experiment (issue 6, docs/results.md): Net B (braking reward) and Net M for
+# The paper's experiment (docs/results.md): Net B (braking reward) and Net M for
 # z = -1, -5, -10, each trained for 20,000 trials at density 0.1; then 1000 evaluation trials
 # (seeds 0..999, the same traffic for every policy) of each net, of random-inside-the-shield and
 # of go-when-safe over the margin sweep 0, 2, 4, 8 m. Writes OUT/<run>/ (checkpoints, train.csv),

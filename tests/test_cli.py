@@ -1,4 +1,4 @@
-"""End-to-end tests of the `junction` command line, run as a subprocess (DESIGN.md section 6)."""
+"""End-to-end tests of the `junction` command line, run as a subprocess."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Determinism (issue 12, item 5): the same seeds and actions give bit-identical trajectories
+"""Determinism: the same seeds and actions give bit-identical trajectories
 whatever the server's thread count, the batch size, the autoreset mode, and the client (the
 Python client here, the Rust client in ``clients/rust/examples/trajectory.rs``).
 

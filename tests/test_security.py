@@ -1,5 +1,5 @@
 """Security defaults of `junction serve`: loopback only unless asked, an optional shared-secret
-token required before any other command, and idle clients' handles freed (issue 12)."""
+token required before any other command, and idle clients' handles freed."""
 
 from __future__ import annotations
 

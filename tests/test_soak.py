@@ -1,4 +1,4 @@
-"""Soak test (issue 12, item 2): 32 clients at once against one real server on loopback, each
+"""Soak test: 32 clients at once against one real server on loopback, each
 on its own DEALER socket in its own thread, running mixed commands in waves; some vanish
 mid-episode (close the socket without `close`). Bounded in time (about 45 s) and count.
 

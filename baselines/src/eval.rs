@@ -1,5 +1,5 @@
 //! `eval`: greedy trials of a checkpoint, or of a built-in policy, summarised with the keys of
-//! DESIGN §6. Episode i uses seed `seed + i` in both cases (as `junction simulate` does), so
+//! docs/environment.md "Metrics". Episode i uses seed `seed + i` in both cases (as `junction simulate` does), so
 //! policies are compared on the same traffic.
 
 use crate::agent::Agent;

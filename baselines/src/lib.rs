@@ -1,6 +1,6 @@
 //! junction-baselines: the tch DQN reference agent (after Isele et al., ICRA 2018, as used in the
 //! IROS 2018 paper) and the paper's baselines, trained and evaluated on the junction env
-//! in-process or through a running server (DESIGN §6).
+//! in-process or through a running server (docs/results.md, docs/sweeps.md).
 //!
 //! [`config`] (hyper-parameters) → [`net`] (Q nets) → [`replay`] → [`agent`] (masked ε-greedy,
 //! masked Double-DQN target) → [`train`] / [`eval`], over a [`source::Source`] of episodes;

@@ -1,4 +1,4 @@
-//! `junction-baselines`: train and evaluate the DQN and the rule-based baselines (DESIGN §6).
+//! `junction-baselines`: train and evaluate the DQN and the rule-based baselines.
 
 use anyhow::{bail, Result};
 use clap::{Parser, Subcommand, ValueEnum};

@@ -1,4 +1,4 @@
-//! The `junction-baselines` command line (DESIGN §6): train, resume, eval with --json.
+//! The `junction-baselines` command line: train, resume, eval with --json.
 
 use std::path::PathBuf;
 use std::process::Command;

@@ -1,4 +1,4 @@
-//! End-to-end checks of `train` and `eval` on short runs (issue 6): safety during training,
+//! End-to-end checks of `train` and `eval` on short runs: safety during training,
 //! checkpoints that load and act the same, determinism, resume, and the --via path.
 
 use junction::scenario::{RewardKind, Scenario};

@@ -265,7 +265,7 @@ pub struct MakeReply {
     pub spec: EnvSpec,
 }
 
-/// A finished trial (the episode-summary names of DESIGN §6).
+/// A finished trial (the names of docs/environment.md "Metrics").
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Episode {
     /// "success", "collision" or "timeout".

@@ -1,4 +1,4 @@
-//! `junction`: the simulator's command line (DESIGN §6).
+//! `junction`: the simulator's command line.
 
 mod cli;
 

@@ -1,4 +1,4 @@
-//! Seeding (issue 2, item 8): one seed per episode gives bit-identical trajectories, and the named
+//! Seeding: one seed per episode gives bit-identical trajectories, and the named
 //! random streams (emission, speed factor, imperfection) are independent: changing what one
 //! of them drives does not shift the others.
 

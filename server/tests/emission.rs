@@ -1,4 +1,4 @@
-//! Emission and insertion (DESIGN §3 "What SUMO does"): a lane emits a vehicle with probability
+//! Emission and insertion, as SUMO does them: a lane emits a vehicle with probability
 //! p·dt in each step, at most one per step; a blocked insertion waits in the lane's queue and is
 //! never dropped; an insertion needs a gap of at least min_gap + v·τ to the vehicle ahead.
 //!

@@ -1,4 +1,4 @@
-//! The env stage (issue 4): observation encoding on hand-placed vehicles, the declared layout,
+//! The env stage: observation encoding on hand-placed vehicles, the declared layout,
 //! the 100-step clock, commitment, invalid actions, both rewards on hand-built and random trials,
 //! multi-agent termination and masks, determinism, per-episode options, and no allocation per
 //! step. Fixed seeds throughout; no timing.

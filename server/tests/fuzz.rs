@@ -1,4 +1,4 @@
-//! Fuzzing the request path in-process (issue 12, item 1): `State::handle` is the whole server
+//! Fuzzing the request path in-process: `State::handle` is the whole server
 //! apart from the socket, so thousands of hostile requests run here in seconds.
 //!
 //! Properties, for every request: it never panics; the reply is one MessagePack map with `ok`

@@ -1,4 +1,4 @@
-//! Ego path geometry built from the scenario (issue 2, item 4): the turn paths are a straight
+//! Ego path geometry built from the scenario: the turn paths are a straight
 //! approach, a quarter circle and a straight exit; their lengths, end poses and radii follow from
 //! the lane width; the heading is continuous; the conflict zones with the main-road lanes are
 //! derived from the footprints and agree with them.

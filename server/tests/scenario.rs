@@ -1,4 +1,4 @@
-//! Scenarios (issue 2, item 3): loaded by name or path, `extends` and dotted-key overrides, and
+//! Scenarios: loaded by name or path, `extends` and dotted-key overrides, and
 //! every unknown key, wrong type and out-of-range value rejected with a message that names the
 //! key (and the allowed range); every number of the world stage comes from the scenario.
 
@@ -59,7 +59,7 @@ fn the_built_in_scenario_is_the_shipped_file_with_the_papers_numbers() {
     let sc = paper();
     assert_eq!(sc, Scenario::from_toml(SHIPPED).unwrap());
     assert_eq!(sc.name, "t-junction-left");
-    // DESIGN §2 and §3.
+    // The paper's numbers (docs/scenarios.md).
     assert_eq!(sc.time.dt, 0.2);
     assert_eq!(sc.time.decision_steps, 100);
     assert_eq!(sc.road.speed_limit, 13.4);

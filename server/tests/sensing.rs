@@ -1,4 +1,4 @@
-//! Detections and Kalman tracks on real traffic (issue 3).
+//! Detections and Kalman tracks on real traffic.
 
 use junction::env::Env;
 use junction::scenario::Scenario;

@@ -1,4 +1,4 @@
-//! Evidence that the shield works (issue 3): fixed seeds, thousands of episodes.
+//! Evidence that the shield works: fixed seeds, thousands of episodes.
 
 use junction::env::Env;
 use junction::scenario::Scenario;

@@ -1,4 +1,4 @@
-//! The shield audit, CI-sized (issue 12, item 6; the million-episode run is in docs/safety.md):
+//! The shield audit, CI-sized (the million-episode run is in docs/safety.md):
 //! the random policy inside the shield over 20,000 episodes across densities 0.05–0.3.
 //! No collision, and traffic leaves its predicted envelope less often than the δ the shield
 //! states.

@@ -1,4 +1,4 @@
-//! Main-road traffic under SUMO's IDM (DESIGN §3 "What SUMO does"): no overlaps, speed bounds,
+//! Main-road traffic under SUMO's IDM: no overlaps, speed bounds,
 //! removal past the lane end, σ = 0 is the deterministic IDM step for step, SUMO's brake-light
 //! rule, and traffic braking for an ego that is on its lane.
 

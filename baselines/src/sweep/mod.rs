@@ -1,5 +1,5 @@
 //! `sweep`: the paper's experiment over a grid of traffic densities × timeout penalties z
-//! (and the braking net), cell by cell (DESIGN §6, docs/sweeps.md).
+//! (and the braking net), cell by cell (docs/sweeps.md).
 //!
 //! A sweep is a [`SweepSpec`]; it expands into [`Cell`]s in a fixed order. Each cell is one
 //! training run and its evaluation (or, per density, the rule-based baselines), self-contained

@@ -1,5 +1,5 @@
 //! Plays uniformly random *offered* actions (per the shield's mask) against a running server for
-//! N episodes and prints the episode summary as one JSON line (the keys of DESIGN §6).
+//! N episodes and prints the episode summary as one JSON line (the keys of docs/environment.md "Metrics").
 //!
 //! ```text
 //! target/release/junction serve --endpoint tcp://127.0.0.1:5555 &
@@ -34,7 +34,7 @@ struct Args {
     timeout: f64,
 }
 
-/// The episode summary of DESIGN §6 (as `junction simulate --json`), over agent trials.
+/// The episode summary (docs/environment.md "Metrics", as `junction simulate --json`), over agent trials.
 #[derive(Debug, Default, Serialize)]
 struct Summary {
     episodes: u64,

@@ -1,4 +1,4 @@
-//! A blocking Rust client for the junction server (DESIGN §5; normative text `docs/protocol.md`).
+//! A blocking Rust client for the junction server (normative text: `docs/protocol.md`).
 //!
 //! The messages are the types of `junction-protocol`, the one definition the server uses too, so
 //! client and server cannot drift. The simulator itself is not a dependency: this crate only

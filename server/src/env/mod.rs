@@ -44,7 +44,7 @@ impl From<ScenarioError> for EnvError {
     }
 }
 
-/// What a finished trial reports (names as the summary keys of DESIGN §6).
+/// What a finished trial reports (names as in docs/environment.md "Metrics").
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct EpisodeMetrics {
     pub outcome: Outcome,

@@ -1,5 +1,5 @@
 //! Whole episodes with a built-in policy, through the env (sensing, shield, rewards), and their
-//! summary with the key names of DESIGN §6.
+//! summary with the key names of docs/environment.md "Metrics".
 
 use crate::env::{Env, EnvError, EpisodeMetrics, Moment, Outcome};
 use crate::scenario::Scenario;
@@ -53,7 +53,7 @@ impl Policy {
     }
 }
 
-/// Aggregate over agent trials, with the key names of DESIGN §6.
+/// Aggregate over agent trials, with the key names of docs/environment.md "Metrics".
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct Summary {
     pub episodes: u64,

@@ -1,6 +1,6 @@
 //! SUMO's IDM car-following step (MSCFModel_IDM) and the speed bounds SUMO applies after it.
 //!
-//! Reference behaviour: DESIGN.md §3 "What SUMO does"; checked against a recorded SUMO 1.28
+//! Reference behaviour: SUMO's `MSCFModel_IDM` (docs/scenarios.md, `[traffic.idm]`); checked against a recorded SUMO 1.28
 //! trajectory by `junction validate-car-following` and the tests in `tests/sumo_replay.rs`.
 
 use crate::scenario::IdmParams;

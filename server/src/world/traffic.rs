@@ -177,7 +177,7 @@ impl Insertion {
     }
 }
 
-/// SUMO's brake-light rule (DESIGN §3): the speed dropped by more than
+/// SUMO's brake-light rule: the speed dropped by more than
 /// `dt·(base + per_speed·v)·v`, or the vehicle stands still.
 pub fn brakes(rule: &BrakeLightSpec, dt: f64, v_before: f64, v_after: f64) -> bool {
     let threshold = dt * (rule.base + rule.per_speed * v_before) * v_before;
