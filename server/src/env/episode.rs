@@ -9,8 +9,11 @@ use serde::{Deserialize, Serialize};
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Outcome {
+    /// Past every conflict zone at target speed.
     Success,
+    /// The ego's footprint met another vehicle's.
     Collision,
+    /// The agent's clock ran out while it waited.
     Timeout,
 }
 

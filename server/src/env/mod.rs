@@ -132,7 +132,7 @@ impl Env {
     /// Another env of the same scenario, in its initial state (reset it before use), sharing the
     /// read-only parts: the road, the shield's precomputed go plans and the spec. A server
     /// handle of many envs holds those once (they are most of an env's memory).
-    pub fn replica(&self) -> Self {
+    pub(crate) fn replica(&self) -> Self {
         if Arc::ptr_eq(&self.world.scenario, &self.base) {
             Self::from_parts(
                 self.base.clone(),
@@ -193,7 +193,7 @@ impl Env {
         &self.spec
     }
     /// The scenario the env was made with (per-episode options apply on top of it).
-    pub fn base_scenario(&self) -> &Arc<Scenario> {
+    pub(crate) fn base_scenario(&self) -> &Arc<Scenario> {
         &self.base
     }
     pub fn scenario(&self) -> &Arc<Scenario> {
@@ -354,7 +354,7 @@ impl Env {
     /// fast-forwarded spans many), so a renderer can draw every simulation step. The env it
     /// sees is mid-step: the world and the sensors have moved, the decisions and observations
     /// are still those of the last decision step.
-    pub fn step_with(
+    pub(crate) fn step_with(
         &mut self,
         actions: &[i64],
         mut each_world_step: impl FnMut(&Env),

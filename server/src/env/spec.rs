@@ -9,9 +9,9 @@ use crate::scenario::Scenario;
 pub use junction_protocol::{EnvSpec, ObsField};
 
 /// Channels of an occupied grid bin, in order.
-pub const GRID_CHANNELS: [&str; 3] = ["heading", "speed", "occupied"];
+pub(crate) const GRID_CHANNELS: [&str; 3] = ["heading", "speed", "occupied"];
 /// Entries of the ego vector, in order.
-pub const EGO_FEATURES: [&str; 4] = ["speed", "progress", "steps_left", "committed"];
+pub(crate) const EGO_FEATURES: [&str; 4] = ["speed", "progress", "steps_left", "committed"];
 
 /// The spec of an env of `sc` whose main road has `lanes`.
 pub fn build(sc: &Scenario, lanes: &[&str]) -> EnvSpec {

@@ -73,22 +73,22 @@ impl Canvas {
     }
 
     /// An axis-aligned rectangle between two world corners.
-    pub fn fill_box(&mut self, a: Vec2, b: Vec2, c: Rgba) {
+    pub(crate) fn fill_box(&mut self, a: Vec2, b: Vec2, c: Rgba) {
         let pts = [a, Vec2::new(b.x, a.y), b, Vec2::new(a.x, b.y)];
         self.fill(self.polygon(&pts), c);
     }
 
-    pub fn fill_footprint(&mut self, f: &Footprint, c: Rgba) {
+    pub(crate) fn fill_footprint(&mut self, f: &Footprint, c: Rgba) {
         self.fill(self.polygon(&f.corners()), c);
     }
 
-    pub fn stroke_footprint(&mut self, f: &Footprint, c: Rgba, width: f32) {
+    pub(crate) fn stroke_footprint(&mut self, f: &Footprint, c: Rgba, width: f32) {
         self.stroke(self.polygon(&f.corners()), c, width, None);
     }
 
     /// The union of many footprints in one colour: overlaps are not painted twice, so a
     /// translucent region keeps one shade however many steps cover it.
-    pub fn fill_union(&mut self, footprints: impl IntoIterator<Item = Footprint>, c: Rgba) {
+    pub(crate) fn fill_union(&mut self, footprints: impl IntoIterator<Item = Footprint>, c: Rgba) {
         let mut pb = PathBuilder::new();
         for f in footprints {
             // Every rectangle wound the same way (the corners go counter-clockwise in the
@@ -112,7 +112,7 @@ impl Canvas {
     }
 
     /// A filled square in pixel coordinates (the legend).
-    pub fn pixel_square(&mut self, x: f32, y: f32, side: f32, c: Rgba) {
+    pub(crate) fn pixel_square(&mut self, x: f32, y: f32, side: f32, c: Rgba) {
         if let Some(r) = tiny_skia::Rect::from_xywh(x, y, side, side) {
             let mut p = paint(c);
             p.anti_alias = false;
@@ -122,7 +122,7 @@ impl Canvas {
 
     /// The frame as RGB8, row-major. Every pixel is opaque (the background is), so the
     /// premultiplied RGBA of the pixmap is the plain colour.
-    pub fn into_rgb(self) -> Vec<u8> {
+    pub(crate) fn into_rgb(self) -> Vec<u8> {
         let data = self.pixmap.data();
         let mut rgb = Vec::with_capacity(data.len() / 4 * 3);
         for px in data.chunks_exact(4) {

@@ -77,7 +77,7 @@ pub fn paths(c: &mut Canvas, s: &Scene) {
 /// the shield checked: green if the action is offered, red if masked. Every plan's union is
 /// filled faintly; its footprints once a second are outlined, the masked plans' on top (the
 /// plans share a path, and differ in where the ego is at each horizon).
-pub fn go_regions(c: &mut Canvas, s: &Scene) {
+pub(crate) fn go_regions(c: &mut Canvas, s: &Scene) {
     for (i, d) in s.decisions.iter().enumerate() {
         let Some(d) = d.filter(|_| s.world.egos[i].motion == EgoMotion::Waiting) else { continue };
         let plans = &s.shield.plans[i];
@@ -169,7 +169,7 @@ pub const LEGEND_PITCH: f32 = 13.0;
 pub const LEGEND_ORIGIN: f32 = 6.0;
 
 /// The colour of action `a`'s legend square for an ego with decision `d`.
-pub fn legend_colour(d: Option<&Decision>, waiting: bool, a: usize) -> Rgba {
+pub(crate) fn legend_colour(d: Option<&Decision>, waiting: bool, a: usize) -> Rgba {
     match d {
         None => colour::INACTIVE,
         Some(d) if !waiting => {

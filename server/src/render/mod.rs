@@ -25,7 +25,7 @@ pub use film::Film;
 pub use view::View;
 
 /// Largest side of a frame, pixels (a 4096² frame is 48 MiB of RGB).
-pub const MAX_SIDE: u32 = 4096;
+pub(crate) const MAX_SIDE: u32 = 4096;
 pub const DEFAULT_WIDTH: u32 = 600;
 pub const DEFAULT_HEIGHT: u32 = 400;
 

@@ -27,17 +27,17 @@ impl Rgba {
 pub const GRASS: Rgba = Rgba::rgb(38, 58, 40);
 pub const ASPHALT: Rgba = Rgba::rgb(64, 64, 70);
 pub const JUNCTION_BOX: Rgba = Rgba::rgb(80, 80, 88);
-pub const EDGE: Rgba = Rgba::rgb(225, 225, 225);
-pub const CENTRE_LINE: Rgba = Rgba::rgb(220, 190, 60);
-pub const STOP_LINE: Rgba = Rgba::rgb(245, 245, 245);
+pub(crate) const EDGE: Rgba = Rgba::rgb(225, 225, 225);
+pub(crate) const CENTRE_LINE: Rgba = Rgba::rgb(220, 190, 60);
+pub(crate) const STOP_LINE: Rgba = Rgba::rgb(245, 245, 245);
 /// Traffic at its true footprint.
 pub const TRAFFIC: Rgba = Rgba::rgb(60, 130, 235);
 /// The rear of a traffic vehicle whose brake lights are on.
 pub const BRAKE_LIGHT: Rgba = Rgba::rgb(255, 40, 40);
 /// Outline of what an ego's tracker believes (the estimated footprint).
-pub const TRACK: Rgba = Rgba::rgb(255, 225, 60);
+pub(crate) const TRACK: Rgba = Rgba::rgb(255, 225, 60);
 pub const EGO: Rgba = Rgba::rgb(235, 70, 215);
-pub const EGO_PATH: Rgba = Rgba::rgb(120, 230, 240);
+pub(crate) const EGO_PATH: Rgba = Rgba::rgb(120, 230, 240);
 /// A go action the shield offers: its predicted regions.
 pub const OFFERED: Rgba = Rgba::rgb(40, 220, 80);
 /// A go action the shield masks.
@@ -47,10 +47,10 @@ pub const WAIT: Rgba = Rgba::rgb(200, 200, 200);
 /// A finished agent's legend, and anything not in play.
 pub const INACTIVE: Rgba = Rgba::rgb(100, 100, 100);
 /// Traffic's predicted regions (optional layer).
-pub const TRAFFIC_REGION: Rgba = Rgba::rgb(255, 150, 30);
+pub(crate) const TRAFFIC_REGION: Rgba = Rgba::rgb(255, 150, 30);
 
 /// The named colours above, first in the GIF palette so they come out exactly.
-pub const NAMED: [Rgba; 16] = [
+pub(crate) const NAMED: [Rgba; 16] = [
     GRASS,
     ASPHALT,
     JUNCTION_BOX,

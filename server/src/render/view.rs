@@ -15,7 +15,7 @@
 use crate::world::geometry::Vec2;
 
 /// Metres of main road across the default view: the paper's ±100 m sensing range.
-pub const DEFAULT_SPAN: f64 = 200.0;
+pub(crate) const DEFAULT_SPAN: f64 = 200.0;
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct View {

@@ -1,7 +1,7 @@
 //! The scenarios shipped in `scenarios/`, compiled in so the binary works from anywhere.
 
 /// (name, TOML text) of every built-in scenario.
-pub const BUILTIN: &[(&str, &str)] = &[
+pub(crate) const BUILTIN: &[(&str, &str)] = &[
     ("t-junction-left", include_str!("../../../scenarios/t-junction-left.toml")),
     ("t-junction-right", include_str!("../../../scenarios/t-junction-right.toml")),
     ("t-junction-two-egos", include_str!("../../../scenarios/t-junction-two-egos.toml")),

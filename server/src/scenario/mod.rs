@@ -7,8 +7,9 @@ mod builtin;
 mod check;
 mod overrides;
 
-pub use builtin::{builtin, builtin_names, BUILTIN};
-pub use overrides::{overrides_table, parse_override, resolve_alias, ALIASES};
+pub use builtin::{builtin, builtin_names};
+pub(crate) use overrides::resolve_alias;
+pub use overrides::{overrides_table, parse_override};
 
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -345,7 +346,7 @@ impl Scenario {
     }
 
     /// Builds a scenario from a parsed table, resolving `extends`, and validates it.
-    pub fn from_table(mut table: toml::Table) -> Result<Self, ScenarioError> {
+    pub(crate) fn from_table(mut table: toml::Table) -> Result<Self, ScenarioError> {
         if let Some(base) = table.remove("extends") {
             let base_name = base.as_str().ok_or_else(|| ScenarioError::Field {
                 key: "extends".into(),

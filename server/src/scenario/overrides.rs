@@ -6,7 +6,7 @@ use junction_protocol::{Overrides, Value};
 
 /// Short names for the overrides people sweep most (`density=0.2`, `reward=margin`, `z=-5`,
 /// `margin=2`), accepted wherever dotted keys are.
-pub const ALIASES: &[(&str, &str)] = &[
+pub(crate) const ALIASES: &[(&str, &str)] = &[
     ("density", "traffic.density"),
     ("reward", "reward.kind"),
     ("z", "reward.margin.timeout"),
@@ -14,7 +14,7 @@ pub const ALIASES: &[(&str, &str)] = &[
 ];
 
 /// The dotted key an override name stands for.
-pub fn resolve_alias(key: &str) -> &str {
+pub(crate) fn resolve_alias(key: &str) -> &str {
     ALIASES.iter().find(|(a, _)| *a == key).map_or(key, |(_, k)| k)
 }
 

@@ -113,20 +113,20 @@ impl State {
     }
 
     /// Requires every peer to present `token` in `hello` before any other command.
-    pub fn require_token(mut self, token: String) -> Self {
+    pub(crate) fn require_token(mut self, token: String) -> Self {
         self.token = Some(token);
         self
     }
 
     /// Frees the handles of peers that have sent nothing for `after`.
-    pub fn with_idle_timeout(mut self, after: Duration) -> Self {
+    pub(crate) fn with_idle_timeout(mut self, after: Duration) -> Self {
         self.idle_timeout = Some(after);
         self
     }
 
     /// Frees the handles of every peer idle for longer than the idle timeout; returns how many
     /// handles were freed.
-    pub fn expire_idle(&mut self, now: Instant) -> usize {
+    pub(crate) fn expire_idle(&mut self, now: Instant) -> usize {
         let Some(limit) = self.idle_timeout else { return 0 };
         let idle: Vec<Vec<u8>> = self
             .last_seen
@@ -144,7 +144,7 @@ impl State {
 
     /// [`State::handle`] without copying the reply: batch replies are written into a buffer
     /// that is reused once the previous reply has been sent (and dropped).
-    pub fn respond(&mut self, peer: &[u8], payload: &[u8]) -> Bytes {
+    pub(crate) fn respond(&mut self, peer: &[u8], payload: &[u8]) -> Bytes {
         self.out.clear();
         match self.answer(peer, payload) {
             Answer::Encoded(v) => Bytes::from(v),

@@ -10,16 +10,16 @@
 use bytes::BufMut;
 
 /// `nil`
-pub fn put_nil(out: &mut impl BufMut) {
+pub(crate) fn put_nil(out: &mut impl BufMut) {
     out.put_u8(0xc0);
 }
 
-pub fn put_bool(out: &mut impl BufMut, v: bool) {
+pub(crate) fn put_bool(out: &mut impl BufMut, v: bool) {
     out.put_u8(if v { 0xc3 } else { 0xc2 });
 }
 
 /// An unsigned integer in its smallest encoding (as `rmp::encode::write_uint`).
-pub fn put_uint(out: &mut impl BufMut, v: u64) {
+pub(crate) fn put_uint(out: &mut impl BufMut, v: u64) {
     if v < 128 {
         out.put_u8(v as u8);
     } else if v < 256 {
@@ -37,7 +37,7 @@ pub fn put_uint(out: &mut impl BufMut, v: u64) {
     }
 }
 
-pub fn put_opt_uint(out: &mut impl BufMut, v: Option<u64>) {
+pub(crate) fn put_opt_uint(out: &mut impl BufMut, v: Option<u64>) {
     match v {
         Some(v) => put_uint(out, v),
         None => put_nil(out),
@@ -65,27 +65,27 @@ fn put_len(out: &mut impl BufMut, len: usize, fix: Option<(u8, usize)>, m8: Opti
     }
 }
 
-pub fn put_str(out: &mut impl BufMut, s: &str) {
+pub(crate) fn put_str(out: &mut impl BufMut, s: &str) {
     put_len(out, s.len(), Some((0xa0, 32)), Some(0xd9), 0xda, 0xdb);
     out.put_slice(s.as_bytes());
 }
 
 /// The marker and length of a `bin` of `len` bytes (the bytes follow).
-pub fn put_bin_header(out: &mut impl BufMut, len: usize) {
+pub(crate) fn put_bin_header(out: &mut impl BufMut, len: usize) {
     put_len(out, len, None, Some(0xc4), 0xc5, 0xc6);
 }
 
-pub fn put_array_len(out: &mut impl BufMut, len: usize) {
+pub(crate) fn put_array_len(out: &mut impl BufMut, len: usize) {
     put_len(out, len, Some((0x90, 16)), None, 0xdc, 0xdd);
 }
 
-pub fn put_map_len(out: &mut impl BufMut, len: usize) {
+pub(crate) fn put_map_len(out: &mut impl BufMut, len: usize) {
     put_len(out, len, Some((0x80, 16)), None, 0xde, 0xdf);
 }
 
 /// A `step` request in its plain shape (see the module docs).
 #[derive(Debug, PartialEq, Eq)]
-pub struct StepRequest<'a> {
+pub(crate) struct StepRequest<'a> {
     pub v: Option<u32>,
     pub id: Option<u64>,
     pub handle: u64,
@@ -162,7 +162,7 @@ impl<'a> Reader<'a> {
 
 /// Reads a `step` request in its plain shape; `None` for anything else (including requests
 /// that are not `step`), which the serde path then answers.
-pub fn read_step(payload: &[u8]) -> Option<StepRequest<'_>> {
+pub(crate) fn read_step(payload: &[u8]) -> Option<StepRequest<'_>> {
     let mut r = Reader { buf: payload };
     let n = r.map_len()?;
     if n > 5 {

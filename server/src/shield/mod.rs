@@ -20,9 +20,9 @@ use certificate::kappa_n;
 use overlap::{clipped_span, spans_meet};
 
 /// Most go profiles per ego (the scenario allows 1 to 8).
-pub const MAX_GO: usize = 8;
+pub(crate) const MAX_GO: usize = 8;
 /// Most actions per ego: wait plus the go profiles.
-pub const MAX_ACTIONS: usize = MAX_GO + 1;
+pub(crate) const MAX_ACTIONS: usize = MAX_GO + 1;
 
 fn quadratic(q: &[f64; 3], t: f64) -> f64 {
     q[0] + q[1] * t + q[2] * t * t
@@ -31,7 +31,7 @@ fn quadratic(q: &[f64; 3], t: f64) -> f64 {
 /// One step of a go plan where the ego covers a lane (public so the renderer can draw what was
 /// checked).
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct LaneStep {
+pub(crate) struct LaneStep {
     /// Prediction horizon, s.
     pub t: f64,
     /// Along-lane extent of the ego's inflated footprint inside the traffic band.
@@ -63,7 +63,7 @@ impl GoPlan {
     }
 
     /// The steps at which this plan covers `lane`, with the traffic margin checked there.
-    pub fn lane_steps(&self, lane: LaneId) -> &[LaneStep] {
+    pub(crate) fn lane_steps(&self, lane: LaneId) -> &[LaneStep] {
         self.lane_steps.get(lane.0 as usize).map_or(&[], Vec::as_slice)
     }
 }

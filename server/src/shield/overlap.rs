@@ -11,7 +11,7 @@ use crate::world::road::Lane;
 
 /// Along-lane extent `[lo, hi]` of the part of `fp` whose lateral offset from the lane centre
 /// line is within `±half_band`, or `None` if no part is.
-pub fn clipped_span(lane: &Lane, fp: &Footprint, half_band: f64) -> Option<(f64, f64)> {
+pub(crate) fn clipped_span(lane: &Lane, fp: &Footprint, half_band: f64) -> Option<(f64, f64)> {
     let left = lane.dir.left();
     let mut poly = [(0.0f64, 0.0f64); 8];
     let mut n = 0;
@@ -52,7 +52,7 @@ fn clip(poly: &[(f64, f64)], inside: impl Fn((f64, f64)) -> f64) -> ([(f64, f64)
 
 /// Whether a traffic region `[front − length − margin, front + margin]` meets `[lo, hi]`.
 #[inline]
-pub fn spans_meet(front: f64, length: f64, margin: f64, lo: f64, hi: f64) -> bool {
+pub(crate) fn spans_meet(front: f64, length: f64, margin: f64, lo: f64, hi: f64) -> bool {
     front + margin >= lo && front - length - margin <= hi
 }
 

@@ -109,7 +109,7 @@ pub fn calibrate(sc: &Scenario, episodes: u32, steps: u32, horizon: u32, seed: u
 
 /// Least squares of y ≈ c0 + c1·t + c2·t² with every c ≥ 0: the best of the fits over each
 /// subset of free coefficients whose solution is feasible.
-pub fn fit_nonnegative(t: &[f64], y: &[f64]) -> [f64; 3] {
+pub(crate) fn fit_nonnegative(t: &[f64], y: &[f64]) -> [f64; 3] {
     let mut best = ([0.0; 3], f64::INFINITY);
     for subset in 1u8..8 {
         let free: Vec<usize> = (0..3).filter(|i| subset & (1 << i) != 0).collect();

@@ -23,16 +23,16 @@ impl Footprint {
     }
 
     /// The same rectangle grown by `margin` on every side.
-    pub fn inflated(self, margin: f64) -> Self {
+    pub(crate) fn inflated(self, margin: f64) -> Self {
         Self { half_length: self.half_length + margin, half_width: self.half_width + margin, ..self }
     }
 
     /// Radius of the circle around the centre that contains the rectangle.
-    pub fn bounding_radius(&self) -> f64 {
+    pub(crate) fn bounding_radius(&self) -> f64 {
         self.half_length.hypot(self.half_width)
     }
 
-    pub fn corners(&self) -> [Vec2; 4] {
+    pub(crate) fn corners(&self) -> [Vec2; 4] {
         let l = self.axis.scale(self.half_length);
         let w = self.axis.left().scale(self.half_width);
         let c = self.centre;
@@ -75,7 +75,7 @@ impl Footprint {
 
     /// [`Footprint::gap`] capped at `cap`, skipping the exact test when the bounding circles
     /// already prove the gap is at least `cap`.
-    pub fn gap_capped(&self, other: &Footprint, cap: f64) -> f64 {
+    pub(crate) fn gap_capped(&self, other: &Footprint, cap: f64) -> f64 {
         let centres = (other.centre - self.centre).norm();
         if centres - self.bounding_radius() - other.bounding_radius() >= cap {
             return cap;

@@ -16,7 +16,7 @@ impl Vec2 {
     pub const fn new(x: f64, y: f64) -> Self {
         Self { x, y }
     }
-    pub fn from_heading(heading: f64) -> Self {
+    pub(crate) fn from_heading(heading: f64) -> Self {
         let (s, c) = heading.sin_cos();
         Self::new(c, s)
     }
@@ -130,7 +130,7 @@ pub struct Curve {
 
 /// Builds a [`Curve`] piece by piece, each piece starting where the last one ended, tangent to it.
 #[derive(Debug, Clone)]
-pub struct CurveBuilder {
+pub(crate) struct CurveBuilder {
     segments: Vec<Segment>,
     at: Pose,
     length: f64,

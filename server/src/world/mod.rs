@@ -54,7 +54,7 @@ impl WorldParams {
 }
 
 /// Most main-road lanes a road has (fixed so truth is plain data).
-pub const MAX_LANES: usize = 4;
+pub(crate) const MAX_LANES: usize = 4;
 
 /// What is true about one ego after a step.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -146,7 +146,7 @@ impl World {
 
     /// Puts every ego back at its stop line, waiting, in the running traffic. Returns false
     /// (and leaves the egos where they were) if a stop line is occupied by traffic.
-    pub fn respawn_egos(&mut self) -> bool {
+    pub(crate) fn respawn_egos(&mut self) -> bool {
         let before = self.egos.clone();
         for ((e, spec), path) in self.egos.iter_mut().zip(&self.scenario.ego).zip(&self.road.paths) {
             *e = Ego::waiting(path.stop_s, spec.target_speed);

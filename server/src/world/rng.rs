@@ -46,7 +46,7 @@ fn mix(mut z: u64) -> u64 {
 }
 
 /// A uniform draw in [0, 1) that depends only on its arguments (counter-based).
-pub fn unit_hash(seed: u64, salt: u64, a: u64, b: u64) -> f64 {
+pub(crate) fn unit_hash(seed: u64, salt: u64, a: u64, b: u64) -> f64 {
     let h = mix(mix(mix(seed ^ 0x9e37_79b9_7f4a_7c15) ^ salt) ^ a).wrapping_add(b);
     let h = mix(h ^ (b << 17));
     (h >> 11) as f64 * (1.0 / (1u64 << 53) as f64)

@@ -127,7 +127,7 @@ impl EgoPath {
     /// The trial's distance d to traffic on `lane` counts while the ego still has that lane's
     /// conflict ahead of or under it; a lane it has cleared, or never crosses, is only
     /// oncoming traffic passing alongside (1.7 m away with the default lanes).
-    pub fn lane_counts_for_distance(&self, lane: usize, s: f64) -> bool {
+    pub(crate) fn lane_counts_for_distance(&self, lane: usize, s: f64) -> bool {
         self.conflicts.iter().any(|c| c.lane.0 as usize == lane && s <= c.ego_exit)
     }
 

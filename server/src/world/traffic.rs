@@ -93,12 +93,12 @@ impl LaneTraffic {
         braking
     }
 
-    pub fn clear_next_factor(&mut self) {
+    pub(crate) fn clear_next_factor(&mut self) {
         self.next_factor = None;
     }
 
     /// Drops vehicles whose rear has passed the lane end.
-    pub fn remove_finished(&mut self, lane_length: f64, length: f64) {
+    pub(crate) fn remove_finished(&mut self, lane_length: f64, length: f64) {
         let gone = self.vehicles.iter().take_while(|v| v.pos - length > lane_length).count();
         if gone > 0 {
             self.vehicles.drain(..gone);
@@ -109,7 +109,7 @@ impl LaneTraffic {
     /// least `min_gap + v·τ` to the vehicle ahead at the insertion speed `v` (the desired speed
     /// scaled by `depart_speed_factor`, or the speed of the vehicle ahead if that is slower).
     /// A blocked insertion stays pending and is retried next step.
-    pub fn try_insert(
+    pub(crate) fn try_insert(
         &mut self,
         ins: &Insertion,
         rng: &mut ChaCha8Rng,
