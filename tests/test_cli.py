@@ -6,8 +6,6 @@ import re
 import subprocess
 from pathlib import Path
 
-import pytest
-
 SUBCOMMANDS = ["scenarios", "simulate", "validate-car-following", "bench", "render", "replay"]
 
 
@@ -54,13 +52,10 @@ def test_scenarios_lists_t_junction_left(junction_bin: Path) -> None:
 
 
 def test_validate_car_following_against_sumo_reference(junction_bin: Path, repo_root: Path) -> None:
-    trajectory = repo_root.parent / "shared" / "reference" / "sumo" / "idm_follow_brake8.csv"
-    if not trajectory.is_file():
-        pytest.fail(
-            f"reference trajectory {trajectory} is missing: this test needs the project's "
-            "shared/ folder beside the repository (shared/reference/sumo/idm_follow_brake8.csv)",
-            pytrace=False,
-        )
+    trajectory = repo_root / "tests" / "data" / "sumo" / "idm_follow_brake8.csv"
+    assert trajectory.is_file(), (
+        f"the SUMO fixture {trajectory} is missing (tests/data/sumo/README.md)"
+    )
     result = run_junction(junction_bin, "validate-car-following", "--trajectory", str(trajectory))
     assert result.returncode == 0, describe(result)
 

@@ -13,7 +13,7 @@ pub enum TrajectoryError {
     Format(String),
 }
 
-/// One recorded step (columns of `shared/reference/sumo/*.csv`).
+/// One recorded step (columns of `tests/data/sumo/*.csv`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Row {
     pub t: f64,

@@ -1,4 +1,4 @@
-//! The SUMO reference: our IDM follower replays `shared/reference/sumo/idm_follow_brake8.csv`
+//! The SUMO reference: our IDM follower replays `tests/data/sumo/idm_follow_brake8.csv`
 //! (Eclipse SUMO 1.28.0, IDM defaults, dt 0.2 s, a leader braking at 8 m/s² to a stop) to within
 //! floating-point rounding, brake lights included; and the check is sharp enough to fail.
 
@@ -7,7 +7,7 @@ use junction::validation::{read_trajectory, replay, ReplayParams, ReplayReport, 
 use junction::world::idm::IdmParams;
 
 fn reference_text() -> String {
-    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/reference/sumo/idm_follow_brake8.csv");
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../tests/data/sumo/idm_follow_brake8.csv");
     std::fs::read_to_string(path).unwrap_or_else(|e| panic!("cannot read {path}: {e}"))
 }
 
@@ -180,7 +180,7 @@ fn uneven_or_decreasing_time_is_rejected_by_replay() {
 
 #[test]
 fn the_command_line_passes_on_the_reference_and_fails_with_a_wrong_parameter() {
-    let csv = concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/reference/sumo/idm_follow_brake8.csv");
+    let csv = concat!(env!("CARGO_MANIFEST_DIR"), "/../tests/data/sumo/idm_follow_brake8.csv");
     let run = |extra: &[&str]| {
         std::process::Command::new(env!("CARGO_BIN_EXE_junction"))
             .args(["validate-car-following", "--trajectory", csv])
