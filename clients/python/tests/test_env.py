@@ -116,7 +116,14 @@ def test_an_episode(env: JunctionEnv) -> None:
         "episode_return",
         "env_steps",
     }
-    assert not env.action_masks().any(), "nothing is offered once the trial is over"
+    assert env.action_masks().tolist() == [True] + [False] * (env.action_space.n - 1), (
+        "once the trial is over only wait is offered (and ignored)"
+    )
+    assert info["action_mask"].tolist() == [1] + [0] * (env.action_space.n - 1)
+    if metrics["time_to_go"] == -1:
+        assert np.isnan(metrics["delta_at_go"]), "never went: -1 and NaN"
+    else:
+        assert metrics["time_to_go"] >= 0 and np.isfinite(metrics["delta_at_go"])
     with pytest.raises(JunctionError) as err:
         env.step(0)
     assert err.value.code == "episode_over"

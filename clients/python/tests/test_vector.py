@@ -85,7 +85,7 @@ def test_next_step_autoreset(server: Server) -> None:
         assert info["is_success"][done].tolist() == [
             o == "success" for o in info["episode_metrics"]["outcome"][done]
         ]
-        assert not info["action_mask"][done].any(), "a finished env offers nothing"
+        assert (info["action_mask"][done] == [1, 0, 0, 0]).all(), "a finished env offers wait"
         final = obs.copy()
         # The next step resets the finished envs: their action is ignored, reward 0, not done.
         actions = _policy(info["action_mask"], rng)
@@ -121,7 +121,7 @@ def test_same_step_autoreset(server: Server) -> None:
             final_obs = info["final_obs"][i]
             assert final_obs.shape == (venv.junction_spec.obs_len,)
             assert not np.array_equal(final_obs, obs[i])
-            assert not final_info["action_mask"][i].any()
+            assert final_info["action_mask"][i].tolist() == [1, 0, 0, 0], "only wait"
         for i in np.flatnonzero(~done):
             assert info["final_obs"][i] is None
         # The next step is an ordinary step for every env.
@@ -157,20 +157,17 @@ def test_disabled_autoreset(server: Server) -> None:
 
 
 def _comparable(info: dict[str, Any]) -> dict[str, Any]:
-    """An info dict without the metrics a single env reports as None (the vector env as -1/NaN)."""
+    """An info dict with NaN (a trial that never went has no delta_at_go) made comparable."""
     out = {}
     for key, value in info.items():
         if key == "episode_metrics":
-            value = {k: v for k, v in value.items() if k.lstrip("_") not in _NONE_METRICS}
+            value = {
+                k: np.nan_to_num(v, nan=-1.0) if k == "delta_at_go" else v for k, v in value.items()
+            }
         elif key == "final_info":
             value = _comparable(value)
-        elif key == "seed":
-            value = value.astype(np.uint64)
         out[key] = value
     return out
-
-
-_NONE_METRICS = {"time_to_go", "delta_at_go"}
 
 
 def test_matches_gymnasiums_sync_vector_env(server: Server, mode: AutoresetMode) -> None:

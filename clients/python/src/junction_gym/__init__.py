@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Any
 
 from junction_gym.binary import BinaryNotFoundError, find_binary
 from junction_gym.client import Client
-from junction_gym.env import JunctionEnv
+from junction_gym.env import NEVER_WENT, JunctionEnv
 from junction_gym.errors import (
     ERROR_CODES,
     JunctionError,
@@ -57,6 +57,7 @@ __all__ = [
     "JunctionError",
     "JunctionParallelEnv",
     "JunctionVectorEnv",
+    "NEVER_WENT",
     "MakeInfo",
     "ObsField",
     "RecordEpisode",

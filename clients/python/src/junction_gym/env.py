@@ -21,12 +21,15 @@ from junction_gym.protocol import Batch, EnvSpec, EpisodeDict, OverrideValue
 from junction_gym.server import Server
 
 __all__ = [
+    "NEVER_WENT",
     "RENDER_MODES",
     "JunctionEnv",
     "check_render_mode",
     "episode_info",
+    "executed_actions",
     "frame_size",
     "observation_space",
+    "offer_wait_when_finished",
     "random_seed",
     "render_fps",
 ]
@@ -45,6 +48,13 @@ def random_seed(rng: np.random.Generator) -> int:
     return int(rng.integers(0, _SEED_BOUND))
 
 
+NEVER_WENT: int = -1
+"""``episode_metrics["time_to_go"]`` of a trial that never went (its ``delta_at_go`` is NaN).
+
+The wire says nil for both; the Python envs use -1 and NaN so that every env's metrics have
+the same types, which Gymnasium's vector envs need to batch them."""
+
+
 def episode_info(info: dict[str, Any], episode: EpisodeDict | None) -> None:
     """Adds a finished trial's metrics to a step's ``info``, as ``episode_metrics``/``is_success``.
 
@@ -52,8 +62,46 @@ def episode_info(info: dict[str, Any], episode: EpisodeDict | None) -> None:
     """
     if episode is None:
         return
-    info["episode_metrics"] = dict(episode)
+    metrics: dict[str, Any] = dict(episode)
+    if metrics["time_to_go"] is None:
+        metrics["time_to_go"] = NEVER_WENT
+    if metrics["delta_at_go"] is None:
+        metrics["delta_at_go"] = float("nan")
+    info["episode_metrics"] = metrics
     info["is_success"] = episode["outcome"] == "success"
+
+
+def offer_wait_when_finished(mask: NDArray[Any]) -> NDArray[np.int8]:
+    """``mask`` (``[..., n_actions]``, 1 = offered) with wait offered where nothing is.
+
+    The server's mask of a finished agent is all 0 (docs/environment.md); the Python envs
+    offer wait there instead, so that a masked sampler or a masked policy always has an action
+    to choose (the env ignores it). A live agent's mask is never empty: a waiting agent is
+    always offered wait and a committed one its go. Returns ``mask`` itself (as int8) when no
+    row is empty, else a copy.
+    """
+    mask = mask.view(np.int8) if mask.dtype == np.uint8 else mask.astype(np.int8, copy=False)
+    empty = ~mask.any(axis=-1)
+    if not np.any(empty):
+        return mask
+    fixed = mask.copy()
+    fixed[..., 0] |= empty.astype(np.int8)
+    return fixed
+
+
+def executed_actions(
+    actions: NDArray[np.integer[Any]], mask: NDArray[np.int8], replaced: NDArray[np.bool_]
+) -> NDArray[np.int64]:
+    """The actions the env carried out, given those sent, the masks they were chosen under and
+    the step's ``replaced`` flags (all ``[...]`` alike; masks ``[..., n_actions]``).
+
+    A replaced action became wait (0); a committed agent (wait not offered, only its go is)
+    carries on with its go whatever it was sent; otherwise the action sent was carried out.
+    """
+    sent = np.asarray(actions, dtype=np.int64)
+    committed = mask[..., 0] == 0
+    carried = np.where(committed, np.argmax(mask, axis=-1), sent)
+    return np.where(replaced, 0, carried).astype(np.int64)
 
 
 RENDER_MODES: tuple[str, ...] = ("rgb_array",)
@@ -89,10 +137,12 @@ class JunctionEnv(gym.Env[NDArray[np.float32], np.int64]):
     Observation: the agent's flat float32 vector (lane grid, then the ego features; see
     :attr:`junction_spec` ``.obs_fields``). Action: ``Discrete(n)``, 0 = wait, ``k`` = go with
     ``go_accels[k - 1]``. Every ``info`` holds ``action_mask`` (int8, 1 = offered by the safety
-    shield; also :meth:`action_masks`, MaskablePPO's convention); a step's ``info`` says whether
-    the action was ``replaced`` by wait, and the final step's carries ``episode_metrics``
-    (outcome, min_distance, braking_steps, decision_steps, time_to_go, delta_at_go,
-    episode_return, env_steps) and ``is_success``. Episodes end in ``terminated`` (success,
+    shield; also :meth:`action_masks`, MaskablePPO's convention; once the trial is over it
+    offers only wait, which is ignored); a step's ``info`` says whether the action was
+    ``replaced`` by wait and which ``action`` was carried out, and the final step's carries
+    ``episode_metrics`` (outcome, min_distance, braking_steps, decision_steps, time_to_go
+    (-1: never went), delta_at_go (NaN: never went), episode_return, env_steps) and
+    ``is_success``. Episodes end in ``terminated`` (success,
     collision or timeout); ``truncated`` is always false. A go is fast-forwarded: the step that
     takes it returns the outcome (``overrides={"env.fast_forward": False}`` makes every step one
     simulation step instead, for smooth videos).
@@ -159,7 +209,7 @@ class JunctionEnv(gym.Env[NDArray[np.float32], np.int64]):
         self.metadata = {**type(self).metadata, "render_fps": render_fps(spec)}
         self.observation_space = observation_space(spec)
         self.action_space = spaces.Discrete(spec.n_actions)
-        self._mask = np.zeros(spec.n_actions, dtype=np.int8)
+        self._mask = offer_wait_when_finished(np.zeros(spec.n_actions, dtype=np.int8))
         self._seeded = False
 
     @property
@@ -192,12 +242,15 @@ class JunctionEnv(gym.Env[NDArray[np.float32], np.int64]):
     def step(
         self, action: SupportsInt
     ) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
-        batch = self._conn.client.step(self.handle, [[int(action)]])
+        sent = int(action)
+        offered = self._mask
+        batch = self._conn.client.step(self.handle, [[sent]])
         info: dict[str, Any] = {"action_mask": self._take_mask(batch), "replaced": False}
         for entry in batch.infos:
             for agent in entry["agents"][:1]:
                 info["replaced"] = bool(agent["replaced"])
                 episode_info(info, agent["episode"])
+        info["action"] = int(executed_actions(np.int64(sent), offered, np.bool_(info["replaced"])))
         return (
             batch.obs[0, 0].copy(),
             float(batch.reward[0, 0]),
@@ -207,7 +260,7 @@ class JunctionEnv(gym.Env[NDArray[np.float32], np.int64]):
         )
 
     def _take_mask(self, batch: Batch) -> NDArray[np.int8]:
-        self._mask = batch.mask[0, 0].astype(np.int8)
+        self._mask = offer_wait_when_finished(batch.mask[0, 0].astype(np.int8))
         return self._mask.copy()
 
     def action_masks(self) -> NDArray[np.bool_]:

@@ -19,8 +19,10 @@ from junction_gym.env import (
     RENDER_MODES,
     check_render_mode,
     episode_info,
+    executed_actions,
     frame_size,
     observation_space,
+    offer_wait_when_finished,
     random_seed,
     render_fps,
 )
@@ -45,8 +47,9 @@ class JunctionParallelEnv(ParallelEnv[str, AgentObs, int]):  # type: ignore[misc
     PettingZoo convention; 1 = offered by the safety shield) and acts in ``Discrete(n)``. Rewards
     and terminations are per agent; an agent whose trial ended (success, collision or timeout:
     ``terminated``) is removed from :attr:`agents`, and the episode is over when none is left.
-    Its last step's info holds ``episode_metrics`` and ``is_success``; every step's info says
-    whether its action was ``replaced`` by wait. A missing action counts as wait.
+    Its last step's info holds ``episode_metrics`` and ``is_success`` (and its last observation's
+    ``action_mask`` offers only wait); every step's info says whether its action was
+    ``replaced`` by wait and which ``action`` was carried out. A missing action counts as wait.
 
     Arguments as for :class:`~junction_gym.JunctionEnv` (default scenario
     ``t-junction-two-egos``); single-agent scenarios work too.
@@ -105,6 +108,9 @@ class JunctionParallelEnv(ParallelEnv[str, AgentObs, int]):  # type: ignore[misc
             agent: spaces.Discrete(spec.n_actions) for agent in self.possible_agents
         }
         self._actions = np.zeros((1, len(self.possible_agents)), dtype="<i4")
+        self._masks = offer_wait_when_finished(
+            np.zeros((len(self.possible_agents), spec.n_actions), dtype=np.int8)
+        )
         self._seeded = False
 
     @property
@@ -125,6 +131,7 @@ class JunctionParallelEnv(ParallelEnv[str, AgentObs, int]):  # type: ignore[misc
         batch = self._conn.client.reset(self.handle, seed=seed, options=reset_overrides(options))
         self._seeded = True
         self.agents = list(self.possible_agents)
+        self._masks = offer_wait_when_finished(batch.mask[0].view(np.int8))
         observations = {agent: self._observe(batch, i) for agent, i in self._index.items()}
         infos: dict[str, dict[str, Any]] = {agent: {} for agent in self.agents}
         return observations, infos
@@ -146,7 +153,9 @@ class JunctionParallelEnv(ParallelEnv[str, AgentObs, int]):  # type: ignore[misc
             if i is None:
                 raise KeyError(f"unknown agent {agent!r} (agents: {self.possible_agents})")
             acts[0, i] = int(action)
+        offered = self._masks
         batch = self._conn.client.step(self.handle, acts)
+        self._masks = offer_wait_when_finished(batch.mask[0].view(np.int8))
         agent_infos = {entry["env"]: entry["agents"] for entry in batch.infos}.get(0)
         observations: dict[str, AgentObs] = {}
         rewards: dict[str, float] = {}
@@ -163,15 +172,15 @@ class JunctionParallelEnv(ParallelEnv[str, AgentObs, int]):  # type: ignore[misc
             if agent_infos and i < len(agent_infos):
                 info["replaced"] = bool(agent_infos[i]["replaced"])
                 episode_info(info, agent_infos[i]["episode"])
+            info["action"] = int(
+                executed_actions(acts[0, i], offered[i], np.bool_(info["replaced"]))
+            )
             infos[agent] = info
         self.agents = [a for a in live if not (terminations[a] or truncations[a])]
         return observations, rewards, terminations, truncations, infos
 
     def _observe(self, batch: Batch, i: int) -> AgentObs:
-        return {
-            "observation": batch.obs[0, i].copy(),
-            "action_mask": batch.mask[0, i].astype(np.int8),
-        }
+        return {"observation": batch.obs[0, i].copy(), "action_mask": self._masks[i].copy()}
 
     def render(self) -> NDArray[np.uint8] | None:
         """The env drawn by the server (``render_mode="rgb_array"``): ``[height, width, 3]``."""

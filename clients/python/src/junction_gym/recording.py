@@ -49,6 +49,13 @@ def fnv1a64(data: bytes, h: int = _FNV_OFFSET) -> int:
     return h
 
 
+def _wire_mask(info: dict[str, Any], terminated: bool) -> NDArray[np.int8]:
+    """The mask as the server sent it: all 0 once the trial is over (the env's info offers
+    wait there, docs/python.md)."""
+    mask: NDArray[np.int8] = info["action_mask"]
+    return np.zeros_like(mask) if terminated else mask
+
+
 def state_hash(obs: ArrayLike, mask: ArrayLike, reward: ArrayLike, terminated: ArrayLike) -> str:
     """The hash of one step's outputs for every agent, as 16 hex digits.
 
@@ -117,7 +124,7 @@ class RecordEpisode(gym.Wrapper[NDArray[np.float32], np.int64, NDArray[np.float3
         steps.append(
             {
                 "actions": [int(action)],
-                "hash": state_hash(obs, info["action_mask"], [reward], [terminated]),
+                "hash": state_hash(obs, _wire_mask(info, terminated), [reward], [terminated]),
             }
         )
         metrics = info.get("episode_metrics")
@@ -169,7 +176,7 @@ def replay(recording: Mapping[str, Any] | str | os.PathLike[str], env: gym.Env[A
         raise ReplayMismatch(0, rec["reset_hash"], got)
     for k, step in enumerate(rec["steps"], start=1):
         obs, reward, terminated, _, info = env.step(step["actions"][0])
-        got = state_hash(obs, info["action_mask"], [reward], [terminated])
+        got = state_hash(obs, _wire_mask(info, terminated), [reward], [terminated])
         if got != step["hash"]:
             raise ReplayMismatch(k, step["hash"], got)
     return len(rec["steps"])

@@ -4,10 +4,12 @@ One ``step`` is one round trip, whatever the number of envs; the observations ar
 the reply's bytes (read-only; ``copy=True`` gives writable copies). The info dict follows
 Gymnasium's vector convention (every key ``k`` has a boolean ``_k`` saying which envs have it)
 and holds what a :class:`gymnasium.vector.SyncVectorEnv` of :class:`~junction_gym.JunctionEnv`
-would: ``action_mask`` always; ``replaced`` for envs that stepped; ``seed`` for envs that were
-reset; ``episode_metrics`` and ``is_success`` for envs whose trial ended (in ``final_info``,
-beside ``final_obs``, under same-step autoreset). In the vector ``episode_metrics``,
-``time_to_go`` is -1 and ``delta_at_go`` NaN for a trial that never went.
+would: ``action_mask`` always (a finished env's offers only wait, which is ignored);
+``replaced`` and ``action`` (the action carried out) for envs that stepped; ``seed`` for envs
+that were reset; ``episode_metrics`` and ``is_success`` for envs whose trial ended (in
+``final_info``, beside ``final_obs``, under same-step autoreset). In ``episode_metrics``,
+``time_to_go`` is -1 and ``delta_at_go`` NaN for a trial that never went (as in the single
+env's).
 """
 
 from __future__ import annotations
@@ -25,10 +27,13 @@ from numpy.typing import ArrayLike, NDArray
 from junction_gym._connection import Connection, reset_overrides, scenario_overrides
 from junction_gym.client import DEFAULT, DEFAULT_TIMEOUT, Client, Timeout
 from junction_gym.env import (
+    NEVER_WENT,
     RENDER_MODES,
     check_render_mode,
+    executed_actions,
     frame_size,
     observation_space,
+    offer_wait_when_finished,
     random_seed,
     render_fps,
 )
@@ -167,9 +172,15 @@ class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.int64], NDArra
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self._n_actions = spec.n_actions
         self._obs_len = spec.obs_len
-        self._mask = np.zeros((self.num_envs, spec.n_actions), dtype=np.int8)
+        self._mask = offer_wait_when_finished(
+            np.zeros((self.num_envs, spec.n_actions), dtype=np.int8)
+        )
         self._seeded = False
         self._pending: int | None = None
+        # The actions of the step in flight and the masks they were chosen under (for
+        # info["action"]).
+        self._sent = np.zeros(self.num_envs, dtype=np.int64)
+        self._sent_mask = self._mask
 
     @property
     def client(self) -> Client:
@@ -243,6 +254,8 @@ class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.int64], NDArra
         n = self.num_envs
         acts = np.asarray(actions).reshape(n, 1)
         self._pending = self._conn.client.step_async(self.handle, acts)
+        self._sent = acts.reshape(n).astype(np.int64)
+        self._sent_mask = self._mask
 
     def step_wait(self, timeout: Timeout = DEFAULT) -> StepResult:
         """The results of the step :meth:`step_async` sent (``timeout``: seconds; by default the
@@ -263,7 +276,8 @@ class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.int64], NDArra
         return obs.copy() if self.copy else obs
 
     def _masks(self, batch: Batch) -> NDArray[np.int8]:
-        self._mask = batch.mask.reshape(self.num_envs, self._n_actions).view(np.int8)
+        raw = batch.mask.reshape(self.num_envs, self._n_actions).view(np.int8)
+        self._mask = offer_wait_when_finished(raw)
         return self._mask
 
     def _step_info(self, batch: Batch) -> dict[str, Any]:
@@ -294,8 +308,10 @@ class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.int64], NDArra
         # Keys only where some env has them (as SyncVectorEnv): an env that was reset did not
         # step, and under same-step autoreset a finished env's step info is its final_info.
         stepped = ~(reset | done) if same_step else ~reset
+        executed = executed_actions(self._sent, self._sent_mask, replaced)
         if stepped.any():
             info["replaced"], info["_replaced"] = replaced & stepped, stepped
+            info["action"], info["_action"] = np.where(stepped, executed, 0), stepped.copy()
         if reset.any():
             info["seed"], info["_seed"] = seeds, reset
         if not finished:
@@ -316,10 +332,12 @@ class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.int64], NDArra
                 final_mask[i] = mask_i[0]
         info["final_obs"], info["_final_obs"] = final_obs, done
         info["final_info"] = {
-            "action_mask": final_mask,
+            "action_mask": np.where(done[:, None], offer_wait_when_finished(final_mask), 0),
             "_action_mask": done.copy(),
             "replaced": replaced & done,
             "_replaced": done.copy(),
+            "action": np.where(done, executed, 0),
+            "_action": done.copy(),
             "episode_metrics": metrics,
             "_episode_metrics": done.copy(),
             "is_success": success,
@@ -385,10 +403,13 @@ def _episode_arrays(
         arr = np.zeros(n, dtype=dtype)
         arr[where] = [ep[key] for ep in episodes]  # type: ignore[literal-required]
         metrics[key], metrics[f"_{key}"] = arr, done.copy()
-    # Never went: -1 and NaN (a single env's info says None).
-    time_to_go = np.full(n, -1, dtype=np.int64)
-    delta_at_go = np.full(n, np.nan, dtype=np.float64)
-    time_to_go[where] = [-1 if ep["time_to_go"] is None else ep["time_to_go"] for ep in episodes]
+    # Never went: -1 and NaN, as in the single env (the wire says nil).
+    # (Zero for the envs without metrics, as Gymnasium's vector infos.)
+    time_to_go = np.zeros(n, dtype=np.int64)
+    delta_at_go = np.zeros(n, dtype=np.float64)
+    time_to_go[where] = [
+        NEVER_WENT if ep["time_to_go"] is None else ep["time_to_go"] for ep in episodes
+    ]
     delta_at_go[where] = [
         np.nan if ep["delta_at_go"] is None else ep["delta_at_go"] for ep in episodes
     ]
