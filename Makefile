@@ -4,6 +4,8 @@
 #   make main    set-up, then the reference experiment (a small sweep through the server)
 #   make test    set-up, then the whole test suite (what CI runs: .ci/run)
 #   make bench   set-up, then the benchmark suite: rewrites docs/benchmarks.md (BENCH_ARGS=--quick: smoke run)
+#   make wheel   dist/junction_gym-<version>-<tags>.whl: the Python client with the server inside
+#   make sdist   dist/junction_gym-<version>.tar.gz: the same from source (needs a Rust toolchain)
 
 SHELL := bash
 .SHELLFLAGS := -euo pipefail -c
@@ -33,13 +35,14 @@ MAIN_OUT ?= out/main
 MAIN_CMD ?= target/release/junction-baselines sweep --serve --densities 0.05,0.1,0.2 --z -1,-5 \
 	--episodes 1000 --eval-episodes 200 --config baselines/dqn-quick.toml --out $(MAIN_OUT)
 
-.PHONY: help setup venv rust-tools libtorch build main test bench
+.PHONY: help setup venv rust-tools libtorch build main test bench wheel sdist
 
 help:
 	@echo "make main    # set-up on a fresh machine, then the reference experiment"
 	@echo "make test    # set-up, then the whole test suite (what CI runs)"
 	@echo "make setup   # only the set-up (venv, Python client, release build)"
 	@echo "make bench   # benchmark suite, rewrites docs/benchmarks.md (BENCH_ARGS=--quick for a smoke run)"
+	@echo "make wheel   # dist/junction_gym-*.whl with the junction server inside (pip install it anywhere)"
 
 setup: venv rust-tools libtorch build
 
@@ -93,6 +96,15 @@ test: setup
 	$(VENV)/bin/ruff check clients/python tests bench
 	$(VENV)/bin/ruff format --check clients/python tests bench
 	$(VENV)/bin/pytest -q tests clients/python/tests
+
+# The wheel (root pyproject.toml, maturin `bindings = "bin"`): the Python client and the release
+# `junction`, built in the workspace's target/ (after `make build` nothing is compiled again).
+# Tagged manylinux for this machine's glibc (maturin checks the binary's symbol versions).
+wheel: venv
+	$(VENV)/bin/maturin build --release --out dist
+
+sdist: venv
+	$(VENV)/bin/maturin sdist --out dist
 
 # The whole suite (bench/suite.py): in-process, ZeroMQ, peers (installed into .venv-peers), memory,
 # DQN training and a callgrind profile; raw results in bench/results/latest.json.

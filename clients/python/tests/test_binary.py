@@ -81,7 +81,16 @@ def test_nothing_found_says_how_to_build(clean_env: Path, tmp_path: Path) -> Non
         find_binary(search_from=outside)
     message = str(info.value)
     assert "cargo build --release -p junction" in message
-    assert "JUNCTION_BIN" in message
+    # All four places, in the order they are searched.
+    places = [
+        "1. $JUNCTION_BIN",
+        "2. the binary bundled",
+        "3. a cargo workspace",
+        "4. `junction` on PATH",
+    ]
+    at = [message.find(p) for p in places]
+    assert -1 not in at and at == sorted(at), message
+    assert str(outside) in message
 
 
 def test_workspace_search_prefers_release_then_debug(clean_env: Path, tmp_path: Path) -> None:

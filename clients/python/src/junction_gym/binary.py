@@ -4,27 +4,40 @@ Search order:
 
 1. the ``JUNCTION_BIN`` environment variable, if set (it must name an executable file;
    a wrong value is an error, never silently skipped);
-2. the cargo target folder of the project's workspace: walk up from the search root to the
+2. the binary bundled with the installed ``junction-gym`` wheel (``make wheel``: it lies in the
+   environment's ``bin/`` folder, listed in the distribution's RECORD);
+3. the cargo target folder of the project's workspace: walk up from the search root to the
    first folder holding a ``Cargo.toml`` with a ``[workspace]`` table, then try
    ``target/release/junction`` and ``target/debug/junction`` (and the same under
    ``$CARGO_TARGET_DIR`` when that is set);
-3. ``junction`` on ``PATH`` (``shutil.which``).
+4. ``junction`` on ``PATH`` (``shutil.which``).
 
 When nothing is found, :class:`BinaryNotFoundError` says what to do.
 """
 
 from __future__ import annotations
 
+import importlib.metadata
 import os
 import re
 import shutil
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
-__all__ = ["ENV_VAR", "BinaryNotFoundError", "find_binary", "find_workspace_root"]
+__all__ = [
+    "DISTRIBUTION",
+    "ENV_VAR",
+    "BinaryNotFoundError",
+    "bundled_binary",
+    "find_binary",
+    "find_workspace_root",
+]
 
 ENV_VAR = "JUNCTION_BIN"
 """Environment variable that, when set, names the ``junction`` executable to use."""
+
+DISTRIBUTION = "junction-gym"
+"""The distribution whose RECORD lists the bundled binary."""
 
 _EXE_NAME = "junction.exe" if os.name == "nt" else "junction"
 _WORKSPACE_TABLE = re.compile(r"^\s*\[workspace\]\s*(#.*)?$", re.MULTILINE)
@@ -80,6 +93,21 @@ def _workspace_candidates(roots: Iterable[Path]) -> Iterator[Path]:
             yield target / "debug" / _EXE_NAME
 
 
+def bundled_binary() -> Path | None:
+    """The ``junction`` executable installed with this package's wheel, if it was."""
+    try:
+        files = importlib.metadata.distribution(DISTRIBUTION).files or []
+    except importlib.metadata.PackageNotFoundError:
+        return None
+    for file in files:
+        # A wheel's scripts land in the environment's bin/ (Scripts\ on Windows).
+        if file.name == _EXE_NAME and file.parent.name in ("bin", "Scripts"):
+            path = Path(str(file.locate())).resolve()
+            if _is_executable(path):
+                return path
+    return None
+
+
 def find_binary(search_from: Path | None = None) -> Path:
     """Return the path of the ``junction`` executable.
 
@@ -103,8 +131,12 @@ def find_binary(search_from: Path | None = None) -> Path:
             f"{ENV_VAR} is set to {override!r}, but that path {problem}. "
             f"Point {ENV_VAR} at a built `junction` binary (for example "
             f"<repo>/target/release/junction after `cargo build --release -p junction`), "
-            f"or unset {ENV_VAR} to search the cargo target folder and PATH."
+            f"or unset {ENV_VAR} to search the bundled binary, the cargo target folder and PATH."
         )
+
+    bundled = bundled_binary()
+    if bundled is not None:
+        return bundled
 
     roots = [Path(__file__).parent, Path.cwd()] if search_from is None else [Path(search_from)]
     looked_at: list[Path] = []
@@ -121,8 +153,11 @@ def find_binary(search_from: Path | None = None) -> Path:
         "no cargo workspace found above " + ", ".join(str(r) for r in roots)
     )
     raise BinaryNotFoundError(
-        "Could not find the `junction` executable "
-        f"(looked at: {searched}; and `junction` on PATH). "
-        "Build it by running `cargo build --release -p junction` in the repository root "
-        f"(or `make setup`), or set {ENV_VAR} to the path of a built `junction` binary."
+        f"Could not find the `junction` executable. Looked, in order, at: 1. ${ENV_VAR} (not "
+        f"set); 2. the binary bundled with the {DISTRIBUTION} wheel (none in this "
+        "install); 3. a cargo workspace build "
+        f"({searched}); 4. `junction` on PATH (none). Install the wheel (`make wheel`, then "
+        "`pip install dist/junction_gym-*.whl`), or build the server in the repository with "
+        f"`cargo build --release -p junction` (or `make setup`), or set {ENV_VAR} to a "
+        "built `junction` binary."
     )

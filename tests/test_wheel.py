@@ -1,0 +1,159 @@
+"""The packaging: the wheel with the server inside installs into a fresh venv outside the
+repository and works there with no environment variable and no Rust toolchain; the sdist holds
+what a build from source needs; the pure package builds without writing into the tree; the two
+pyproject files declare the same package."""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+import tarfile
+import venv
+from pathlib import Path
+
+import pytest
+import tomllib
+
+REPO = Path(__file__).resolve().parents[1]
+MATURIN = Path(sys.executable).with_name("maturin")
+
+
+def _run(cmd: list[str | Path], **kwargs: object) -> subprocess.CompletedProcess[str]:
+    result = subprocess.run(
+        [str(c) for c in cmd], capture_output=True, text=True, check=False, **kwargs
+    )  # type: ignore[call-overload]
+    assert result.returncode == 0, f"{cmd}\n{result.stdout[-3000:]}\n{result.stderr[-3000:]}"
+    return result
+
+
+def readme_quick_start() -> str:
+    """The README's Python block (the quick start)."""
+    blocks = re.findall(r"```python\n(.*?)```", (REPO / "README.md").read_text(), re.S)
+    assert blocks, "README.md has a Python block"
+    return blocks[0]
+
+
+def test_both_pyprojects_declare_the_same_package() -> None:
+    wheel = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
+    pure = tomllib.loads((REPO / "clients/python/pyproject.toml").read_text())["project"]
+    for key in ("name", "version", "requires-python", "dependencies", "optional-dependencies"):
+        assert wheel[key] == pure[key], key
+    assert wheel["entry-points"] == pure["entry-points"]
+    init = (REPO / "clients/python/src/junction_gym/__init__.py").read_text()
+    assert f'__version__ = "{pure["version"]}"' in init
+
+
+@pytest.fixture(scope="module")
+def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """``maturin build --release`` as ``make wheel`` runs it (reusing target/release)."""
+    out = tmp_path_factory.mktemp("dist")
+    assert MATURIN.is_file(), f"{MATURIN} is missing: run `make setup` (maturin is a dev tool)"
+    _run([MATURIN, "build", "--release", "--out", out], cwd=REPO, timeout=900)
+    (found,) = out.glob("junction_gym-*.whl")
+    return found
+
+
+def test_the_wheel_is_tagged_manylinux_and_holds_the_server(wheel: Path) -> None:
+    import zipfile
+
+    if sys.platform == "linux":
+        assert re.search(r"-py3-none-manylinux_2_\d+_x86_64\.whl$", wheel.name), wheel.name
+    names = zipfile.ZipFile(wheel).namelist()
+    assert "junction_gym-0.1.0.data/scripts/junction" in names
+    assert "junction_gym/__init__.py" in names and "junction_gym/py.typed" in names
+
+
+def test_the_wheel_works_in_a_fresh_venv_outside_the_repository(
+    wheel: Path, tmp_path: Path
+) -> None:
+    assert REPO not in tmp_path.parents
+    env_dir = tmp_path / "venv"
+    venv.create(env_dir, with_pip=True)
+    py = env_dir / "bin" / "python"
+    # No JUNCTION_BIN, no cargo on PATH; the dependencies come from the package index (or
+    # pip's cache).
+    env = {k: v for k, v in os.environ.items() if k not in ("JUNCTION_BIN", "CARGO_TARGET_DIR")}
+    env["PATH"] = f"{env_dir / 'bin'}:/usr/bin:/bin"
+    env.pop("VIRTUAL_ENV", None)
+    _run([py, "-m", "pip", "install", "--quiet", wheel], env=env, cwd=tmp_path, timeout=600)
+    assert (env_dir / "bin" / "junction").is_file()
+    script = tmp_path / "quick_start.py"
+    script.write_text(
+        readme_quick_start()
+        + """
+from pathlib import Path
+import sys
+from gymnasium.utils.env_checker import check_env
+from junction_gym import JunctionEnv, find_binary
+
+assert find_binary() == (Path(sys.prefix) / "bin" / "junction").resolve(), find_binary()
+assert env.unwrapped.client.hello().server, "the bundled server answers"
+env.close()
+checked = JunctionEnv()
+check_env(checked, skip_render_check=True)
+checked.close()
+print("quick start and check_env passed")
+"""
+    )
+    result = _run([py, "-W", "error::UserWarning", script], env=env, cwd=tmp_path, timeout=300)
+    assert "quick start and check_env passed" in result.stdout
+
+
+def test_the_sdist_holds_the_workspace_the_server_needs(tmp_path: Path) -> None:
+    _run([MATURIN, "sdist", "--out", tmp_path], cwd=REPO, timeout=300)
+    (sdist,) = tmp_path.glob("junction_gym-*.tar.gz")
+    with tarfile.open(sdist) as tar:
+        names = {n.split("/", 1)[1] for n in tar.getnames() if "/" in n}
+        manifest = tar.extractfile(f"{sdist.name.removesuffix('.tar.gz')}/Cargo.toml")
+        assert manifest is not None
+        members = tomllib.loads(manifest.read().decode())["workspace"]["members"]
+    for needed in (
+        "pyproject.toml",
+        "Cargo.lock",
+        "server/Cargo.toml",
+        "server/src/main.rs",
+        "protocol/src/lib.rs",
+        "scenarios/t-junction-left.toml",
+        "clients/python/src/junction_gym/__init__.py",
+    ):
+        assert needed in names, needed
+    assert "baselines" not in members, "the sdist's workspace is the server's crates only"
+
+
+def test_the_pure_package_builds_without_writing_into_the_tree(tmp_path: Path) -> None:
+    def untracked() -> set[str]:
+        out = _run(
+            [
+                "git",
+                "status",
+                "--porcelain",
+                "--ignored",
+                "--untracked-files=all",
+                "clients/python",
+            ],
+            cwd=REPO,
+        ).stdout
+        return {
+            line for line in out.splitlines() if "__pycache__" not in line and "_cache/" not in line
+        }
+
+    before = untracked()
+    _run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "--quiet",
+            "--no-deps",
+            "-w",
+            tmp_path,
+            "clients/python",
+        ],
+        cwd=REPO,
+        timeout=300,
+    )
+    assert list(tmp_path.glob("junction_gym-0.1.0-py3-none-any.whl"))
+    assert untracked() == before
