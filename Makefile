@@ -1,6 +1,7 @@
 # junction — set-up, the reference experiment, and the test suite.
 #
 #   make setup   venv + Python client (editable, with dev tools) + libtorch + release build of the workspace
+#                + PyTorch and Stable-Baselines3 in the venv (for the SB3 adapter's tests; cached)
 #   make main    set-up, then the reference experiment (a small sweep through the server)
 #   make test    set-up, then the whole test suite (what CI runs: .ci/run)
 #   make bench   set-up, then the benchmark suite: rewrites docs/benchmarks.md (BENCH_ARGS=--quick: smoke run)
@@ -35,7 +36,7 @@ MAIN_OUT ?= out/main
 MAIN_CMD ?= target/release/junction-baselines sweep --serve --densities 0.05,0.1,0.2 --z -1,-5 \
 	--episodes 1000 --eval-episodes 200 --config baselines/dqn-quick.toml --out $(MAIN_OUT)
 
-.PHONY: help setup venv rust-tools libtorch build main test bench wheel sdist
+.PHONY: help setup venv rust-tools libtorch torch build main test bench wheel sdist
 
 help:
 	@echo "make main    # set-up on a fresh machine, then the reference experiment"
@@ -44,7 +45,7 @@ help:
 	@echo "make bench   # benchmark suite, rewrites docs/benchmarks.md (BENCH_ARGS=--quick for a smoke run)"
 	@echo "make wheel   # dist/junction_gym-*.whl with the junction server inside (pip install it anywhere)"
 
-setup: venv rust-tools libtorch build
+setup: venv rust-tools libtorch torch build
 
 # Create the venv when it is missing or broken; (re)install the Python client when the stamp is
 # missing or older than its pyproject.toml.
@@ -81,6 +82,12 @@ rust-tools:
 # Idempotent: fetches the wheels and unpacks them once (~/.cache/junction), then only checks.
 libtorch:
 	@scripts/libtorch.sh >/dev/null
+
+# PyTorch (CUDA build: the package index has no CPU-only one for Linux; its libraries are
+# unpacked once under ~/.cache/junction/torch-py-*, the venv gets a .pth naming them) and
+# stable-baselines3 + sb3-contrib. Idempotent; skipped (with a note) off CPython 3.11 x86_64.
+torch: venv
+	@scripts/torch-py.sh $(VPY)
 
 build: libtorch
 	cargo build --release --workspace --bins
