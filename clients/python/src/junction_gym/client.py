@@ -316,7 +316,11 @@ class Client:
     ) -> MakeInfo:
         """Makes ``num_envs`` envs of a built-in ``scenario`` or an inline ``toml`` scenario."""
         if (scenario is None) == (toml is None):
-            raise ValueError("give exactly one of scenario= (a built-in name) and toml=")
+            raise ValueError(
+                "give exactly one of scenario= (a built-in name) and toml= (the named Gymnasium "
+                "ids such as junction/TJunctionLeft-v0 set scenario=; give toml= to "
+                "junction/Junction-v0, or make the TOML extend the scenario)"
+            )
         if autoreset not in AUTORESET_MODES:
             raise ValueError(f"autoreset must be one of {AUTORESET_MODES}, not {autoreset!r}")
         fields: dict[str, Any] = {

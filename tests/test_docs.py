@@ -1,0 +1,111 @@
+"""Every Python block of README.md, clients/python/README.md and docs/python.md runs, as
+written except for a few sizes made small here (each substitution must still match, so a
+changed snippet cannot silently escape); and every documented keyword works on every id."""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import pytest
+
+import junction_gym
+from junction_gym import GENERIC_ID, GYMNASIUM_IDS, Server
+
+REPO = Path(__file__).resolve().parents[1]
+DOCS = ["README.md", "clients/python/README.md", "docs/python.md"]
+
+SMALL: dict[str, list[tuple[str, str]]] = {
+    "docs/python.md": [
+        ("JunctionVectorEnv(256", "JunctionVectorEnv(8"),
+        ("range(1000)", "range(20)"),
+        ("total_timesteps=100_000", "total_timesteps=64"),
+        ("n_steps=256, batch_size=256", "n_steps=8, batch_size=32"),
+    ],
+}
+"""Per file: (as documented, as run). Each must occur in some block of its file."""
+
+NEEDS_TORCH = ("stable_baselines3", "sb3_contrib")
+
+
+def _blocks(doc: str) -> list[tuple[int, str]]:
+    text = (REPO / doc).read_text(encoding="utf-8")
+    return [
+        (text.count("\n", 0, m.start()) + 1, m.group(1))
+        for m in re.finditer(r"^```python\n(.*?)^```", text, re.S | re.M)
+    ]
+
+
+CASES = [(doc, line, code) for doc in DOCS for line, code in _blocks(doc)]
+
+
+def test_the_docs_have_python_blocks_and_every_substitution_applies() -> None:
+    assert len(CASES) >= 10
+    for doc, pairs in SMALL.items():
+        text = "".join(code for d, _, code in CASES if d == doc)
+        for documented, _ in pairs:
+            assert documented in text, f"{doc}: {documented!r} is no longer in a block"
+
+
+@pytest.mark.parametrize(("doc", "line", "code"), CASES, ids=[f"{d}:{n}" for d, n, _ in CASES])
+def test_python_block_runs(
+    doc: str, line: int, code: str, tmp_path: Path, junction_bin: Path
+) -> None:
+    if any(name in code for name in NEEDS_TORCH) and importlib.util.find_spec("torch") is None:
+        pytest.skip("PyTorch is not set up (make setup: scripts/torch-py.sh)")
+    for documented, small in SMALL.get(doc, []):
+        code = code.replace(documented, small)
+    env = {**os.environ, "JUNCTION_BIN": str(junction_bin)}
+    result = subprocess.run(
+        [sys.executable, "-c", code],
+        cwd=tmp_path,  # what the snippets write (videos, episodes, models) stays there
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
+    assert result.returncode == 0, (
+        f"{doc}:{line}\n{code}\n{result.stdout[-2000:]}\n{result.stderr[-4000:]}"
+    )
+
+
+KEYWORDS = {
+    "density": 0.2,
+    "reward": "margin",
+    "z": -5.0,
+    "margin": 0.5,
+    "overrides": {"traffic.idm.tau": 1.2},
+    "timeout": 30.0,
+    "render_mode": "rgb_array",
+    "render_size": (120, 80),
+}
+TOML = 'extends = "t-junction-left"\n[traffic]\ndensity = 0.3\n'
+
+
+@pytest.mark.parametrize("env_id", [*GYMNASIUM_IDS, GENERIC_ID])
+def test_every_documented_keyword_works_on_every_id(env_id: str, junction_bin: Path) -> None:
+    gym.register_envs(junction_gym)
+    with Server(binary=junction_bin, threads=1) as server:
+        env = gym.make(env_id, server=server, **KEYWORDS)
+        env.reset(seed=1)
+        assert env.render().shape == (80, 120, 3)
+        env.close()
+        venv = gym.make_vec(
+            env_id, num_envs=2, server=server, autoreset_mode="same-step", **KEYWORDS
+        )
+        venv.reset(seed=1)
+        venv.close()
+        if env_id == GENERIC_ID:
+            for source in ({"toml": TOML}, {"scenario": "t-junction-right"}):
+                made = gym.make(env_id, server=server, **source)
+                made.reset(seed=1)
+                made.close()
+        else:
+            with pytest.raises(ValueError, match="junction/Junction-v0"):
+                gym.make(env_id, server=server, toml=TOML)
