@@ -43,6 +43,9 @@ from typing import Any
 import msgpack
 import zmq
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import sb3 as sb3_bench  # noqa: E402  (bench/sb3.py, beside this file)
+
 ROOT = Path(__file__).resolve().parents[1]
 BENCH = ROOT / "bench"
 JUNCTION = ROOT / "target" / "release" / "junction"
@@ -1088,6 +1091,7 @@ def render(res: Json, args: argparse.Namespace) -> str:
         )
     v["goals_table"] = md_table(["goal", "", "figure (median, range over repeats)"], goals, "lll")
 
+    v["sb3_section"] = sb3_bench.markdown(res.get("sb3"))
     text = (BENCH / "benchmarks.template.md").read_text()
     for key in re.findall(r"\$([a-z_]+)", text):
         v.setdefault(key, "_Not measured in this run._")
@@ -1172,6 +1176,7 @@ def main() -> None:
         res["profile"] = {"error": "--skip-profile"}
     else:
         section("profile", lambda: profile(args))
+    section("sb3", lambda: sb3_bench.measure(args.seconds))  # bench/sb3.py
     if args.skip_train:
         res["train"] = {"skipped": "--skip-train"}
     else:
