@@ -30,7 +30,6 @@ import os
 import platform
 import re
 import shutil
-import socket
 import statistics
 import string
 import subprocess
@@ -42,6 +41,8 @@ from typing import Any
 
 import msgpack
 import zmq
+
+from junction_gym.server import free_tcp_port as free_port
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import sb3 as sb3_bench  # noqa: E402  (bench/sb3.py, beside this file)
@@ -127,12 +128,6 @@ def last_json(out: str) -> Json:
 
 def run_json(cmd: Sequence[str | Path], **kw: Any) -> Json:
     return last_json(run(cmd, **kw).stdout)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def stats(values: Sequence[float]) -> Json:

@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import socket
 import subprocess
 import time
 from pathlib import Path
@@ -29,15 +28,10 @@ import numpy as np
 import zmq
 
 from junction_gym.client import Client
+from junction_gym.server import free_tcp_port as free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = ROOT / "target" / "release" / "junction"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class Conn:

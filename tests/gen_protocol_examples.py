@@ -14,7 +14,6 @@ script whenever the simulation or the messages change.
 from __future__ import annotations
 
 import argparse
-import socket
 import struct
 import subprocess
 import sys
@@ -26,6 +25,7 @@ import msgpack
 import zmq
 
 from junction_gym import find_binary
+from junction_gym.server import free_tcp_port as free_port
 
 REPO = Path(__file__).resolve().parents[1]
 DOC = REPO / "docs" / "protocol.md"
@@ -105,13 +105,6 @@ EXCHANGE: list[tuple[str, str, str, str, dict[str, Any]]] = [
         {"cmd": "close", "v": 1, "id": 8, "handle": 1},
     ),
 ]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
 
 
 def fmt_bin(b: bytes) -> str:

@@ -3,7 +3,6 @@ token required before any other command, and idle clients' handles freed (issue 
 
 from __future__ import annotations
 
-import socket
 import subprocess
 import time
 from collections.abc import Iterator
@@ -14,11 +13,7 @@ import msgpack
 import pytest
 import zmq
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+from junction_gym.server import free_tcp_port as free_port
 
 
 class Peer:

@@ -25,6 +25,8 @@ import numpy.typing as npt
 import pytest
 import zmq
 
+from junction_gym.server import free_tcp_port as free_port
+
 Msg = dict[str, Any]
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -83,13 +85,6 @@ def episode_seed(seed: int, k: int) -> int:
     z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & U64
     z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & U64
     return z ^ (z >> 31)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
 
 
 def pack(msg: Any) -> bytes:

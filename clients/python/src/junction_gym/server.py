@@ -33,7 +33,7 @@ from junction_gym.client import Client
 from junction_gym.errors import RequestTimeout, ServerGone, ServerStartError
 from junction_gym.protocol import HelloInfo
 
-__all__ = ["Server", "acquire_shared_server", "release_shared_server"]
+__all__ = ["Server", "acquire_shared_server", "free_tcp_port", "release_shared_server"]
 
 _PR_SET_PDEATHSIG = 1
 _LOG_TAIL_LINES = 30
@@ -41,7 +41,9 @@ _LOG_TAIL_LINES = 30
 _MAX_IPC_PATH = 100
 
 
-def _free_tcp_port() -> int:
+def free_tcp_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago (the OS's pick; for tests and
+    benchmarks that need a ``tcp://`` endpoint, racing only other picks)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
@@ -200,7 +202,7 @@ class Server:
         # a few ports before giving up.
         for attempt in range(3):
             try:
-                self._launch(f"tcp://127.0.0.1:{_free_tcp_port()}", extra, timeout, env)
+                self._launch(f"tcp://127.0.0.1:{free_tcp_port()}", extra, timeout, env)
                 return
             except ServerStartError:
                 if attempt == 2 or not self._exited_early():
