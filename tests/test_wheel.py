@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 import re
+import shutil
 import subprocess
 import sys
 import tarfile
@@ -157,3 +158,45 @@ def test_the_pure_package_builds_without_writing_into_the_tree(tmp_path: Path) -
     )
     assert list(tmp_path.glob("junction_gym-0.1.0-py3-none-any.whl"))
     assert untracked() == before
+
+
+def _cargo() -> str:
+    cargo = shutil.which("cargo")
+    assert cargo is not None, "cargo is not on PATH (the Rust side of make setup needs it)"
+    return cargo
+
+
+def test_cargo_install_gives_a_working_junction(tmp_path: Path) -> None:
+    # The workspace's target dir: after `make build` this links nothing new.
+    env = {**os.environ, "CARGO_TARGET_DIR": str(REPO / "target")}
+    _run(
+        [_cargo(), "install", "--locked", "--path", "server", "--root", tmp_path],
+        cwd=REPO,
+        env=env,
+        timeout=900,
+    )
+    junction = tmp_path / "bin" / "junction"
+    listed = _run([junction, "scenarios"], timeout=60).stdout
+    assert "t-junction-left" in listed
+    from junction_gym import JunctionEnv, Server
+
+    with Server(binary=junction, threads=1) as server:
+        env_ = JunctionEnv(server=server)
+        obs, _ = env_.reset(seed=0)
+        assert obs.shape == env_.observation_space.shape
+        env_.close()
+
+
+def test_the_client_crates_package(tmp_path: Path) -> None:
+    # Packing only (path dependencies carry versions, the files are there); the verifying
+    # build of both is `cargo package -p junction-protocol -p junction-client` (minutes).
+    env = {**os.environ, "CARGO_TARGET_DIR": str(tmp_path)}
+    result = _run(
+        [_cargo(), "package", "-p", "junction-protocol", "-p", "junction-client"]
+        + ["--no-verify", "--allow-dirty"],
+        cwd=REPO,
+        env=env,
+        timeout=300,
+    )
+    crates = sorted(p.name for p in (tmp_path / "package").glob("*.crate"))
+    assert crates == ["junction-client-0.1.0.crate", "junction-protocol-0.1.0.crate"], result.stderr
