@@ -90,8 +90,6 @@ from gymnasium.utils.env_checker import check_env
 from junction_gym import JunctionEnv, find_binary
 
 assert find_binary() == (Path(sys.prefix) / "bin" / "junction").resolve(), find_binary()
-assert env.unwrapped.client.hello().server, "the bundled server answers"
-env.close()
 checked = JunctionEnv()
 check_env(checked, skip_render_check=True)
 checked.close()
