@@ -1,9 +1,12 @@
 # junction — set-up, the reference experiment, and the test suite.
 #
 #   make setup   venv + Python client (editable, with dev tools) + libtorch + release build of the workspace
+#                + PyTorch and Stable-Baselines3 in the venv (for the SB3 adapter's tests; cached)
 #   make main    set-up, then the reference experiment (a small sweep through the server)
 #   make test    set-up, then the whole test suite (what CI runs: .ci/run)
 #   make bench   set-up, then the benchmark suite: rewrites docs/benchmarks.md (BENCH_ARGS=--quick: smoke run)
+#   make wheel   dist/junction_gym-<version>-<tags>.whl: the Python client with the server inside
+#   make sdist   dist/junction_gym-<version>.tar.gz: the same from source (needs a Rust toolchain)
 
 SHELL := bash
 .SHELLFLAGS := -euo pipefail -c
@@ -33,15 +36,16 @@ MAIN_OUT ?= out/main
 MAIN_CMD ?= target/release/junction-baselines sweep --serve --densities 0.05,0.1,0.2 --z -1,-5 \
 	--episodes 1000 --eval-episodes 200 --config baselines/dqn-quick.toml --out $(MAIN_OUT)
 
-.PHONY: help setup venv rust-tools libtorch build main test bench
+.PHONY: help setup venv rust-tools libtorch torch build main test bench wheel sdist
 
 help:
 	@echo "make main    # set-up on a fresh machine, then the reference experiment"
 	@echo "make test    # set-up, then the whole test suite (what CI runs)"
 	@echo "make setup   # only the set-up (venv, Python client, release build)"
 	@echo "make bench   # benchmark suite, rewrites docs/benchmarks.md (BENCH_ARGS=--quick for a smoke run)"
+	@echo "make wheel   # dist/junction_gym-*.whl with the junction server inside (pip install it anywhere)"
 
-setup: venv rust-tools libtorch build
+setup: venv rust-tools libtorch torch build
 
 # Create the venv when it is missing or broken; (re)install the Python client when the stamp is
 # missing or older than its pyproject.toml.
@@ -79,6 +83,12 @@ rust-tools:
 libtorch:
 	@scripts/libtorch.sh >/dev/null
 
+# PyTorch (CUDA build: the package index has no CPU-only one for Linux; its libraries are
+# unpacked once under ~/.cache/junction/torch-py-*, the venv gets a .pth naming them) and
+# stable-baselines3 + sb3-contrib. Idempotent; skipped (with a note) off CPython 3.11 x86_64.
+torch: venv
+	@scripts/torch-py.sh $(VPY)
+
 build: libtorch
 	cargo build --release --workspace --bins
 
@@ -93,6 +103,15 @@ test: setup
 	$(VENV)/bin/ruff check clients/python tests bench
 	$(VENV)/bin/ruff format --check clients/python tests bench
 	$(VENV)/bin/pytest -q tests clients/python/tests
+
+# The wheel (root pyproject.toml, maturin `bindings = "bin"`): the Python client and the release
+# `junction`, built in the workspace's target/ (after `make build` nothing is compiled again).
+# Tagged manylinux for this machine's glibc (maturin checks the binary's symbol versions).
+wheel: venv
+	$(VENV)/bin/maturin build --release --out dist
+
+sdist: venv
+	$(VENV)/bin/maturin sdist --out dist
 
 # The whole suite (bench/suite.py): in-process, ZeroMQ, peers (installed into .venv-peers), memory,
 # DQN training and a callgrind profile; raw results in bench/results/latest.json.

@@ -30,7 +30,6 @@ import os
 import platform
 import re
 import shutil
-import socket
 import statistics
 import string
 import subprocess
@@ -42,6 +41,11 @@ from typing import Any
 
 import msgpack
 import zmq
+
+from junction_gym.server import free_tcp_port as free_port
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import sb3 as sb3_bench  # noqa: E402  (bench/sb3.py, beside this file)
 
 ROOT = Path(__file__).resolve().parents[1]
 BENCH = ROOT / "bench"
@@ -130,12 +134,6 @@ def last_json(out: str) -> Json:
 
 def run_json(cmd: Sequence[str | Path], **kw: Any) -> Json:
     return last_json(run(cmd, **kw).stdout)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def stats(values: Sequence[float]) -> Json:
@@ -607,6 +605,7 @@ def render(res: Json, args: argparse.Namespace) -> str:
     v |= page_train(trn)
     v |= page_profile(res.get("profile"))
     v["goals_table"] = page_goals(ip, tr, mem, trn, nproc)
+    v["sb3_section"] = sb3_bench.markdown(res.get("sb3"))
 
     text = (BENCH / "benchmarks.template.md").read_text()
     for key in re.findall(r"\$([a-z_]+)", text):
@@ -1232,6 +1231,7 @@ def main() -> None:
         res["profile"] = {"error": "--skip-profile"}
     else:
         section("profile", lambda: profile(args))
+    section("sb3", lambda: sb3_bench.measure(args.seconds))  # bench/sb3.py
     if args.skip_train:
         res["train"] = {"skipped": "--skip-train"}
     else:

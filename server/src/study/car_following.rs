@@ -14,7 +14,7 @@ pub enum TrajectoryError {
     Format(String),
 }
 
-/// One recorded step: one row of a SUMO trajectory CSV.
+/// One recorded step (columns of `tests/data/sumo/*.csv`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Row {
     pub t: f64,
