@@ -33,7 +33,7 @@ MAIN_OUT ?= out/main
 MAIN_CMD ?= target/release/junction-baselines sweep --serve --densities 0.05,0.1,0.2 --z -1,-5 \
 	--episodes 1000 --eval-episodes 200 --config baselines/dqn-quick.toml --out $(MAIN_OUT)
 
-.PHONY: help setup venv rust-tools libtorch build main test bench
+.PHONY: help setup venv rust-tools system-libs libtorch build main test bench
 
 help:
 	@echo "make main    # set-up on a fresh machine, then the reference experiment"
@@ -41,7 +41,24 @@ help:
 	@echo "make setup   # only the set-up (venv, Python client, release build)"
 	@echo "make bench   # benchmark suite, rewrites docs/benchmarks.md (BENCH_ARGS=--quick for a smoke run)"
 
-setup: venv rust-tools libtorch build
+setup: venv rust-tools system-libs libtorch build
+
+# libzmq built with libsodium (CURVE), which the server and the Rust client link (.cargo/config.toml
+# replaces zmq-sys's vendored build, which has no CURVE). Installed with apt-get when missing and
+# root (as CI runs); otherwise says what to install.
+system-libs:
+	@if pkg-config --exists libzmq libsodium >/dev/null 2>&1; then \
+	  echo "setup: libzmq $$(pkg-config --modversion libzmq) and libsodium are installed"; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+	  echo "setup: installing libzmq3-dev libsodium-dev pkg-config with apt-get"; \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq \
+	    libzmq3-dev libsodium-dev pkg-config >/dev/null; \
+	else \
+	  echo "setup: libzmq with libsodium is missing. Install it (Debian/Ubuntu:" \
+	       "sudo apt-get install libzmq3-dev libsodium-dev pkg-config; Fedora:" \
+	       "sudo dnf install zeromq-devel libsodium-devel pkgconf), then rerun make setup" >&2; \
+	  exit 1; \
+	fi
 
 # Create the venv when it is missing or broken; (re)install the Python client when the stamp is
 # missing or older than its pyproject.toml.

@@ -247,6 +247,14 @@ def main() -> None:
     ap.add_argument(
         "--threads", type=int, default=0, help="the server's --threads (default: all cores)"
     )
+    ap.add_argument(
+        "--bin",
+        action="append",
+        default=[],
+        metavar="PATH",
+        help="the junction binary to measure (default: this checkout's release build); give it "
+        "twice or more to measure several builds one after the other in the same run",
+    )
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     sizes = [int(x) for x in args.envs.split(",")]
@@ -258,12 +266,35 @@ def main() -> None:
             with contextlib.suppress(ValueError):
                 value = float(raw)
         overrides[key] = value
+    binaries = [Path(b) for b in args.bin] or [BIN]
+    runs = [measure(b, args, sizes, overrides) for b in binaries]
+    for binary, (rows, pipelined) in zip(binaries, runs, strict=True):
+        if len(binaries) > 1:
+            print(f"{binary}:")
+        report(rows, pipelined)
+    if args.json:
+        if len(binaries) == 1:
+            print(json.dumps({"rows": runs[0][0], "pipelined": runs[0][1]}))
+        else:
+            print(
+                json.dumps(
+                    [
+                        {"bin": str(b), "rows": r, "pipelined": p}
+                        for b, (r, p) in zip(binaries, runs, strict=True)
+                    ]
+                )
+            )
+
+
+def measure(
+    binary: Path, args: argparse.Namespace, sizes: list[int], overrides: dict[str, object]
+) -> tuple[list[dict[str, float]], dict[str, float] | None]:
     sp, ep = free_port(), free_port()
     serve = subprocess.Popen(
-        [str(BIN), "serve", "--endpoint", f"tcp://127.0.0.1:{sp}", "--log-level", "warn"]
+        [str(binary), "serve", "--endpoint", f"tcp://127.0.0.1:{sp}", "--log-level", "warn"]
         + (["--threads", str(args.threads)] if args.threads else [])
     )
-    echo = subprocess.Popen([str(BIN), "echo", "--endpoint", f"tcp://127.0.0.1:{ep}"])
+    echo = subprocess.Popen([str(binary), "echo", "--endpoint", f"tcp://127.0.0.1:{ep}"])
     rows = []
     try:
         srv, ech = Conn(f"tcp://127.0.0.1:{sp}"), Conn(f"tcp://127.0.0.1:{ep}")
@@ -283,6 +314,10 @@ def main() -> None:
         for p in (serve, echo):
             p.terminate()
             p.wait(timeout=10)
+    return rows, pipelined
+
+
+def report(rows: list[dict[str, float]], pipelined: dict[str, float] | None) -> None:
     cols = [
         ("envs", "envs", 5, ".0f"),
         ("reply B", "reply_bytes", 9, ".0f"),
@@ -305,8 +340,6 @@ def main() -> None:
             f"{pipelined['env_steps_per_second']:,.0f} env-steps/s (pyzmq + msgpack), "
             f"{pipelined['client_env_steps_per_second']:,.0f} (junction_gym)"
         )
-    if args.json:
-        print(json.dumps({"rows": rows, "pipelined": pipelined}))
 
 
 if __name__ == "__main__":

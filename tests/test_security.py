@@ -3,6 +3,7 @@ token required before any other command, and idle clients' handles freed (issue 
 
 from __future__ import annotations
 
+import contextlib
 import socket
 import subprocess
 import time
@@ -152,4 +153,418 @@ def test_idle_clients_lose_their_handles(
     gone = idle.call({"cmd": "reset", "handle": made["handle"]})
     assert gone["error"]["code"] == "unknown_handle"
     idle.close()
+    other.close()
+
+
+# ------------------------------------------------------------------------------------------------
+# Hostile and careless peers (docs/security.md, "What one peer can cost"). Each test is bounded
+# in time and fails on a server built on the pure-Rust zeromq 0.7.0 crate (commit 49fe50e).
+
+
+def rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    raise AssertionError("no VmRSS")
+
+
+def alive_and_answering(proc: subprocess.Popen[bytes], endpoint: str) -> None:
+    assert proc.poll() is None, f"the server exited {proc.returncode}"
+    peer = Peer(endpoint)
+    try:
+        assert peer.call({"cmd": "hello"}, timeout_ms=3000)["ok"]
+    finally:
+        peer.close()
+
+
+def zmtp_greeting() -> bytes:
+    """A ZMTP 3.0 greeting for the NULL mechanism, as a client sends it."""
+    return b"\xff" + b"\x00" * 8 + b"\x7f" + b"\x03\x00" + b"NULL".ljust(20, b"\x00") + b"\x00" * 32
+
+
+def zmtp_ready(socket_type: bytes = b"DEALER") -> bytes:
+    body = b"\x05READY" + b"\x0bSocket-Type" + len(socket_type).to_bytes(4, "big") + socket_type
+    return b"\x04" + bytes([len(body)]) + body
+
+
+def raw_connect(endpoint: str) -> socket.socket:
+    host, port = endpoint.removeprefix("tcp://").rsplit(":", 1)
+    s = socket.create_connection((host, int(port)), timeout=5)
+    return s
+
+
+def closed_by_peer(s: socket.socket, within: float) -> bool:
+    """Whether the server closes the connection within `within` seconds (reading what it sends)."""
+    s.settimeout(0.2)
+    deadline = time.monotonic() + within
+    while time.monotonic() < deadline:
+        try:
+            if s.recv(65536) == b"":
+                return True
+        except TimeoutError:
+            continue
+        except OSError:
+            return True
+    return False
+
+
+@pytest.mark.parametrize("when", ["before-handshake", "after-handshake"])
+def test_a_huge_frame_header_is_refused_before_allocation(
+    junction_bin: Path, stop: list[subprocess.Popen[bytes]], when: str
+) -> None:
+    """A long-frame header announcing 1 TiB (a 73-byte attack before the handshake, or the same
+    after a valid handshake): the server allocates nothing for it, closes that connection and
+    keeps serving."""
+    proc, endpoint = start(junction_bin)
+    stop.append(proc)
+    before = rss_mb(proc.pid)
+    s = raw_connect(endpoint)
+    s.sendall(zmtp_greeting())
+    if when == "after-handshake":
+        s.sendall(zmtp_ready())
+    s.sendall(b"\x02" + (1 << 40).to_bytes(8, "big"))  # long data frame of 1 TiB
+    assert closed_by_peer(s, within=3), "the connection is closed"
+    s.close()
+    alive_and_answering(proc, endpoint)
+    assert rss_mb(proc.pid) < before + 50
+
+
+def test_a_peer_that_never_reads_costs_bounded_memory(
+    junction_bin: Path, stop: list[subprocess.Popen[bytes]]
+) -> None:
+    """A peer floods the largest replies the server allows (2048 x 2048 renders, 12.6 MB each)
+    and never reads: the server's RSS stays within its steady state plus the per-peer queue
+    (16 replies), another client keeps its latency, and one warning is logged for the peer."""
+    proc, endpoint = start(junction_bin, "--threads", "1")
+    stop.append(proc)
+    ctx = zmq.Context.instance()
+    deaf = ctx.socket(zmq.DEALER)
+    deaf.setsockopt(zmq.LINGER, 0)
+    deaf.setsockopt(zmq.RCVHWM, 1)
+    deaf.setsockopt(zmq.RCVBUF, 4096)
+    deaf.connect(endpoint)
+    deaf.send(msgpack.packb({"cmd": "make", "scenario": "t-junction-left"}))
+    assert deaf.poll(5000)
+    handle = msgpack.unpackb(deaf.recv())["handle"]
+    good = Peer(endpoint)
+    steady = rss_mb(proc.pid)
+    render = msgpack.packb({"cmd": "render", "handle": handle, "width": 2048, "height": 2048})
+    t_end = time.monotonic() + 12
+    worst_latency = 0.0
+    peak = steady
+    while time.monotonic() < t_end:
+        for _ in range(4):
+            with contextlib.suppress(zmq.Again):
+                deaf.send(render, zmq.NOBLOCK)
+        t0 = time.monotonic()
+        assert good.call({"cmd": "hello"}, timeout_ms=5000)["ok"]
+        worst_latency = max(worst_latency, time.monotonic() - t0)
+        peak = max(peak, rss_mb(proc.pid))
+        time.sleep(0.05)
+    deaf.close(0)
+    good.close()
+    reply_mb = 2048 * 2048 * 3 / 1e6
+    assert peak < steady + 18 * reply_mb + 64, f"RSS {steady:.0f} -> {peak:.0f} MB"
+    # One render at a time is queued ahead of the good client's request at most.
+    assert worst_latency < 2.0, f"a working client waited {worst_latency:.2f} s"
+    proc.terminate()
+    _, err = proc.communicate(timeout=10)
+    assert err.decode().count("not reading its replies") == 1, err.decode()[-2000:]
+
+
+def test_handles_of_peers_that_vanish_while_the_server_is_busy_are_freed(
+    junction_bin: Path, stop: list[subprocess.Popen[bytes]]
+) -> None:
+    """2,000 clients each hold an env and vanish at once while the server runs a long reset:
+    every env is freed (none is left to an event queue that overflowed)."""
+    n = 2000
+    proc, endpoint = start(junction_bin, "--max-envs", str(n + 64), "--threads", "1")
+    stop.append(proc)
+    ctx = zmq.Context()
+    ctx.setsockopt(zmq.LINGER, 0)
+    ctx.set(zmq.MAX_SOCKETS, n + 100)
+    try:
+        busy = ctx.socket(zmq.DEALER)
+        busy.connect(endpoint)
+        heavy = {"cmd": "make", "scenario": "t-junction-left", "num_envs": 64}
+        heavy["overrides"] = {"time.warmup": 1500.0}
+        busy.send(msgpack.packb(heavy))
+        assert busy.poll(5000)
+        made = msgpack.unpackb(busy.recv())
+        assert made["ok"], made
+        peers = []
+        for _ in range(n):
+            p = ctx.socket(zmq.DEALER)
+            p.connect(endpoint)
+            p.send(msgpack.packb({"cmd": "make", "scenario": "t-junction-left"}))
+            peers.append(p)
+        for p in peers:
+            assert p.poll(10_000), "make answered"
+            assert msgpack.unpackb(p.recv())["ok"]
+        busy.send(msgpack.packb({"cmd": "reset", "handle": made["handle"]}))
+        time.sleep(0.1)  # the reset is running
+        for p in peers:
+            p.close(0)
+        assert busy.poll(30_000), "the reset is answered"
+        busy.recv()
+        probe = ctx.socket(zmq.DEALER)
+        probe.connect(endpoint)
+        deadline = time.monotonic() + 10
+        while True:
+            probe.send(msgpack.packb({"cmd": "make", "scenario": "t-junction-left", "num_envs": n}))
+            assert probe.poll(5000)
+            reply = msgpack.unpackb(probe.recv())
+            if reply["ok"]:
+                break
+            assert reply["error"]["code"] == "limit_exceeded", reply
+            assert time.monotonic() < deadline, f"envs of vanished peers still held: {reply}"
+            time.sleep(0.25)
+    finally:
+        ctx.destroy(linger=0)
+
+
+def test_a_costly_request_is_refused_before_any_work(
+    junction_bin: Path, stop: list[subprocess.Popen[bytes]]
+) -> None:
+    """64 envs warming up for an hour of traffic at dt 0.01 (a minute of CPU at the time this
+    was found) and a 4096 x 4096 render are refused with limit_exceeded at once."""
+    proc, endpoint = start(junction_bin)
+    stop.append(proc)
+    peer = Peer(endpoint)
+    costly = {
+        "cmd": "make",
+        "id": 4,
+        "scenario": "t-junction-left",
+        "num_envs": 64,
+        "overrides": {"time.warmup": 3600.0, "time.dt": 0.01},
+    }
+    t0 = time.monotonic()
+    r = peer.call(costly, timeout_ms=3000)
+    assert r["ok"] is False and r["error"]["code"] == "limit_exceeded", r
+    assert r["id"] == 4 and "max_request_cost" in r["error"]["message"]
+    assert time.monotonic() - t0 < 1
+    # The same through reset options on a cheap handle.
+    made = peer.call({"cmd": "make", "scenario": "t-junction-left", "num_envs": 64})
+    assert made["ok"]
+    opts = {"time.warmup": 3600.0, "time.dt": 0.01}
+    r = peer.call({"cmd": "reset", "handle": made["handle"], "options": opts}, timeout_ms=3000)
+    assert r["error"]["code"] == "limit_exceeded", r
+    r = peer.call({"cmd": "render", "handle": made["handle"], "width": 4096, "height": 4096})
+    assert r["error"]["code"] == "limit_exceeded", r
+    peer.close()
+
+
+def test_sigterm_stops_the_server_within_a_second_during_a_long_request(
+    junction_bin: Path,
+) -> None:
+    proc, endpoint = start(junction_bin, "--threads", "1")
+    try:
+        peer = Peer(endpoint)
+        slow = {"cmd": "make", "scenario": "t-junction-left", "num_envs": 64}
+        slow["overrides"] = {"time.warmup": 3000.0}
+        made = peer.call(slow)
+        assert made["ok"], made
+        peer.sock.send(msgpack.packb({"cmd": "reset", "handle": made["handle"]}))
+        time.sleep(0.3)  # the reset (seconds of warm-up) is running
+        t0 = time.monotonic()
+        proc.terminate()
+        proc.wait(timeout=5)
+        assert time.monotonic() - t0 < 1.0, f"stopped after {time.monotonic() - t0:.2f} s"
+        peer.close()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def test_decoding_is_bounded_by_the_message(
+    junction_bin: Path, stop: list[subprocess.Popen[bytes]]
+) -> None:
+    """A 60 MB request under the 64 MiB limit (an overrides array of small integers) and a step
+    whose actions are a 4-million-entry list are refused quickly, without the server's memory
+    growing by more than a fraction of their size."""
+    proc, endpoint = start(junction_bin)
+    stop.append(proc)
+    peer = Peer(endpoint)
+    made = peer.call({"cmd": "make", "scenario": "t-junction-left"})
+    base = rss_mb(proc.pid)
+    big = msgpack.packb(
+        {"cmd": "make", "scenario": "t-junction-left", "overrides": {"x": [1] * 60_000_000}}
+    )
+    assert 59e6 < len(big) < 64 << 20
+    peer.sock.send(big)
+    assert peer.sock.poll(5000), "answered within 5 s"
+    r = msgpack.unpackb(peer.sock.recv())
+    assert r["ok"] is False and r["error"]["code"] == "limit_exceeded", r
+    peer.sock.send(
+        msgpack.packb({"cmd": "step", "handle": made["handle"], "actions": [0] * 4_000_000})
+    )
+    assert peer.sock.poll(5000)
+    r = msgpack.unpackb(peer.sock.recv())
+    assert r["error"]["code"] == "limit_exceeded", r
+    # libzmq keeps the received message until it is answered: at most its size, no more.
+    assert rss_mb(proc.pid) < base + 2 * 64 + 32, f"{base:.0f} -> {rss_mb(proc.pid):.0f} MB"
+    peer.close()
+
+
+def test_a_live_ipc_socket_is_never_taken_over(
+    junction_bin: Path, tmp_path: Path, stop: list[subprocess.Popen[bytes]]
+) -> None:
+    path = tmp_path / "j.sock"
+    endpoint = f"ipc://{path}"
+    first = subprocess.Popen(
+        [str(junction_bin), "serve", "--endpoint", endpoint, "--log-level", "warn"],
+        stderr=subprocess.PIPE,
+    )
+    stop.append(first)
+    peer = Peer(endpoint)
+    assert peer.call({"cmd": "hello"}, timeout_ms=10_000)["ok"]
+    second = subprocess.run(
+        [str(junction_bin), "serve", "--endpoint", endpoint, "--log-level", "warn"],
+        capture_output=True,
+        timeout=10,
+    )
+    assert second.returncode != 0
+    assert "another process is listening" in second.stderr.decode(), second.stderr.decode()
+    # The first server is untouched and still reachable, by a new client too.
+    assert path.is_socket()
+    assert peer.call({"cmd": "hello"})["ok"]
+    peer.close()
+    alive_and_answering(first, endpoint)
+
+
+def test_authorisation_belongs_to_the_connection(
+    junction_bin: Path, stop: list[subprocess.Popen[bytes]]
+) -> None:
+    """A tokenless connection that claims the routing id of an authorised client gets nothing
+    done, while that client is connected and after it left."""
+    proc, endpoint = start(junction_bin, "--token", "s3cret")
+    stop.append(proc)
+    ctx = zmq.Context.instance()
+
+    def peer(identity: bytes) -> zmq.Socket[bytes]:
+        s = ctx.socket(zmq.DEALER)
+        s.setsockopt(zmq.LINGER, 0)
+        s.setsockopt(zmq.ROUTING_ID, identity)
+        s.connect(endpoint)
+        return s
+
+    def call(s: zmq.Socket[bytes], msg: dict[str, Any], timeout_ms: int = 1500) -> Any:
+        s.send(msgpack.packb(msg))
+        return msgpack.unpackb(s.recv()) if s.poll(timeout_ms) else None
+
+    victim = peer(b"victim-id")
+    assert call(victim, {"cmd": "hello", "token": "s3cret"}, 5000)["ok"]
+    assert call(victim, {"cmd": "make", "scenario": "t-junction-left"})["ok"]
+    mallory = peer(b"victim-id")
+    time.sleep(0.2)
+    r = call(mallory, {"cmd": "make", "scenario": "t-junction-left"})
+    assert r is None or r["error"]["code"] == "unauthorized", r
+    mallory.close(0)
+    victim.close(0)
+    time.sleep(0.2)
+    mallory = peer(b"victim-id")
+    r = call(mallory, {"cmd": "make", "scenario": "t-junction-left"}, 5000)
+    assert r is not None and r["error"]["code"] == "unauthorized", r
+    mallory.close(0)
+
+
+def test_curve_encrypts_and_admits_only_listed_keys(junction_bin: Path, tmp_path: Path) -> None:
+    """End to end: `junction keygen`, `serve --curve-secret --curve-authorized`, the Python
+    client with `curve=`; an unlisted key and a plain connection get nothing."""
+    from junction_gym import RequestTimeout
+    from junction_gym.client import Client
+
+    for name in ("server", "alice", "mallory"):
+        subprocess.run([str(junction_bin), "keygen", str(tmp_path / name)], check=True, timeout=10)
+    assert (tmp_path / "alice.key_secret").stat().st_mode & 0o077 == 0, "secret files are private"
+    authorized = tmp_path / "authorized"
+    authorized.mkdir()
+    (authorized / "alice.key").write_bytes((tmp_path / "alice.key").read_bytes())
+    endpoint = f"tcp://127.0.0.1:{free_port()}"
+    proc = subprocess.Popen(
+        [
+            str(junction_bin),
+            "serve",
+            "--endpoint",
+            endpoint,
+            "--log-level",
+            "warn",
+            "--curve-secret",
+            str(tmp_path / "server.key_secret"),
+            "--curve-authorized",
+            str(authorized),
+        ],
+        stderr=subprocess.PIPE,
+    )
+    server_key = tmp_path / "server.key"
+    try:
+        alice = Client(endpoint, timeout=10, curve=(server_key, tmp_path / "alice.key_secret"))
+        assert alice.info is not None
+        assert alice.request("hello", {})["auth"] == "curve"
+        made = alice.make("t-junction-left", num_envs=2)
+        alice.reset(made.handle, seed=3)
+        alice.close()
+        with pytest.raises(RequestTimeout):
+            Client(endpoint, timeout=1.5, curve=(server_key, tmp_path / "mallory.key_secret"))
+        plain = Peer(endpoint)
+        plain.sock.send(msgpack.packb({"cmd": "hello"}))
+        assert not plain.sock.poll(1500), "a connection without CURVE gets no reply"
+        plain.close()
+        # The server's ZMTP greeting names the CURVE mechanism.
+        s = raw_connect(endpoint)
+        s.sendall(zmtp_greeting()[:11])  # signature and major version: the server sends the rest
+        greeting = b""
+        while len(greeting) < 64:
+            chunk = s.recv(64 - len(greeting))
+            assert chunk, "the server closed the connection before its greeting"
+            greeting += chunk
+        s.close()
+        assert greeting[12:32].rstrip(b"\x00") == b"CURVE"
+    finally:
+        proc.terminate()
+        _, err = proc.communicate(timeout=10)
+    assert "not authorised" in err.decode(), err.decode()[-2000:]
+
+
+def test_keygen_refuses_to_overwrite(junction_bin: Path, tmp_path: Path) -> None:
+    key = tmp_path / "k"
+    subprocess.run([str(junction_bin), "keygen", str(key)], check=True, timeout=10)
+    again = subprocess.run([str(junction_bin), "keygen", str(key)], capture_output=True, timeout=10)
+    assert again.returncode != 0 and b"must not exist" in again.stderr
+
+
+def test_other_clients_are_answered_while_a_large_request_runs(
+    junction_bin: Path, stop: list[subprocess.Popen[bytes]]
+) -> None:
+    """A valid reset of seconds of warm-up runs off the serving loop: another client's requests
+    are answered meanwhile, and the first client's next request still comes back after its
+    reset's reply."""
+    proc, endpoint = start(junction_bin, "--threads", "1")
+    stop.append(proc)
+    big, other = Peer(endpoint), Peer(endpoint)
+    slow = {"cmd": "make", "scenario": "t-junction-left", "num_envs": 64}
+    slow["overrides"] = {"time.warmup": 1500.0}
+    made = big.call(slow)
+    assert made["ok"], made
+    small = other.call({"cmd": "make", "scenario": "t-junction-left"})
+    assert other.call({"cmd": "reset", "handle": small["handle"]})["ok"]
+    t0 = time.monotonic()
+    big.sock.send(msgpack.packb({"cmd": "reset", "id": 1, "handle": made["handle"]}))
+    big.sock.send(msgpack.packb({"cmd": "hello", "id": 2}))
+    answered = 0
+    while not big.sock.poll(0):
+        t = time.monotonic()
+        r = other.call({"cmd": "step", "handle": small["handle"], "actions": [0]}, timeout_ms=3000)
+        assert r["ok"] or r["error"]["code"] == "episode_over", r
+        assert time.monotonic() - t < 0.5, f"a step waited {time.monotonic() - t:.2f} s"
+        answered += 1
+        assert time.monotonic() - t0 < 60
+    took = time.monotonic() - t0
+    first = msgpack.unpackb(big.sock.recv())
+    assert first["id"] == 1 and first["ok"], "the reset's reply comes first"
+    assert big.sock.poll(5000)
+    assert msgpack.unpackb(big.sock.recv())["id"] == 2
+    assert took > 0.3 and answered >= 3, f"the reset took {took:.2f} s; {answered} steps meanwhile"
+    big.close()
     other.close()

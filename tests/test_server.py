@@ -387,7 +387,7 @@ def client(server: str, connect: Callable[..., Client]) -> Client:
 
 def test_hello_reports_protocol_and_limits(client: Client) -> None:
     r = client.ok({"cmd": "hello", "v": 1, "id": 7, "client": "pytest", "token": None})
-    assert set(r) == {"ok", "id", "protocol", "server", "limits", "threads"}
+    assert set(r) == {"ok", "id", "protocol", "server", "limits", "threads", "idle_timeout", "auth"}
     assert r["id"] == 7 and r["protocol"] == 1 and r["threads"] == 2
     assert r["server"].startswith("junction ")
     assert r["limits"] == {
@@ -395,7 +395,12 @@ def test_hello_reports_protocol_and_limits(client: Client) -> None:
         "max_envs_per_handle": 4096,
         "max_envs_total": 100_000,
         "max_handles_per_client": 256,
+        "max_envs_per_client": 16_384,
+        "max_request_cost": 16_000_000,
+        "max_render_pixels": 2048 * 2048,
+        "peer_queue": 16,
     }
+    assert r["idle_timeout"] == 3600.0 and r["auth"] == "none"
     # v and id are optional.
     assert client.ok({"cmd": "hello"})["id"] is None
 
@@ -408,6 +413,10 @@ def test_hello_reports_configured_limits(limited: str, connect: Callable[..., Cl
         "max_envs_per_handle": 4,
         "max_envs_total": 6,
         "max_handles_per_client": 2,
+        "max_envs_per_client": 16_384,
+        "max_request_cost": 16_000_000,
+        "max_render_pixels": 2048 * 2048,
+        "peer_queue": 16,
     }
 
 
@@ -886,16 +895,68 @@ def test_message_too_large(limited: str, connect: Callable[..., Client]) -> None
         return data
 
     assert c.raw(hello_of(1000))["ok"] is True, "a request of exactly the limit is served"
-    msg = expect_error(c.raw(hello_of(1001)), "message_too_large", None)
-    assert "1000" in msg
-    expect_error(c.raw(b"\xc1" * 5000), "message_too_large", None)
-    assert c.ok({"cmd": "hello"})["ok"]
+    # One byte more: libzmq's decoder refuses the frame from its header, before allocating it,
+    # and closes the connection; nothing is answered (§9). The DEALER reconnects by itself.
+    for oversized in (hello_of(1001), b"\xc1" * 5000):
+        c.sock.send(oversized)
+        assert not c.sock.poll(1000), "a frame over the limit is not answered"
+        assert c.ok({"cmd": "hello"})["ok"], "the server still answers, on a new connection"
 
 
 @pytest.mark.parametrize("cmd", ["frob", "draw", "", "HELLO", "RENDER"])
 def test_unknown_command(client: Client, cmd: str) -> None:
     msg = expect_error(client.request({"cmd": cmd, "id": 9}), "unknown_command", 9)
     assert "render" in msg, "the message lists the commands"
+
+
+def test_error_messages_are_bounded(client: Client) -> None:
+    """§8: a 50 MB command name (or field name) is not echoed back: the reply stays small."""
+    big = "x" * 50_000_000
+    client.sock.send(pack({"cmd": big, "id": 3}))
+    assert client.sock.poll(20_000)
+    raw = client.sock.recv()
+    assert len(raw) < 1024, f"a {len(raw)}-byte error reply"
+    expect_error(unpack(raw), "unknown_command", 3)
+    raw = client.sock.send(pack({"cmd": "hello", "id": 4, big[:1_000_000]: 1}))
+    assert client.sock.poll(20_000)
+    raw = client.sock.recv()
+    assert len(raw) < 1024, f"a {len(raw)}-byte error reply"
+    expect_error(unpack(raw), "malformed", 4)
+
+
+@pytest.mark.parametrize(
+    "payload",
+    [
+        b"\x81\xc4\x03cmd\xa5hello",  # {bin "cmd": "hello"}
+        b"\x81\xa3cmd\xc4\x05hello",  # {"cmd": bin "hello"}
+        b"\x82\xa3cmd\xa5hello\xc4\x02id\x01",  # a bin key beside a str cmd
+    ],
+    ids=["bin-key", "bin-cmd", "bin-other-key"],
+)
+def test_keys_and_cmd_must_be_str(client: Client, payload: bytes) -> None:
+    """§2.1: map keys and `cmd` are MessagePack str; bin is malformed, even holding UTF-8."""
+    expect_error(client.raw(payload), "malformed", None)
+
+
+def test_reset_with_empty_envs_resets_nothing(client: Client) -> None:
+    """§3.5: `envs: []` resets no env; the reply repeats the current state with no infos."""
+    handle, _ = client.make(num_envs=2, seed=5)
+    first = client.reset(handle)
+    again = Batch.of(client.ok({"cmd": "reset", "handle": handle, "envs": []}))
+    assert again.raw["infos"] == []
+    assert again.obs.tobytes() == first.obs.tobytes()
+
+
+def test_two_egos_on_one_approach_are_a_bad_scenario(client: Client) -> None:
+    """Egos that start on the same approach would start on top of each other."""
+    ego = "length = 5.0\nwidth = 1.8\nstop_gap = 3.0\ntarget_speed = 8.0\ngo_accels = [0.5]\n"
+    toml = 'extends = "t-junction-left"\nname = "x"\n'
+    toml += f'[[ego]]\nname = "a"\nroute = "south-left"\n{ego}'
+    toml += f'[[ego]]\nname = "b"\nroute = "south-left"\n{ego}'
+    ok = toml.replace('name = "b"\nroute = "south-left"', 'name = "b"\nroute = "east-left"')
+    assert client.ok({"cmd": "make", "toml": ok})["spec"]["agents"] == ["a", "b"]
+    msg = expect_error(client.request({"cmd": "make", "toml": toml}), "bad_scenario")
+    assert "south stem" in msg
 
 
 def test_render_returns_an_rgb_frame(client: Client) -> None:
@@ -968,11 +1029,6 @@ def test_handles_are_isolated_between_clients(server: str, connect: Callable[...
         assert b.content() == ref.content()
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known limitation: ownership is by ZeroMQ routing id, and the zeromq crate lets a "
-    "second connection take over an id in use (libzmq refuses it); see docs/protocol.md",
-)
 def test_same_routing_id_does_not_share_handles(
     server: str, connect: Callable[..., Client]
 ) -> None:
@@ -1267,16 +1323,16 @@ def test_many_clients_at_once(server: str, connect: Callable[..., Client]) -> No
     assert seen == 16 * 200
 
 
-def test_a_peer_that_never_reads_delays_the_others_once(
+def test_a_peer_that_never_reads_delays_nobody(
     start_server: Callable[..., Server],
     ctx: zmq.Context[zmq.Socket[bytes]],
     connect: Callable[..., Client],
 ) -> None:
-    """§1.5: a peer that floods requests and never reads fills its send queue (the zeromq
-    crate's 100,000 messages); the server waits --send-timeout once, frees its handles, then
-    drops its replies at once, so a working client's steps keep coming back. Once the peer
-    reads again it is answered again."""
-    srv = start_server("--threads", "1", "--send-timeout", "0.2")
+    """§1.5: a peer that floods requests and never reads fills its queue (--peer-queue
+    messages); its further replies are dropped at once, its handles are freed and one warning
+    is logged, while a working client's steps keep coming back. Once the peer reads again it is
+    answered again."""
+    srv = start_server("--threads", "1")
     good = connect(srv.endpoint)
     good.sock.setsockopt(zmq.RCVTIMEO, 3000)
     handle, _ = good.make(num_envs=1, seed=3)
@@ -1291,16 +1347,17 @@ def test_a_peer_that_never_reads_delays_the_others_once(
     try:
         deaf.send(pack({"cmd": "make", "v": 1, "scenario": "t-junction-left"}))
         deaf_handle = unpack(deaf.recv())["handle"]
-        for _ in range(200_000):
+        for _ in range(20_000):
             deaf.send(b"\xc1")  # malformed: each gets a small error reply it never reads
         for _ in range(30):
+            t0 = time.monotonic()
             b = Batch.of(good.request(step_msg(handle, [0])))
+            assert time.monotonic() - t0 < 1.0, "a working client waited on the deaf one"
             assert b.obs.shape == (1, 1, 160)
             if b.terminated.any() or b.truncated.any():
                 good.reset(handle)
-            for _ in range(40):
+            for _ in range(400):
                 deaf.send(b"\xc1")
-        # One wait of --send-timeout in all, not one per request the peer sent after it.
         assert srv.output().count("not reading its replies") == 1, srv.output()[-2000:]
         # The peer reads its backlog, then is answered again; its handle was freed.
         with contextlib.suppress(zmq.Again):
@@ -1417,32 +1474,25 @@ def same_shape(got: Any, want: Any, where: str = "") -> list[str]:
     return [] if got == want else [f"{where}: {got} != {want}"]
 
 
-def test_spec_example_exchange_matches_the_live_server(client: Client) -> None:
+def test_spec_example_exchange_is_replayed_byte_for_byte(
+    start_server: Callable[..., Server], connect: Callable[..., Client]
+) -> None:
+    """§11 was written by tests/gen_protocol_examples.py from a server started as this one is
+    (fresh, --threads 2, default limits): its request bytes, sent as they are, get exactly its
+    reply bytes back."""
     examples = spec_examples()
     names = [n for n, _ in examples]
     assert names[:2] == ["hello-request", "hello-reply"] and len(examples) % 2 == 0, names
-    handle_map: dict[int, int] = {}
+    srv = start_server("--threads", "2")
+    c = connect(srv.endpoint)
     for (req_name, req_bytes), (rep_name, rep_bytes) in zip(
         examples[::2], examples[1::2], strict=True
     ):
         assert req_name.removesuffix("-request") == rep_name.removesuffix("-reply")
-        req = unpack(req_bytes)
-        want = unpack(rep_bytes)
-        if "handle" in req:
-            req["handle"] = handle_map[req["handle"]]
-        got = client.request(req)
-        if req["cmd"] == "make" and got["ok"]:
-            handle_map[want["handle"]] = got["handle"]
-            client.handles.add(got["handle"])
-        if req["cmd"] == "close":
-            client.handles.discard(req["handle"])
-        for r in (got, want):
-            r.pop("handle", None)
-            if not r["ok"]:
-                r["error"].pop("message")
-        diffs = same_shape(skeleton(got), skeleton(want), rep_name)
-        assert not diffs, (
-            "the live server's reply differs in structure from docs/protocol.md §11; "
-            "if the change is intended, rerun `.venv/bin/python tests/gen_protocol_examples.py "
-            "--write`:\n  " + "\n  ".join(diffs)
+        c.sock.send(req_bytes)
+        got = c.sock.recv()
+        assert got == rep_bytes, (
+            f"{rep_name}: the live server's reply differs from docs/protocol.md §11 "
+            f"({len(got)} vs {len(rep_bytes)} bytes): {unpack(got)!r:.600}\nif the change is "
+            "intended, rerun `.venv/bin/python tests/gen_protocol_examples.py --write`"
         )

@@ -256,11 +256,6 @@ CHURN_CONNECTIONS = 15_000
 CHURN_GROWTH_LIMIT_KB = 512
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="finding: zeromq 0.7.0's ROUTER keeps every peer identity it ever saw in its "
-    "round-robin queue (~110 B per connection, never freed)",
-)
 def test_connection_churn_leaves_memory_flat(junction_bin: Path) -> None:
     """Clients that connect, say hello and disconnect, one after another, 15,000 times (on a
     server of its own: memory the soak freed would hide the growth)."""

@@ -191,12 +191,41 @@ pub struct RenderRequest {
 // ----------------------------------------------------------------------------------------------
 // Replies.
 
+/// What the server accepts (`hello` reports it; docs/protocol.md §9). Limits a server older
+/// than a field does not report decode as that field's default.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct Limits {
+    /// Largest frame, bytes: a larger one closes its connection before it is read.
     pub max_message_bytes: u64,
     pub max_envs_per_handle: u32,
     pub max_envs_total: u32,
     pub max_handles_per_client: u32,
+    /// Most envs one client (connection) may hold over all its handles.
+    pub max_envs_per_client: u32,
+    /// Most world steps one request may cost: `num_envs ×` an episode start's steps (warm-up,
+    /// the wait for the first go, one trial), checked at `make` and at `reset` with options.
+    pub max_request_cost: u64,
+    /// Largest `render` frame, `width × height` pixels.
+    pub max_render_pixels: u64,
+    /// Messages each peer may have queued each way (requests not yet read, replies not yet
+    /// sent); a reply that does not fit is dropped.
+    pub peer_queue: u32,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Self {
+            max_message_bytes: 64 << 20,
+            max_envs_per_handle: 4096,
+            max_envs_total: 100_000,
+            max_handles_per_client: 256,
+            max_envs_per_client: 16_384,
+            max_request_cost: 16_000_000,
+            max_render_pixels: 2048 * 2048,
+            peer_queue: 16,
+        }
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -207,6 +236,12 @@ pub struct HelloReply {
     pub server: String,
     pub limits: Limits,
     pub threads: u32,
+    /// Seconds of silence after which a client's handles are freed (`None`: never).
+    #[serde(default)]
+    pub idle_timeout: Option<f64>,
+    /// How clients are admitted: "none", "token", "curve" or "curve+token".
+    #[serde(default)]
+    pub auth: String,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -361,7 +396,8 @@ pub struct ErrorReply {
 pub enum ErrorCode {
     /// Not MessagePack, not a map, a missing or mistyped field, or an unknown field.
     Malformed,
-    /// The frame is larger than `limits.max_message_bytes`.
+    /// The request is larger than `limits.max_message_bytes`. A frame that large never reaches
+    /// the server (its connection is closed); kept for a payload spread over several frames.
     MessageTooLarge,
     UnknownCommand,
     /// `v` names a protocol this server does not speak.
@@ -378,7 +414,8 @@ pub enum ErrorCode {
     BadAction,
     /// `step` on an env whose episode is over (before the first reset, or autoreset disabled).
     EpisodeOver,
-    /// A configured limit (envs per handle, envs in total, handles per client) would be exceeded.
+    /// A configured limit would be exceeded (envs per handle, per client or in total, handles
+    /// per client, a request's cost, a render's size, a request's item count); nothing was done.
     LimitExceeded,
     /// The server requires a token and this client has not given the right one in `hello`.
     Unauthorized,
@@ -386,10 +423,37 @@ pub enum ErrorCode {
     Internal,
 }
 
+/// Longest error message, bytes: a message quoting the request (a field name, a command)
+/// is cut here, so an error reply is never large.
+pub const MAX_ERROR_MESSAGE: usize = 512;
+
 impl ErrorReply {
+    /// An error reply; the message is cut to [`MAX_ERROR_MESSAGE`] bytes (at a character
+    /// boundary, ending in "…").
     pub fn new(id: Option<u64>, code: ErrorCode, message: impl Into<String>) -> Self {
-        Self { ok: false, id, error: ErrorBody { code, message: message.into() } }
+        let mut message = message.into();
+        if message.len() > MAX_ERROR_MESSAGE {
+            let mut cut = MAX_ERROR_MESSAGE - '…'.len_utf8();
+            while !message.is_char_boundary(cut) {
+                cut -= 1;
+            }
+            message.truncate(cut);
+            message.push('…');
+        }
+        Self { ok: false, id, error: ErrorBody { code, message } }
     }
+}
+
+/// Seed of episode `k` of a sequence started from `seed` (docs/protocol.md §6): independent of
+/// batch size, thread count and of every other env.
+pub fn episode_seed(seed: u64, k: u64) -> u64 {
+    if k == 0 {
+        return seed;
+    }
+    let mut z = seed ^ k.wrapping_mul(0x9e37_79b9_7f4a_7c15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
 }
 
 /// Encodes a message as a MessagePack map with named fields.
@@ -448,6 +512,24 @@ mod tests {
             envs: u32,
         }
         assert!(decode::<RenderRequest>(&encode(&Typo { cmd: "render", handle: 2, envs: 1 })).is_err());
+    }
+
+    /// The test vectors of docs/protocol.md §6.
+    #[test]
+    fn episode_seed_matches_the_spec_vectors() {
+        assert_eq!(episode_seed(42, 0), 42);
+        assert_eq!(episode_seed(42, 1), 13679457532755275413);
+        assert_eq!(episode_seed(42, 2), 15664533255536094640);
+        assert_eq!(episode_seed(3, 1), 10451216379200822465);
+        assert_eq!(episode_seed(0, 1), 16294208416658607535);
+    }
+
+    #[test]
+    fn error_messages_are_bounded() {
+        let e = ErrorReply::new(Some(1), ErrorCode::UnknownCommand, "é".repeat(10_000));
+        assert!(e.error.message.len() <= MAX_ERROR_MESSAGE, "{}", e.error.message.len());
+        assert!(e.error.message.ends_with('…'));
+        assert_eq!(ErrorReply::new(None, ErrorCode::Malformed, "short").error.message, "short");
     }
 
     #[test]

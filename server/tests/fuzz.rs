@@ -178,6 +178,7 @@ fn config() -> Config {
             max_envs_per_handle: 64,
             max_envs_total: 512,
             max_handles_per_client: 16,
+            ..Limits::default()
         },
         threads: 1,
     }
@@ -947,8 +948,9 @@ fn huge_requests_are_refused() {
     }
     let many_keys = Mp::Map((0..100_000).map(|i| (Mp::Str(format!("k{i}")), Mp::Int(i))).collect());
     let cases: Vec<(Mp, Vec<Option<ErrorCode>>)> = vec![
-        (step(Mp::Arr(vec![Mp::UInt(0); MILLION])), vec![Some(BadAction)]),
-        (step(Mp::Arr(vec![Mp::Int(i64::MIN); MILLION])), vec![Some(BadAction)]),
+        // More MessagePack values than a request may hold (docs/protocol.md §2.1).
+        (step(Mp::Arr(vec![Mp::UInt(0); MILLION])), vec![Some(LimitExceeded)]),
+        (step(Mp::Arr(vec![Mp::Int(i64::MIN); MILLION])), vec![Some(LimitExceeded)]),
         (step(Mp::Bin(vec![0; 4 * MILLION])), vec![Some(BadAction)]),
         (step(Mp::Bin(vec![0; 4 * MILLION + 1])), vec![Some(BadAction)]),
         (
@@ -956,11 +958,11 @@ fn huge_requests_are_refused() {
                 "reset",
                 vec![("handle", Mp::Handle), ("seeds", Mp::Arr(vec![Mp::UInt(u64::MAX); MILLION]))],
             ),
-            vec![Some(Malformed)],
+            vec![Some(LimitExceeded)],
         ),
         (
             request("reset", vec![("handle", Mp::Handle), ("envs", Mp::Arr(vec![Mp::UInt(5); MILLION]))]),
-            vec![Some(Malformed)],
+            vec![Some(LimitExceeded)],
         ),
         (
             request(
@@ -971,15 +973,17 @@ fn huge_requests_are_refused() {
                     ("seeds", Mp::Arr(vec![Mp::UInt(1); MILLION])),
                 ],
             ),
-            vec![Some(Malformed)],
+            vec![Some(LimitExceeded)],
         ),
         (
             request("make", vec![("scenario", Mp::s("t-junction-left")), ("overrides", many_keys)]),
-            vec![Some(BadOverride)],
+            vec![Some(LimitExceeded)],
         ),
         (request("make", vec![("scenario", Mp::Str("y".repeat(MILLION)))]), vec![Some(UnknownScenario)]),
-        (request("make", vec![("toml", Mp::Str("#".repeat(MILLION)))]), vec![Some(BadScenario)]),
-        (request("make", vec![("toml", Mp::Str("[a".repeat(MILLION / 2)))]), vec![Some(BadScenario)]),
+        // Longer than an inline scenario may be (256 KiB).
+        (request("make", vec![("toml", Mp::Str("#".repeat(MILLION)))]), vec![Some(LimitExceeded)]),
+        (request("make", vec![("toml", Mp::Str("[a".repeat(MILLION / 2)))]), vec![Some(LimitExceeded)]),
+        (request("make", vec![("toml", Mp::Str("[a".repeat(100_000)))]), vec![Some(BadScenario)]),
         (
             request(
                 "make",

@@ -296,6 +296,7 @@ fn state() -> State {
         max_envs_per_handle: 8,
         max_envs_total: 16,
         max_handles_per_client: 4,
+        ..Limits::default()
     };
     State::new(Config { limits, threads: 1 }).unwrap()
 }

@@ -15,7 +15,10 @@ pub enum Error {
     Timeout { after: Duration },
     /// The socket failed (no peer to send to, connection lost, bad endpoint).
     #[error("transport: {0}")]
-    Transport(#[source] zeromq::ZmqError),
+    Transport(#[source] zmq::Error),
+    /// The connection could not be set up as asked (unreadable key files, no CURVE in libzmq).
+    #[error("connection options: {0}")]
+    Config(String),
     /// A reply that is not what the protocol says (undecodable, wrong frame count, arrays
     /// whose sizes disagree with their shapes).
     #[error("undecodable reply: {0}")]
@@ -29,6 +32,12 @@ impl Error {
             Error::Server { code, .. } => Some(*code),
             _ => None,
         }
+    }
+}
+
+impl From<zmq::Error> for Error {
+    fn from(e: zmq::Error) -> Self {
+        Error::Transport(e)
     }
 }
 

@@ -2,11 +2,11 @@
 //!
 //! The messages are the types of `junction-protocol`, the one definition the server uses too, so
 //! client and server cannot drift. The simulator itself is not a dependency: this crate only
-//! speaks the protocol over a ZeroMQ DEALER socket.
+//! speaks the protocol over a libzmq DEALER socket (the `zmq` crate).
 //!
-//! The `zeromq` crate is async; a trainer wants plain calls, so each [`Client`] owns a private
-//! current-thread tokio runtime and blocks on it. Every request has a deadline (the client's
-//! timeout), so no call hangs when the server is gone.
+//! Calls block. Every request has a deadline (the client's timeout), so no call hangs when the
+//! server is gone. [`ConnectOptions`] adds the server's token and CURVE encryption
+//! (docs/security.md).
 //!
 //! ```no_run
 //! use junction_client::{Client, MakeOptions, ResetOptions};
@@ -44,7 +44,6 @@ pub struct Frame {
     pub rgb: Vec<u8>,
 }
 
-use bytes::Bytes;
 use junction_protocol::{
     decode, encode, Actions, Bare, BatchReply, Close, ErrorReply, Hello, Make, MakeReply, OkReply, Overrides,
     RenderReply, RenderRequest, Reset, ScenariosReply, Step, PROTOCOL_VERSION,
@@ -52,8 +51,65 @@ use junction_protocol::{
 use serde::de::DeserializeOwned;
 use serde_bytes::ByteBuf;
 use std::collections::{HashMap, HashSet};
-use std::time::Duration;
-use zeromq::{DealerSocket, Socket, SocketRecv, SocketSend, ZmqMessage};
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+type Bytes = Vec<u8>;
+
+/// How to reach a server beyond its endpoint (docs/security.md).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ConnectOptions {
+    /// The server's shared secret, sent in every [`Client::hello`].
+    pub token: Option<String>,
+    /// CURVE: encrypt the connection and authenticate with these keys.
+    pub curve: Option<CurveKeys>,
+}
+
+/// A CURVE client's keys, Z85-encoded (40 characters each).
+#[derive(Debug, Clone, PartialEq)]
+pub struct CurveKeys {
+    pub server_public: String,
+    pub public: String,
+    pub secret: String,
+}
+
+impl CurveKeys {
+    /// Reads the server's public certificate (`server.key`) and this client's secret one
+    /// (`client.key_secret`), as `junction keygen` (or pyzmq's `zmq.auth`) writes them.
+    pub fn from_files(server_public: &Path, client_secret: &Path) -> Result<Self> {
+        let read = |p: &Path| -> Result<(Option<String>, Option<String>)> {
+            let text = std::fs::read_to_string(p)
+                .map_err(|e| Error::Config(format!("reading {}: {e}", p.display())))?;
+            let (mut public, mut secret) = (None, None);
+            for line in text.lines().map(str::trim).filter(|l| !l.starts_with('#')) {
+                if let Some((k, v)) = line.split_once('=') {
+                    let v = v.trim().trim_matches('"').to_string();
+                    match k.trim() {
+                        "public-key" => public = Some(v),
+                        "secret-key" => secret = Some(v),
+                        _ => {}
+                    }
+                }
+            }
+            Ok((public, secret))
+        };
+        let missing = |p: &Path, what: &str| Error::Config(format!("{}: no {what} line", p.display()));
+        let server_public = read(server_public)?.0.ok_or_else(|| missing(server_public, "public-key"))?;
+        let (public, secret) = read(client_secret)?;
+        Ok(Self {
+            server_public,
+            public: public.ok_or_else(|| missing(client_secret, "public-key"))?,
+            secret: secret.ok_or_else(|| missing(client_secret, "secret-key"))?,
+        })
+    }
+}
+
+/// Paths of a CURVE client's certificate files (see [`CurveKeys::from_files`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct CurveFiles {
+    pub server_public: PathBuf,
+    pub client_secret: PathBuf,
+}
 
 /// Where a handle's scenario comes from.
 #[derive(Debug, Clone, PartialEq)]
@@ -176,10 +232,11 @@ pub struct PendingStep {
 /// One connection to a server. Not `Sync`: one thread drives it. Requests go one at a time, or
 /// several steps in flight ([`Client::step_async`]; the server answers in order).
 pub struct Client {
-    /// Declared before `rt`, so it is dropped while its runtime still exists.
-    socket: DealerSocket,
-    rt: tokio::runtime::Runtime,
+    /// Declared before `_ctx`, so it is closed before its context ends.
+    socket: zmq::Socket,
+    _ctx: zmq::Context,
     timeout: Duration,
+    token: Option<String>,
     next_id: u64,
     /// Ids of the steps in flight, and replies to them that came while another was awaited.
     pending: HashSet<u64>,
@@ -187,23 +244,39 @@ pub struct Client {
 }
 
 impl Client {
-    /// Connects a DEALER socket to `endpoint` (`tcp://host:port` or `ipc://path`), waiting at
-    /// most `timeout`; `timeout` is then every request's deadline. Connecting does not talk to
-    /// the server: call [`Client::hello`] to check it answers.
+    /// Connects a DEALER socket to `endpoint` (`tcp://host:port` or `ipc://path`); `timeout`
+    /// is every request's deadline. Connecting does not wait for or talk to the server (libzmq
+    /// connects in the background): call [`Client::hello`] to check it answers.
     pub fn connect(endpoint: &str, timeout: Duration) -> Result<Self> {
-        let rt = tokio::runtime::Builder::new_current_thread()
-            .enable_all()
-            .build()
-            .map_err(|e| Error::Transport(zeromq::ZmqError::Network(e)))?;
-        let mut socket = DealerSocket::new();
-        // The crate retries a refused connection forever; the deadline bounds it.
-        let connected = rt.block_on(async { tokio::time::timeout(timeout, socket.connect(endpoint)).await });
-        match connected {
-            Ok(Ok(())) => {}
-            Ok(Err(e)) => return Err(Error::Transport(e)),
-            Err(_) => return Err(Error::Timeout { after: timeout }),
+        Self::connect_with(endpoint, timeout, &ConnectOptions::default())
+    }
+
+    /// [`Client::connect`] with a token and/or CURVE keys (docs/security.md).
+    pub fn connect_with(endpoint: &str, timeout: Duration, opts: &ConnectOptions) -> Result<Self> {
+        let ctx = zmq::Context::new();
+        let socket = ctx.socket(zmq::DEALER)?;
+        // Nothing is left queued for a server that is gone once the client is dropped.
+        socket.set_linger(0)?;
+        if let Some(keys) = &opts.curve {
+            if !zmq::has("curve").unwrap_or(false) {
+                return Err(Error::Config("this build's libzmq has no CURVE support".into()));
+            }
+            socket.set_curve_serverkey(keys.server_public.as_bytes())?;
+            socket.set_curve_publickey(keys.public.as_bytes())?;
+            socket.set_curve_secretkey(keys.secret.as_bytes())?;
         }
-        Ok(Self { socket, rt, timeout, next_id: 1, pending: HashSet::new(), early: HashMap::new() })
+        // libzmq connects in the background (and reconnects); the requests' deadlines bound
+        // the wait for a server that is not there.
+        socket.connect(endpoint)?;
+        Ok(Self {
+            socket,
+            _ctx: ctx,
+            timeout,
+            token: opts.token.clone(),
+            next_id: 1,
+            pending: HashSet::new(),
+            early: HashMap::new(),
+        })
     }
 
     pub fn timeout(&self) -> Duration {
@@ -222,7 +295,7 @@ impl Client {
             cmd: "hello".into(),
             v: Some(PROTOCOL_VERSION),
             id: Some(id),
-            token: None,
+            token: self.token.clone(),
             client: Some(format!("junction-client {}", env!("CARGO_PKG_VERSION"))),
         };
         self.request(&req, id)
@@ -349,7 +422,7 @@ impl Client {
     /// Escape hatch: sends `payload` as one frame and returns the reply's frame. An error
     /// reply becomes [`Error::Server`]. The reply is not matched by id: the next one is taken.
     pub fn raw(&mut self, payload: &[u8]) -> Result<Vec<u8>> {
-        Ok(self.exchange(payload.to_vec(), None)?.to_vec())
+        self.exchange(payload.to_vec(), None)
     }
 
     fn id(&mut self) -> u64 {
@@ -372,11 +445,13 @@ impl Client {
 
     fn send(&mut self, payload: Vec<u8>) -> Result<()> {
         let timeout = self.timeout;
-        let socket = &mut self.socket;
-        self.rt
-            .block_on(async { tokio::time::timeout(timeout, socket.send(ZmqMessage::from(payload))).await })
-            .map_err(|_| Error::Timeout { after: timeout })?
-            .map_err(Error::Transport)
+        let ms = i32::try_from(timeout.as_millis()).unwrap_or(i32::MAX);
+        self.socket.set_sndtimeo(ms)?;
+        match self.socket.send(payload, 0) {
+            Ok(()) => Ok(()),
+            Err(zmq::Error::EAGAIN) => Err(Error::Timeout { after: timeout }),
+            Err(e) => Err(Error::Transport(e)),
+        }
     }
 
     /// The reply carrying `id` (the next reply when `None`). Replies to other steps in flight
@@ -384,28 +459,28 @@ impl Client {
     /// timed out, and are dropped.
     fn receive(&mut self, id: Option<u64>) -> Result<(bool, Bytes)> {
         let timeout = self.timeout;
-        let (socket, pending, early) = (&mut self.socket, &self.pending, &mut self.early);
-        let work = async move {
-            loop {
-                let msg = socket.recv().await.map_err(Error::Transport)?;
-                if msg.len() != 1 {
-                    return Err(Error::Decode(format!("a reply is one frame, got {}", msg.len())));
-                }
-                let Some(frame) = msg.into_vec().pop() else { continue };
-                // Every reply has `ok` and `id`; the rest is decoded once it is known to be ours.
-                let head: OkReply = decode(&frame)?;
-                // An error before the server read the id (malformed, too large) has none.
-                if id.is_none() || head.id.is_none() || head.id == id {
-                    return Ok((head.ok, frame));
-                }
-                if let Some(other) = head.id.filter(|i| pending.contains(i)) {
-                    early.insert(other, (head.ok, frame));
-                }
+        let deadline = Instant::now() + timeout;
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            let ms = i64::try_from(left.as_millis()).unwrap_or(i64::MAX);
+            if left.is_zero() || self.socket.poll(zmq::POLLIN, ms)? == 0 {
+                return Err(Error::Timeout { after: timeout });
             }
-        };
-        self.rt
-            .block_on(async { tokio::time::timeout(timeout, work).await })
-            .map_err(|_| Error::Timeout { after: timeout })?
+            let mut msg = self.socket.recv_multipart(zmq::DONTWAIT)?;
+            if msg.len() != 1 {
+                return Err(Error::Decode(format!("a reply is one frame, got {}", msg.len())));
+            }
+            let Some(frame) = msg.pop() else { continue };
+            // Every reply has `ok` and `id`; the rest is decoded once it is known to be ours.
+            let head: OkReply = decode(&frame)?;
+            // An error before the server read the id (malformed, too large) has none.
+            if id.is_none() || head.id.is_none() || head.id == id {
+                return Ok((head.ok, frame));
+            }
+            if let Some(other) = head.id.filter(|i| self.pending.contains(i)) {
+                self.early.insert(other, (head.ok, frame));
+            }
+        }
     }
 
     /// The frame of an `ok` reply, or the error reply as [`Error::Server`].

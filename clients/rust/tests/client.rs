@@ -344,8 +344,10 @@ fn a_killed_server_gives_an_error_not_a_hang() {
 fn connecting_to_nothing_times_out() {
     let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
     let t = Instant::now();
-    let r = Client::connect(&format!("tcp://127.0.0.1:{port}"), Duration::from_millis(300));
-    assert!(matches!(r, Err(Error::Timeout { .. }) | Err(Error::Transport(_))), "{:?}", r.err());
+    // libzmq connects in the background: the first request is what times out.
+    let mut c = Client::connect(&format!("tcp://127.0.0.1:{port}"), Duration::from_millis(300)).unwrap();
+    let r = c.hello();
+    assert!(matches!(r, Err(Error::Timeout { .. })), "{:?}", r.err());
     assert!(t.elapsed() < Duration::from_secs(3));
     assert!(matches!(Client::connect("bogus://x", Duration::from_millis(300)), Err(Error::Transport(_))));
 }
@@ -395,4 +397,46 @@ fn render_returns_an_rgb_frame_and_checks_its_env() {
     // A top-down road scene is not one flat colour.
     assert!(f.rgb.chunks(3).any(|p| p != &f.rgb[..3]));
     assert_eq!(server_code(c.render(&envs, 2, None)), ErrorCode::Malformed);
+}
+
+/// CURVE end to end: keys from `junction keygen`, a server that accepts one client key; that
+/// client works, a client with another key and a plain client get no reply.
+#[test]
+fn curve_connections_are_encrypted_and_authenticated() {
+    use junction_client::{ConnectOptions, CurveKeys};
+    let bin = junction_client::local::find_binary().expect("junction binary");
+    let dir = std::env::temp_dir().join(format!("junction-curve-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(dir.join("authorized")).unwrap();
+    for name in ["server", "alice", "mallory"] {
+        let ok = std::process::Command::new(&bin).arg("keygen").arg(dir.join(name)).status().unwrap();
+        assert!(ok.success());
+    }
+    std::fs::copy(dir.join("alice.key"), dir.join("authorized/alice.key")).unwrap();
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let endpoint = format!("tcp://127.0.0.1:{port}");
+    let mut srv = std::process::Command::new(&bin)
+        .args(["serve", "--endpoint", &endpoint, "--log-level", "warn", "--curve-secret"])
+        .arg(dir.join("server.key_secret"))
+        .arg("--curve-authorized")
+        .arg(dir.join("authorized"))
+        .spawn()
+        .unwrap();
+    let keys =
+        |who: &str| CurveKeys::from_files(&dir.join("server.key"), &dir.join(format!("{who}.key_secret")));
+    let opts = ConnectOptions { token: None, curve: Some(keys("alice").unwrap()) };
+    let mut alice = Client::connect_with(&endpoint, Duration::from_secs(20), &opts).unwrap();
+    let hello = alice.hello().unwrap();
+    assert_eq!(hello.auth, "curve");
+    let envs = alice.make(&MakeOptions::builtin("t-junction-left").num_envs(2)).unwrap();
+    alice.reset(&envs, &ResetOptions::seed(1)).unwrap();
+    alice.step(&envs, &[0, 0]).unwrap();
+    let opts = ConnectOptions { token: None, curve: Some(keys("mallory").unwrap()) };
+    let mut mallory = Client::connect_with(&endpoint, Duration::from_millis(1500), &opts).unwrap();
+    assert!(matches!(mallory.hello(), Err(Error::Timeout { .. })));
+    let mut plain = Client::connect(&endpoint, Duration::from_millis(1500)).unwrap();
+    assert!(matches!(plain.hello(), Err(Error::Timeout { .. })));
+    srv.kill().unwrap();
+    srv.wait().unwrap();
+    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -192,9 +192,22 @@ enum Command {
         /// Most handles one client may hold at once.
         #[arg(long, default_value_t = 256)]
         max_handles_per_client: u32,
-        /// Seconds to wait for room in a peer's send queue before dropping it.
-        #[arg(long, default_value_t = 5.0)]
-        send_timeout: f64,
+        /// Most envs one client may hold over all its handles.
+        #[arg(long, default_value_t = 16_384)]
+        max_envs_per_client: u32,
+        /// Most world steps one request may cost (envs x an episode start's steps); dearer
+        /// requests are refused with limit_exceeded before any work.
+        #[arg(long, default_value_t = 16_000_000)]
+        max_request_cost: u64,
+        /// Largest render frame, width x height pixels.
+        #[arg(long, default_value_t = 2048 * 2048)]
+        max_render_pixels: u64,
+        /// Messages each peer may have queued each way; a reply that does not fit is dropped.
+        #[arg(long, default_value_t = 16)]
+        peer_queue: u32,
+        /// Seconds between ZMTP heartbeats; a peer silent for three is disconnected.
+        #[arg(long, default_value_t = 2.0)]
+        heartbeat: f64,
         /// error, warn, info, debug or trace (or a tracing filter).
         #[arg(long, default_value = "info")]
         log_level: String,
@@ -208,6 +221,18 @@ enum Command {
         /// Free the handles of clients that send nothing for this many seconds (0 = never).
         #[arg(long, default_value_t = 3600.0)]
         idle_timeout: f64,
+        /// CURVE: this server's secret certificate (a .key_secret file from `junction keygen`);
+        /// connections are then encrypted and must authenticate (docs/security.md).
+        #[arg(long, requires = "curve_authorized")]
+        curve_secret: Option<std::path::PathBuf>,
+        /// CURVE: a directory of the client public keys (.key files) to accept.
+        #[arg(long, requires = "curve_secret")]
+        curve_authorized: Option<std::path::PathBuf>,
+    },
+    /// Write a CURVE key pair: NAME.key (public) and NAME.key_secret (docs/security.md).
+    Keygen {
+        /// Base path of the two files (neither may exist yet).
+        name: std::path::PathBuf,
     },
 }
 
@@ -432,6 +457,10 @@ fn run(cmd: Command) -> Result<ExitCode> {
         Command::Render(args) => return render::render(args),
         Command::Replay(args) => return render::replay_cmd(args),
         Command::Echo { endpoint } => junction::server::echo::echo(&endpoint)?,
+        Command::Keygen { name } => {
+            let (public, secret) = junction::server::curve::keygen(&name)?;
+            println!("public key: {}\nsecret key: {}", public.display(), secret.display());
+        }
         Command::Serve {
             endpoint,
             threads,
@@ -439,18 +468,28 @@ fn run(cmd: Command) -> Result<ExitCode> {
             max_envs_per_handle,
             max_envs,
             max_handles_per_client,
-            send_timeout,
+            max_envs_per_client,
+            max_request_cost,
+            max_render_pixels,
+            peer_queue,
+            heartbeat,
             log_level,
             allow_remote,
             token,
             idle_timeout,
+            curve_secret,
+            curve_authorized,
         } => {
             if !allow_remote && !junction::server::is_local_endpoint(&endpoint) {
                 bail!(
                     "{endpoint} is not a loopback endpoint: pass --allow-remote to listen on other \
-                     addresses (traffic is not encrypted; see docs/security.md)"
+                     addresses (use --curve-secret to encrypt; see docs/security.md)"
                 );
             }
+            let curve = match (curve_secret, curve_authorized) {
+                (Some(secret), Some(dir)) => Some(junction::server::curve::ServerKeys::load(&secret, &dir)?),
+                _ => None,
+            };
             if !(idle_timeout.is_finite() && idle_timeout >= 0.0) {
                 bail!("--idle-timeout must be a non-negative number of seconds");
             }
@@ -460,8 +499,11 @@ fn run(cmd: Command) -> Result<ExitCode> {
             let filter = tracing_subscriber::EnvFilter::try_new(&log_level)
                 .with_context(|| format!("--log-level '{log_level}' is not a level or filter"))?;
             tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
-            if !(send_timeout.is_finite() && send_timeout > 0.0) {
-                bail!("--send-timeout must be a positive number of seconds");
+            if !(heartbeat.is_finite() && heartbeat >= 0.01) {
+                bail!("--heartbeat must be at least 0.01 seconds");
+            }
+            if peer_queue == 0 {
+                bail!("--peer-queue must be at least 1");
             }
             let threads =
                 threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
@@ -476,10 +518,15 @@ fn run(cmd: Command) -> Result<ExitCode> {
                         max_envs_per_handle,
                         max_envs_total: max_envs,
                         max_handles_per_client,
+                        max_envs_per_client,
+                        max_request_cost,
+                        max_render_pixels,
+                        peer_queue,
                     },
                     threads,
                 },
-                send_timeout: std::time::Duration::from_secs_f64(send_timeout),
+                heartbeat: std::time::Duration::from_secs_f64(heartbeat),
+                curve,
                 token,
                 idle_timeout: (idle_timeout > 0.0).then(|| std::time::Duration::from_secs_f64(idle_timeout)),
             })?;

@@ -77,6 +77,23 @@ pub(super) fn validate(s: &Scenario) -> Result<(), ScenarioError> {
         if e.name.is_empty() || s.ego[..n].iter().any(|o| o.name == e.name) {
             c.fail(format!("{} = '{}': must be non-empty and unique", k("name"), e.name));
         }
+        // Egos that start on the same approach would start on top of each other and collide in
+        // every episode.
+        let approach = |r: Route| match r {
+            Route::SouthLeft | Route::SouthRight => "the south stem",
+            Route::NorthLeft | Route::NorthRight => "the north stem",
+            Route::EastLeft => "the westbound main road",
+            Route::WestLeft => "the eastbound main road",
+        };
+        if let Some(o) = s.ego[..n].iter().find(|o| approach(o.route) == approach(e.route)) {
+            c.fail(format!(
+                "{}: ego '{}' and ego '{}' both start on {}: at most one ego per approach",
+                k("route"),
+                o.name,
+                e.name,
+                approach(e.route)
+            ));
+        }
         let needs_north = matches!(e.route, Route::NorthLeft | Route::NorthRight | Route::WestLeft);
         if needs_north && s.road.layout != Layout::FourWay {
             c.fail(format!("{}: route {:?} needs road.layout = \"four-way\"", k("route"), e.route));

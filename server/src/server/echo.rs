@@ -1,11 +1,9 @@
-//! `junction echo`: the transport's floor. The same socket, runtime and MessagePack codec as
+//! `junction echo`: the transport's floor. The same socket type and MessagePack codec as
 //! `serve`, but no envs: each request `{cmd: "echo", size: N}` gets `{ok: true, payload: <N
 //! bytes>}` back, so a benchmark can time a reply of exactly a step reply's size.
 
 use anyhow::{Context, Result};
-use bytes::Bytes;
 use serde::{Deserialize, Serialize};
-use zeromq::{Socket, SocketRecv, SocketSend, ZmqMessage};
 
 #[derive(Deserialize)]
 struct EchoRequest {
@@ -21,36 +19,35 @@ struct EchoReply<'a> {
 }
 
 pub fn echo(endpoint: &str) -> Result<()> {
-    // The runtime `serve` runs on (one thread): a second thread would add a hand-off to every
-    // reply, and the floor would not be the floor.
-    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
-    rt.block_on(async {
-        let mut socket = zeromq::RouterSocket::new();
-        socket.bind(endpoint).await.with_context(|| format!("binding {endpoint}"))?;
-        let zeros = vec![0u8; 64 << 20];
-        // One signal listener for the whole loop (registering one per request costs more than
-        // the rest of the echo).
-        let ctrl_c = tokio::signal::ctrl_c();
-        tokio::pin!(ctrl_c);
-        loop {
-            let msg = tokio::select! {
-                m = socket.recv() => m,
-                _ = &mut ctrl_c => break,
-            };
-            let Ok(msg) = msg else { continue };
-            let mut frames = msg.into_vecdeque();
-            let Some(peer) = frames.pop_front() else { continue };
-            let delimited = frames.len() == 2 && frames.front().is_some_and(|f| f.is_empty());
-            let payload = frames.pop_back().unwrap_or_default();
-            let size = rmp_serde::from_slice::<EchoRequest>(&payload).map_or(0, |r| r.size).min(zeros.len());
-            let reply = rmp_serde::to_vec_named(&EchoReply { ok: true, payload: &zeros[..size] })?;
-            let mut out = ZmqMessage::from(reply);
-            if delimited {
-                out.push_front(Bytes::new());
-            }
-            out.push_front(peer);
-            let _ = socket.send(out).await;
+    let stop = super::signals::Stop::install(endpoint.strip_prefix("ipc://").map(str::to_string))?;
+    let ctx = zmq::Context::new();
+    let sock = ctx.socket(zmq::ROUTER)?;
+    sock.set_linger(0)?;
+    super::prepare_ipc(endpoint)?;
+    sock.bind(endpoint).with_context(|| format!("binding {endpoint}"))?;
+    let zeros = vec![0u8; 64 << 20];
+    while !stop.requested() {
+        if sock.poll(zmq::POLLIN, 100).unwrap_or(0) == 0 {
+            continue;
         }
-        Ok(())
-    })
+        let Ok(mut frames) = sock.recv_multipart(zmq::DONTWAIT) else { continue };
+        if frames.len() < 2 {
+            continue;
+        }
+        let delimited = frames.len() == 3 && frames[1].is_empty();
+        let payload = frames.pop().unwrap_or_default();
+        let size = rmp_serde::from_slice::<EchoRequest>(&payload).map_or(0, |r| r.size).min(zeros.len());
+        let reply = rmp_serde::to_vec_named(&EchoReply { ok: true, payload: &zeros[..size] })?;
+        let peer = &frames[0];
+        let _ = sock.send(&peer[..], zmq::SNDMORE);
+        if delimited {
+            let _ = sock.send(&[][..], zmq::SNDMORE);
+        }
+        let _ = sock.send(&reply[..], 0);
+    }
+    if let Some(path) = endpoint.strip_prefix("ipc://") {
+        let _ = std::fs::remove_file(path);
+    }
+    stop.finished();
+    Ok(())
 }

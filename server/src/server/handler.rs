@@ -1,7 +1,10 @@
 //! Commands: decode a request, check it, act on the state, encode the reply. Nothing a client
-//! sends can panic this code or touch another client's handles.
+//! sends can panic this code or touch another client's handles. What the server knows of the
+//! connection a request came on (its authorisation, when it was last heard from) is its
+//! [`Session`]; this module only reads and sets its authorisation.
 
 use super::batch::{Batch, Refusal, Slot, Workers};
+use super::session::Session;
 use super::wire;
 use crate::env::{Env, EnvError};
 use crate::scenario::{builtin, builtin_names, Scenario, ScenarioError};
@@ -12,8 +15,8 @@ use junction_protocol::{
     PROTOCOL_VERSION,
 };
 use serde::de::DeserializeOwned;
-use std::collections::{HashMap, HashSet};
-use std::time::{Duration, Instant};
+use std::collections::HashMap;
+use std::time::Duration;
 
 /// Server settings that clients can see (`hello`).
 #[derive(Debug, Clone, Copy)]
@@ -31,12 +34,16 @@ pub struct State {
     config: Config,
     /// When set, a peer must give this token in `hello` before any other command.
     token: Option<String>,
-    authorized: HashSet<Vec<u8>>,
-    /// Peers silent for longer lose their handles (see [`State::expire_idle`]).
+    /// Reported by `hello` (the sessions enforce it).
     idle_timeout: Option<Duration>,
-    last_seen: HashMap<Vec<u8>, Instant>,
-    pool: Workers,
+    /// Reported by `hello` (libzmq enforces it).
+    curve: bool,
+    /// The sessions of [`State::handle`]'s callers (one long-lived connection per peer).
+    local: HashMap<Vec<u8>, Session>,
+    pool: std::sync::Arc<Workers>,
     handles: HashMap<u64, Handle>,
+    /// Handles out with a [`Job`], by their owner (forgotten peers' are dropped on return).
+    busy: HashMap<u64, Vec<u8>>,
     next_handle: u64,
     envs_total: u64,
     /// Batch replies are written here; its storage is reused once the last reply was sent.
@@ -45,10 +52,81 @@ pub struct State {
     actions: Vec<i64>,
 }
 
-/// A reply: encoded by itself, or a batch reply waiting in `State::out`.
+/// A reply: encoded by itself, a batch reply waiting in `State::out`, or work for another
+/// thread.
 enum Answer {
     Encoded(Vec<u8>),
     Batch,
+    Deferred(Job),
+}
+
+/// What [`State::respond_in`] gives back.
+pub enum Response {
+    Reply(Bytes),
+    /// A request too costly to run on the serving thread: run [`Job::run`] elsewhere, then
+    /// hand its [`Done`] to [`State::finish`] for the reply. The handle travels with the job.
+    Deferred(Job),
+}
+
+/// World steps above which a request runs off the serving thread, so that the other clients
+/// keep being answered meanwhile (a few hundred ms of work).
+pub const OFFLOAD_COST: u64 = 100_000;
+
+enum Work {
+    Reset { envs: Option<Vec<u32>>, seeds: Option<Vec<u64>>, options: Option<toml::Table> },
+    Step { actions: Vec<i64> },
+}
+
+/// A costly reset or step of one handle, run off the serving thread.
+pub struct Job {
+    id: Option<u64>,
+    key: u64,
+    handle: Handle,
+    work: Work,
+    pool: std::sync::Arc<Workers>,
+}
+
+/// A finished [`Job`]: its handle and its encoded reply.
+pub struct Done {
+    key: u64,
+    handle: Handle,
+    reply: Vec<u8>,
+}
+
+impl Done {
+    /// The peer whose request this was.
+    pub fn owner(&self) -> &[u8] {
+        &self.handle.owner
+    }
+}
+
+impl Job {
+    pub fn run(self) -> Done {
+        let Job { id, key, mut handle, work, pool } = self;
+        let mut out = BytesMut::new();
+        let result = match work {
+            Work::Reset { envs, seeds, options } => handle
+                .batch
+                .reset(&pool, envs.as_deref(), seeds, options.as_ref())
+                .map_err(|e| env_error(id, e, ErrorCode::BadOverride))
+                .and_then(|chosen| {
+                    handle.batch.set_reset_reports(&chosen);
+                    handle
+                        .batch
+                        .write_reply(id, key, &mut out)
+                        .map_err(|e| err(id, ErrorCode::Internal, format!("encoding the reply: {e}")))
+                }),
+            Work::Step { actions } => handle
+                .batch
+                .step(&pool, &actions, id, key, &mut out)
+                .map_err(|e| err(id, ErrorCode::Internal, e.to_string())),
+        };
+        let reply = match result {
+            Ok(()) => out.to_vec(),
+            Err(e) => encode(&e),
+        };
+        Done { key, handle, reply }
+    }
 }
 
 type Reply = Result<Answer, ErrorReply>;
@@ -61,6 +139,48 @@ impl From<Vec<u8>> for Answer {
 
 fn err(id: Option<u64>, code: ErrorCode, msg: impl Into<String>) -> ErrorReply {
     ErrorReply::new(id, code, msg)
+}
+
+/// Longest inline scenario accepted by `make`: scenarios are a few kB; parsing TOML costs
+/// several times its size.
+pub const MAX_TOML_BYTES: usize = 256 << 10;
+
+/// A name from a request as an error message quotes it: at most 64 characters.
+fn quoted(name: &str) -> String {
+    match name.char_indices().nth(64) {
+        Some((cut, _)) => format!("{}…", &name[..cut]),
+        None => name.to_string(),
+    }
+}
+
+/// World steps an episode start can cost: the warm-up, the longest wait for the first offered
+/// go, and one trial.
+pub fn episode_cost(sc: &Scenario) -> u64 {
+    let t = &sc.time;
+    let steps = ((t.warmup + t.max_start_wait) / t.dt).ceil() + t.decision_steps as f64;
+    if steps.is_finite() && steps >= 0.0 {
+        steps.min(u64::MAX as f64) as u64
+    } else {
+        u64::MAX
+    }
+}
+
+/// Refuses a request that would start `envs` episodes of `sc` when that costs more than `max`
+/// world steps, before any work.
+fn check_cost(id: Option<u64>, sc: &Scenario, envs: u64, max: u64) -> Result<(), ErrorReply> {
+    let per_env = episode_cost(sc);
+    let cost = per_env.saturating_mul(envs);
+    if cost > max {
+        return Err(err(
+            id,
+            ErrorCode::LimitExceeded,
+            format!(
+                "{envs} envs x {per_env} world steps per episode start (warm-up, wait for the first \
+                 go, one trial) = {cost} exceeds max_request_cost {max}"
+            ),
+        ));
+    }
+    Ok(())
 }
 
 fn to_toml(v: &Value) -> toml::Value {
@@ -112,15 +232,16 @@ fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
 
 impl State {
     pub fn new(config: Config) -> Result<Self, rayon::ThreadPoolBuildError> {
-        let pool = Workers::new(config.threads)?;
+        let pool = std::sync::Arc::new(Workers::new(config.threads)?);
         Ok(Self {
             config,
             token: None,
-            authorized: HashSet::new(),
             idle_timeout: None,
-            last_seen: HashMap::new(),
+            curve: false,
+            local: HashMap::new(),
             pool,
             handles: HashMap::new(),
+            busy: HashMap::new(),
             next_handle: 1,
             envs_total: 0,
             out: BytesMut::new(),
@@ -134,51 +255,65 @@ impl State {
         self
     }
 
-    /// Frees the handles of peers that have sent nothing for `after`.
-    pub fn with_idle_timeout(mut self, after: Duration) -> Self {
-        self.idle_timeout = Some(after);
+    /// The idle timeout `hello` reports (the sessions free idle peers' handles).
+    pub fn with_idle_timeout(mut self, after: Option<Duration>) -> Self {
+        self.idle_timeout = after;
         self
     }
 
-    /// Frees the handles of every peer idle for longer than the idle timeout; returns how many
-    /// handles were freed.
-    pub fn expire_idle(&mut self, now: Instant) -> usize {
-        let Some(limit) = self.idle_timeout else { return 0 };
-        let idle: Vec<Vec<u8>> = self
-            .last_seen
-            .iter()
-            .filter(|(_, &t)| now.saturating_duration_since(t) > limit)
-            .map(|(p, _)| p.clone())
-            .collect();
-        idle.iter().map(|p| self.forget_peer(p)).sum()
+    /// Connections are CURVE-authenticated (reported by `hello`).
+    pub fn with_curve(mut self, curve: bool) -> Self {
+        self.curve = curve;
+        self
     }
 
-    /// Answers one request from `peer`. Always returns a reply.
+    pub fn limits(&self) -> &Limits {
+        &self.config.limits
+    }
+
+    /// Answers one request from `peer`, as if it came on one long-lived connection of its own.
+    /// Always returns a reply.
     pub fn handle(&mut self, peer: &[u8], payload: &[u8]) -> Vec<u8> {
-        self.respond(peer, payload).to_vec()
+        let mut session = self.local.remove(peer).unwrap_or_else(|| Session::new(None, None));
+        let reply = match self.respond_in(peer, &mut session, payload) {
+            Response::Reply(b) => b.to_vec(),
+            Response::Deferred(job) => self.finish(job.run()),
+        };
+        self.local.insert(peer.to_vec(), session);
+        reply
     }
 
-    /// [`State::handle`] without copying the reply: batch replies are written into a buffer
-    /// that is reused once the previous reply has been sent (and dropped).
-    pub fn respond(&mut self, peer: &[u8], payload: &[u8]) -> Bytes {
-        self.out.clear();
-        match self.answer(peer, payload) {
-            Answer::Encoded(v) => Bytes::from(v),
-            Answer::Batch => self.out.split().freeze(),
-        }
-    }
-
-    fn seen(&mut self, peer: &[u8]) {
-        let now = Instant::now();
-        match self.last_seen.get_mut(peer) {
-            Some(t) => *t = now,
-            None => {
-                self.last_seen.insert(peer.to_vec(), now);
+    /// Puts a finished job's handle back (unless its owner was forgotten meanwhile) and
+    /// returns its reply.
+    pub fn finish(&mut self, done: Done) -> Vec<u8> {
+        match self.busy.remove(&done.key) {
+            Some(owner) if owner == done.handle.owner => {
+                self.handles.insert(done.key, done.handle);
             }
+            _ => self.envs_total -= done.handle.batch.slots.len() as u64,
+        }
+        done.reply
+    }
+
+    /// Answers one request from `peer` on the connection of `session`, without copying the
+    /// reply: batch replies are written into a buffer that is reused once the previous reply
+    /// has been sent (and dropped).
+    pub fn respond_in(&mut self, peer: &[u8], session: &mut Session, payload: &[u8]) -> Response {
+        self.out.clear();
+        match self.answer(peer, session, payload) {
+            Answer::Encoded(v) => Response::Reply(Bytes::from(v)),
+            Answer::Batch => Response::Reply(self.out.split().freeze()),
+            Answer::Deferred(job) => Response::Deferred(job),
         }
     }
 
-    fn answer(&mut self, peer: &[u8], payload: &[u8]) -> Answer {
+    /// Most MessagePack values one request may hold: enough for a list of actions, seeds or
+    /// env indices of the largest handle (docs/protocol.md §9).
+    fn max_items(&self) -> usize {
+        (self.config.limits.max_envs_per_handle as usize).saturating_mul(4).max(1 << 16)
+    }
+
+    fn answer(&mut self, peer: &[u8], session: &mut Session, payload: &[u8]) -> Answer {
         if payload.len() as u64 > self.config.limits.max_message_bytes {
             return Answer::Encoded(encode(&err(
                 None,
@@ -192,11 +327,19 @@ impl State {
         }
         // The hot path: a plain step request, read without serde (same checks, same order).
         if let Some(s) = wire::read_step(payload) {
-            self.seen(peer);
             let result = self
-                .admit(peer, "step", s.id, s.v)
+                .admit(session, "step", s.id, s.v)
                 .and_then(|()| self.step_bin(peer, s.id, s.handle, s.actions));
             return result.unwrap_or_else(|e| Answer::Encoded(encode(&e)));
+        }
+        // Before serde sees it: str keys and `cmd`, and a bounded number of values, so that what
+        // decoding allocates is bounded by the message's size.
+        if let Err(e) = wire::check_shape(payload, self.max_items()) {
+            let code = match e {
+                wire::ShapeError::TooManyValues { .. } => ErrorCode::LimitExceeded,
+                _ => ErrorCode::Malformed,
+            };
+            return Answer::Encoded(encode(&err(None, code, e.to_string())));
         }
         let header: Header = match decode_map(payload) {
             Ok(h) => h,
@@ -209,12 +352,11 @@ impl State {
             }
         };
         let id = header.id;
-        self.seen(peer);
-        if let Err(e) = self.admit(peer, &header.cmd, id, header.v) {
+        if let Err(e) = self.admit(session, &header.cmd, id, header.v) {
             return Answer::Encoded(encode(&e));
         }
         let result = match header.cmd.as_str() {
-            "hello" => self.hello(peer, payload, id),
+            "hello" => self.hello(session, payload, id),
             "scenarios" => self.scenarios(payload, id),
             "make" => self.make(peer, payload, id),
             "reset" => self.reset(peer, payload, id),
@@ -225,7 +367,8 @@ impl State {
                 id,
                 ErrorCode::UnknownCommand,
                 format!(
-                    "unknown command '{other}' (commands: hello, scenarios, make, reset, step, render, close)"
+                    "unknown command '{}' (commands: hello, scenarios, make, reset, step, render, close)",
+                    quoted(other)
                 ),
             )),
         };
@@ -233,8 +376,8 @@ impl State {
     }
 
     /// The token and the protocol version.
-    fn admit(&self, peer: &[u8], cmd: &str, id: Option<u64>, v: Option<u32>) -> Result<(), ErrorReply> {
-        if self.token.is_some() && cmd != "hello" && !self.authorized.contains(peer) {
+    fn admit(&self, session: &Session, cmd: &str, id: Option<u64>, v: Option<u32>) -> Result<(), ErrorReply> {
+        if self.token.is_some() && cmd != "hello" && !session.authorized {
             return Err(err(
                 id,
                 ErrorCode::Unauthorized,
@@ -253,10 +396,11 @@ impl State {
         Ok(())
     }
 
-    /// Drops every handle of a peer (its envs are freed).
+    /// Drops every handle of a peer (its envs are freed); returns how many.
     pub fn forget_peer(&mut self, peer: &[u8]) -> usize {
-        self.authorized.remove(peer);
-        self.last_seen.remove(peer);
+        self.local.remove(peer);
+        // A handle out with a job is dropped when it comes back.
+        self.busy.retain(|_, owner| owner != peer);
         let gone: Vec<u64> = self.handles.iter().filter(|(_, h)| h.owner == peer).map(|(k, _)| *k).collect();
         for k in &gone {
             if let Some(h) = self.handles.remove(k) {
@@ -267,7 +411,14 @@ impl State {
     }
 
     pub fn handle_count(&self) -> usize {
-        self.handles.len()
+        self.handles.len() + self.busy.len()
+    }
+
+    /// Takes a handle (known to exist) out of the map for a job.
+    fn take_busy(&mut self, key: u64) -> Option<Handle> {
+        let h = self.handles.remove(&key)?;
+        self.busy.insert(key, h.owner.clone());
+        Some(h)
     }
 
     fn parse<T: DeserializeOwned>(payload: &[u8], id: Option<u64>, cmd: &str) -> Result<T, ErrorReply> {
@@ -282,16 +433,22 @@ impl State {
         }
     }
 
-    fn hello(&mut self, peer: &[u8], payload: &[u8], id: Option<u64>) -> Reply {
+    fn hello(&mut self, session: &mut Session, payload: &[u8], id: Option<u64>) -> Reply {
         let h: Hello = Self::parse(payload, id, "hello")?;
         if let Some(token) = &self.token {
             let given = h.token.as_deref().unwrap_or("");
             if !constant_time_eq(given.as_bytes(), token.as_bytes()) {
-                self.authorized.remove(peer);
+                session.authorized = false;
                 return Err(err(id, ErrorCode::Unauthorized, "wrong or missing token"));
             }
-            self.authorized.insert(peer.to_vec());
+            session.authorized = true;
         }
+        let auth = match (self.curve, self.token.is_some()) {
+            (false, false) => "none",
+            (false, true) => "token",
+            (true, false) => "curve",
+            (true, true) => "curve+token",
+        };
         Ok(Answer::Encoded(encode(&HelloReply {
             ok: true,
             id: h.id,
@@ -299,6 +456,8 @@ impl State {
             server: format!("junction {}", env!("CARGO_PKG_VERSION")),
             limits: self.config.limits,
             threads: self.config.threads as u32,
+            idle_timeout: self.idle_timeout.map(|d| d.as_secs_f64()),
+            auth: auth.to_string(),
         })))
     }
 
@@ -341,12 +500,33 @@ impl State {
                 ),
             ));
         }
-        let mine = self.handles.values().filter(|h| h.owner == peer).count() as u32;
+        let (mine, my_envs) = self
+            .handles
+            .values()
+            .filter(|h| h.owner == peer)
+            .fold((0u32, 0u64), |(h, e), x| (h + 1, e + x.batch.slots.len() as u64));
         if mine >= limits.max_handles_per_client {
             return Err(err(
                 id,
                 ErrorCode::LimitExceeded,
                 format!("this client has {mine} handles, the limit is {}", limits.max_handles_per_client),
+            ));
+        }
+        if my_envs + n as u64 > limits.max_envs_per_client as u64 {
+            return Err(err(
+                id,
+                ErrorCode::LimitExceeded,
+                format!(
+                    "this client has {my_envs} envs; {n} more exceed max_envs_per_client {}",
+                    limits.max_envs_per_client
+                ),
+            ));
+        }
+        if m.toml.as_ref().is_some_and(|t| t.len() > MAX_TOML_BYTES) {
+            return Err(err(
+                id,
+                ErrorCode::LimitExceeded,
+                format!("an inline scenario is at most {MAX_TOML_BYTES} bytes of TOML"),
             ));
         }
         let mut scenario = match (&m.scenario, &m.toml) {
@@ -378,6 +558,7 @@ impl State {
                 .with_overrides(overrides_table(o))
                 .map_err(|e| err(id, ErrorCode::BadOverride, e.to_string()))?;
         }
+        check_cost(id, &scenario, n as u64, limits.max_request_cost)?;
         let first = Env::new(scenario).map_err(|e| env_error(id, e, ErrorCode::BadScenario))?;
         let spec = first.spec().clone();
         let replicas: Vec<Env> = (1..n).map(|_| first.replica()).collect();
@@ -448,6 +629,21 @@ impl State {
             (None, s) => s,
         };
         let options = r.options.as_ref().map(overrides_table);
+        let mut per_env = episode_cost(h.batch.slots[0].env.base_scenario());
+        if let Some(o) = options.as_ref().filter(|o| !o.is_empty()) {
+            // Options may make an episode dearer (a longer warm-up, a smaller dt): its cost is
+            // checked before any env moves (invalid options are refused by the reset below).
+            if let Ok(sc) = h.batch.slots[0].env.base_scenario().with_overrides(o.clone()) {
+                check_cost(id, &sc, count as u64, self.config.limits.max_request_cost)?;
+                per_env = episode_cost(&sc);
+            }
+        }
+        if per_env.saturating_mul(count as u64) > OFFLOAD_COST {
+            let handle =
+                self.take_busy(r.handle).ok_or_else(|| err(id, ErrorCode::Internal, "handle vanished"))?;
+            let work = Work::Reset { envs: r.envs, seeds, options };
+            return Ok(Answer::Deferred(Job { id, key: r.handle, handle, work, pool: self.pool.clone() }));
+        }
         let chosen = h
             .batch
             .reset(pool, r.envs.as_deref(), seeds, options.as_ref())
@@ -501,6 +697,15 @@ impl State {
             }
         };
         h.batch.check_actions(actions).map_err(|Refusal { code, message }| err(id, code, message))?;
+        // Envs whose episode is over start their next one in this step (next-step autoreset).
+        let starting = h.batch.slots.iter().filter(|s| s.done).count() as u64;
+        if starting.saturating_mul(episode_cost(h.batch.slots[0].env.base_scenario())) > OFFLOAD_COST {
+            let key = handle;
+            let handle =
+                self.take_busy(key).ok_or_else(|| err(id, ErrorCode::Internal, "handle vanished"))?;
+            let work = Work::Step { actions: actions.to_vec() };
+            return Ok(Answer::Deferred(Job { id, key, handle, work, pool: self.pool.clone() }));
+        }
         h.batch
             .step(pool, actions, id, handle, &mut self.out)
             .map_err(|e| err(id, ErrorCode::Internal, e.to_string()))?;
@@ -510,6 +715,7 @@ impl State {
     fn render(&mut self, peer: &[u8], payload: &[u8], id: Option<u64>) -> Reply {
         let r: RenderRequest = Self::parse(payload, id, "render")?;
         let id = r.id;
+        let max = self.config.limits.max_render_pixels;
         let h = self.owned(peer, r.handle, id)?;
         let n = h.batch.slots.len();
         let Some(slot) = h.batch.slots.get(r.env as usize) else {
@@ -519,10 +725,21 @@ impl State {
                 format!("env: index {} is out of range for {n} envs", r.env),
             ));
         };
-        let opts = crate::render::RenderOptions::sized(
+        let (width, height) = (
             r.width.unwrap_or(crate::render::DEFAULT_WIDTH),
             r.height.unwrap_or(crate::render::DEFAULT_HEIGHT),
         );
+        let pixels = width as u64 * height as u64;
+        let sides = 1..=crate::render::MAX_SIDE;
+        // Sides out of range are `malformed` (below); the pixel bound applies to the others.
+        if sides.contains(&width) && sides.contains(&height) && pixels > max {
+            return Err(err(
+                id,
+                ErrorCode::LimitExceeded,
+                format!("a {width} x {height} frame has {pixels} pixels; max_render_pixels is {max}"),
+            ));
+        }
+        let opts = crate::render::RenderOptions::sized(width, height);
         let frame = crate::render::render(&slot.env, &opts)
             .map_err(|e| err(id, ErrorCode::Malformed, format!("width/height: {e}")))?;
         Ok(encode(&RenderReply {

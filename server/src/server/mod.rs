@@ -1,31 +1,42 @@
-//! `junction serve`: a ZeroMQ ROUTER socket speaking the protocol of `docs/protocol.md`.
+//! `junction serve`: a libzmq ROUTER socket speaking the protocol of `docs/protocol.md`.
 //!
 //! One loop receives a request, answers it (batched env work runs on a worker pool) and queues
-//! the reply. A peer that does not read its replies cannot stall the others: a reply that
-//! cannot be queued within `send_timeout` is dropped and the peer's handles are freed, and its
-//! later replies are dropped at once until its queue has room again.
+//! the reply. What a peer can cost is bounded by the socket itself (docs/security.md): a frame
+//! larger than `max_message_bytes` is refused by libzmq's decoder before it is allocated and
+//! its connection is closed; each peer's queues hold at most `peer_queue` messages each way; a
+//! reply that does not fit is dropped at once (the loop never waits for a slow reader); ZMTP
+//! heartbeats close connections whose peer went silent. Sessions (`session.rs`) tie
+//! authorisation and handles to the connection a request came on, and free them once that
+//! connection is gone, checked from the connection itself rather than from an event queue.
 
 pub mod batch;
+pub mod curve;
 pub mod echo;
 pub mod handler;
+mod reply;
+pub mod session;
+pub mod signals;
 pub mod wire;
+pub mod workers;
 
 use anyhow::{bail, Context, Result};
-use bytes::Bytes;
-use futures_util::{FutureExt, StreamExt};
-use handler::{Config, State};
-use std::collections::HashSet;
-use std::time::Duration;
-use zeromq::{Socket, SocketRecv, SocketSend, ZmqMessage};
+use handler::{Config, Done, Job, Response, State};
+use session::{Arrival, Conn, Sessions};
+use std::collections::{HashMap, VecDeque};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
 
 pub struct ServeOptions {
     pub endpoint: String,
     pub config: Config,
-    pub send_timeout: Duration,
     /// A shared secret every client must give in `hello` (docs/security.md).
     pub token: Option<String>,
     /// Free the handles of clients silent for this long.
     pub idle_timeout: Option<Duration>,
+    /// ZMTP heartbeat interval: a connection that answers no ping for three intervals is closed.
+    pub heartbeat: Duration,
+    /// CURVE encryption and client authentication (docs/security.md).
+    pub curve: Option<curve::ServerKeys>,
 }
 
 /// Whether a tcp endpoint binds only to the loopback interface (ipc is local by nature).
@@ -38,177 +49,352 @@ pub fn is_local_endpoint(endpoint: &str) -> bool {
     host == "localhost" || host.parse::<std::net::IpAddr>().is_ok_and(|ip| ip.is_loopback())
 }
 
-/// Removes a stale ipc socket file (the crate does not), so a restarted server can bind.
-fn clear_stale_ipc(endpoint: &str) -> Result<()> {
-    if let Some(path) = endpoint.strip_prefix("ipc://") {
-        let p = std::path::Path::new(path);
-        if p.exists() {
-            use std::os::unix::fs::FileTypeExt;
-            let ft = std::fs::metadata(p)?.file_type();
-            if !ft.is_socket() {
-                bail!("{path} exists and is not a socket; refusing to remove it");
-            }
-            std::fs::remove_file(p).with_context(|| format!("removing stale ipc socket {path}"))?;
+/// Makes an ipc path free to bind: a socket file nobody listens on (left by a killed server) is
+/// removed; a socket another process answers on is never touched, and nor is any other file.
+pub fn prepare_ipc(endpoint: &str) -> Result<()> {
+    let Some(path) = endpoint.strip_prefix("ipc://") else { return Ok(()) };
+    let p = std::path::Path::new(path);
+    let Ok(meta) = std::fs::symlink_metadata(p) else { return Ok(()) };
+    use std::os::unix::fs::FileTypeExt;
+    if !meta.file_type().is_socket() {
+        bail!("{path} exists and is not a socket; refusing to remove it");
+    }
+    match std::os::unix::net::UnixStream::connect(p) {
+        Ok(_) => bail!(
+            "another process is listening on {path}: refusing to take over its endpoint (stop \
+             that server first, or choose another path)"
+        ),
+        Err(e) if e.kind() == std::io::ErrorKind::ConnectionRefused => {
+            std::fs::remove_file(p).with_context(|| format!("removing stale ipc socket {path}"))
         }
+        Err(e) => Err(e).with_context(|| format!("checking whether a server listens on {path}")),
+    }
+}
+
+/// The device and inode of a path, to know at exit whether an ipc file is still ours.
+fn file_id(path: &str) -> Option<(u64, u64)> {
+    use std::os::unix::fs::MetadataExt;
+    std::fs::symlink_metadata(path).ok().map(|m| (m.dev(), m.ino()))
+}
+
+/// One request as it came off the socket.
+struct Incoming {
+    peer: Vec<u8>,
+    /// A REQ peer puts an empty delimiter before its payload; the reply gets one too.
+    delimited: bool,
+    /// `None` when the message is not one payload frame (answered `malformed`).
+    payload: Option<zmq::Message>,
+    conn: Option<Conn>,
+    /// The CURVE public key the connection authenticated with (libzmq's `User-Id`).
+    user: Option<String>,
+}
+
+/// Receives one message without waiting; `Ok(None)` when none is queued. Frames beyond the
+/// three a request can have are read and dropped at once.
+fn receive(sock: &zmq::Socket) -> Result<Option<Incoming>, zmq::Error> {
+    let peer = match sock.recv_msg(zmq::DONTWAIT) {
+        Ok(m) => m,
+        Err(zmq::Error::EAGAIN) => return Ok(None),
+        Err(e) => return Err(e),
+    };
+    let mut frames: Vec<zmq::Message> = Vec::with_capacity(2);
+    let mut extra = false;
+    let mut more = peer.get_more();
+    while more {
+        let f = sock.recv_msg(0)?;
+        more = f.get_more();
+        if frames.len() < 2 {
+            frames.push(f);
+        } else {
+            extra = true;
+        }
+    }
+    let mut meta = frames.last_mut().map(|f| {
+        let fd = f.gets("__fd").and_then(|s| s.parse::<i32>().ok());
+        let user = f.gets("User-Id").filter(|u| !u.is_empty()).map(str::to_string);
+        (fd, user)
+    });
+    let (fd, user) = meta.take().unwrap_or((None, None));
+    let delimited = !extra && frames.len() == 2 && frames[0].is_empty();
+    let payload = match (extra, delimited, frames.len()) {
+        (false, _, 1) => frames.pop(),
+        (false, true, 2) => frames.pop(),
+        _ => None,
+    };
+    Ok(Some(Incoming { peer: peer.to_vec(), delimited, payload, conn: fd.and_then(Conn::of_fd), user }))
+}
+
+/// Queues a reply without waiting. With `ROUTER_MANDATORY`, `EAGAIN` means the peer's queue is
+/// full and `EHOSTUNREACH` that the peer is gone; nothing was queued in either case.
+fn send(sock: &zmq::Socket, peer: &[u8], delimited: bool, payload: &[u8]) -> Result<(), zmq::Error> {
+    sock.send(peer, zmq::SNDMORE | zmq::DONTWAIT)?;
+    if delimited {
+        sock.send(&[][..], zmq::SNDMORE | zmq::DONTWAIT)?;
+    }
+    sock.send(payload, zmq::DONTWAIT)
+}
+
+/// Every bound the socket enforces for the server (docs/security.md).
+fn configure(sock: &zmq::Socket, opts: &ServeOptions) -> Result<()> {
+    let limits = &opts.config.limits;
+    sock.set_router_mandatory(true)?;
+    let max = i64::try_from(limits.max_message_bytes).unwrap_or(i64::MAX);
+    sock.set_maxmsgsize(max)?;
+    let queue = i32::try_from(limits.peer_queue).unwrap_or(i32::MAX).max(1);
+    sock.set_sndhwm(queue)?;
+    sock.set_rcvhwm(queue)?;
+    let ivl = i32::try_from(opts.heartbeat.as_millis()).unwrap_or(i32::MAX).max(1);
+    sock.set_heartbeat_ivl(ivl)?;
+    sock.set_heartbeat_timeout(ivl.saturating_mul(3))?;
+    sock.set_heartbeat_ttl(ivl.saturating_mul(3))?;
+    // A connection must finish its ZMTP (and CURVE) handshake within this.
+    sock.set_handshake_ivl(5_000)?;
+    sock.set_linger(200)?;
+    if let Some(keys) = &opts.curve {
+        sock.set_zap_domain(curve::ZAP_DOMAIN)?;
+        sock.set_curve_server(true)?;
+        sock.set_curve_secretkey(&keys.secret)?;
     }
     Ok(())
 }
 
-/// Splits a ROUTER message into (peer, envelope delimiter present, payload).
-fn split(msg: ZmqMessage) -> Option<(Bytes, bool, Bytes)> {
-    let mut frames = msg.into_vecdeque();
-    let peer = frames.pop_front()?;
-    // A REQ peer puts an empty delimiter before the payload; a DEALER need not.
-    let delimited = frames.front().is_some_and(|f| f.is_empty()) && frames.len() == 2;
-    if delimited {
-        frames.pop_front();
+/// The thread that runs costly requests ([`Job`]s) one after another, off the serving loop.
+struct Jobs {
+    to_run: mpsc::Sender<Job>,
+    done: mpsc::Receiver<Done>,
+    in_flight: usize,
+}
+
+impl Jobs {
+    fn start() -> Result<Self> {
+        let (to_run, jobs) = mpsc::channel::<Job>();
+        let (finished, done) = mpsc::channel();
+        std::thread::Builder::new().name("jobs".into()).spawn(move || {
+            for job in jobs {
+                if finished.send(job.run()).is_err() {
+                    return;
+                }
+            }
+        })?;
+        Ok(Self { to_run, done, in_flight: 0 })
     }
-    if frames.len() != 1 {
-        return Some((peer, delimited, Bytes::new()));
-    }
-    Some((peer, delimited, frames.pop_front()?))
+}
+
+/// A peer whose request runs as a job: its later requests wait here, in order, for its reply.
+struct Waiting {
+    delimited: bool,
+    queue: VecDeque<Incoming>,
+    warned: bool,
+}
+
+/// Everything the serving loop works on.
+struct Serving<'a> {
+    sock: &'a zmq::Socket,
+    state: State,
+    sessions: Sessions,
+    jobs: Jobs,
+    waiting: HashMap<Vec<u8>, Waiting>,
 }
 
 pub fn serve(opts: ServeOptions) -> Result<()> {
-    // One thread: requests are answered one at a time anyway, and env work runs on the rayon
-    // pool, so a multi-threaded runtime would only add hand-offs to every round trip.
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .context("starting the async runtime")?;
-    rt.block_on(run(opts))
-}
-
-async fn shutdown_signal() {
-    let ctrl_c = tokio::signal::ctrl_c();
-    #[cfg(unix)]
-    {
-        let mut term = match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-            Ok(t) => t,
-            Err(_) => {
-                let _ = ctrl_c.await;
-                return;
+    // Before any thread starts (libzmq's, the worker pool's), so that the signal thread alone
+    // takes SIGINT and SIGTERM.
+    let stop = signals::Stop::install(opts.endpoint.strip_prefix("ipc://").map(str::to_string))?;
+    let ctx = zmq::Context::new();
+    let _zap = match &opts.curve {
+        Some(keys) => {
+            if !zmq::has("curve").unwrap_or(false) {
+                bail!(
+                    "this build's libzmq has no CURVE support: link a libzmq built with libsodium \
+                     (Debian: apt-get install libzmq3-dev libsodium-dev; see docs/security.md)"
+                );
             }
-        };
-        tokio::select! {
-            _ = ctrl_c => {},
-            _ = term.recv() => {},
+            Some(curve::Zap::start(&ctx, keys.authorized.clone())?)
         }
-    }
-    #[cfg(not(unix))]
-    {
-        let _ = ctrl_c.await;
-    }
-}
-
-async fn run(opts: ServeOptions) -> Result<()> {
-    clear_stale_ipc(&opts.endpoint)?;
-    let mut socket = zeromq::RouterSocket::new();
-    let bound = socket.bind(&opts.endpoint).await.with_context(|| format!("binding {}", opts.endpoint))?;
+        None => None,
+    };
+    let sock = ctx.socket(zmq::ROUTER).context("creating the ROUTER socket")?;
+    configure(&sock, &opts).context("configuring the socket")?;
+    prepare_ipc(&opts.endpoint)?;
+    sock.bind(&opts.endpoint).with_context(|| format!("binding {}", opts.endpoint))?;
+    let ours = opts.endpoint.strip_prefix("ipc://").and_then(file_id);
+    let bound = sock.get_last_endpoint().ok().and_then(Result::ok).unwrap_or_else(|| opts.endpoint.clone());
     let mut state = State::new(opts.config).context("starting the worker pool")?;
     if let Some(t) = opts.token.clone() {
         state = state.require_token(t);
     }
-    if let Some(d) = opts.idle_timeout {
-        state = state.with_idle_timeout(d);
-    }
-    let mut expiry = tokio::time::interval(Duration::from_secs(1));
-    // A peer that disconnects can never reach its handles again: free them at once.
-    let mut events = socket.monitor();
-    // Peers whose send queue was found full (see below); at most one entry per connected peer.
-    let mut deaf: HashSet<Bytes> = HashSet::new();
-    tracing::info!(endpoint = %bound, threads = opts.config.threads, "junction serve: listening");
-    let shutdown = shutdown_signal();
-    tokio::pin!(shutdown);
-    loop {
-        let msg = tokio::select! {
-            m = socket.recv() => m,
-            _ = expiry.tick() => {
-                let freed = state.expire_idle(std::time::Instant::now());
-                if freed > 0 {
-                    tracing::info!(freed, "idle clients' handles were freed");
-                }
-                continue;
-            }
-            Some(event) = events.next() => {
-                if let zeromq::SocketEvent::Disconnected(peer) = event {
-                    let peer: Bytes = peer.into();
-                    deaf.remove(&peer);
-                    let freed = state.forget_peer(&peer);
-                    if freed > 0 {
-                        tracing::info!(freed, "peer disconnected; its handles were freed");
-                    }
-                }
-                continue;
-            }
-            _ = &mut shutdown => {
-                tracing::info!("shutting down");
+    state = state.with_idle_timeout(opts.idle_timeout).with_curve(opts.curve.is_some());
+    let sessions = Sessions::new(opts.idle_timeout);
+    let mut srv = Serving { sock: &sock, state, sessions, jobs: Jobs::start()?, waiting: HashMap::new() };
+    tracing::info!(
+        endpoint = %bound,
+        threads = opts.config.threads,
+        curve = opts.curve.is_some(),
+        token = opts.token.is_some(),
+        "junction serve: listening"
+    );
+    let sweep_every = Duration::from_millis(500);
+    let mut next_sweep = Instant::now() + sweep_every;
+    while !stop.requested() {
+        // Short waits: a stop request is seen within 100 ms when idle, a job's end within 2 ms.
+        let wait = if srv.jobs.in_flight > 0 { 2 } else { 100 };
+        match sock.poll(zmq::POLLIN, wait) {
+            Ok(_) => {}
+            Err(zmq::Error::EINTR) => continue,
+            Err(e) => bail!("polling the socket: {e}"),
+        }
+        // At most this many requests between two looks at the clock and the stop flag.
+        for _ in 0..64 {
+            if stop.requested() {
                 break;
             }
-        };
-        let msg = match msg {
-            Ok(m) => m,
-            Err(e) => {
-                tracing::warn!(error = %e, "receive failed");
-                continue;
+            let msg = match receive(&sock) {
+                Ok(Some(m)) => m,
+                Ok(None) => break,
+                Err(zmq::Error::EINTR) => continue,
+                Err(e) => {
+                    tracing::warn!(error = %e, "receive failed");
+                    break;
+                }
+            };
+            srv.answer(msg);
+        }
+        while let Ok(done) = srv.jobs.done.try_recv() {
+            srv.jobs.in_flight -= 1;
+            srv.finished(done);
+        }
+        let now = Instant::now();
+        if now >= next_sweep {
+            next_sweep = now + sweep_every;
+            let (gone, idle) = srv.sessions.sweep(now);
+            for p in gone.iter().chain(&idle) {
+                srv.waiting.remove(p);
             }
-        };
-        let Some((peer, delimited, payload)) = split(msg) else { continue };
+            let freed: usize = gone.iter().chain(&idle).map(|p| srv.state.forget_peer(p)).sum();
+            if freed > 0 {
+                tracing::info!(freed, disconnected = gone.len(), idle = idle.len(), "peers' handles freed");
+            }
+        }
+    }
+    tracing::info!(handles = srv.state.handle_count(), "stopping");
+    drop(srv);
+    drop(sock);
+    drop(ctx);
+    if let Some(path) = opts.endpoint.strip_prefix("ipc://") {
+        // Only the file this server made: never one a later server bound in its place.
+        if ours.is_some() && file_id(path) == ours {
+            let _ = std::fs::remove_file(path);
+        }
+    }
+    stop.finished();
+    tracing::info!("stopped");
+    Ok(())
+}
+
+impl Serving<'_> {
+    /// Answers one request and queues its reply (or starts it as a job).
+    fn answer(&mut self, msg: Incoming) {
+        match self.sessions.arrive(&msg.peer, msg.conn, msg.user.clone()) {
+            Arrival::Known | Arrival::New => {}
+            Arrival::Replaced => {
+                // The routing id came back on another connection: the old one is gone, and with
+                // it its authorisation and its handles.
+                self.waiting.remove(&msg.peer);
+                let freed = self.state.forget_peer(&msg.peer);
+                tracing::info!(freed, "a routing id reconnected; the old connection's handles were freed");
+            }
+        }
+        if let Some(w) = self.waiting.get_mut(&msg.peer) {
+            // Replies go out in request order: this one waits for the job's.
+            if w.queue.len() < self.state.limits().peer_queue as usize {
+                w.queue.push_back(msg);
+            } else if !std::mem::replace(&mut w.warned, true) {
+                tracing::warn!("a peer sent more requests than its queue holds while one ran; dropped");
+            }
+            return;
+        }
+        let Incoming { peer, delimited, payload, .. } = msg;
+        let Some(session) = self.sessions.get_mut(&peer) else { return };
+        let bytes: &[u8] = payload.as_deref().unwrap_or(&[]);
+        let state = &mut self.state;
         // Input never panics the handler (fuzzed); should a bug do so anyway, this request gets
         // an `internal` error and the server, and every other client's envs, live on.
-        let reply = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| state.respond(&peer, &payload)))
-            .unwrap_or_else(|_| {
-                tracing::error!("a request panicked the handler; answered with an internal error");
-                Bytes::from(junction_protocol::encode(&junction_protocol::ErrorReply::new(
+        let response = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            if payload.is_none() {
+                return Response::Reply(bytes::Bytes::from(junction_protocol::encode(
+                    &junction_protocol::ErrorReply::new(
+                        None,
+                        junction_protocol::ErrorCode::Malformed,
+                        "a request is one frame (after an optional empty delimiter)",
+                    ),
+                )));
+            }
+            state.respond_in(&peer, session, bytes)
+        }))
+        .unwrap_or_else(|_| {
+            tracing::error!("a request panicked the handler; answered with an internal error");
+            Response::Reply(bytes::Bytes::from(junction_protocol::encode(
+                &junction_protocol::ErrorReply::new(
                     None,
                     junction_protocol::ErrorCode::Internal,
                     "the server hit a bug answering this request; please report it",
-                )))
-            });
-        let mut out = ZmqMessage::from(reply);
-        if delimited {
-            out.push_front(Bytes::new());
-        }
-        out.push_front(peer.clone());
-        if deaf.contains(&peer) {
-            // Its queue was full: a reply goes out only if there is room now, else it is
-            // dropped at once, so that its backlog of requests costs the others no more waits.
-            match socket.send(out).now_or_never() {
-                Some(Ok(())) => {
-                    deaf.remove(&peer);
-                    tracing::info!("peer reads its replies again");
+                ),
+            )))
+        });
+        match response {
+            Response::Reply(reply) => self.reply(&peer, delimited, &reply),
+            Response::Deferred(job) => {
+                if self.jobs.to_run.send(job).is_ok() {
+                    self.jobs.in_flight += 1;
+                    self.waiting.insert(peer, Waiting { delimited, queue: VecDeque::new(), warned: false });
                 }
-                Some(Err(e)) => {
-                    deaf.remove(&peer);
-                    tracing::warn!(error = %e, "reply could not be sent");
-                }
-                None => tracing::debug!("peer is still not reading; reply dropped"),
-            }
-            continue;
-        }
-        match tokio::time::timeout(opts.send_timeout, socket.send(out)).await {
-            Ok(Ok(())) => {}
-            Ok(Err(e)) => {
-                let freed = state.forget_peer(&peer);
-                tracing::warn!(error = %e, freed, "reply could not be sent; peer's handles freed");
-            }
-            Err(_) => {
-                let freed = state.forget_peer(&peer);
-                deaf.insert(peer);
-                tracing::warn!(
-                    freed,
-                    "peer is not reading its replies; reply dropped, its handles freed, and its \
-                     replies dropped until its queue has room"
-                );
             }
         }
     }
-    // Sends are only queued: give the I/O tasks a moment to flush the last replies.
-    tokio::time::sleep(Duration::from_millis(200)).await;
-    let _ = socket.close().await;
-    if let Some(path) = opts.endpoint.strip_prefix("ipc://") {
-        let _ = std::fs::remove_file(path);
+
+    /// A job ended: its reply goes out, then the requests its peer sent meanwhile are answered.
+    fn finished(&mut self, done: Done) {
+        let peer = done.owner().to_vec();
+        let reply = self.state.finish(done);
+        let Some(w) = self.waiting.remove(&peer) else { return };
+        self.reply(&peer, w.delimited, &reply);
+        for msg in w.queue {
+            self.answer(msg);
+        }
     }
-    tracing::info!(handles = state.handle_count(), "stopped");
-    Ok(())
+
+    /// Queues a reply, or drops it when the peer is not reading (see the module docs).
+    fn reply(&mut self, peer: &[u8], delimited: bool, reply: &[u8]) {
+        match send(self.sock, peer, delimited, reply) {
+            Ok(()) => {
+                if let Some(s) = self.sessions.get_mut(peer) {
+                    if std::mem::take(&mut s.deaf) {
+                        tracing::info!("a peer reads its replies again");
+                    }
+                }
+            }
+            Err(zmq::Error::EAGAIN) => {
+                let Some(s) = self.sessions.get_mut(peer) else { return };
+                if !s.deaf {
+                    s.deaf = true;
+                    let freed = self.state.forget_peer(peer);
+                    if !std::mem::replace(&mut s.warned, true) {
+                        tracing::warn!(
+                            freed,
+                            queue = self.state.limits().peer_queue,
+                            "peer is not reading its replies: its queue is full, so its replies are \
+                             dropped until it reads again, and its handles were freed"
+                        );
+                    }
+                }
+            }
+            Err(zmq::Error::EHOSTUNREACH) => {
+                self.sessions.remove(peer);
+                self.waiting.remove(peer);
+                let freed = self.state.forget_peer(peer);
+                tracing::info!(freed, "peer left before its reply; its handles were freed");
+            }
+            Err(e) => tracing::warn!(error = %e, "reply could not be sent"),
+        }
+    }
 }

@@ -196,6 +196,114 @@ pub fn read_step(payload: &[u8]) -> Option<StepRequest<'_>> {
     Some(StepRequest { v: v.flatten(), id: id.flatten(), handle: handle?, actions: actions? })
 }
 
+/// Why [`check_shape`] refused a request.
+#[derive(Debug, PartialEq, Eq, thiserror::Error)]
+pub enum ShapeError {
+    #[error("a request is one MessagePack map with a string field 'cmd': {0}")]
+    Malformed(&'static str),
+    #[error("a request holds at most {max} MessagePack values (send actions as bin)")]
+    TooManyValues { max: usize },
+}
+
+/// Walks a request's MessagePack without decoding it and refuses what serde would otherwise
+/// accept or allocate for: map keys and `cmd` that are not `str` (bin, integers), more than
+/// `max_values` values in all, nesting deeper than 16, a container announcing more elements than
+/// bytes remain. After it, what decoding allocates is bounded by the message's size plus a
+/// constant per value.
+pub fn check_shape(payload: &[u8], max_values: usize) -> Result<(), ShapeError> {
+    use ShapeError::Malformed;
+    const MAX_DEPTH: usize = 16;
+    struct Open {
+        /// Values still to come in this container (a map's keys and values both count).
+        left: usize,
+        map: bool,
+    }
+    let mut r = Reader { buf: payload };
+    if !matches!(payload.first(), Some(0x80..=0x8f | 0xde | 0xdf)) {
+        return Err(Malformed("the payload is not a MessagePack map"));
+    }
+    let mut stack: Vec<Open> = Vec::with_capacity(MAX_DEPTH);
+    let mut values = 0usize;
+    // The next value is the top-level map's `cmd`.
+    let mut cmd_next = false;
+    loop {
+        let (is_key, top_level) = match stack.last() {
+            Some(o) => (o.map && o.left % 2 == 0, stack.len() == 1),
+            None if values == 0 => (false, false),
+            None => break,
+        };
+        if let Some(o) = stack.last_mut() {
+            o.left -= 1;
+        }
+        values += 1;
+        if values > max_values {
+            return Err(ShapeError::TooManyValues { max: max_values });
+        }
+        let marker = r.u8().ok_or(Malformed("the message ends inside a value"))?;
+        let is_str = matches!(marker, 0xa0..=0xbf | 0xd9..=0xdb);
+        if is_key && !is_str {
+            return Err(Malformed("map keys must be MessagePack str"));
+        }
+        if std::mem::take(&mut cmd_next) && !is_str {
+            return Err(Malformed("'cmd' must be a MessagePack str"));
+        }
+        let len = |r: &mut Reader, n: usize| r.be(n).map(|v| v as usize).ok_or(Malformed("truncated length"));
+        // (bytes to skip, elements of a container opened, is a map)
+        let (skip, open): (usize, Option<(usize, bool)>) = match marker {
+            0x00..=0x7f | 0xe0..=0xff | 0xc0 | 0xc2 | 0xc3 => (0, None),
+            0x80..=0x8f => (0, Some(((marker & 0x0f) as usize, true))),
+            0x90..=0x9f => (0, Some(((marker & 0x0f) as usize, false))),
+            0xa0..=0xbf => ((marker & 0x1f) as usize, None),
+            0xc4 | 0xd9 => (len(&mut r, 1)?, None),
+            0xc5 | 0xda => (len(&mut r, 2)?, None),
+            0xc6 | 0xdb => (len(&mut r, 4)?, None),
+            0xc7 => (len(&mut r, 1)? + 1, None),
+            0xc8 => (len(&mut r, 2)? + 1, None),
+            0xc9 => (len(&mut r, 4)? + 1, None),
+            0xca => (4, None),
+            0xcb => (8, None),
+            0xcc | 0xd0 => (1, None),
+            0xcd | 0xd1 => (2, None),
+            0xce | 0xd2 => (4, None),
+            0xcf | 0xd3 => (8, None),
+            0xd4 => (2, None),
+            0xd5 => (3, None),
+            0xd6 => (5, None),
+            0xd7 => (9, None),
+            0xd8 => (17, None),
+            0xdc => (0, Some((len(&mut r, 2)?, false))),
+            0xdd => (0, Some((len(&mut r, 4)?, false))),
+            0xde => (0, Some((len(&mut r, 2)?, true))),
+            0xdf => (0, Some((len(&mut r, 4)?, true))),
+            0xc1 => return Err(Malformed("0xc1 is not MessagePack")),
+        };
+        let bytes = r.take(skip).ok_or(Malformed("the message ends inside a value"))?;
+        if is_key && top_level && bytes == b"cmd" {
+            cmd_next = true;
+        }
+        if let Some((n, map)) = open {
+            let elements = if map { n.checked_mul(2).ok_or(Malformed("a map too long"))? } else { n };
+            // Every element takes at least one byte.
+            if elements > r.buf.len() {
+                return Err(Malformed("a container announces more elements than the message holds"));
+            }
+            if elements > 0 {
+                if stack.len() == MAX_DEPTH {
+                    return Err(Malformed("nested deeper than 16"));
+                }
+                stack.push(Open { left: elements, map });
+            }
+        }
+        while stack.last().is_some_and(|o| o.left == 0) {
+            stack.pop();
+        }
+        if stack.is_empty() {
+            break;
+        }
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -240,6 +348,31 @@ mod tests {
         for raw in [&dup[..], unknown, signed, big_v, missing, short, b"", b"\x80"] {
             assert_eq!(read_step(raw), None, "{raw:?}");
         }
+    }
+
+    #[test]
+    fn shape_checks_keys_counts_and_lengths() {
+        let ok = encode(&junction_protocol::Bare { cmd: "hello".into(), v: Some(1), id: Some(3) });
+        assert_eq!(check_shape(&ok, 100), Ok(()));
+        let list = step(None, None, 1, Actions::List(vec![0; 50]));
+        assert_eq!(check_shape(&list, 100), Ok(()));
+        assert_eq!(check_shape(&list, 20), Err(ShapeError::TooManyValues { max: 20 }));
+        // {b"cmd": "hello"}: a bin key; {"cmd": b"hello"}: a bin cmd.
+        assert!(check_shape(b"\x81\xc4\x03cmd\xa5hello", 100).is_err());
+        assert!(check_shape(b"\x81\xa3cmd\xc4\x05hello", 100).is_err());
+        // An array announcing 2^32 - 1 elements in a few bytes; a map nested 17 deep.
+        assert!(check_shape(b"\x81\xa3cmd\xdd\xff\xff\xff\xff\x00", 100).is_err());
+        let mut deep = b"\x81\xa3cmd\xa4make\x00".to_vec();
+        deep[0] = 0x82;
+        deep.truncate(10);
+        deep.extend_from_slice(b"\xa1x");
+        for _ in 0..17 {
+            deep.extend_from_slice(b"\x81\xa1x");
+        }
+        deep.push(0);
+        assert!(check_shape(&deep, 1000).is_err());
+        // Trailing bytes and truncation are left to the decoder / caught here.
+        assert!(check_shape(b"\x81\xa3cmd\xa5hel", 100).is_err());
     }
 
     #[test]

@@ -82,14 +82,17 @@ class Connection:
         server: Server | None,
         token: str | None,
         timeout: float | None,
+        curve: tuple[str, str] | None = None,
     ) -> None:
         if endpoint is not None and server is not None:
             raise ValueError("give endpoint= or server=, not both")
+        if curve is not None and endpoint is None:
+            raise ValueError("curve= needs endpoint= (a server started here is on loopback)")
         shared: Server | None = None
         if server is not None:
             client = server.client(timeout=timeout, token=token)
         elif endpoint is not None:
-            client = Client(endpoint, timeout=timeout, token=token)
+            client = Client(endpoint, timeout=timeout, token=token, curve=curve)
         else:
             shared = acquire_shared_server()
             try:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import enum
 import itertools
+import os
 import time
 from collections.abc import Mapping, Sequence
 from typing import Any, Final, Literal, Protocol, cast
@@ -63,6 +64,27 @@ class Liveness(Protocol):
         """Raises :class:`ServerGone` if the server has exited."""
 
 
+def _set_curve_keys(
+    sock: zmq.Socket[Any],
+    server_public: str | os.PathLike[str],
+    client_secret: str | os.PathLike[str],
+) -> None:
+    """Makes ``sock`` a CURVE client of the server whose public certificate is given."""
+    import zmq.auth
+
+    if not zmq.has("curve"):
+        raise ValueError("this pyzmq's libzmq has no CURVE support")
+    server_key, _ = zmq.auth.load_certificate(os.fspath(server_public))
+    public, secret = zmq.auth.load_certificate(os.fspath(client_secret))
+    if secret is None:
+        raise ValueError(
+            f"{os.fspath(client_secret)!r} holds no secret-key (give the .key_secret file)"
+        )
+    sock.curve_serverkey = server_key
+    sock.curve_publickey = public
+    sock.curve_secretkey = secret
+
+
 class Client:
     """Talks to one ``junction serve`` at ``endpoint`` (``tcp://host:port`` or ``ipc://path``).
 
@@ -76,6 +98,9 @@ class Client:
         hello: send ``hello`` now (checks the protocol version and the token); the answer is
             :attr:`info`.
         context: the ZeroMQ context (default: the process-wide ``zmq.Context.instance()``).
+        curve: CURVE encryption and authentication (docs/security.md): the paths of the
+            server's public certificate (``server.key``) and of this client's secret one
+            (``client.key_secret``), as ``junction keygen`` writes them.
     """
 
     endpoint: str
@@ -91,6 +116,7 @@ class Client:
         watch: Liveness | None = None,
         hello: bool = True,
         context: zmq.Context[Any] | None = None,
+        curve: tuple[str | os.PathLike[str], str | os.PathLike[str]] | None = None,
     ) -> None:
         self.endpoint = endpoint
         self.timeout = timeout
@@ -112,6 +138,12 @@ class Client:
         # into libzmq per reply, not a poll and then a recv).
         sock.setsockopt(zmq.RCVTIMEO, _POLL_SLICE_MS)
         self._rcvtimeo = _POLL_SLICE_MS
+        if curve is not None:
+            try:
+                _set_curve_keys(sock, curve[0], curve[1])
+            except BaseException:
+                sock.close(linger=0)
+                raise
         try:
             sock.connect(endpoint)
         except zmq.ZMQError as err:

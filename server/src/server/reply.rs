@@ -1,0 +1,224 @@
+//! A batch reply written in place: the fields up to the per-env blocks, the blocks filled in
+//! by the threads that stepped each env (the unsafe part: disjoint byte ranges of one buffer),
+//! then the infos; and the same reply as a value, the reference it is tested against.
+
+use super::batch::{Batch, Kept};
+use super::wire::{put_array_len, put_bin_header, put_bool, put_map_len, put_opt_uint, put_str, put_uint};
+use crate::env::Env;
+use bytes::{BufMut, BytesMut};
+use junction_protocol::BatchReply;
+use serde_bytes::ByteBuf;
+
+pub(super) fn f32_bytes(values: impl Iterator<Item = f32>, out: &mut Vec<u8>) {
+    for v in values {
+        out.extend_from_slice(&v.to_le_bytes());
+    }
+}
+
+/// Writes `values` as little-endian f32 into `dst` (exactly `4 · values.len()` bytes).
+fn put_f32s(dst: &mut [u8], values: impl ExactSizeIterator<Item = f32>) {
+    debug_assert_eq!(dst.len(), 4 * values.len());
+    for (d, v) in dst.chunks_exact_mut(4).zip(values) {
+        d.copy_from_slice(&v.to_le_bytes());
+    }
+}
+
+/// Appends a `bin` of `len` zero bytes to `out`; returns where its bytes start.
+fn bin_space(out: &mut BytesMut, len: usize) -> usize {
+    put_bin_header(out, len);
+    let start = out.len();
+    out.resize(start + len, 0);
+    start
+}
+
+/// Where the per-env blocks of a batch reply start in its buffer: env `e`'s part of each is
+/// the `e`-th of equal parts.
+#[derive(Clone, Copy)]
+pub(super) struct Blocks {
+    obs: usize,
+    mask: usize,
+    reward: usize,
+    terminated: usize,
+    truncated: usize,
+    active: usize,
+    na: usize,
+    obs_len: usize,
+    n_actions: usize,
+}
+
+/// A batch reply's buffer while its blocks are filled in, one env at a time and possibly from
+/// several threads at once: each env writes only its own parts of the blocks.
+pub(super) struct ReplyBlocks {
+    base: *mut u8,
+    len: usize,
+    at: Blocks,
+}
+
+// SAFETY: threads write through `fill` only, each for distinct envs, whose byte ranges are
+// disjoint.
+unsafe impl Sync for ReplyBlocks {}
+
+impl ReplyBlocks {
+    pub(super) fn new(out: &mut BytesMut, at: Blocks) -> Self {
+        Self { base: out.as_mut_ptr(), len: out.len(), at }
+    }
+
+    /// Env `e`'s `width` bytes of the block starting at `start`.
+    ///
+    /// # Safety
+    /// No other reference to those bytes is alive (each env is filled by one thread).
+    #[allow(clippy::mut_from_ref)]
+    unsafe fn part(&self, start: usize, width: usize, e: usize) -> &mut [u8] {
+        let from = start + e * width;
+        assert!(from + width <= self.len, "a block part inside the reply");
+        // SAFETY: in bounds (checked), and exclusive by this function's contract.
+        unsafe { std::slice::from_raw_parts_mut(self.base.add(from), width) }
+    }
+
+    /// Writes env `e`'s observations, masks, outputs and active flags (the finishing step's
+    /// outputs where a same-step autoreset replaced the env's own).
+    ///
+    /// # Safety
+    /// Called at most once at a time for each `e` (the envs' parts are disjoint).
+    pub(super) unsafe fn fill(&self, e: usize, env: &Env, kept: Option<&Kept>) {
+        let Blocks { na, obs_len, n_actions, .. } = self.at;
+        let (reward, terminated, truncated) = match kept {
+            Some(k) => (&k.reward[..], &k.terminated[..], &k.truncated[..]),
+            None => (env.rewards(), env.terminated(), env.truncated()),
+        };
+        // SAFETY: each part is env `e`'s own, and `e` is filled by this call alone.
+        unsafe {
+            put_f32s(self.part(self.at.obs, na * obs_len * 4, e), env.observations().iter().copied());
+            self.part(self.at.mask, na * n_actions, e).copy_from_slice(env.masks());
+            put_f32s(self.part(self.at.reward, na * 4, e), reward.iter().map(|&x| x as f32));
+            let flags = |start: usize, values: &mut dyn Iterator<Item = bool>| {
+                for (d, v) in self.part(start, na, e).iter_mut().zip(values) {
+                    *d = v as u8;
+                }
+            };
+            flags(self.at.terminated, &mut terminated.iter().copied());
+            flags(self.at.truncated, &mut truncated.iter().copied());
+            flags(self.at.active, &mut (0..na).map(|a| env.active(a)));
+        }
+    }
+}
+
+impl Batch {
+    /// Writes the batch reply (the kept infos of the last [`Batch::step`] or
+    /// [`Batch::set_reset_reports`]) to `out`: the bytes `encode(&self.reply(..))` gives,
+    /// written in place without the intermediate arrays.
+    pub fn write_reply(
+        &self,
+        id: Option<u64>,
+        handle: u64,
+        out: &mut BytesMut,
+    ) -> Result<(), rmp_serde::encode::Error> {
+        let at = self.begin_reply(id, handle, out);
+        let blocks = ReplyBlocks::new(out, at);
+        for (e, slot) in self.slots.iter().enumerate() {
+            // SAFETY: one thread, each env once.
+            unsafe { blocks.fill(e, &slot.env, self.reports.get(e).and_then(|r| r.kept.as_ref())) };
+        }
+        self.finish_reply(out)
+    }
+
+    /// Writes a batch reply's fields up to its infos, with the per-env blocks zeroed, for
+    /// [`ReplyBlocks::fill`] to fill in.
+    pub(super) fn begin_reply(&self, id: Option<u64>, handle: u64, out: &mut BytesMut) -> Blocks {
+        let (n, na) = (self.slots.len(), self.n_agents());
+        let (obs_len, n_actions) = (self.spec.obs_len, self.spec.n_actions);
+        let flat = n * na;
+        out.reserve(256 + flat * (obs_len * 4 + n_actions + 7));
+        put_map_len(out, 14);
+        put_str(out, "ok");
+        put_bool(out, true);
+        put_str(out, "id");
+        put_opt_uint(out, id);
+        put_str(out, "handle");
+        put_uint(out, handle);
+        put_str(out, "num_envs");
+        put_uint(out, n as u64);
+        put_str(out, "num_agents");
+        put_uint(out, na as u64);
+        let shape = |out: &mut BytesMut, last: usize| {
+            put_array_len(out, 3);
+            for d in [n, na, last] {
+                put_uint(out, d as u64);
+            }
+        };
+        put_str(out, "obs");
+        let obs = bin_space(out, flat * obs_len * 4);
+        put_str(out, "obs_shape");
+        shape(out, obs_len);
+        put_str(out, "mask");
+        let mask = bin_space(out, flat * n_actions);
+        put_str(out, "mask_shape");
+        shape(out, n_actions);
+        put_str(out, "reward");
+        let reward = bin_space(out, flat * 4);
+        put_str(out, "terminated");
+        let terminated = bin_space(out, flat);
+        put_str(out, "truncated");
+        let truncated = bin_space(out, flat);
+        put_str(out, "active");
+        let active = bin_space(out, flat);
+        Blocks { obs, mask, reward, terminated, truncated, active, na, obs_len, n_actions }
+    }
+
+    /// Appends the infos, the last field of a batch reply.
+    pub(super) fn finish_reply(&self, out: &mut BytesMut) -> Result<(), rmp_serde::encode::Error> {
+        put_str(out, "infos");
+        let infos = || self.reports.iter().take(self.slots.len()).filter_map(|r| r.info.as_ref());
+        put_array_len(out, infos().count());
+        let mut w = out.writer();
+        for info in infos() {
+            rmp_serde::encode::write_named(&mut w, info)?;
+        }
+        Ok(())
+    }
+
+    /// The whole batch as one reply value (what [`Batch::write_reply`] encodes).
+    pub fn reply(&self, id: Option<u64>, handle: u64) -> BatchReply {
+        let (n, na) = (self.slots.len(), self.n_agents());
+        let (obs_len, n_actions) = (self.spec.obs_len, self.spec.n_actions);
+        let mut obs = Vec::with_capacity(n * na * obs_len * 4);
+        let mut mask = Vec::with_capacity(n * na * n_actions);
+        let mut reward = Vec::with_capacity(n * na * 4);
+        let mut terminated = Vec::with_capacity(n * na);
+        let mut truncated = Vec::with_capacity(n * na);
+        let mut active = Vec::with_capacity(n * na);
+        let mut infos = Vec::new();
+        let mut reports = self.reports.iter();
+        for slot in &self.slots {
+            let env = &slot.env;
+            f32_bytes(env.observations().iter().copied(), &mut obs);
+            mask.extend_from_slice(env.masks());
+            let rep = reports.next();
+            let (r, t, u) = match rep.and_then(|r| r.kept.as_ref()) {
+                Some(k) => (&k.reward[..], &k.terminated[..], &k.truncated[..]),
+                None => (env.rewards(), env.terminated(), env.truncated()),
+            };
+            f32_bytes(r.iter().map(|&x| x as f32), &mut reward);
+            terminated.extend(t.iter().map(|&x| x as u8));
+            truncated.extend(u.iter().map(|&x| x as u8));
+            active.extend((0..na).map(|a| env.active(a) as u8));
+            infos.extend(rep.and_then(|r| r.info.clone()));
+        }
+        BatchReply {
+            ok: true,
+            id,
+            handle,
+            num_envs: n as u32,
+            num_agents: na as u32,
+            obs: ByteBuf::from(obs),
+            obs_shape: [n as u32, na as u32, obs_len as u32],
+            mask: ByteBuf::from(mask),
+            mask_shape: [n as u32, na as u32, n_actions as u32],
+            reward: ByteBuf::from(reward),
+            terminated: ByteBuf::from(terminated),
+            truncated: ByteBuf::from(truncated),
+            active: ByteBuf::from(active),
+            infos,
+        }
+    }
+}

@@ -1,0 +1,139 @@
+//! Sessions: what the server knows about each connected peer apart from its handles — the
+//! connection its requests come on, its authorisation, when it was last heard from, and whether
+//! it reads its replies.
+//!
+//! A disconnect is never learnt from an event queue (libzmq's socket monitor is one, and a
+//! queue can overflow while the server is busy). Instead each session remembers the socket its
+//! requests arrive on, by file descriptor *and* inode, and a sweep checks that this socket
+//! still exists: libzmq closes a connection's socket when its peer leaves, fails a ZMTP
+//! heartbeat or breaks a limit, and a descriptor number reused by a later connection names a
+//! different inode. So every vanished peer is found by the next sweep, however many vanish at
+//! once and however busy the server was.
+
+use std::collections::HashMap;
+use std::time::{Duration, Instant};
+
+/// The kernel socket a connection's requests arrive on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Conn {
+    fd: i32,
+    dev: u64,
+    ino: u64,
+}
+
+impl Conn {
+    /// The socket behind `fd`, as it is now.
+    pub fn of_fd(fd: i32) -> Option<Conn> {
+        if fd < 0 {
+            return None;
+        }
+        // SAFETY: fstat only writes into the zeroed struct it is given.
+        let mut st: libc::stat = unsafe { std::mem::zeroed() };
+        if unsafe { libc::fstat(fd, &mut st) } != 0 {
+            return None;
+        }
+        if st.st_mode & libc::S_IFMT != libc::S_IFSOCK {
+            return None;
+        }
+        Some(Conn { fd, dev: st.st_dev, ino: st.st_ino })
+    }
+
+    /// Whether this connection's socket still exists (its descriptor names the same inode).
+    pub fn alive(&self) -> bool {
+        Conn::of_fd(self.fd) == Some(*self)
+    }
+}
+
+pub struct Session {
+    /// `None` when libzmq did not say which socket the requests came on.
+    conn: Option<Conn>,
+    pub last_seen: Instant,
+    /// The peer gave the right token in `hello` on this connection.
+    pub authorized: bool,
+    /// The CURVE public key (Z85) this connection authenticated with.
+    pub user: Option<String>,
+    /// The peer's send queue was found full; its replies are dropped until one fits again.
+    pub deaf: bool,
+    /// The slow-reader warning was logged for this peer (once per peer).
+    pub warned: bool,
+}
+
+impl Session {
+    pub fn new(conn: Option<Conn>, user: Option<String>) -> Self {
+        Self { conn, last_seen: Instant::now(), authorized: false, user, deaf: false, warned: false }
+    }
+}
+
+/// How a request's connection relates to what the server knew of its routing id.
+#[derive(Debug, PartialEq, Eq)]
+pub enum Arrival {
+    New,
+    Known,
+    /// The routing id is known from another connection, which is therefore gone (libzmq
+    /// refuses a second live connection with an id in use): its session was replaced.
+    Replaced,
+}
+
+pub struct Sessions {
+    peers: HashMap<Vec<u8>, Session>,
+    idle_timeout: Option<Duration>,
+}
+
+impl Sessions {
+    pub fn new(idle_timeout: Option<Duration>) -> Self {
+        Self { peers: HashMap::new(), idle_timeout }
+    }
+
+    /// Records a request from `peer` on `conn`.
+    pub fn arrive(&mut self, peer: &[u8], conn: Option<Conn>, user: Option<String>) -> Arrival {
+        match self.peers.get_mut(peer) {
+            Some(s) if s.conn == conn && s.user == user => {
+                s.last_seen = Instant::now();
+                Arrival::Known
+            }
+            Some(s) => {
+                *s = Session::new(conn, user);
+                Arrival::Replaced
+            }
+            None => {
+                self.peers.insert(peer.to_vec(), Session::new(conn, user));
+                Arrival::New
+            }
+        }
+    }
+
+    pub fn get_mut(&mut self, peer: &[u8]) -> Option<&mut Session> {
+        self.peers.get_mut(peer)
+    }
+
+    pub fn remove(&mut self, peer: &[u8]) {
+        self.peers.remove(peer);
+    }
+
+    pub fn len(&self) -> usize {
+        self.peers.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.peers.is_empty()
+    }
+
+    /// Ends the sessions whose connection is gone and those silent for longer than the idle
+    /// timeout; returns their peers (disconnected, idle) for their handles to be freed.
+    pub fn sweep(&mut self, now: Instant) -> (Vec<Vec<u8>>, Vec<Vec<u8>>) {
+        let (mut gone, mut idle) = (Vec::new(), Vec::new());
+        let limit = self.idle_timeout;
+        self.peers.retain(|peer, s| {
+            if s.conn.is_some_and(|c| !c.alive()) {
+                gone.push(peer.clone());
+                return false;
+            }
+            if limit.is_some_and(|l| now.saturating_duration_since(s.last_seen) > l) {
+                idle.push(peer.clone());
+                return false;
+            }
+            true
+        });
+        (gone, idle)
+    }
+}
