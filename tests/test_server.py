@@ -1329,10 +1329,10 @@ def test_a_peer_that_never_reads_delays_nobody(
     connect: Callable[..., Client],
 ) -> None:
     """§1.5: a peer that floods requests and never reads fills its queue (--peer-queue
-    messages); its further replies are dropped at once, its handles are freed and one warning
-    is logged, while a working client's steps keep coming back. Once the peer reads again it is
-    answered again."""
-    srv = start_server("--threads", "1")
+    messages); after --send-timeout its replies are dropped at once, its handles are freed and
+    one warning is logged, while a working client's steps keep coming back undelayed. Once the
+    peer reads again it is answered again."""
+    srv = start_server("--threads", "1", "--send-timeout", "0.2")
     good = connect(srv.endpoint)
     good.sock.setsockopt(zmq.RCVTIMEO, 3000)
     handle, _ = good.make(num_envs=1, seed=3)
@@ -1347,8 +1347,10 @@ def test_a_peer_that_never_reads_delays_nobody(
     try:
         deaf.send(pack({"cmd": "make", "v": 1, "scenario": "t-junction-left"}))
         deaf_handle = unpack(deaf.recv())["handle"]
-        for _ in range(20_000):
-            deaf.send(b"\xc1")  # malformed: each gets a small error reply it never reads
+        # Malformed: each gets a small error reply it never reads. Enough of them to fill the
+        # kernel's socket buffers (MBs) as well as the server's queue for the peer.
+        for _ in range(200_000):
+            deaf.send(b"\xc1")
         for _ in range(30):
             t0 = time.monotonic()
             b = Batch.of(good.request(step_msg(handle, [0])))
@@ -1358,6 +1360,13 @@ def test_a_peer_that_never_reads_delays_nobody(
                 good.reset(handle)
             for _ in range(400):
                 deaf.send(b"\xc1")
+        deadline = time.monotonic() + 20
+        while "not reading its replies" not in srv.output() and time.monotonic() < deadline:
+            b = Batch.of(good.request(step_msg(handle, [0])))  # still served meanwhile
+            if b.terminated.any() or b.truncated.any():
+                good.reset(handle)
+            time.sleep(0.05)
+        time.sleep(0.5)
         assert srv.output().count("not reading its replies") == 1, srv.output()[-2000:]
         # The peer reads its backlog, then is answered again; its handle was freed.
         with contextlib.suppress(zmq.Again):

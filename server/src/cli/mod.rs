@@ -205,6 +205,10 @@ enum Command {
         /// Messages each peer may have queued each way; a reply that does not fit is dropped.
         #[arg(long, default_value_t = 16)]
         peer_queue: u32,
+        /// Seconds a reply may wait for room in a peer's full queue before the peer counts as
+        /// not reading (its handles are freed, its replies dropped); others never wait for it.
+        #[arg(long, default_value_t = 5.0)]
+        send_timeout: f64,
         /// Seconds between ZMTP heartbeats; a peer silent for three is disconnected.
         #[arg(long, default_value_t = 2.0)]
         heartbeat: f64,
@@ -472,6 +476,7 @@ fn run(cmd: Command) -> Result<ExitCode> {
             max_request_cost,
             max_render_pixels,
             peer_queue,
+            send_timeout,
             heartbeat,
             log_level,
             allow_remote,
@@ -502,6 +507,9 @@ fn run(cmd: Command) -> Result<ExitCode> {
             if !(heartbeat.is_finite() && heartbeat >= 0.01) {
                 bail!("--heartbeat must be at least 0.01 seconds");
             }
+            if !(send_timeout.is_finite() && send_timeout > 0.0) {
+                bail!("--send-timeout must be a positive number of seconds");
+            }
             if peer_queue == 0 {
                 bail!("--peer-queue must be at least 1");
             }
@@ -526,6 +534,7 @@ fn run(cmd: Command) -> Result<ExitCode> {
                     threads,
                 },
                 heartbeat: std::time::Duration::from_secs_f64(heartbeat),
+                send_timeout: std::time::Duration::from_secs_f64(send_timeout),
                 curve,
                 token,
                 idle_timeout: (idle_timeout > 0.0).then(|| std::time::Duration::from_secs_f64(idle_timeout)),

@@ -4,7 +4,9 @@
 //! the reply. What a peer can cost is bounded by the socket itself (docs/security.md): a frame
 //! larger than `max_message_bytes` is refused by libzmq's decoder before it is allocated and
 //! its connection is closed; each peer's queues hold at most `peer_queue` messages each way; a
-//! reply that does not fit is dropped at once (the loop never waits for a slow reader); ZMTP
+//! reply that does not fit is held (one per peer, the peer's later requests wait behind it) and
+//! the peer counts as not reading if it stays full for `send_timeout` (the loop never waits for
+//! a slow reader meanwhile); ZMTP
 //! heartbeats close connections whose peer went silent. Sessions (`session.rs`) tie
 //! authorisation and handles to the connection a request came on, and free them once that
 //! connection is gone, checked from the connection itself rather than from an event queue.
@@ -35,6 +37,9 @@ pub struct ServeOptions {
     pub idle_timeout: Option<Duration>,
     /// ZMTP heartbeat interval: a connection that answers no ping for three intervals is closed.
     pub heartbeat: Duration,
+    /// How long a reply may wait for room in its peer's full queue before the peer counts as
+    /// not reading (the loop never waits for it meanwhile).
+    pub send_timeout: Duration,
     /// CURVE encryption and client authentication (docs/security.md).
     pub curve: Option<curve::ServerKeys>,
 }
@@ -187,13 +192,23 @@ struct Waiting {
     warned: bool,
 }
 
+/// A reply that found its peer's queue full, kept (one per peer) until it fits.
+struct Held {
+    delimited: bool,
+    reply: Vec<u8>,
+    since: Instant,
+}
+
 /// Everything the serving loop works on.
 struct Serving<'a> {
     sock: &'a zmq::Socket,
     state: State,
     sessions: Sessions,
     jobs: Jobs,
+    /// Peers whose replies must wait (a job runs, or a reply is held): their requests, in order.
     waiting: HashMap<Vec<u8>, Waiting>,
+    held: HashMap<Vec<u8>, Held>,
+    send_timeout: Duration,
 }
 
 pub fn serve(opts: ServeOptions) -> Result<()> {
@@ -225,7 +240,15 @@ pub fn serve(opts: ServeOptions) -> Result<()> {
     }
     state = state.with_idle_timeout(opts.idle_timeout).with_curve(opts.curve.is_some());
     let sessions = Sessions::new(opts.idle_timeout);
-    let mut srv = Serving { sock: &sock, state, sessions, jobs: Jobs::start()?, waiting: HashMap::new() };
+    let mut srv = Serving {
+        sock: &sock,
+        state,
+        sessions,
+        jobs: Jobs::start()?,
+        waiting: HashMap::new(),
+        held: HashMap::new(),
+        send_timeout: opts.send_timeout,
+    };
     tracing::info!(
         endpoint = %bound,
         threads = opts.config.threads,
@@ -233,11 +256,11 @@ pub fn serve(opts: ServeOptions) -> Result<()> {
         token = opts.token.is_some(),
         "junction serve: listening"
     );
-    let sweep_every = Duration::from_millis(500);
+    let sweep_every = Duration::from_millis(250);
     let mut next_sweep = Instant::now() + sweep_every;
     while !stop.requested() {
         // Short waits: a stop request is seen within 100 ms when idle, a job's end within 2 ms.
-        let wait = if srv.jobs.in_flight > 0 { 2 } else { 100 };
+        let wait = if srv.jobs.in_flight > 0 || !srv.held.is_empty() { 2 } else { 100 };
         match sock.poll(zmq::POLLIN, wait) {
             Ok(_) => {}
             Err(zmq::Error::EINTR) => continue,
@@ -263,12 +286,15 @@ pub fn serve(opts: ServeOptions) -> Result<()> {
             srv.jobs.in_flight -= 1;
             srv.finished(done);
         }
+        srv.retry_held();
         let now = Instant::now();
         if now >= next_sweep {
             next_sweep = now + sweep_every;
             let (gone, idle) = srv.sessions.sweep(now);
+            tracing::trace!(sessions = srv.sessions.len(), gone = gone.len(), "sweep");
             for p in gone.iter().chain(&idle) {
                 srv.waiting.remove(p);
+                srv.held.remove(p);
             }
             let freed: usize = gone.iter().chain(&idle).map(|p| srv.state.forget_peer(p)).sum();
             if freed > 0 {
@@ -309,7 +335,7 @@ impl Serving<'_> {
             if w.queue.len() < self.state.limits().peer_queue as usize {
                 w.queue.push_back(msg);
             } else if !std::mem::replace(&mut w.warned, true) {
-                tracing::warn!("a peer sent more requests than its queue holds while one ran; dropped");
+                tracing::debug!("a peer sent more requests than its queue holds while it waited; dropped");
             }
             return;
         }
@@ -358,8 +384,54 @@ impl Serving<'_> {
         let reply = self.state.finish(done);
         let Some(w) = self.waiting.remove(&peer) else { return };
         self.reply(&peer, w.delimited, &reply);
-        for msg in w.queue {
+        self.release(w.queue);
+    }
+
+    /// Answers requests that waited, in order (those after one that must wait again queue up
+    /// behind it once more).
+    fn release(&mut self, queue: VecDeque<Incoming>) {
+        for msg in queue {
             self.answer(msg);
+        }
+    }
+
+    /// Sends the held replies that fit now; a peer whose reply found no room for
+    /// `send_timeout` is not reading: its handles are freed, its waiting requests dropped, one
+    /// warning is logged, and its later replies are dropped until one fits.
+    fn retry_held(&mut self) {
+        let peers: Vec<Vec<u8>> = self.held.keys().cloned().collect();
+        for peer in peers {
+            let Some(h) = self.held.get(&peer) else { continue };
+            match send(self.sock, &peer, h.delimited, &h.reply) {
+                Ok(()) => {
+                    self.held.remove(&peer);
+                    if let Some(w) = self.waiting.remove(&peer) {
+                        self.release(w.queue);
+                    }
+                }
+                Err(zmq::Error::EAGAIN) if h.since.elapsed() < self.send_timeout => {}
+                Err(zmq::Error::EAGAIN) => {
+                    self.held.remove(&peer);
+                    self.waiting.remove(&peer);
+                    let freed = self.state.forget_peer(&peer);
+                    let Some(s) = self.sessions.get_mut(&peer) else { continue };
+                    s.deaf = true;
+                    if !std::mem::replace(&mut s.warned, true) {
+                        tracing::warn!(
+                            freed,
+                            queue = self.state.limits().peer_queue,
+                            "peer is not reading its replies: its queue stayed full, so its replies \
+                             are dropped until it reads again, and its handles were freed"
+                        );
+                    }
+                }
+                Err(_) => {
+                    self.held.remove(&peer);
+                    self.waiting.remove(&peer);
+                    self.sessions.remove(&peer);
+                    self.state.forget_peer(&peer);
+                }
+            }
         }
     }
 
@@ -375,22 +447,22 @@ impl Serving<'_> {
             }
             Err(zmq::Error::EAGAIN) => {
                 let Some(s) = self.sessions.get_mut(peer) else { return };
-                if !s.deaf {
-                    s.deaf = true;
-                    let freed = self.state.forget_peer(peer);
-                    if !std::mem::replace(&mut s.warned, true) {
-                        tracing::warn!(
-                            freed,
-                            queue = self.state.limits().peer_queue,
-                            "peer is not reading its replies: its queue is full, so its replies are \
-                             dropped until it reads again, and its handles were freed"
-                        );
-                    }
+                if s.deaf {
+                    return; // dropped: it is not reading
                 }
+                // Kept until it fits; the peer's next requests wait behind it (retry_held).
+                let since = Instant::now();
+                self.held.insert(peer.to_vec(), Held { delimited, reply: reply.to_vec(), since });
+                self.waiting.entry(peer.to_vec()).or_insert(Waiting {
+                    delimited,
+                    queue: VecDeque::new(),
+                    warned: false,
+                });
             }
             Err(zmq::Error::EHOSTUNREACH) => {
                 self.sessions.remove(peer);
                 self.waiting.remove(peer);
+                self.held.remove(peer);
                 let freed = self.state.forget_peer(peer);
                 tracing::info!(freed, "peer left before its reply; its handles were freed");
             }

@@ -134,6 +134,10 @@ impl Sessions {
             }
             true
         });
+        // A burst of short connections must not leave the map at its peak size.
+        if self.peers.capacity() > 4 * self.peers.len() + 64 {
+            self.peers.shrink_to(2 * self.peers.len());
+        }
         (gone, idle)
     }
 }
