@@ -293,14 +293,15 @@ def test_handles_of_peers_that_vanish_while_the_server_is_busy_are_freed(
         made = msgpack.unpackb(busy.recv())
         assert made["ok"], made
         peers = []
-        for _ in range(n):
-            p = ctx.socket(zmq.DEALER)
-            p.connect(endpoint)
-            p.send(msgpack.packb({"cmd": "make", "scenario": "t-junction-left"}))
-            peers.append(p)
-        for p in peers:
-            assert p.poll(10_000), "make answered"
-            assert msgpack.unpackb(p.recv())["ok"]
+        for _ in range(n // 100):
+            batch = [ctx.socket(zmq.DEALER) for _ in range(100)]
+            for p in batch:
+                p.connect(endpoint)
+                p.send(msgpack.packb({"cmd": "make", "scenario": "t-junction-left"}))
+            for p in batch:
+                assert p.poll(10_000), "make answered"
+                assert msgpack.unpackb(p.recv())["ok"]
+            peers += batch
         busy.send(msgpack.packb({"cmd": "reset", "handle": made["handle"]}))
         time.sleep(0.1)  # the reset is running
         for p in peers:
