@@ -27,6 +27,7 @@
 mod batch;
 mod error;
 pub mod local;
+pub mod spread;
 
 pub use batch::Batch;
 pub use error::{Error, Result};

@@ -91,6 +91,9 @@ class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.int64], NDArra
         scenario, toml, density, reward, z, margin, overrides, endpoint, server, token,
             timeout, render_mode, render_size: as for :class:`~junction_gym.JunctionEnv`
             (:meth:`render` returns a tuple of frames, one per env, as ``SyncVectorEnv``).
+        endpoints: several servers (endpoints or :class:`Server` objects) instead of one: the
+            envs are spread over them in contiguous blocks and stepped on all at once, with
+            one server's trajectories (:mod:`junction_gym.multi`).
         autoreset_mode: Gymnasium's :class:`~gymnasium.vector.AutoresetMode` (or
             ``"next-step"``, ``"same-step"``, ``"disabled"``); it is the handle's mode on the
             server and ``metadata["autoreset_mode"]``.
@@ -106,6 +109,14 @@ class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.int64], NDArra
         "render_fps": 5,
         "autoreset_mode": AutoresetMode.NEXT_STEP,
     }
+
+    def __new__(cls, *args: Any, endpoints: Sequence[Any] | None = None, **kwargs: Any) -> Any:
+        # endpoints=[...]: the envs spread over several servers (junction_gym.multi).
+        if endpoints is not None and cls is JunctionVectorEnv:
+            from junction_gym.multi import MultiServerVectorEnv
+
+            return super().__new__(MultiServerVectorEnv)
+        return super().__new__(cls)
 
     def __init__(
         self,
