@@ -33,7 +33,7 @@ MAIN_OUT ?= out/main
 MAIN_CMD ?= target/release/junction-baselines sweep --serve --densities 0.05,0.1,0.2 --z -1,-5 \
 	--episodes 1000 --eval-episodes 200 --config baselines/dqn-quick.toml --out $(MAIN_OUT)
 
-.PHONY: help setup venv rust-tools libtorch build main test bench
+.PHONY: help setup venv ray rust-tools libtorch build main test bench
 
 help:
 	@echo "make main    # set-up on a fresh machine, then the reference experiment"
@@ -41,7 +41,7 @@ help:
 	@echo "make setup   # only the set-up (venv, Python client, release build)"
 	@echo "make bench   # benchmark suite, rewrites docs/benchmarks.md (BENCH_ARGS=--quick for a smoke run)"
 
-setup: venv rust-tools libtorch build
+setup: venv rust-tools libtorch build ray
 
 # Create the venv when it is missing or broken; (re)install the Python client when the stamp is
 # missing or older than its pyproject.toml.
@@ -67,6 +67,11 @@ venv:
 	  $(VPY) -m pip install --progress-bar off -e 'clients/python[dev]'; \
 	  touch $(STAMP); \
 	fi
+
+# Ray, the optional extra scripts/sweep_ray.py runs on, for its test (tests/test_sweep_ray.py);
+# installed once (pip's cache keeps the wheel), then only checked.
+ray: venv
+	@$(VPY) -c 'import ray' >/dev/null 2>&1 || $(VPY) -m pip install --progress-bar off -e 'clients/python[ray]'
 
 # clippy and rustfmt are needed by `make test`.
 rust-tools:
