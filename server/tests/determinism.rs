@@ -182,3 +182,34 @@ fn lanes_draw_from_their_own_streams() {
     assert_ne!(d.emission_steps[0], d.emission_steps[1]);
     assert_ne!(d.factors[0][..100], d.factors[1][..100]);
 }
+
+/// `World::run` (the warm-up's fast path) is exactly `step` repeated, in every scenario
+/// (including an ego waiting on a main-road lane, which traffic queues behind) and also when
+/// an ego drives (then it falls back to `step`).
+#[test]
+fn run_is_exactly_repeated_steps() {
+    for name in ["t-junction-left", "t-junction-two-egos", "four-way-two-egos"] {
+        for density in [0.1, 0.3] {
+            let mut o = toml::Table::new();
+            o.insert("traffic.density".into(), toml::Value::Float(density));
+            let sc = Scenario::load(name).unwrap().with_overrides(o).unwrap();
+            for seed in 0..5 {
+                let mut a = world_for(sc.clone(), seed);
+                let mut b = world_for(sc.clone(), seed);
+                for _ in 0..300 {
+                    a.step();
+                }
+                b.run(300);
+                assert!(snapshot(&a) == snapshot(&b), "{name} density {density} seed {seed}");
+                assert!(a.truth == b.truth);
+                a.egos[0].commit(1.0);
+                b.egos[0].commit(1.0);
+                for _ in 0..40 {
+                    a.step();
+                }
+                b.run(40);
+                assert!(snapshot(&a) == snapshot(&b), "{name} driving, seed {seed}");
+            }
+        }
+    }
+}

@@ -11,7 +11,7 @@ pub mod observe;
 pub mod reward;
 pub mod spec;
 
-use crate::scenario::{InvalidAction, Scenario, ScenarioError, TrafficBetweenEpisodes};
+use crate::scenario::{InvalidAction, Scenario, ScenarioError, StartMethod, TrafficBetweenEpisodes};
 use crate::sensing::Sensor;
 use crate::shield::{Decision, ShieldPlan, MAX_ACTIONS};
 use crate::sim::Outcome;
@@ -241,6 +241,15 @@ impl Env {
         }
     }
 
+    /// [`Env::advance`] while every ego waits (`World::step_waiting`; the caller ends the
+    /// waiting with `World::end_waiting`).
+    fn advance_waiting(&mut self) {
+        self.world.step_waiting();
+        for s in &mut self.sensors {
+            s.observe(&self.world);
+        }
+    }
+
     pub fn decide(&self, ego: EgoId) -> Decision {
         self.shield.decide(&self.world, ego, &self.sensors[ego.0 as usize].tracks)
     }
@@ -260,13 +269,22 @@ impl Env {
             s.reset();
         }
         let t = self.world.scenario.time.clone();
-        let warmup = (t.warmup / t.dt).round() as u64;
+        // Fresh traffic: a placed road that settles, or an empty road that warms up.
+        let warmup = match self.world.scenario.env.start {
+            StartMethod::Placed => {
+                self.world.place_traffic();
+                (t.settle / t.dt).round() as u64
+            }
+            StartMethod::WarmUp => (t.warmup / t.dt).round() as u64,
+        };
         let sensed = ((self.world.scenario.sensing.warmup / t.dt).round() as u64).min(warmup);
+        // Every ego waits until the trial starts: the world's waiting fast path (exact).
+        self.world.begin_waiting();
         for _ in 0..warmup - sensed {
-            self.world.step();
+            self.world.step_waiting();
         }
         for _ in 0..sensed {
-            self.advance();
+            self.advance_waiting();
         }
         self.begin_trial();
         Ok(())
@@ -310,12 +328,20 @@ impl Env {
             });
         }
         let mut waited = 0;
+        let waiting = self.world.begin_waiting();
         while waited < max_wait && !self.agents.iter().any(|a| a.decision.any_go()) {
-            self.advance();
+            if waiting {
+                self.advance_waiting();
+            } else {
+                self.advance();
+            }
             for i in 0..n {
                 self.agents[i].decision = self.decide(EgoId(i as u16));
             }
             waited += 1;
+        }
+        if waiting {
+            self.world.end_waiting();
         }
         for i in 0..n {
             self.agents[i].wait_gap = self.trial_gap(i);

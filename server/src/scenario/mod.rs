@@ -107,6 +107,19 @@ pub enum TrafficBetweenEpisodes {
     Continue,
 }
 
+/// How a fresh episode's road gets its traffic (docs/environment.md, "Fresh traffic").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum StartMethod {
+    /// The vehicles the emission process would have put on the road over the last
+    /// `time.warmup` seconds are placed at their free-flow positions and speeds, then the road
+    /// runs for `time.settle` seconds.
+    Placed,
+    /// An empty road simulated for `time.warmup` seconds.
+    #[default]
+    WarmUp,
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct EnvSpecToml {
@@ -114,6 +127,8 @@ pub struct EnvSpecToml {
     /// Single agent: after a go, simulate to the outcome inside the same step.
     pub fast_forward: bool,
     pub traffic: TrafficBetweenEpisodes,
+    #[serde(default)]
+    pub start: StartMethod,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -179,6 +194,14 @@ pub struct TimeSpec {
     /// Longest wait after warm-up for the shield's first offered go before the trial clock
     /// starts anyway, s.
     pub max_start_wait: f64,
+    /// With `env.start = "placed"`: traffic simulated after the vehicles are placed, so their
+    /// interactions resolve, s (the sensors run in its last `sensing.warmup` seconds).
+    #[serde(default = "default_settle")]
+    pub settle: f64,
+}
+
+fn default_settle() -> f64 {
+    10.0
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]

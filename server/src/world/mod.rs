@@ -13,6 +13,7 @@ pub mod geometry;
 pub mod idm;
 pub mod rng;
 pub mod road;
+pub mod start;
 pub mod traffic;
 
 use crate::scenario::Scenario;
@@ -168,6 +169,57 @@ impl World {
     /// Advances the scene by one step.
     pub fn step(&mut self) {
         self.collect_obstacles();
+        self.move_traffic();
+        self.collect_obstacles();
+        self.insert_pending();
+        self.update_truth();
+    }
+
+    /// Prepares [`World::step_waiting`]: every ego must be waiting (as in the warm-up and the
+    /// wait for the first go); returns false, and prepares nothing, if one is not.
+    pub fn begin_waiting(&mut self) -> bool {
+        if self.egos.iter().any(|e| e.motion != ego::EgoMotion::Waiting) {
+            return false;
+        }
+        self.collect_obstacles();
+        true
+    }
+
+    /// One step while every ego waits (after [`World::begin_waiting`]): the same traffic, egos
+    /// and random streams as [`World::step`], cheaper, because a waiting ego never moves (the
+    /// lanes' obstacles stay as they are) and the truth (collisions, gaps) is left as it was
+    /// until [`World::end_waiting`]. Sensors and the shield do not read the truth.
+    pub fn step_waiting(&mut self) {
+        debug_assert!(self.egos.iter().all(|e| e.motion == ego::EgoMotion::Waiting));
+        self.move_traffic();
+        self.insert_pending();
+    }
+
+    /// The truth after the waiting steps.
+    pub fn end_waiting(&mut self) {
+        self.update_truth();
+    }
+
+    /// `steps` steps, exactly as that many [`World::step`] calls; the waiting fast path when
+    /// every ego waits.
+    pub fn run(&mut self, steps: u64) {
+        if steps == 0 {
+            return;
+        }
+        if !self.begin_waiting() {
+            for _ in 0..steps {
+                self.step();
+            }
+            return;
+        }
+        for _ in 0..steps {
+            self.step_waiting();
+        }
+        self.end_waiting();
+    }
+
+    /// Traffic (IDM, imperfection, brake lights), egos, emission and removal; `step` + 1.
+    fn move_traffic(&mut self) {
         let t = &self.scenario.traffic;
         let model = TrafficModel {
             idm: &self.params.idm,
@@ -193,7 +245,10 @@ impl World {
             lane.remove_finished(self.road.lanes[i].length, t.length);
         }
         self.step += 1;
-        self.collect_obstacles();
+    }
+
+    /// Insertion at the lane starts, against the obstacles as collected.
+    fn insert_pending(&mut self) {
         for (i, lane) in self.lanes.iter_mut().enumerate() {
             lane.try_insert(
                 &self.params.insertion,
@@ -202,11 +257,10 @@ impl World {
                 &self.obstacles[i],
             );
         }
-        self.update_truth();
     }
 
     /// For every lane, the egos whose footprints are on it, sorted by their rear on the lane.
-    fn collect_obstacles(&mut self) {
+    pub(crate) fn collect_obstacles(&mut self) {
         for (lane, obs) in self.road.lanes.iter().zip(self.obstacles.iter_mut()) {
             obs.clear();
             for (i, ego) in self.egos.iter().enumerate() {
@@ -222,7 +276,7 @@ impl World {
         }
     }
 
-    fn update_truth(&mut self) {
+    pub(crate) fn update_truth(&mut self) {
         let cap = self.scenario.metrics.distance_cap;
         let len = self.scenario.traffic.length;
         let width = self.scenario.traffic.width;

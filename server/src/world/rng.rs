@@ -18,6 +18,10 @@ pub enum Stream {
     Sensor { lane: u16 },
     /// Built-in policies (`random`) and anything else outside the world.
     Policy { agent: u16 },
+    /// Emission history of a placed start (`env.start = "placed"`), per lane.
+    StartEmission { lane: u16 },
+    /// Speed factors of the vehicles of a placed start, per lane.
+    StartSpeedFactor { lane: u16 },
 }
 
 impl Stream {
@@ -27,6 +31,8 @@ impl Stream {
             Stream::SpeedFactor { lane } => (2, lane as u64),
             Stream::Sensor { lane } => (3, lane as u64),
             Stream::Policy { agent } => (4, agent as u64),
+            Stream::StartEmission { lane } => (5, lane as u64),
+            Stream::StartSpeedFactor { lane } => (6, lane as u64),
         };
         (kind << 32) | index
     }

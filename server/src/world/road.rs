@@ -144,6 +144,8 @@ pub struct Road {
     pub path_conflicts: Vec<PathConflict>,
     /// Half the side of the square junction box, m.
     pub box_half: f64,
+    /// How lone traffic vehicles drive, for placed starts (`world::start`).
+    pub free_flow: super::start::FreeFlow,
 }
 
 /// Resolution of the conflict-zone search along ego paths, m.
@@ -201,7 +203,8 @@ impl Road {
                 }
             }
         }
-        Self { lanes, paths, path_conflicts, box_half }
+        let free_flow = super::start::FreeFlow::new(sc, (sc.time.warmup / sc.time.dt).round() as usize);
+        Self { lanes, paths, path_conflicts, box_half, free_flow }
     }
 }
 

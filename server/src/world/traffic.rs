@@ -172,7 +172,7 @@ impl Insertion {
     }
 
     /// SUMO's speed factor: normal(mean, dev) clipped to [min, max].
-    fn speed_factor(&self, rng: &mut ChaCha8Rng) -> f64 {
+    pub(crate) fn speed_factor(&self, rng: &mut ChaCha8Rng) -> f64 {
         self.normal.sample(rng).clamp(self.speed_factor.min, self.speed_factor.max)
     }
 }
