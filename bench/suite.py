@@ -40,6 +40,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+import fresh_goals
 import msgpack
 import zmq
 
@@ -974,7 +975,7 @@ def render(res: Json, args: argparse.Namespace) -> str:
             "full env step ≥ 250,000/s per core at density 0.1",
             statistics.median(e01) >= 250_000,
             f"{spread(e01)} steps only; {with_restarts} "
-            "with episode restarts (60 s warm-up each) included",
+            "with episode restarts (fresh traffic, env.start = placed) included",
         )
     if tr:
         r1 = py_vals(1, "ratio_to_echo")
@@ -1086,6 +1087,8 @@ def render(res: Json, args: argparse.Namespace) -> str:
             None,
             "not run (" + (trn or {}).get("skipped", "skipped") + ")",
         )
+    # The fresh-traffic goals (bench/fresh_goals.py); the Python 256-env one is above.
+    goals += fresh_goals.goal_rows(res.get("fresh"), (pe or {}).get("sumo"), [])
     v["goals_table"] = md_table(["goal", "", "figure (median, range over repeats)"], goals, "lll")
 
     text = (BENCH / "benchmarks.template.md").read_text()
@@ -1162,6 +1165,7 @@ def main() -> None:
         res["load"][name] = {"start": start, "end": loadavg(), "seconds": time.perf_counter() - t}
 
     section("inprocess", lambda: inprocess(args, nproc))
+    section("fresh", lambda: fresh_goals.measure(args.seconds, args.repeats, JUNCTION))
     section("transport", lambda: transport(args, nproc))
     section("memory", memory)
     if args.skip_peers:

@@ -597,48 +597,58 @@ fn every_observed_value_lies_in_its_declared_range() {
 
 #[test]
 fn reset_stops_at_the_first_moment_a_go_is_offered() {
-    let sc = scenario(LEFT, &[("traffic.density", v(0.25))]);
-    let warmup = (sc.time.warmup / sc.time.dt).round() as u64;
-    let sensed = ((sc.sensing.warmup / sc.time.dt).round() as u64).min(warmup);
-    assert!(sensed < warmup);
-    let mut env = Env::new(sc.clone()).unwrap();
-    let mut manual = Env::new(sc).unwrap();
-    let mut waited_somewhere = 0;
-    for seed in 0..40 {
-        env.reset(seed, None).unwrap();
-        assert!(env.masks()[1..4].contains(&1), "seed {seed}: the first observation offers a go");
-        assert!(env.decision(0).any_go());
-        // The same thing by hand: warm up, then advance until the shield first offers a go.
-        manual.world.reset(seed);
-        for s in &mut manual.sensors {
-            s.reset();
+    for start in ["placed", "warm-up"] {
+        let sc = scenario(LEFT, &[("traffic.density", v(0.25)), ("env.start", v(start))]);
+        let warmup = sc.fresh_start_steps();
+        let sensed = ((sc.sensing.warmup / sc.time.dt).round() as u64).min(warmup);
+        assert!(sensed < warmup);
+        let mut env = Env::new(sc.clone()).unwrap();
+        let mut manual = Env::new(sc).unwrap();
+        let mut waited_somewhere = 0;
+        for seed in 0..40 {
+            env.reset(seed, None).unwrap();
+            assert!(env.masks()[1..4].contains(&1), "seed {seed}: the first observation offers a go");
+            assert!(env.decision(0).any_go());
+            // The same thing by hand: the start, then advance until the shield first offers a go.
+            manual.world.reset(seed);
+            if start == "placed" {
+                manual.world.place_traffic();
+            }
+            for s in &mut manual.sensors {
+                s.reset();
+            }
+            // Traffic alone, then traffic and sensors for the last `sensing.warmup` seconds.
+            for _ in 0..warmup - sensed {
+                manual.world.step();
+            }
+            for _ in 0..sensed {
+                manual.advance();
+            }
+            let mut waits = 0;
+            while !manual.decide(EgoId(0)).any_go() {
+                manual.advance();
+                waits += 1;
+            }
+            assert_eq!(env.world.step, warmup + waits, "{start} seed {seed}");
+            // (Debug, since unchecked profiles carry a NaN δ.)
+            assert_eq!(format!("{:?}", env.decision(0)), format!("{:?}", manual.decide(EgoId(0))));
+            assert_eq!(format!("{:?}", env.world.lanes), format!("{:?}", manual.world.lanes));
+            assert_eq!(env.world.truth, manual.world.truth);
+            waited_somewhere += (waits > 0) as u32;
+            // The clock is full at the first observation.
+            assert_eq!(ego_vec(&env, 0)[2], 1.0);
         }
-        // Traffic alone, then traffic and sensors for the last `sensing.warmup` seconds.
-        for _ in 0..warmup - sensed {
-            manual.world.step();
-        }
-        for _ in 0..sensed {
-            manual.advance();
-        }
-        let mut waits = 0;
-        while !manual.decide(EgoId(0)).any_go() {
-            manual.advance();
-            waits += 1;
-        }
-        assert_eq!(env.world.step, warmup + waits, "seed {seed}");
-        // (Debug, since unchecked profiles carry a NaN δ.)
-        assert_eq!(format!("{:?}", env.decision(0)), format!("{:?}", manual.decide(EgoId(0))));
-        waited_somewhere += (waits > 0) as u32;
-        // The clock is full at the first observation.
-        assert_eq!(ego_vec(&env, 0)[2], 1.0);
+        assert!(
+            waited_somewhere >= 5,
+            "{start}: dense traffic must sometimes delay the first go: {waited_somewhere}"
+        );
     }
-    assert!(waited_somewhere >= 5, "dense traffic must sometimes delay the first go: {waited_somewhere}");
 }
 
 #[test]
 fn without_start_wait_the_clock_starts_right_after_warm_up() {
     let mut env = make(LEFT, &[("traffic.density", v(0.5)), ("time.max_start_wait", v(0.0))]);
-    let warmup = (env.scenario().time.warmup / env.scenario().time.dt).round() as u64;
+    let warmup = env.scenario().fresh_start_steps();
     let mut no_go = 0;
     for seed in 0..60 {
         env.reset(seed, None).unwrap();

@@ -270,7 +270,14 @@ fn leaves(prefix: &str, v: &toml::Value, out: &mut BTreeSet<String>) {
 fn not_the_worlds(key: &str) -> bool {
     let section = key.split(['.', '[']).next().unwrap_or("");
     !matches!(section, "time" | "road" | "traffic" | "ego" | "metrics")
-        || matches!(key, "time.decision_steps" | "time.warmup" | "time.max_start_wait" | "ego[0].go_accels")
+        || matches!(
+            key,
+            "time.decision_steps"
+                | "time.warmup"
+                | "time.settle"
+                | "time.max_start_wait"
+                | "ego[0].go_accels"
+        )
 }
 
 /// Every key the world stage reads, with a changed value that keeps the scenario valid.

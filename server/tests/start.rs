@@ -15,6 +15,7 @@ use junction::env::Env;
 use junction::scenario::Scenario;
 use junction::world::World;
 use std::collections::BTreeMap;
+use std::sync::OnceLock;
 
 const EPISODES: u64 = 10_000;
 const DENSITIES: [f64; 4] = [0.05, 0.1, 0.2, 0.3];
@@ -70,11 +71,7 @@ fn scenario(density: f64, overrides: &[(&str, toml::Value)]) -> Scenario {
 
 /// `EPISODES` first looks from seeds `first..`, on every core.
 fn sample(sc: &Scenario, first: u64) -> Vec<Look> {
-    let t = &sc.time;
-    let start_steps = match sc.env.start {
-        junction::scenario::StartMethod::Placed => (t.settle / t.dt).round() as u64,
-        junction::scenario::StartMethod::WarmUp => (t.warmup / t.dt).round() as u64,
-    };
+    let start_steps = sc.fresh_start_steps();
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get()) as u64;
     std::thread::scope(|s| {
         let handles: Vec<_> = (0..threads)
@@ -289,19 +286,24 @@ fn compare(a: &[Look], b: &[Look]) -> Vec<(String, f64, f64)> {
 /// Runs the comparison of a start against the full warm-up at every density; returns every
 /// test below the Bonferroni threshold, after printing all of them.
 fn failures_against_warm_up(start: &[(&str, toml::Value)], first_seed: u64) -> Vec<String> {
+    // The warm-up's looks, sampled once for every test of this file.
+    static REFERENCE: OnceLock<Vec<Vec<Look>>> = OnceLock::new();
+    let references = REFERENCE.get_or_init(|| {
+        DENSITIES.iter().map(|&d| sample(&scenario(d, &[("env.start", "warm-up".into())]), 0)).collect()
+    });
     let mut results = Vec::new();
-    for d in DENSITIES {
-        let reference = sample(&scenario(d, &[("env.start", "warm-up".into())]), 0);
+    for (&d, reference) in DENSITIES.iter().zip(references) {
+        let reference = reference.as_slice();
         let candidate = sample(&scenario(d, start), first_seed);
         let mean = |s: &[Look]| {
             s.iter().map(|l| (l.in_range[0] + l.in_range[1]) as f64).sum::<f64>() / s.len() as f64
         };
         println!(
             "density {d}: mean vehicles in range {:.3} (warm-up) {:.3} (candidate)",
-            mean(&reference),
+            mean(reference),
             mean(&candidate)
         );
-        for (name, s, p) in compare(&reference, &candidate) {
+        for (name, s, p) in compare(reference, &candidate) {
             results.push((d, name, s, p));
         }
     }

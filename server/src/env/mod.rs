@@ -270,13 +270,10 @@ impl Env {
         }
         let t = self.world.scenario.time.clone();
         // Fresh traffic: a placed road that settles, or an empty road that warms up.
-        let warmup = match self.world.scenario.env.start {
-            StartMethod::Placed => {
-                self.world.place_traffic();
-                (t.settle / t.dt).round() as u64
-            }
-            StartMethod::WarmUp => (t.warmup / t.dt).round() as u64,
-        };
+        if self.world.scenario.env.start == StartMethod::Placed {
+            self.world.place_traffic();
+        }
+        let warmup = self.world.scenario.fresh_start_steps();
         let sensed = ((self.world.scenario.sensing.warmup / t.dt).round() as u64).min(warmup);
         // Every ego waits until the trial starts: the world's waiting fast path (exact).
         self.world.begin_waiting();

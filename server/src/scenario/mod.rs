@@ -114,9 +114,9 @@ pub enum StartMethod {
     /// The vehicles the emission process would have put on the road over the last
     /// `time.warmup` seconds are placed at their free-flow positions and speeds, then the road
     /// runs for `time.settle` seconds.
+    #[default]
     Placed,
     /// An empty road simulated for `time.warmup` seconds.
-    #[default]
     WarmUp,
 }
 
@@ -201,7 +201,7 @@ pub struct TimeSpec {
 }
 
 fn default_settle() -> f64 {
-    10.0
+    30.0
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -355,6 +355,17 @@ impl Scenario {
             })?;
         scenario.validate()?;
         Ok(scenario)
+    }
+
+    /// World steps a fresh episode simulates before the wait for the first go: `time.settle`
+    /// after a placed start, `time.warmup` for a warm-up (`env.start`).
+    pub fn fresh_start_steps(&self) -> u64 {
+        let t = &self.time;
+        let secs = match self.env.start {
+            StartMethod::Placed => t.settle,
+            StartMethod::WarmUp => t.warmup,
+        };
+        (secs / t.dt).round() as u64
     }
 
     /// Applies overrides given as dotted keys (`traffic.density = 0.2`) and re-validates.
