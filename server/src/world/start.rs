@@ -160,8 +160,6 @@ impl World {
                 }
                 ahead = Some((v.pos - len, v.speed));
             }
-            // Pushed back behind the lane start (a queue reaching it): still waiting for room.
-            traffic.pending += traffic.vehicles.iter().filter(|v| v.pos < len).count() as u32;
             traffic.vehicles.retain(|v| v.pos - len <= lane_length && v.pos >= len);
         }
         self.update_truth();
@@ -198,6 +196,6 @@ mod tests {
         assert!((d - d2 - 100.0 * 0.2 * v).abs() < 1e-9);
         let sc0 = sc.with_overrides(toml::toml! { "traffic.imperfection" = 0.0 }).unwrap();
         let (d, v) = FreeFlow::new(&sc0, 10).at(10.0, 10, 0.2);
-        assert!((d - 20.0).abs() < 1e-9 && (v - 10.0).abs() < 1e-9, "{d} {v}");
+        assert_eq!((d, v), (20.0, 10.0));
     }
 }
