@@ -36,7 +36,7 @@ MAIN_OUT ?= out/main
 MAIN_CMD ?= target/release/junction-baselines sweep --serve --densities 0.05,0.1,0.2 --z -1,-5 \
 	--episodes 1000 --eval-episodes 200 --config baselines/dqn-quick.toml --out $(MAIN_OUT)
 
-.PHONY: help setup venv rust-tools system-libs libtorch torch build main test bench wheel sdist
+.PHONY: help setup venv ray rust-tools system-libs libtorch torch build main test bench wheel sdist
 
 help:
 	@echo "make main    # set-up on a fresh machine, then the reference experiment"
@@ -45,7 +45,7 @@ help:
 	@echo "make bench   # benchmark suite, rewrites docs/benchmarks.md (BENCH_ARGS=--quick for a smoke run)"
 	@echo "make wheel   # dist/junction_gym-*.whl with the junction server inside (pip install it anywhere)"
 
-setup: venv rust-tools system-libs libtorch torch build
+setup: venv rust-tools system-libs libtorch torch build ray
 
 # libzmq built with libsodium (CURVE), which the server and the Rust client link (.cargo/config.toml
 # replaces zmq-sys's vendored build, which has no CURVE). Installed with apt-get when missing and
@@ -88,6 +88,11 @@ venv:
 	  $(VPY) -m pip install --progress-bar off -e 'clients/python[dev]'; \
 	  touch $(STAMP); \
 	fi
+
+# Ray, the optional extra scripts/sweep_ray.py runs on, for its test (tests/test_sweep_ray.py);
+# installed once (pip's cache keeps the wheel), then only checked.
+ray: venv
+	@$(VPY) -c 'import ray' >/dev/null 2>&1 || $(VPY) -m pip install --progress-bar off -e 'clients/python[ray]'
 
 # clippy and rustfmt are needed by `make test`.
 rust-tools:

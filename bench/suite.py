@@ -39,6 +39,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+import fresh_goals
 import msgpack
 import zmq
 
@@ -604,7 +605,8 @@ def render(res: Json, args: argparse.Namespace) -> str:
     v |= page_peers(res.get("peers"), ip)
     v |= page_train(trn)
     v |= page_profile(res.get("profile"))
-    v["goals_table"] = page_goals(ip, tr, mem, trn, nproc)
+    sumo = (res.get("peers") or {}).get("sumo")
+    v["goals_table"] = page_goals(ip, tr, mem, trn, nproc, res.get("fresh"), sumo)
     v["sb3_section"] = sb3_bench.markdown(res.get("sb3"))
 
     text = (BENCH / "benchmarks.template.md").read_text()
@@ -1019,7 +1021,13 @@ def page_profile(pr: Json | None) -> dict[str, str]:
 
 
 def page_goals(
-    ip: Json, tr: Json | None, mem: list[Json] | None, trn: Json | None, nproc: int
+    ip: Json,
+    tr: Json | None,
+    mem: list[Json] | None,
+    trn: Json | None,
+    nproc: int,
+    fresh: Json | None,
+    sumo: Json | None,
 ) -> str:
     """The goals table: each goal met, not met, or not judged, with its figure."""
     goals = []
@@ -1035,7 +1043,7 @@ def page_goals(
             "full env step ≥ 250,000/s per core at density 0.1",
             statistics.median(e01) >= 250_000,
             f"{spread(e01)} steps only; {with_restarts} "
-            "with episode restarts (60 s warm-up each) included",
+            "with episode restarts (fresh traffic, env.start = placed) included",
         )
     if tr:
         r1 = py_vals(tr, 1, "ratio_to_echo")
@@ -1149,6 +1157,8 @@ def page_goals(
             None,
             "not run (" + (trn or {}).get("skipped", "skipped") + ")",
         )
+    # The fresh-traffic goals (bench/fresh_goals.py); the Python 256-env one is above.
+    goals += fresh_goals.goal_rows(fresh, sumo, [])
     return md_table(["goal", "", "figure (median, range over repeats)"], goals, "lll")
 
 
@@ -1221,6 +1231,7 @@ def main() -> None:
         res["load"][name] = {"start": start, "end": loadavg(), "seconds": time.perf_counter() - t}
 
     section("inprocess", lambda: inprocess(args, nproc))
+    section("fresh", lambda: fresh_goals.measure(args.seconds, args.repeats, JUNCTION))
     section("transport", lambda: transport(args, nproc))
     section("memory", memory)
     if args.skip_peers:

@@ -109,6 +109,19 @@ pub enum TrafficBetweenEpisodes {
     Continue,
 }
 
+/// How a fresh episode's road gets its traffic (docs/environment.md, "Fresh traffic").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum StartMethod {
+    /// The vehicles the emission process would have put on the road over the last
+    /// `time.warmup` seconds are placed at their free-flow positions and speeds, then the road
+    /// runs for `time.settle` seconds.
+    #[default]
+    Placed,
+    /// An empty road simulated for `time.warmup` seconds.
+    WarmUp,
+}
+
 /// The scenario's `[env]` section: the rules the env follows when an agent acts and between
 /// episodes. Not the spaces the env declares, which are [`junction_protocol::EnvSpec`] (built by
 /// `env::spec::build`, sent as is by `make`).
@@ -119,6 +132,8 @@ pub struct EnvRules {
     /// Single agent: after a go, simulate to the outcome inside the same step.
     pub fast_forward: bool,
     pub traffic: TrafficBetweenEpisodes,
+    #[serde(default)]
+    pub start: StartMethod,
 }
 
 /// Car-following parameters of one vehicle type (SUMO's names and defaults).
@@ -218,6 +233,14 @@ pub struct TimeSpec {
     /// Longest wait after warm-up for the shield's first offered go before the trial clock
     /// starts anyway, s.
     pub max_start_wait: f64,
+    /// With `env.start = "placed"`: traffic simulated after the vehicles are placed, so their
+    /// interactions resolve, s (the sensors run in its last `sensing.warmup` seconds).
+    #[serde(default = "default_settle")]
+    pub settle: f64,
+}
+
+fn default_settle() -> f64 {
+    30.0
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -371,6 +394,17 @@ impl Scenario {
             })?;
         scenario.validate()?;
         Ok(scenario)
+    }
+
+    /// World steps a fresh episode simulates before the wait for the first go: `time.settle`
+    /// after a placed start, `time.warmup` for a warm-up (`env.start`).
+    pub fn fresh_start_steps(&self) -> u64 {
+        let t = &self.time;
+        let secs = match self.env.start {
+            StartMethod::Placed => t.settle,
+            StartMethod::WarmUp => t.warmup,
+        };
+        (secs / t.dt).round() as u64
     }
 
     /// Applies overrides given as dotted keys (`traffic.density = 0.2`) and re-validates.
