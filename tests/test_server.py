@@ -35,6 +35,7 @@ EPISODE_KEYS = {
     "outcome",
     "min_distance",
     "braking_steps",
+    "ego_braking_steps",
     "decision_steps",
     "time_to_go",
     "delta_at_go",

@@ -115,6 +115,10 @@ fn play<S>(
                 } else {
                     0
                 };
+                // Wait is offered exactly while the agent waits: a decision step of its trial.
+                if mask[0] != 0 {
+                    out.summary.count_decision(|j| mask[j] != 0, na, *a as usize);
+                }
             }
             source.step(&actions)?;
             for (i, m) in source.finished() {
@@ -140,7 +144,7 @@ impl Trials {
                 let mut w = std::io::BufWriter::new(std::fs::File::create(p)?);
                 writeln!(
                     w,
-                    "trial,seed,agent,outcome,min_distance,braking_steps,decision_steps,time_to_go,return"
+                    "trial,seed,agent,outcome,min_distance,braking_steps,ego_braking_steps,decision_steps,time_to_go,return"
                 )?;
                 Some(w)
             }
@@ -154,10 +158,11 @@ impl Trials {
         if let Some(w) = &mut self.csv {
             writeln!(
                 w,
-                "{trial},{seed},{agent},{},{:.4},{},{},{},{:.4}",
+                "{trial},{seed},{agent},{},{:.4},{},{},{},{},{:.4}",
                 crate::log::outcome_name(m.outcome),
                 m.min_distance,
                 m.braking_steps,
+                m.ego_braking_steps,
                 m.decision_steps,
                 m.time_to_go.map(|t| t.to_string()).unwrap_or_default(),
                 m.episode_return

@@ -123,7 +123,7 @@ struct SweepArgs {
     /// Leave out Net B (the braking reward).
     #[arg(long)]
     no_braking: bool,
-    /// Shield margins (m) over which go-when-safe is swept [default: 0,2,4,8].
+    /// Shield margins (m) over which go-when-safe is swept [default: 0,2,4,8,16,32,64].
     #[arg(long, value_delimiter = ',')]
     margins: Option<Vec<f64>>,
     /// Training trials per net [default: 20000].
@@ -132,9 +132,9 @@ struct SweepArgs {
     /// Evaluation trials per policy [default: 1000].
     #[arg(long)]
     eval_episodes: Option<u64>,
-    /// Training seed [default: 1].
-    #[arg(long)]
-    seed: Option<u64>,
+    /// Training seeds, one net per seed [default: 1,2,3].
+    #[arg(long, value_delimiter = ',')]
+    seeds: Option<Vec<u64>>,
     /// First evaluation seed [default: 0].
     #[arg(long)]
     eval_seed: Option<u64>,
@@ -304,7 +304,9 @@ fn sweep_spec(a: &SweepArgs) -> Result<SweepSpec> {
     }
     s.train_episodes = a.episodes.unwrap_or(s.train_episodes);
     s.eval_episodes = a.eval_episodes.unwrap_or(s.eval_episodes);
-    s.seed = a.seed.unwrap_or(s.seed);
+    if let Some(v) = &a.seeds {
+        s.seeds = v.clone();
+    }
     s.eval_seed = a.eval_seed.unwrap_or(s.eval_seed);
     s.go_accel = a.go_accel.unwrap_or(s.go_accel);
     if let Some(p) = &a.config {

@@ -37,6 +37,7 @@ fn metrics(e: &Episode) -> Result<EpisodeMetrics> {
         outcome,
         min_distance: e.min_distance,
         braking_steps: e.braking_steps,
+        ego_braking_steps: e.ego_braking_steps,
         decision_steps: e.decision_steps,
         time_to_go: e.time_to_go,
         delta_at_go: e.delta_at_go,

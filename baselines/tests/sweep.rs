@@ -15,7 +15,8 @@ fn dir(name: &str) -> PathBuf {
     d
 }
 
-/// A tiny sweep: 2 densities × (baselines, Net B, Net M z = −5), a few trials each.
+/// A tiny sweep: 2 densities × (baselines, then Net B and Net M z = −5 for 2 training seeds),
+/// a few trials each.
 const SPEC: [&str; 12] = [
     "--densities",
     "0.1,0.2",
@@ -27,11 +28,21 @@ const SPEC: [&str; 12] = [
     "40",
     "--eval-episodes",
     "12",
-    "--seed",
-    "3",
+    "--seeds",
+    "3,4",
 ];
-const CELLS: [&str; 6] =
-    ["d0.1-baselines", "d0.1-net-b", "d0.1-net-m-5", "d0.2-baselines", "d0.2-net-b", "d0.2-net-m-5"];
+const CELLS: [&str; 10] = [
+    "d0.1-baselines",
+    "d0.1-net-b-s3",
+    "d0.1-net-m-5-s3",
+    "d0.1-net-b-s4",
+    "d0.1-net-m-5-s4",
+    "d0.2-baselines",
+    "d0.2-net-b-s3",
+    "d0.2-net-m-5-s3",
+    "d0.2-net-b-s4",
+    "d0.2-net-m-5-s4",
+];
 const FIGURES: [&str; 6] = [
     "a_training.png",
     "b_min_gap.png",
@@ -86,39 +97,42 @@ fn a_tiny_sweep_writes_every_file_and_figure_then_resumes() {
                 !c.join("train/replay.bin").exists(),
                 "{id}: the replay is dropped once the cell is done"
             );
-            assert_eq!(read(&c.join(format!("eval-{}.csv", &id[5..]))).lines().count(), 13);
+            let net = id[5..].rsplit_once("-s").unwrap().0;
+            assert_eq!(read(&c.join(format!("eval-{net}.csv"))).lines().count(), 13);
         } else {
             for f in ["eval-random-m0.csv", "eval-go-when-safe-m0.csv", "eval-go-when-safe-m4.csv"] {
                 assert_eq!(read(&c.join(f)).lines().count(), 13, "{id}/{f}");
             }
         }
     }
-    // summary.csv: per density, random, go-when-safe per margin, Net B, Net M.
+    // summary.csv: per density, random, go-when-safe per margin, then Net B and Net M per seed.
     let csv = read(&out.join("summary.csv"));
     let rows: Vec<Vec<&str>> = csv.lines().skip(1).map(|l| l.split(',').collect()).collect();
-    let policies: Vec<(&str, &str, &str)> = rows.iter().map(|r| (r[0], r[1], r[2])).collect();
-    let want: Vec<(&str, &str, &str)> = ["0.1", "0.2"]
+    let policies: Vec<(&str, &str, &str, &str)> = rows.iter().map(|r| (r[0], r[1], r[2], r[3])).collect();
+    let want: Vec<(&str, &str, &str, &str)> = ["0.1", "0.2"]
         .into_iter()
         .flat_map(|d| {
             [
-                (d, "random", "0"),
-                (d, "go-when-safe", "0"),
-                (d, "go-when-safe", "4"),
-                (d, "net-b", "0"),
-                (d, "net-m-5", "0"),
+                (d, "random", "0", ""),
+                (d, "go-when-safe", "0", ""),
+                (d, "go-when-safe", "4", ""),
+                (d, "net-b", "0", "3"),
+                (d, "net-m-5", "0", "3"),
+                (d, "net-b", "0", "4"),
+                (d, "net-m-5", "0", "4"),
             ]
         })
         .collect();
     assert_eq!(policies, want);
     for r in &rows {
-        assert_eq!(r[3], "12", "12 evaluation trials per policy: {r:?}");
-        assert_eq!(r[5], "0", "no collision inside the shield: {r:?}");
+        assert_eq!(r[4], "12", "12 evaluation trials per policy: {r:?}");
+        assert_eq!(r[6], "0", "no collision inside the shield: {r:?}");
         if r[1].starts_with("net") {
-            assert_eq!((r[14], r[15]), ("40", "0"), "40 training trials, no collision: {r:?}");
+            assert_eq!((r[17], r[18]), ("40", "0"), "40 training trials, no collision: {r:?}");
         }
     }
     let json: serde_json::Value = serde_json::from_str(&read(&out.join("summary.json"))).unwrap();
-    assert_eq!(json["rows"].as_array().unwrap().len(), 10);
+    assert_eq!(json["rows"].as_array().unwrap().len(), 14);
     assert_eq!(json["spec"]["densities"], serde_json::json!([0.1, 0.2]));
 
     let report = read(&out.join("report.md"));
@@ -128,28 +142,31 @@ fn a_tiny_sweep_writes_every_file_and_figure_then_resumes() {
         assert!(report.contains(&format!("](figures/{f})")), "report.md shows {f}");
     }
     assert!(
-        report.contains("**Collisions: 0 in 160 training trials, 0 in 120 evaluation trials.**"),
+        report.contains("**Collisions: 0 in 320 training trials, 0 in 168 evaluation trials.**"),
         "{report}"
     );
+    assert!(report.contains("over 2 training seeds"), "{report}");
+    assert!(report.contains("| net-b | 0 | 2 |"), "a net's row aggregates its 2 seeds: {report}");
+    assert!(report.contains("| net-b − random m=0 | 12 |"), "paired by evaluation seed: {report}");
 
     // A rerun finds every cell finished and runs none.
     let before: Vec<SystemTime> =
         CELLS.iter().map(|id| mtime(&out.join("cells").join(id).join("cell.json"))).collect();
     let again = ok(sweep(&out, &["--jobs", "2"]));
-    assert!(String::from_utf8_lossy(&again.stderr).contains("6 of 6 cells already finished"));
+    assert!(String::from_utf8_lossy(&again.stderr).contains("10 of 10 cells already finished"));
     let after: Vec<SystemTime> =
         CELLS.iter().map(|id| mtime(&out.join("cells").join(id).join("cell.json"))).collect();
     assert_eq!(before, after, "no finished cell ran again");
     assert_eq!(read(&out.join("summary.csv")), csv);
 
     // A lost cell is the only one that runs again, and comes out the same.
-    std::fs::remove_file(out.join("cells/d0.2-net-b/cell.json")).unwrap();
+    std::fs::remove_file(out.join("cells/d0.2-net-b-s3/cell.json")).unwrap();
     let third = ok(sweep(&out, &["--jobs", "2"]));
-    assert!(String::from_utf8_lossy(&third.stderr).contains("5 of 6 cells already finished"));
+    assert!(String::from_utf8_lossy(&third.stderr).contains("9 of 10 cells already finished"));
     let now: Vec<SystemTime> =
         CELLS.iter().map(|id| mtime(&out.join("cells").join(id).join("cell.json"))).collect();
     for (i, id) in CELLS.iter().enumerate() {
-        assert_eq!(now[i] == before[i], *id != "d0.2-net-b", "{id}");
+        assert_eq!(now[i] == before[i], *id != "d0.2-net-b-s3", "{id}");
     }
     assert_eq!(read(&out.join("summary.csv")), csv);
 
@@ -158,7 +175,7 @@ fn a_tiny_sweep_writes_every_file_and_figure_then_resumes() {
     spec[9] = "6";
     let o = ok(bin().arg("sweep").args(&spec).arg("--out").arg(&out).output().unwrap());
     assert!(!String::from_utf8_lossy(&o.stderr).contains("already finished"));
-    assert!(read(&out.join("summary.csv")).lines().skip(1).all(|l| l.split(',').nth(3) == Some("6")));
+    assert!(read(&out.join("summary.csv")).lines().skip(1).all(|l| l.split(',').nth(4) == Some("6")));
     let _ = std::fs::remove_dir_all(&out);
 }
 
@@ -169,7 +186,7 @@ fn cells_run_apart_and_merged_equal_one_run_through_the_server() {
     let o = ok(sweep(&whole, &["--serve", "--jobs", "2"]));
     assert!(String::from_utf8_lossy(&o.stdout).contains("report in"));
     let cell: serde_json::Value =
-        serde_json::from_str(&read(&whole.join("cells/d0.1-net-b/cell.json"))).unwrap();
+        serde_json::from_str(&read(&whole.join("cells/d0.1-net-b-s3/cell.json"))).unwrap();
     assert!(cell["ran"].as_str().unwrap().starts_with("tcp://127.0.0.1:"), "{}", cell["ran"]);
 
     // The same sweep cell by cell, as a job array would run it: separate processes, in-process
@@ -181,8 +198,8 @@ fn cells_run_apart_and_merged_equal_one_run_through_the_server() {
     assert_eq!(ids, CELLS);
     let early = bin().arg("sweep").args(SPEC).arg("--out").arg(&apart).arg("--merge").output().unwrap();
     assert!(!early.status.success());
-    assert!(String::from_utf8_lossy(&early.stderr).contains("6 of 6 cells are not finished"));
-    for pair in [[5, 4], [3, 2], [1, 0]] {
+    assert!(String::from_utf8_lossy(&early.stderr).contains("10 of 10 cells are not finished"));
+    for pair in [[9, 8], [7, 6], [5, 4], [3, 2], [1, 0]] {
         let children: Vec<_> = pair
             .iter()
             .map(|i| {
@@ -223,7 +240,8 @@ fn bad_sweeps_are_refused_with_the_reason() {
     fails(&["--margins", "1,1", "--list-cells"], "margins: a value is given twice");
     fails(&["--eval-episodes", "0", "--list-cells"], "eval_episodes: must be ≥ 1");
     fails(&["--scenario", "no-such-scenario", "--list-cells"], "no-such-scenario");
-    fails(&["--densities", "0.1", "--cell", "9"], "--cell 9: this sweep has 5 cells (0 to 4)");
+    fails(&["--densities", "0.1", "--cell", "20"], "--cell 20: this sweep has 13 cells (0 to 12)");
+    fails(&["--seeds", "1,1", "--list-cells"], "seeds: a value is given twice");
     fails(&["--densities", "x"], "invalid value 'x'");
     fails(&["--serve", "--via", "tcp://127.0.0.1:1"], "cannot be used with");
     std::fs::create_dir_all(&out).unwrap();
@@ -236,7 +254,7 @@ fn bad_sweeps_are_refused_with_the_reason() {
     fails(&["--spec", spec.to_str().unwrap(), "--list-cells"], "not valid TOML");
 
     // A spec file and flags: the flags win.
-    std::fs::write(&spec, "densities = [0.1, 0.3]\nz = [-1]\nbraking = false\n").unwrap();
+    std::fs::write(&spec, "densities = [0.1, 0.3]\nz = [-1]\nbraking = false\nseeds = [7]\n").unwrap();
     let o = ok(bin()
         .args(["sweep", "--spec", spec.to_str().unwrap(), "--z", "-2,-3", "--list-cells", "--out"])
         .arg(&out)
@@ -246,7 +264,14 @@ fn bad_sweeps_are_refused_with_the_reason() {
     let ids: Vec<&str> = text.lines().map(|l| l.split('\t').nth(1).unwrap()).collect();
     assert_eq!(
         ids,
-        ["d0.1-baselines", "d0.1-net-m-2", "d0.1-net-m-3", "d0.3-baselines", "d0.3-net-m-2", "d0.3-net-m-3"]
+        [
+            "d0.1-baselines",
+            "d0.1-net-m-2-s7",
+            "d0.1-net-m-3-s7",
+            "d0.3-baselines",
+            "d0.3-net-m-2-s7",
+            "d0.3-net-m-3-s7"
+        ]
     );
     let _ = std::fs::remove_dir_all(&out);
 }

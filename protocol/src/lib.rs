@@ -272,6 +272,9 @@ pub struct Episode {
     pub outcome: String,
     pub min_distance: f64,
     pub braking_steps: u64,
+    /// Braking vehicle-steps of the vehicles whose leader was this agent (absent from older servers).
+    #[serde(default)]
+    pub ego_braking_steps: u64,
     pub decision_steps: u32,
     pub time_to_go: Option<u32>,
     pub delta_at_go: Option<f64>,

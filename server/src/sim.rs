@@ -61,6 +61,10 @@ pub enum Outcome {
     Timeout,
 }
 
+/// The distance d a timed-out trial counts with in [`Summary::mean_min_distance_all`]: it never
+/// went, so it earns no margin (below every d a go can have, which is at least ~4 m).
+pub const TIMEOUT_DISTANCE: f64 = 0.0;
+
 /// Aggregate over agent trials, with the key names of DESIGN §6.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct Summary {
@@ -70,7 +74,25 @@ pub struct Summary {
     pub timeouts: u64,
     /// Mean distance d over the trials that went (timeouts have no manoeuvre).
     pub mean_min_distance: f64,
+    /// Mean d over all trials, a timeout counting [`TIMEOUT_DISTANCE`]: a policy cannot raise
+    /// it by timing out in the hard cases.
+    #[serde(default)]
+    pub mean_min_distance_all: f64,
+    /// The d a timeout counts with in `mean_min_distance_all`, m.
+    #[serde(default)]
+    pub timeout_distance: f64,
+    /// All traffic's braking vehicle-steps per trial (the paper's measure).
     pub mean_braking_steps: f64,
+    /// Braking vehicle-steps per trial of the vehicles whose IDM leader was the ego.
+    #[serde(default)]
+    pub mean_ego_braking_steps: f64,
+    /// Per action (0 = wait, then the go profiles), the decision steps at which the shield
+    /// offered it, over every agent's decision steps (empty where not counted).
+    #[serde(default)]
+    pub offered_steps: Vec<u64>,
+    /// Per action, the decision steps at which it was taken (an action not offered counts as wait).
+    #[serde(default)]
+    pub chosen_steps: Vec<u64>,
     pub mean_decision_steps: f64,
     pub env_steps: u64,
     pub seconds: f64,
@@ -92,6 +114,10 @@ impl Summary {
             self.mean_min_distance = (self.mean_min_distance * went + m.min_distance) / (went + 1.0);
         }
         self.mean_braking_steps = mean(self.mean_braking_steps, m.braking_steps as f64);
+        self.mean_ego_braking_steps = mean(self.mean_ego_braking_steps, m.ego_braking_steps as f64);
+        let d = if m.time_to_go.is_some() { m.min_distance } else { TIMEOUT_DISTANCE };
+        self.mean_min_distance_all = mean(self.mean_min_distance_all, d);
+        self.timeout_distance = TIMEOUT_DISTANCE;
         self.mean_decision_steps = mean(self.mean_decision_steps, m.decision_steps as f64);
         self.mean_return = mean(self.mean_return, m.episode_return);
         if let Some(t) = m.time_to_go {
@@ -107,6 +133,19 @@ impl Summary {
             Outcome::Collision => self.collisions += 1,
             Outcome::Timeout => self.timeouts += 1,
         }
+    }
+
+    /// Counts one decision step of one waiting agent: what the shield offered and what was taken.
+    pub fn count_decision(&mut self, offered: impl Fn(usize) -> bool, n_actions: usize, action: usize) {
+        if self.offered_steps.len() < n_actions {
+            self.offered_steps.resize(n_actions, 0);
+            self.chosen_steps.resize(n_actions, 0);
+        }
+        for a in 0..n_actions {
+            self.offered_steps[a] += offered(a) as u64;
+        }
+        let taken = if action < n_actions && offered(action) { action } else { 0 };
+        self.chosen_steps[taken] += 1;
     }
 
     pub fn finish(&mut self, env_steps: u64, seconds: f64) {
@@ -137,14 +176,38 @@ pub fn play_episode(
     play_episode_with(env, policy, seed, on_trial, |_, _| {})
 }
 
+/// Counts, into `summary`, what the shield offers each waiting agent and what it takes, at the
+/// decision step about to be played with `actions`.
+pub fn count_decisions(summary: &mut Summary, env: &Env, actions: &[i64]) {
+    for (i, &a) in actions.iter().enumerate() {
+        if env.active(i) && env.world.egos[i].motion == crate::world::ego::EgoMotion::Waiting {
+            let d = env.decision(i);
+            summary.count_decision(|k| d.offered(k), d.n_actions, a.max(0) as usize);
+        }
+    }
+}
+
 /// [`play_episode`], showing the env to `observe` after the reset, after every world step and
 /// after every decision step (renderers and recorders watch an episode through it).
 pub fn play_episode_with(
     env: &mut Env,
     policy: &Policy,
     seed: u64,
+    on_trial: impl FnMut(&EpisodeMetrics),
+    observe: impl FnMut(&Env, Moment<'_>),
+) -> Result<u64, EnvError> {
+    play_episode_counted(env, policy, seed, on_trial, observe, |_, _| {})
+}
+
+/// [`play_episode_with`], also showing `before_step` the env and the actions about to be
+/// played at every decision step (to count what was offered and chosen).
+pub fn play_episode_counted(
+    env: &mut Env,
+    policy: &Policy,
+    seed: u64,
     mut on_trial: impl FnMut(&EpisodeMetrics),
     mut observe: impl FnMut(&Env, Moment<'_>),
+    mut before_step: impl FnMut(&Env, &[i64]),
 ) -> Result<u64, EnvError> {
     env.reset(seed, None)?;
     observe(env, Moment::Reset);
@@ -155,6 +218,7 @@ pub fn play_episode_with(
         for (i, a) in actions.iter_mut().enumerate() {
             *a = if env.active(i) { policy.act(env.decision(i), &mut rngs[i]) as i64 } else { 0 };
         }
+        before_step(env, &actions);
         env.step_with(&actions, |e| observe(e, Moment::World))?;
         observe(env, Moment::Decision { actions: &actions });
         for info in env.infos() {
@@ -179,7 +243,20 @@ pub fn simulate(
     let mut steps = 0;
     let t0 = std::time::Instant::now();
     for i in 0..episodes {
-        steps += play_episode(&mut env, policy, seed.wrapping_add(i), |m| summary.add(m))?;
+        let mut trials = Vec::new();
+        let mut counts = std::mem::take(&mut summary);
+        steps += play_episode_counted(
+            &mut env,
+            policy,
+            seed.wrapping_add(i),
+            |m| trials.push(*m),
+            |_, _| {},
+            |e, a| count_decisions(&mut counts, e, a),
+        )?;
+        summary = counts;
+        for m in &trials {
+            summary.add(m);
+        }
         each();
     }
     summary.finish(steps, t0.elapsed().as_secs_f64());

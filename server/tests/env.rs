@@ -1561,3 +1561,193 @@ fn counting_allocator_sees_allocations() {
     assert_eq!(v.len(), 100);
     assert!(n >= 1);
 }
+
+// ---------------------------------------------------------------------------------------------
+// One clock for every margin.
+
+/// After a finished episode on an empty road (traffic kept running), one car on `lane`, centred
+/// `dist` m before the junction and approaching it at the limit, tracked for 3 s; then the next
+/// episode's clock starts at once (the scenario's own shield offers a go on that scene).
+fn scene_with_one_car(env: &mut Env, lane: usize, dist: f64) {
+    env.reset(4, None).unwrap();
+    while !env.done() {
+        env.step(&[3]).unwrap();
+    }
+    let limit = env.scenario().road.speed_limit;
+    let dir = env.world.road.lanes[lane].dir.x;
+    place(env, lane, &[(-dir * (dist + 3.0 * limit), limit)]);
+    for _ in 0..15 {
+        env.advance();
+    }
+    env.next_episode(4).unwrap();
+}
+
+#[test]
+fn a_wider_margin_waits_on_the_scenarios_clock_and_can_time_out() {
+    let mk = |margin: f64, cap: i64| {
+        make(
+            LEFT,
+            &[
+                ("traffic.density", v(0.0)),
+                ("env.traffic", v("continue")),
+                ("env.fast_forward", v(false)),
+                ("shield.extra_margin", v(margin)),
+                ("time.decision_steps", v(cap)),
+            ],
+        )
+    };
+    // Find a hand-built scene where the scenario's shield offers the fast go and a shield
+    // widened by 30 m does not.
+    let mut found = None;
+    'search: for lane in 0..2 {
+        for dist in (10..=150).step_by(5) {
+            let mut own = mk(0.0, 100);
+            scene_with_one_car(&mut own, lane, dist as f64);
+            let mut wide = mk(30.0, 100);
+            scene_with_one_car(&mut wide, lane, dist as f64);
+            if own.masks()[3] == 1 && wide.masks()[1..4] == [0, 0, 0] {
+                found = Some((lane, dist as f64));
+                break 'search;
+            }
+        }
+    }
+    let (lane, dist) = found.expect("a car that a 30 m wider margin must wait for");
+    let mut own = mk(0.0, 100);
+    scene_with_one_car(&mut own, lane, dist);
+    let mut wide = mk(30.0, 100);
+    let before = {
+        wide.reset(4, None).unwrap();
+        while !wide.done() {
+            wide.step(&[3]).unwrap();
+        }
+        wide.world.step
+    };
+    scene_with_one_car(&mut wide, lane, dist);
+    // The clock started on the same step for both: no wait before it for the wider margin.
+    assert_eq!(wide.world.step, own.world.step);
+    assert_eq!(wide.world.step, before + 15, "the next episode began without waiting");
+    assert_eq!(ego_vec(&wide, 0)[2], 1.0, "the clock is full at the first observation");
+    // go-when-safe with the wider margin: every wait is a decision step.
+    let mut waits = 0u32;
+    while wide.masks()[3] == 0 {
+        wide.step(&[0]).unwrap();
+        waits += 1;
+        assert!(waits < 100, "the car passes within the clock");
+        assert_eq!(ego_vec(&wide, 0)[2], ((100.0 - waits as f64) / 100.0) as f32);
+    }
+    assert!(waits >= 1);
+    while !wide.done() {
+        wide.step(&[3]).unwrap();
+    }
+    let m = metrics(&wide, 0).unwrap();
+    assert_eq!(m.outcome, Outcome::Success);
+    assert_eq!((m.decision_steps, m.time_to_go), (waits + 1, Some(waits)));
+    // With a clock shorter than that wait, the wider margin times out; the scenario's own
+    // shield goes at once on the same scene.
+    let cap = waits as i64;
+    let mut short = mk(30.0, cap);
+    scene_with_one_car(&mut short, lane, dist);
+    let mut k = 0;
+    while !short.done() {
+        assert_eq!(short.masks()[3], 0, "step {k}: the fast go is not offered yet");
+        short.step(&[3]).unwrap();
+        assert!(short.infos()[0].replaced, "an unoffered go is a wait");
+        k += 1;
+    }
+    let m = metrics(&short, 0).unwrap();
+    assert_eq!((m.outcome, m.decision_steps, m.time_to_go), (Outcome::Timeout, waits, None));
+    own.step(&[3]).unwrap();
+    while !own.done() {
+        own.step(&[3]).unwrap();
+    }
+    assert_eq!(metrics(&own, 0).unwrap().time_to_go, Some(0));
+}
+
+#[test]
+fn random_traffic_wider_margins_share_the_clock_and_wait_on_it() {
+    // Same seeds, margins 0 and 16 m: every trial's clock starts on the same world step, and the
+    // wider margin's waiting is counted (longer to the go, some timeouts).
+    let mk = |m: f64| make(LEFT, &[("traffic.density", v(0.2)), ("shield.extra_margin", v(m))]);
+    let (mut own, mut wide) = (mk(0.0), mk(16.0));
+    let (mut to_go, mut timeouts) = ((0u64, 0u64), 0);
+    for seed in 0..40 {
+        own.reset(seed, None).unwrap();
+        wide.reset(seed, None).unwrap();
+        assert_eq!(own.world.step, wide.world.step, "seed {seed}: one clock");
+        for (env, acc) in [(&mut own, &mut to_go.0), (&mut wide, &mut to_go.1)] {
+            while !env.done() {
+                let a = if env.masks()[3] == 1 { 3 } else { 0 };
+                env.step(&[a]).unwrap();
+            }
+            let m = metrics(env, 0).unwrap();
+            *acc += m.time_to_go.unwrap_or(m.decision_steps) as u64;
+            if m.outcome == Outcome::Timeout {
+                assert_eq!(m.decision_steps, 100);
+            }
+        }
+        timeouts += (metrics(&wide, 0).unwrap().outcome == Outcome::Timeout) as u32;
+    }
+    assert!(to_go.1 > to_go.0, "a 16 m wider margin waits longer on the same clock: {to_go:?}");
+    assert!(timeouts > 0, "and sometimes times out");
+}
+
+// ---------------------------------------------------------------------------------------------
+// Braking the ego causes.
+
+#[test]
+fn braking_for_the_ego_as_a_leader_counts_as_ego_braking() {
+    // The slow go turns into the lane it joins; a car placed 35 m behind the ego there, at the
+    // limit, has the ego as its IDM leader and brakes for it: that braking is the ego's.
+    let mut env = make(LEFT, &[("traffic.density", v(0.0)), ("env.fast_forward", v(false))]);
+    env.reset(2, None).unwrap();
+    assert_eq!(env.masks()[1], 1, "the slow go is offered on an empty road");
+    let join = *env.world.road.paths[0].conflicts.iter().find(|c| c.joins).expect("a left turn joins a lane");
+    let lane = join.lane.0 as usize;
+    env.step(&[1]).unwrap();
+    while env.world.egos[0].s < join.ego_exit && !env.done() {
+        env.step(&[1]).unwrap();
+    }
+    assert!(!env.done());
+    let l = &env.world.road.lanes[lane];
+    let (rear, _) =
+        l.occupancy(&env.world.ego_footprint(EgoId(0))).expect("the ego is on the lane it joined");
+    let limit = env.scenario().road.speed_limit;
+    env.world.lanes[lane].vehicles.clear();
+    env.world.lanes[lane].vehicles.push(Vehicle {
+        id: VehicleId(7),
+        pos: rear - 35.0,
+        speed: limit,
+        v0: limit,
+        braking: false,
+    });
+    let mut braked = 0u64;
+    while !env.done() {
+        env.step(&[1]).unwrap();
+        let own = env.world.ego_braking[0] as u64;
+        assert!(own <= env.world.braking as u64);
+        braked += own;
+    }
+    let m = metrics(&env, 0).unwrap();
+    assert_ne!(m.outcome, Outcome::Timeout);
+    assert!(m.ego_braking_steps >= 3, "the follower brakes for the ego: {m:?}");
+    assert_eq!(m.ego_braking_steps, braked, "the trial sums the per-step counts");
+    assert_eq!(m.ego_braking_steps, m.braking_steps, "the only braking on the road is for the ego: {m:?}");
+}
+
+#[test]
+fn braking_behind_another_car_is_not_the_egos() {
+    // A queue far from the junction: the follower brakes for the car ahead of it, not for the
+    // ego, so all traffic's braking counts and the ego's does not.
+    let mut env = make(LEFT, &[("traffic.density", v(0.0)), ("env.fast_forward", v(false))]);
+    env.reset(2, None).unwrap();
+    let limit = env.scenario().road.speed_limit;
+    let dir = env.world.road.lanes[0].dir.x;
+    place(&mut env, 0, &[(-dir * 200.0, 0.0), (-dir * 215.0, limit)]);
+    let mut all = 0u64;
+    for _ in 0..10 {
+        env.step(&[0]).unwrap();
+        all += env.world.braking as u64;
+        assert_eq!(env.world.ego_braking[0], 0);
+    }
+    assert!(all > 0, "the follower brakes for the stopped car ahead");
+}

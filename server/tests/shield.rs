@@ -47,9 +47,10 @@ fn a_wider_margin_waits_longer_and_keeps_more_distance() {
     };
     let (narrow, wide) = (run(0.0), run(10.0));
     assert_eq!(narrow.collisions + wide.collisions, 0);
-    // It waits longer: the trial's clock starts at the first offered go, so the extra wait
-    // shows in the steps simulated per episode (with the same warm-up for both), 10 % at least.
-    assert!(wide.env_steps as f64 > narrow.env_steps as f64 * 1.1, "{narrow:?}\n{wide:?}");
+    // It waits longer, on the same clock: the trial's clock starts at the first go the
+    // scenario's own shield offers, so the extra wait is counted as decision steps.
+    assert!(wide.mean_decision_steps > narrow.mean_decision_steps * 1.1 + 1.0, "{narrow:?}\n{wide:?}");
+    assert!(wide.timeouts >= narrow.timeouts, "{narrow:?}\n{wide:?}");
     assert!(wide.mean_min_distance > narrow.mean_min_distance + 0.5, "{narrow:?}\n{wide:?}");
 }
 
@@ -192,4 +193,35 @@ fn shipped_quadratic_is_what_calibrate_prints() {
     }
     // And the fit covers the target it was made for over most horizons.
     assert!(cal.worst_shortfall < 1.0, "{}", cal.worst_shortfall);
+}
+
+#[test]
+fn the_summary_counts_every_decision_step_and_d_over_all_trials() {
+    let go = Policy { kind: PolicyKind::GoWhenSafe, go_action: 3 };
+    for (policy, margin) in [(RANDOM, 0.0), (go, 16.0)] {
+        let sc = scenario(&[
+            ("traffic.density", toml::Value::Float(0.2)),
+            ("shield.extra_margin", toml::Value::Float(margin)),
+        ]);
+        let s = simulate(sc, &policy, 300, 5, || {}).unwrap();
+        let steps: u64 = s.chosen_steps.iter().sum();
+        assert_eq!(s.offered_steps.len(), 4);
+        assert_eq!(steps as f64, (s.mean_decision_steps * s.episodes as f64).round(), "{s:?}");
+        assert_eq!(s.offered_steps[0], steps, "wait is offered at every decision step: {s:?}");
+        for a in 1..4 {
+            assert!(s.chosen_steps[a] <= s.offered_steps[a], "{s:?}");
+        }
+        assert_eq!(
+            s.chosen_steps[1..].iter().sum::<u64>(),
+            s.successes + s.collisions,
+            "one go per trial that went"
+        );
+        let went = (s.successes + s.collisions) as f64;
+        let all = (s.mean_min_distance * went + s.timeout_distance * s.timeouts as f64) / s.episodes as f64;
+        assert!((s.mean_min_distance_all - all).abs() < 1e-9, "{s:?}");
+        assert!(s.mean_ego_braking_steps <= s.mean_braking_steps);
+        if margin > 0.0 {
+            assert!(s.timeouts > 0 && s.mean_min_distance_all < s.mean_min_distance, "{s:?}");
+        }
+    }
 }

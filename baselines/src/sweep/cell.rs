@@ -24,6 +24,9 @@ pub struct PolicyResult {
     pub policy: String,
     /// The shield's extra margin it ran with, m.
     pub margin: f64,
+    /// A net's training seed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seed: Option<u64>,
     pub summary: Summary,
     /// Its per-trial CSV, relative to the cell's folder.
     pub trials: String,
@@ -72,7 +75,7 @@ pub fn key(spec: &SweepSpec, cell: &Cell) -> Result<serde_json::Value> {
         }
         _ => {
             k["train_episodes"] = serde_json::json!(spec.train_episodes);
-            k["seed"] = serde_json::json!(spec.seed);
+            k["seed"] = serde_json::json!(cell.seed);
             k["dqn"] = serde_json::to_value(&spec.dqn)?;
         }
     }
@@ -187,7 +190,7 @@ fn baselines(
             Some(&dir.join(&file)),
             &mut tick,
         )?;
-        results.push(PolicyResult { policy: name.into(), margin, summary, trials: file });
+        results.push(PolicyResult { policy: name.into(), margin, seed: None, summary, trials: file });
     }
     Ok(results)
 }
@@ -201,13 +204,14 @@ fn net(
     progress: Rc<dyn Fn(u64)>,
 ) -> Result<(Vec<PolicyResult>, Option<TrainResult>)> {
     let label = cell.net().unwrap_or_default();
+    let seed = cell.seed.context("a net's cell has a training seed")?;
     let sc = scenario(spec, cell, None)?;
     let run_dir = dir.join(TRAIN_DIR);
     // Resume a run left unfinished, unless it is not this cell's run any more.
     let resume = checkpoint::exists(&run_dir) && {
         let current = checkpoint::read_state(&run_dir).ok().is_some_and(|s| {
             s.config == spec.dqn
-                && s.seed == spec.seed
+                && s.seed == seed
                 && s.episodes_done <= spec.train_episodes
                 && s.scenario().ok().as_ref() == Some(&sc)
         });
@@ -224,7 +228,7 @@ fn net(
         config: spec.dqn.clone(),
         episodes: spec.train_episodes,
         out: run_dir.clone(),
-        seed: spec.seed,
+        seed,
         resume,
         quiet: true,
         on_episode: Some(Box::new(move |n| p(n))),
@@ -253,5 +257,8 @@ fn net(
         seconds: report.seconds,
         log: format!("{TRAIN_DIR}/{}", checkpoint::LOG_FILE),
     };
-    Ok((vec![PolicyResult { policy: label, margin: 0.0, summary, trials: file }], Some(train)))
+    Ok((
+        vec![PolicyResult { policy: label, margin: 0.0, seed: Some(seed), summary, trials: file }],
+        Some(train),
+    ))
 }

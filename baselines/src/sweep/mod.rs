@@ -44,8 +44,9 @@ pub struct SweepSpec {
     pub train_episodes: u64,
     /// Evaluation trials per policy (seeds `eval_seed ..`, the same traffic for every policy).
     pub eval_episodes: u64,
-    /// Training seed of every net.
-    pub seed: u64,
+    /// Training seeds: every net is trained once per seed (a cell each), so the spread over
+    /// seeds is known.
+    pub seeds: Vec<u64>,
     pub eval_seed: u64,
     /// The DQN's hyper-parameters (the reference `baselines/dqn.toml` by default).
     pub dqn: DqnConfig,
@@ -58,11 +59,11 @@ impl Default for SweepSpec {
             densities: vec![0.05, 0.1, 0.2],
             z: vec![-1.0, -5.0, -10.0],
             braking: true,
-            margins: vec![0.0, 2.0, 4.0, 8.0],
+            margins: vec![0.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0],
             go_accel: 1.5,
             train_episodes: 20_000,
             eval_episodes: 1000,
-            seed: 1,
+            seeds: vec![1, 2, 3],
             eval_seed: 0,
             dqn: DqnConfig::reference(),
         }
@@ -88,6 +89,9 @@ pub struct Cell {
     pub density: f64,
     #[serde(flatten)]
     pub kind: CellKind,
+    /// A net's training seed (none for the baselines).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seed: Option<u64>,
 }
 
 /// A number as a short, file-name-safe label: 0.1 → "0.1", −5 → "-5".
@@ -105,9 +109,10 @@ impl Cell {
         }
     }
 
-    /// Stable name, also the cell's folder: `d0.1-net-m-5`, `d0.1-baselines`.
+    /// Stable name, also the cell's folder: `d0.1-net-m-5-s1`, `d0.1-baselines`.
     pub fn id(&self) -> String {
-        format!("d{}-{}", num(self.density), self.net().unwrap_or_else(|| "baselines".into()))
+        let seed = self.seed.map(|s| format!("-s{s}")).unwrap_or_default();
+        format!("d{}-{}{seed}", num(self.density), self.net().unwrap_or_else(|| "baselines".into()))
     }
 }
 
@@ -175,6 +180,14 @@ impl SweepSpec {
         if self.train_episodes == 0 && (self.braking || !self.z.is_empty()) {
             bad.push("train_episodes: must be ≥ 1 when there are nets to train".to_string());
         }
+        if self.seeds.is_empty() && (self.braking || !self.z.is_empty()) {
+            bad.push("seeds: give at least one training seed".to_string());
+        }
+        let mut seeds = self.seeds.clone();
+        seeds.sort();
+        if seeds.windows(2).any(|w| w[0] == w[1]) {
+            bad.push("seeds: a value is given twice".to_string());
+        }
         if self.eval_episodes == 0 {
             bad.push("eval_episodes: must be ≥ 1".to_string());
         }
@@ -185,17 +198,20 @@ impl SweepSpec {
         }
     }
 
-    /// The cells in their fixed order: per density, the baselines, Net B, then Net M per z.
+    /// The cells in their fixed order: per density, the baselines, then per training seed
+    /// Net B and Net M per z.
     pub fn cells(&self) -> Vec<Cell> {
         let mut cells = Vec::new();
         for &density in &self.densities {
-            let mut push = |kind| cells.push(Cell { index: cells.len(), density, kind });
-            push(CellKind::Baselines);
-            if self.braking {
-                push(CellKind::NetB);
-            }
-            for &z in &self.z {
-                push(CellKind::NetM { z });
+            let mut push = |kind, seed| cells.push(Cell { index: cells.len(), density, kind, seed });
+            push(CellKind::Baselines, None);
+            for &seed in &self.seeds {
+                if self.braking {
+                    push(CellKind::NetB, Some(seed));
+                }
+                for &z in &self.z {
+                    push(CellKind::NetM { z }, Some(seed));
+                }
             }
         }
         cells

@@ -83,11 +83,13 @@ fn policies<'a>(spec: &SweepSpec, cells: &'a [Loaded], density: f64) -> Vec<(Str
     v
 }
 
-/// A policy's name in the legends: the baselines with their margin, a net by its label.
+/// A policy's name in the legends: the baselines with their margin, a net by its label and
+/// training seed (each seed drawn on its own, so the figures show the spread over seeds).
 fn label(r: &PolicyResult) -> String {
-    match r.policy.as_str() {
-        "random" | "go-when-safe" => format!("{} m={}", r.policy, num(r.margin)),
-        net => net.to_string(),
+    match (r.policy.as_str(), r.seed) {
+        ("random" | "go-when-safe", _) => format!("{} m={}", r.policy, num(r.margin)),
+        (net, Some(seed)) => format!("{net} s{seed}"),
+        (net, None) => net.to_string(),
     }
 }
 
@@ -125,15 +127,25 @@ pub fn all(spec: &SweepSpec, cells: &[Loaded], dir: &Path) -> Result<Vec<Figure>
         figs.push(Figure { path, title: title.into(), caption });
         Ok(())
     };
-    let nets: Vec<&Loaded> = cells.iter().filter(|l| l.result.cell.kind != CellKind::Baselines).collect();
+    // (a) and (d) draw one panel per net: the first training seed only, to keep them readable
+    // (and small); the other figures draw every seed.
+    let first = spec.seeds.first().copied();
+    let nets: Vec<&Loaded> = cells
+        .iter()
+        .filter(|l| l.result.cell.kind != CellKind::Baselines && l.result.cell.seed == first)
+        .collect();
     if !nets.is_empty() {
         add(
             "a_training.png",
             "(a) Minimum gap of every training trial",
-            "One dot per training trial (the first agent's minimum footprint gap, m); timeouts drawn at −1 in \
-             black; dark red: the mean gap over the last 200 trials that went (a timeout has no gap). Rows: \
-             densities; columns: nets."
-                .into(),
+            format!(
+                "One dot per training trial (the first agent's minimum footprint gap, m); timeouts drawn at −1 in \
+                 black; dark red: the mean gap over the last 200 trials that went (a timeout has no gap); blue \
+                 line: the share of timeouts over the last 200 trials, drawn ×50 (50 = every trial timed out). Rows: densities; columns: \
+                 nets, training seed {} (of {}).",
+                first.unwrap_or_default(),
+                spec.seeds.len()
+            ),
             &|p| training(spec, &nets, p),
         )?;
     }
@@ -141,7 +153,7 @@ pub fn all(spec: &SweepSpec, cells: &[Loaded], dir: &Path) -> Result<Vec<Figure>
         "b_min_gap.png",
         "(b) Minimum gap per policy",
         "Bars: mean minimum gap d of the evaluation trials that went; whiskers: the 25th–75th percentiles. \
-         One panel per density."
+         A net has one bar per training seed (the spread over seeds). One panel per density."
             .into(),
         &|p| per_policy(spec, cells, p, Metric::Gap),
     )?;
@@ -149,7 +161,7 @@ pub fn all(spec: &SweepSpec, cells: &[Loaded], dir: &Path) -> Result<Vec<Figure>
         "c_braking.png",
         "(c) Braking time steps per policy",
         "Bars: mean traffic vehicle-steps with the brake light on per evaluation trial; whiskers: ±1.96 \
-         standard errors. One panel per density."
+         standard errors. A net has one bar per training seed. One panel per density."
             .into(),
         &|p| per_policy(spec, cells, p, Metric::Braking),
     )?;
@@ -160,9 +172,10 @@ pub fn all(spec: &SweepSpec, cells: &[Loaded], dir: &Path) -> Result<Vec<Figure>
             format!(
                 "Fraction of trials per 2 m bin of minimum gap; the bar at −2 counts timeouts. Grey: the first {} \
                  training trials (ε near 1, before learning); colour: the trained net's {} greedy evaluation \
-                 trials. Rows: densities; columns: nets.",
+                 trials. Rows: densities; columns: nets, training seed {}.",
                 before_window(spec),
-                spec.eval_episodes
+                spec.eval_episodes,
+                first.unwrap_or_default()
             ),
             &|p| histograms(spec, &nets, p),
         )?;
@@ -172,8 +185,9 @@ pub fn all(spec: &SweepSpec, cells: &[Loaded], dir: &Path) -> Result<Vec<Figure>
         "(e) Learned nets against go-when-safe over a sweep of margins",
         format!(
             "Timeouts (% of evaluation trials) against the mean minimum gap d: go-when-safe with the shield's \
-             margin widened over {} m (line), random inside the shield, and each net. Up and left is worse. \
-             One panel per density.",
+             margin widened over {} m (line; every policy on the same clock, from the first go the scenario's \
+             own shield offers), random inside the shield, and each net, one triangle per training seed. Up \
+             and left is worse. One panel per density.",
             spec.margins.iter().map(|m| num(*m)).collect::<Vec<_>>().join(", ")
         ),
         &|p| margins(spec, cells, p),
@@ -181,7 +195,9 @@ pub fn all(spec: &SweepSpec, cells: &[Loaded], dir: &Path) -> Result<Vec<Figure>
     add(
         "f_density.png",
         "(f) Every metric against traffic density",
-        "Each policy's evaluation metrics against the density (vehicles per second per lane).".into(),
+        "Each policy's evaluation metrics against the density (vehicles per second per lane); a net has one \
+         line per training seed."
+            .into(),
         &|p| density(spec, cells, p),
     )?;
     Ok(figs)
@@ -248,6 +264,17 @@ fn training(spec: &SweepSpec, nets: &[&Loaded], path: &Path) -> R {
             }
         }
         chart.draw_series(LineSeries::new(ma, DARK_RED.stroke_width(2)))?;
+        // Share of timeouts among the last 200 trials, on the same axis ×50.
+        let mut share = Vec::new();
+        let mut n_to = 0usize;
+        for (i, t) in l.train.iter().enumerate() {
+            n_to += (t.outcome == Outcome::Timeout) as usize;
+            if i >= 200 && l.train[i - 200].outcome == Outcome::Timeout {
+                n_to -= 1;
+            }
+            share.push((i as f64, 50.0 * n_to as f64 / (i + 1).min(200) as f64));
+        }
+        chart.draw_series(LineSeries::new(share, BLUE.stroke_width(2)))?;
     }
     root.present()?;
     Ok(())
@@ -396,8 +423,8 @@ fn margins(spec: &SweepSpec, cells: &[Loaded], path: &Path) -> R {
                 let s = &r.summary;
                 let t = 100.0 * s.timeouts as f64 / s.episodes.max(1) as f64;
                 let gws = r.policy == "go-when-safe";
-                let label = if gws { format!("m={}", num(r.margin)) } else { r.policy.clone() };
-                pts.push((label, s.mean_min_distance, t, gws));
+                let name = if gws { format!("m={}", num(r.margin)) } else { label(r) };
+                pts.push((name, s.mean_min_distance, t, gws));
             }
         }
         let (xmin, xmax) = pts.iter().fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.1), b.max(p.1)));

@@ -17,6 +17,8 @@ pub struct Row {
     pub density: f64,
     pub policy: String,
     pub margin: f64,
+    /// A net's training seed (empty for the baselines).
+    pub seed: Option<u64>,
     #[serde(flatten)]
     pub summary: Summary,
     /// Training of a net: its trials and their outcomes (empty for the baselines).
@@ -29,6 +31,21 @@ pub struct Trial {
     pub outcome: junction::sim::Outcome,
     pub min_gap: f64,
     pub braking_steps: f64,
+    /// Braking of vehicles whose leader was the ego (0 in files without the column).
+    pub ego_braking_steps: f64,
+    /// The trial's evaluation seed, where the file has one (pairs trials across policies).
+    pub seed: Option<u64>,
+}
+
+impl Trial {
+    /// d over all trials: a timeout counts `junction::sim::TIMEOUT_DISTANCE`.
+    pub fn d_all(&self) -> f64 {
+        if self.outcome == junction::sim::Outcome::Timeout {
+            junction::sim::TIMEOUT_DISTANCE
+        } else {
+            self.min_gap
+        }
+    }
 }
 
 /// A cell's results with its trials loaded.
@@ -61,6 +78,8 @@ fn read_trials(path: &Path, gap: &str) -> Result<Vec<Trial>> {
             .with_context(|| format!("{}: no column '{name}'", path.display()))
     };
     let (o, g, b) = (col("outcome")?, col(gap)?, col("braking_steps")?);
+    let eb = header.iter().position(|h| *h == "ego_braking_steps");
+    let sd = header.iter().position(|h| *h == "seed");
     let mut v = Vec::new();
     for (n, line) in lines.enumerate() {
         let f: Vec<&str> = line.split(',').collect();
@@ -73,6 +92,13 @@ fn read_trials(path: &Path, gap: &str) -> Result<Vec<Trial>> {
             braking_steps: field(b)?
                 .parse()
                 .with_context(|| format!("{}: line {}", path.display(), n + 2))?,
+            ego_braking_steps: match eb {
+                Some(i) => {
+                    field(i)?.parse().with_context(|| format!("{}: line {}", path.display(), n + 2))?
+                }
+                None => 0.0,
+            },
+            seed: sd.and_then(|i| f.get(i)).and_then(|x| x.parse().ok()),
         });
     }
     Ok(v)
@@ -121,6 +147,7 @@ pub fn rows(cells: &[Loaded]) -> Vec<Row> {
                 density: l.result.cell.density,
                 policy: r.policy.clone(),
                 margin: r.margin,
+                seed: r.seed,
                 summary: r.summary.clone(),
                 train: l.result.train.as_ref().map(|t| t.totals),
             });
@@ -132,9 +159,9 @@ pub fn rows(cells: &[Loaded]) -> Vec<Row> {
 /// `summary.csv`: results only (no timings), so that it depends on the spec alone.
 pub fn summary_csv(rows: &[Row]) -> String {
     let mut s = String::from(
-        "density,policy,margin,episodes,successes,collisions,timeouts,timeout_rate,mean_min_distance,\
-         mean_braking_steps,mean_decision_steps,mean_time_to_go,mean_return,max_delta_at_go,\
-         train_trials,train_collisions,train_timeouts\n",
+        "density,policy,margin,seed,episodes,successes,collisions,timeouts,timeout_rate,mean_min_distance,\
+         mean_min_distance_all,mean_braking_steps,mean_ego_braking_steps,mean_decision_steps,mean_time_to_go,\
+         mean_return,max_delta_at_go,train_trials,train_collisions,train_timeouts\n",
     );
     for r in rows {
         let m = &r.summary;
@@ -142,17 +169,20 @@ pub fn summary_csv(rows: &[Row]) -> String {
         let (tt, tc, to) = t.unwrap_or_default();
         let _ = writeln!(
             s,
-            "{},{},{},{},{},{},{},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.3e},{tt},{tc},{to}",
+            "{},{},{},{},{},{},{},{},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.3e},{tt},{tc},{to}",
             num(r.density),
             r.policy,
             num(r.margin),
+            r.seed.map(|s| s.to_string()).unwrap_or_default(),
             m.episodes,
             m.successes,
             m.collisions,
             m.timeouts,
             m.timeouts as f64 / m.episodes.max(1) as f64,
             m.mean_min_distance,
+            m.mean_min_distance_all,
             m.mean_braking_steps,
+            m.mean_ego_braking_steps,
             m.mean_decision_steps,
             m.mean_time_to_go,
             m.mean_return,
@@ -162,26 +192,157 @@ pub fn summary_csv(rows: &[Row]) -> String {
     s
 }
 
+/// Two-sided 95 % Student-t quantile for `df` degrees of freedom (1.96 beyond the table).
+pub fn t95(df: usize) -> f64 {
+    const T: [f64; 10] = [12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228];
+    match df {
+        0 => f64::NAN,
+        1..=10 => T[df - 1],
+        11..=20 => 2.1,
+        21..=60 => 2.03,
+        _ => 1.96,
+    }
+}
+
+/// Mean and the half-width of its 95 % confidence interval (t over `v.len() − 1` degrees of
+/// freedom; NaN for a single value).
+pub fn mean_ci(v: &[f64]) -> (f64, f64) {
+    let n = v.len();
+    if n == 0 {
+        return (f64::NAN, f64::NAN);
+    }
+    let m = v.iter().sum::<f64>() / n as f64;
+    if n == 1 {
+        return (m, f64::NAN);
+    }
+    let var = v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1) as f64;
+    (m, t95(n - 1) * (var / n as f64).sqrt())
+}
+
+fn pm(v: &[f64], digits: usize) -> String {
+    let (m, h) = mean_ci(v);
+    if h.is_nan() {
+        format!("{m:.digits$}")
+    } else {
+        format!("{m:.digits$} ± {h:.digits$}")
+    }
+}
+
+/// The policies of a density in order, each with its rows (one per training seed).
+fn groups(rows: &[Row], density: f64) -> Vec<(String, f64, Vec<&Row>)> {
+    let mut g: Vec<(String, f64, Vec<&Row>)> = Vec::new();
+    for r in rows.iter().filter(|r| r.density == density) {
+        match g.iter_mut().find(|(p, m, _)| *p == r.policy && *m == r.margin) {
+            Some(e) => e.2.push(r),
+            None => g.push((r.policy.clone(), r.margin, vec![r])),
+        }
+    }
+    g
+}
+
 fn md_table(rows: &[Row], density: f64) -> String {
     let mut s = String::from(
-        "| policy | margin (m) | successes | collisions | timeouts | mean d (m) | mean braking | mean decision steps | steps before the go |\n\
-         | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n",
+        "| policy | margin (m) | seeds | collisions | timeouts (%) | d, went (m) | d, all (m) | braking | ego braking | decision steps | steps before the go |\n\
+         | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n",
     );
-    for r in rows.iter().filter(|r| r.density == density) {
-        let m = &r.summary;
+    for (policy, margin, rs) in groups(rows, density) {
+        let col = |f: &dyn Fn(&Summary) -> f64| rs.iter().map(|r| f(&r.summary)).collect::<Vec<f64>>();
         let _ = writeln!(
             s,
-            "| {} | {} | {} | {} | {} | {:.2} | {:.2} | {:.2} | {:.2} |",
-            r.policy,
-            num(r.margin),
-            m.successes,
-            m.collisions,
-            m.timeouts,
-            m.mean_min_distance,
-            m.mean_braking_steps,
-            m.mean_decision_steps,
-            m.mean_time_to_go
+            "| {policy} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+            num(margin),
+            rs.len(),
+            rs.iter().map(|r| r.summary.collisions).sum::<u64>(),
+            pm(&col(&|m| 100.0 * m.timeouts as f64 / m.episodes.max(1) as f64), 1),
+            pm(&col(&|m| m.mean_min_distance), 2),
+            pm(&col(&|m| m.mean_min_distance_all), 2),
+            pm(&col(&|m| m.mean_braking_steps), 2),
+            pm(&col(&|m| m.mean_ego_braking_steps), 2),
+            pm(&col(&|m| m.mean_decision_steps), 2),
+            pm(&col(&|m| m.mean_time_to_go), 2),
         );
+    }
+    s
+}
+
+/// A policy's evaluation trials keyed by evaluation seed (and agent order within the seed),
+/// averaged over its training seeds: what a paired comparison pairs.
+fn per_seed(cells: &[Loaded], density: f64, policy: &str, margin: f64) -> Vec<(u64, [f64; 4])> {
+    let mut acc: std::collections::BTreeMap<(u64, usize), ([f64; 4], f64)> = Default::default();
+    for l in cells.iter().filter(|l| l.result.cell.density == density) {
+        for (r, trials) in l.result.results.iter().zip(&l.eval) {
+            if r.policy != policy || r.margin != margin {
+                continue;
+            }
+            let mut k = 0usize;
+            let mut last = None;
+            for (i, t) in trials.iter().enumerate() {
+                let seed = t.seed.unwrap_or(i as u64);
+                k = if last == Some(seed) { k + 1 } else { 0 };
+                last = Some(seed);
+                let x = [
+                    t.d_all(),
+                    t.braking_steps,
+                    t.ego_braking_steps,
+                    100.0 * (t.outcome == junction::sim::Outcome::Timeout) as u8 as f64,
+                ];
+                let e = acc.entry((seed, k)).or_insert(([0.0; 4], 0.0));
+                for (sum, xj) in e.0.iter_mut().zip(x) {
+                    *sum += xj;
+                }
+                e.1 += 1.0;
+            }
+        }
+    }
+    acc.into_iter().map(|((s, _), (sum, n))| (s, sum.map(|x| x / n))).collect()
+}
+
+/// Policy-vs-policy differences paired by evaluation seed, with 95 % confidence intervals.
+fn paired_table(spec: &SweepSpec, cells: &[Loaded], rows: &[Row], density: f64) -> String {
+    let mut s = String::from(
+        "| policy − reference | pairs | Δ d, all (m) | Δ braking | Δ ego braking | Δ timeouts (pp) |\n\
+         | --- | ---: | ---: | ---: | ---: | ---: |\n",
+    );
+    let refs = [("random", spec.margins[0]), ("go-when-safe", spec.margins[0])];
+    let gs = groups(rows, density);
+    for (policy, margin, _) in gs.iter().filter(|g| g.0.starts_with("net-")) {
+        let mine = per_seed(cells, density, policy, *margin);
+        for (rp, rm) in refs {
+            let theirs = per_seed(cells, density, rp, rm);
+            let map: std::collections::HashMap<u64, Vec<[f64; 4]>> =
+                theirs.iter().fold(Default::default(), |mut m, (k, v)| {
+                    m.entry(*k).or_default().push(*v);
+                    m
+                });
+            let mut used: std::collections::HashMap<u64, usize> = Default::default();
+            let mut diffs: [Vec<f64>; 4] = Default::default();
+            for (k, v) in &mine {
+                let j = used.entry(*k).or_insert(0);
+                if let Some(w) = map.get(k).and_then(|w| w.get(*j)) {
+                    for c in 0..4 {
+                        diffs[c].push(v[c] - w[c]);
+                    }
+                }
+                *j += 1;
+            }
+            if diffs[0].is_empty() {
+                continue;
+            }
+            let ci = |v: &[f64]| {
+                let (m, h) = mean_ci(v);
+                format!("{m:+.2} [{:+.2}, {:+.2}]", m - h, m + h)
+            };
+            let _ = writeln!(
+                s,
+                "| {policy} − {rp} m={} | {} | {} | {} | {} | {} |",
+                num(rm),
+                diffs[0].len(),
+                ci(&diffs[0]),
+                ci(&diffs[1]),
+                ci(&diffs[2]),
+                ci(&diffs[3])
+            );
+        }
     }
     s
 }
@@ -211,16 +372,21 @@ pub fn write(spec: &SweepSpec, layout: &Layout) -> Result<Written> {
 
     let mut md = String::new();
     let _ = writeln!(md, "# Sweep report\n");
+    let seeds_text = format!(
+        "over {} training seeds: {}",
+        spec.seeds.len(),
+        spec.seeds.iter().map(|s| s.to_string()).collect::<Vec<_>>().join(", ")
+    );
     let _ = writeln!(
         md,
-        "Scenario `{}`; densities {}; z {}; {}{} training trials per net (seed {}); {} evaluation trials per \
+        "Scenario `{}`; densities {}; z {}; {}{} training trials per net, each net trained {}; {} evaluation trials per \
          policy (seeds {}–{}, the same traffic for every policy); go-when-safe at {} m/s² over margins {} m.\n",
         spec.scenario,
         list(&spec.densities),
         list(&spec.z),
         if spec.braking { "Net B and Net M; " } else { "Net M only; " },
         spec.train_episodes,
-        spec.seed,
+        seeds_text,
         spec.eval_episodes,
         spec.eval_seed,
         spec.eval_seed + spec.eval_episodes - 1,
@@ -239,12 +405,25 @@ pub fn write(spec: &SweepSpec, layout: &Layout) -> Result<Written> {
     );
     let _ = writeln!(
         md,
-        "d is the trial's minimum footprint gap to any traffic vehicle (capped at 50 m), averaged over the \
-         trials that went; braking counts traffic vehicle-steps with the brake light on; decision steps \
-         count from the first offered go (cap 100). Every row is also in `summary.csv`.\n"
+        "Nets: mean ± the half-width of a 95 % confidence interval over the {} training seeds (Student t); \
+         the baselines do not train and have one row. d is the trial's minimum footprint gap to the traffic \
+         on the lanes the ego still has to clear (capped at 50 m; docs/environment.md): \"went\" averages the \
+         trials that went, \"all\" every trial with a timeout counted at {} m. Braking counts all traffic's \
+         vehicle-steps with the brake light on (the paper's measure); ego braking only those of vehicles \
+         whose IDM leader was the ego. Decision steps count from the first go the scenario's own shield \
+         offers (cap 100), whatever margin a policy adds. Every row, per seed, is also in `summary.csv`.\n",
+        spec.seeds.len(),
+        junction::sim::TIMEOUT_DISTANCE
     );
     for &d in &spec.densities {
-        let _ = writeln!(md, "## Density {} vehicles/s per lane\n\n{}", num(d), md_table(&rows, d));
+        let _ = writeln!(
+            md,
+            "## Density {} vehicles/s per lane\n\n{}\nPaired by evaluation seed (a net's trials averaged over \
+             its training seeds first), mean difference [95 % CI over the pairs]:\n\n{}",
+            num(d),
+            md_table(&rows, d),
+            paired_table(spec, &cells, &rows, d)
+        );
     }
     let _ = writeln!(md, "## Training\n\n| cell | trials | successes | collisions | timeouts | transitions | gradient steps | seconds | ran |\n| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |");
     for l in &cells {

@@ -275,13 +275,20 @@ fn simulate_recorded(
     for i in 0..episodes {
         let s = seed.wrapping_add(i);
         let mut rec = junction::recording::Recorder::new(&scenario, s)?;
-        steps += junction::sim::play_episode_with(
+        let mut trials = Vec::new();
+        let mut counts = std::mem::take(&mut summary);
+        steps += junction::sim::play_episode_counted(
             &mut env,
             policy,
             s,
-            |m| summary.add(m),
+            |m| trials.push(*m),
             |e, m| rec.observe(e, m),
+            |e, a| junction::sim::count_decisions(&mut counts, e, a),
         )?;
+        summary = counts;
+        for m in &trials {
+            summary.add(m);
+        }
         rec.finish().save(&dir.join(format!("episode-{s}.json")))?;
         each();
     }

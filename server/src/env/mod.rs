@@ -48,7 +48,11 @@ impl From<ScenarioError> for EnvError {
 pub struct EpisodeMetrics {
     pub outcome: Outcome,
     pub min_distance: f64,
+    /// Traffic vehicle-steps braking, all of the road's traffic (the paper's measure).
     pub braking_steps: u64,
+    /// Of those, the vehicle-steps braking with this ego as their IDM leader (following it or
+    /// yielding to it on their lane): the braking the ego causes directly.
+    pub ego_braking_steps: u64,
     pub decision_steps: u32,
     /// Decision steps before the go; None if it never went.
     pub time_to_go: Option<u32>,
@@ -77,6 +81,7 @@ struct AgentState {
     min_gap: f64,
     wait_gap: f64,
     braking_steps: u64,
+    ego_braking_steps: u64,
     time_to_go: Option<u32>,
     delta_at_go: Option<f64>,
     ret: f64,
@@ -84,6 +89,16 @@ struct AgentState {
 }
 
 /// Agent `i`'s distance to traffic now, for the trial's d: the lanes it still has to clear.
+/// The plan that starts the decision clock: the scenario's shield without `extra_margin`.
+fn clock_plan(sc: &Scenario, road: &Road, shield: &Arc<ShieldPlan>) -> Arc<ShieldPlan> {
+    if sc.shield.extra_margin == 0.0 {
+        return shield.clone();
+    }
+    let mut own = sc.clone();
+    own.shield.extra_margin = 0.0;
+    Arc::new(ShieldPlan::new(&own, road))
+}
+
 fn trial_gap(world: &World, i: usize) -> f64 {
     let path = &world.road.paths[i];
     let s = world.egos[i].s;
@@ -99,6 +114,10 @@ pub struct Env {
     /// One sensor per ego (each with its own detection noise).
     pub sensors: Vec<Sensor>,
     pub shield: Arc<ShieldPlan>,
+    /// The scenario's own shield, without a policy's `extra_margin`: it starts the decision
+    /// clock, so every policy is timed from the same moment whatever margin it adds (the same
+    /// plan as `shield` when there is no extra margin).
+    clock: Arc<ShieldPlan>,
     spec: Arc<EnvSpec>,
     /// The scenario as made (per-episode options apply on top of it).
     base: Arc<Scenario>,
@@ -124,8 +143,9 @@ impl Env {
         let base = Arc::new(scenario);
         let road = Arc::new(Road::build(&base));
         let shield = Arc::new(ShieldPlan::new(&base, &road));
+        let clock = clock_plan(&base, &road, &shield);
         let spec = Arc::new(spec::build(&base, &road.lanes.iter().map(|l| l.name).collect::<Vec<_>>()));
-        Ok(Self::from_parts(base, road, shield, spec))
+        Ok(Self::from_parts(base, road, shield, clock, spec))
     }
 
     /// Another env of the same scenario, in its initial state (reset it before use), sharing the
@@ -137,17 +157,25 @@ impl Env {
                 self.base.clone(),
                 self.world.road.clone(),
                 self.shield.clone(),
+                self.clock.clone(),
                 self.spec.clone(),
             )
         } else {
             // Rebuilt by per-episode options: the shared parts are of another scenario.
             let road = Arc::new(Road::build(&self.base));
             let shield = Arc::new(ShieldPlan::new(&self.base, &road));
-            Self::from_parts(self.base.clone(), road, shield, self.spec.clone())
+            let clock = clock_plan(&self.base, &road, &shield);
+            Self::from_parts(self.base.clone(), road, shield, clock, self.spec.clone())
         }
     }
 
-    fn from_parts(base: Arc<Scenario>, road: Arc<Road>, shield: Arc<ShieldPlan>, spec: Arc<EnvSpec>) -> Self {
+    fn from_parts(
+        base: Arc<Scenario>,
+        road: Arc<Road>,
+        shield: Arc<ShieldPlan>,
+        clock: Arc<ShieldPlan>,
+        spec: Arc<EnvSpec>,
+    ) -> Self {
         let world = World::new(base.clone(), road, 0);
         let mut env = Self {
             sensors: (0..base.ego.len()).map(|i| Sensor::new(&world, i as u16)).collect(),
@@ -155,6 +183,7 @@ impl Env {
             grid: Grid { lanes: 0, bins: 0, range: 0.0, speed_limit: 0.0 },
             world,
             shield,
+            clock,
             agents: Vec::new(),
             obs: Vec::new(),
             mask: Vec::new(),
@@ -176,7 +205,7 @@ impl Env {
         self.grid = Grid {
             lanes: self.world.road.lanes.len(),
             bins: sc.observation.bins as usize,
-            range: sc.sensing.range,
+            range: sc.observation.reach(sc.sensing.range),
             speed_limit: sc.road.speed_limit,
         };
         self.obs = vec![0.0; n * self.spec.obs_len];
@@ -245,6 +274,15 @@ impl Env {
         self.shield.decide(&self.world, ego, &self.sensors[ego.0 as usize].tracks)
     }
 
+    /// Whether the scenario's own shield (no extra margin) offers ego `ego` a go now: the
+    /// moment the decision clock starts.
+    pub fn clock_offers_go(&self, ego: EgoId) -> bool {
+        if Arc::ptr_eq(&self.clock, &self.shield) {
+            return self.decide(ego).any_go();
+        }
+        self.clock.decide(&self.world, ego, &self.sensors[ego.0 as usize].tracks).any_go()
+    }
+
     /// Starts episode `seed`. `options` are scenario overrides for this episode only (dotted
     /// keys, validated like the TOML); without them the env's own scenario is used.
     pub fn reset(&mut self, seed: u64, options: Option<&toml::Table>) -> Result<(), EnvError> {
@@ -288,8 +326,9 @@ impl Env {
         self.reset(seed, None)
     }
 
-    /// Waits for the shield's first offered go, starts every agent's clock and writes the first
-    /// observations.
+    /// Waits for the first go offered by the scenario's own shield (without a policy's extra
+    /// margin: one clock for every policy), starts every agent's clock and writes the first
+    /// observations. A policy that widens the margin may then have to wait, on the clock.
     fn begin_trial(&mut self) {
         let t = &self.world.scenario.time;
         let max_wait = (t.max_start_wait / t.dt).round() as u64;
@@ -303,6 +342,7 @@ impl Env {
                 min_gap: cap,
                 wait_gap: cap,
                 braking_steps: 0,
+                ego_braking_steps: 0,
                 time_to_go: None,
                 delta_at_go: None,
                 ret: 0.0,
@@ -310,12 +350,12 @@ impl Env {
             });
         }
         let mut waited = 0;
-        while waited < max_wait && !self.agents.iter().any(|a| a.decision.any_go()) {
+        while waited < max_wait && !(0..n).any(|i| self.clock_offers_go(EgoId(i as u16))) {
             self.advance();
-            for i in 0..n {
-                self.agents[i].decision = self.decide(EgoId(i as u16));
-            }
             waited += 1;
+        }
+        for i in 0..n {
+            self.agents[i].decision = self.decide(EgoId(i as u16));
         }
         for i in 0..n {
             self.agents[i].wait_gap = self.trial_gap(i);
@@ -457,6 +497,7 @@ impl Env {
                 continue;
             }
             a.braking_steps += braking as u64;
+            a.ego_braking_steps += self.world.ego_braking.get(i).copied().unwrap_or(0) as u64;
             let gap = trial_gap(&self.world, i);
             if a.time_to_go.is_some() {
                 a.min_gap = a.min_gap.min(gap);
@@ -487,6 +528,7 @@ impl Env {
             outcome,
             min_distance: if a.time_to_go.is_some() { a.min_gap } else { a.wait_gap },
             braking_steps: a.braking_steps,
+            ego_braking_steps: a.ego_braking_steps,
             decision_steps: a.decision_steps,
             time_to_go: a.time_to_go,
             delta_at_go: a.delta_at_go,

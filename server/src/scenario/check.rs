@@ -129,6 +129,9 @@ pub(super) fn validate(s: &Scenario) -> Result<(), ScenarioError> {
         c.fail(format!("shield.alpha_c = {}: must be in [0, 1)", sh.alpha_c));
     }
     c.range("shield.kappa_c", sh.kappa_c, 0.0, 100.0, "");
+    if let Some(r) = s.observation.range {
+        c.range("observation.range", r, 1.0, se.range.max(1.0), " m (at most sensing.range)");
+    }
     if !(1..=1000).contains(&s.observation.bins) {
         c.fail(format!("observation.bins = {}: must be in [1, 1000]", s.observation.bins));
     }

@@ -46,8 +46,19 @@ pub struct Scenario {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ObservationSpec {
-    /// Bins per lane row over the sensing range (the paper's 26).
+    /// Bins per lane row over the observation's reach (the paper's 26).
     pub bins: u32,
+    /// Reach of the observation grid either way along the main road, m; absent = the sensing
+    /// range. The shield may look further (`sensing.range`) than the agent sees.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub range: Option<f64>,
+}
+
+impl ObservationSpec {
+    /// The grid's reach for a sensor of range `sensing_range`.
+    pub fn reach(&self, sensing_range: f64) -> f64 {
+        self.range.unwrap_or(sensing_range)
+    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]

@@ -65,6 +65,7 @@ fn episode_msg(m: &EpisodeMetrics) -> Episode {
         .to_string(),
         min_distance: m.min_distance,
         braking_steps: m.braking_steps,
+        ego_braking_steps: m.ego_braking_steps,
         decision_steps: m.decision_steps,
         time_to_go: m.time_to_go,
         delta_at_go: m.delta_at_go,

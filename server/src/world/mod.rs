@@ -87,6 +87,9 @@ pub struct World {
     pub truth: Vec<EgoTruth>,
     /// Traffic vehicles braking in the last step.
     pub braking: u32,
+    /// Per ego, the traffic vehicles braking in the last step with that ego as their IDM leader
+    /// (following it, or yielding to it on their lane): the braking it causes directly.
+    pub ego_braking: Vec<u32>,
     emission_rng: Vec<ChaCha8Rng>,
     factor_rng: Vec<ChaCha8Rng>,
     next_id: u32,
@@ -110,6 +113,7 @@ impl World {
             egos: Vec::with_capacity(n_egos),
             truth: Vec::with_capacity(n_egos),
             braking: 0,
+            ego_braking: vec![0; n_egos],
             emission_rng: Vec::new(),
             factor_rng: Vec::new(),
             next_id: 0,
@@ -126,6 +130,8 @@ impl World {
         self.seed = seed;
         self.step = 0;
         self.braking = 0;
+        self.ego_braking.clear();
+        self.ego_braking.resize(self.road.paths.len(), 0);
         self.next_id = 0;
         for l in &mut self.lanes {
             l.vehicles.clear();
@@ -179,8 +185,9 @@ impl World {
             dt: self.params.dt,
         };
         let mut braking = 0;
+        self.ego_braking.fill(0);
         for (lane, obstacles) in self.lanes.iter_mut().zip(&self.obstacles) {
-            braking += lane.step(&model, obstacles);
+            braking += lane.step(&model, obstacles, &mut self.ego_braking);
         }
         self.braking = braking;
         for e in &mut self.egos {
@@ -215,7 +222,7 @@ impl World {
                 if let Some((rear, _)) = lane.occupancy(&fp) {
                     let heading = path.curve.pose(ego.s - path.length / 2.0).heading;
                     let along = crate::world::geometry::Vec2::from_heading(heading).dot(lane.dir);
-                    obs.push(Obstacle { rear, speed: (ego.speed * along).max(0.0) });
+                    obs.push(Obstacle { rear, speed: (ego.speed * along).max(0.0), ego: i as u16 });
                 }
             }
             obs.sort_by(|a, b| a.rear.total_cmp(&b.rear));

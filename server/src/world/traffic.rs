@@ -30,6 +30,8 @@ pub struct Obstacle {
     pub rear: f64,
     /// Its speed along the lane (never negative).
     pub speed: f64,
+    /// Which ego it is (its index).
+    pub ego: u16,
 }
 
 /// The vehicles of one lane, front-most first (they cannot pass each other).
@@ -59,8 +61,10 @@ impl LaneTraffic {
     }
 
     /// Advances every vehicle by one step, all from the previous step's state, and returns how
-    /// many are braking. `obstacles` are sorted by `rear`.
-    pub fn step(&mut self, m: &TrafficModel, obstacles: &[Obstacle]) -> u32 {
+    /// many are braking. `obstacles` are sorted by `rear`. A braking vehicle whose IDM leader
+    /// is an ego (it follows the ego, or yields to it on the lane in the junction) also counts
+    /// in `ego_braking[ego]`: braking that ego causes directly.
+    pub fn step(&mut self, m: &TrafficModel, obstacles: &[Obstacle], ego_braking: &mut [u32]) -> u32 {
         let dt = m.dt;
         let mut braking = 0;
         // Back to front: each vehicle reads its leader before the leader moves.
@@ -71,10 +75,12 @@ impl LaneTraffic {
                 Leader { gap: l.pos - m.length - me.pos, speed: l.speed }
             });
             // The nearest obstacle whose rear is ahead of our rear bumper.
+            let mut led_by = None;
             if let Some(o) = obstacles.iter().find(|o| o.rear > me.pos - m.length) {
                 let gap = (o.rear - me.pos).max(0.0);
                 if leader.is_none_or(|l| gap < l.gap) {
                     leader = Some(Leader { gap, speed: o.speed });
+                    led_by = Some(o.ego as usize);
                 }
             }
             let dawdle = if m.imperfection > 0.0 {
@@ -85,6 +91,11 @@ impl LaneTraffic {
             let v = m.idm.step(me.speed, me.v0, leader, dawdle);
             let is_braking = brakes(m.brake_light, dt, me.speed, v);
             braking += is_braking as u32;
+            if let (true, Some(e)) = (is_braking, led_by) {
+                if let Some(n) = ego_braking.get_mut(e) {
+                    *n += 1;
+                }
+            }
             let veh = &mut self.vehicles[i];
             veh.speed = v;
             veh.pos += v * dt;

@@ -239,6 +239,7 @@ class EpisodeDict(TypedDict):
     outcome: str
     min_distance: float
     braking_steps: int
+    ego_braking_steps: int
     decision_steps: int
     time_to_go: int | None
     delta_at_go: float | None
