@@ -95,7 +95,9 @@ fn short_training_has_no_collisions_and_writes_a_loadable_checkpoint() {
     assert!(!log.contains("collision"));
     let with_loss =
         log.lines().skip(1).filter(|l| l.split(',').nth(7).is_some_and(|x| !x.is_empty())).count();
-    assert!(with_loss > 100, "the loss is logged once learning runs ({with_loss} rows)");
+    // (With the 200 m shield range two go profiles are offered, so trials are shorter and the
+    // replay fills later than with one: 98 of 200 trials come after the first gradient step.)
+    assert!(with_loss > 80, "the loss is logged once learning runs ({with_loss} rows)");
 
     let (loaded, state) = checkpoint::load(&out).unwrap();
     assert_eq!(state.episodes_done, 200);

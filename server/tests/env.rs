@@ -104,7 +104,7 @@ fn grid_of(env: &Env) -> Grid {
     Grid {
         lanes: env.world.road.lanes.len(),
         bins: sc.observation.bins as usize,
-        range: sc.sensing.range,
+        range: sc.observation.reach(sc.sensing.range),
         speed_limit: sc.road.speed_limit,
     }
 }
@@ -251,14 +251,16 @@ fn hand_placed_vehicles_land_in_their_bins_with_the_right_channels() {
         let west_bins = [1usize, 12, 13, 24];
         let mut east: Vec<(f64, f64)> = east_bins.iter().map(|&b| (bin_centre(&g, b), 10.0)).collect();
         let mut west: Vec<(f64, f64)> = west_bins.iter().map(|&b| (bin_centre(&g, b), 6.0)).collect();
-        // Outside the sensing range on either side: never seen.
-        east.extend([(-101.0, 10.0), (140.0, 10.0)]);
-        west.extend([(100.6, 6.0), (-160.0, 6.0)]);
+        // Beyond the 100 m grid but inside the 200 m sensor: tracked (the shield uses them),
+        // not in the grid; beyond the sensor: never seen.
+        assert_eq!(env.scenario().sensing.range, 200.0);
+        east.extend([(-101.0, 10.0), (140.0, 10.0), (-201.0, 10.0)]);
+        west.extend([(100.6, 6.0), (-160.0, 6.0), (230.0, 6.0)]);
         place(&mut env, 0, &east);
         place(&mut env, 1, &west);
         env.sensors[0].reset();
         env.sensors[0].observe(&env.world);
-        assert_eq!(env.sensors[0].tracks.len(), east_bins.len() + west_bins.len(), "noise {noise}");
+        assert_eq!(env.sensors[0].tracks.len(), east_bins.len() + west_bins.len() + 4, "noise {noise}");
 
         let obs = encode_tracks(&g, &env.sensors[0].tracks, &NO_EGO);
         assert!(obs.iter().all(|x| x.is_finite()), "encode writes every element");

@@ -178,21 +178,23 @@ fn delta_follows_the_union_bound_over_the_agents_checked() {
 fn shipped_quadratic_is_what_calibrate_prints() {
     // docs/scenarios.md: `junction calibrate --scenario t-junction-left --episodes 1000` (seed 0,
     // 300 steps, horizon = the slowest go's steps) produced the shipped coefficients.
-    let sc = Scenario::load("t-junction-left").unwrap();
-    let road = junction::world::road::Road::build(&sc);
-    let plan = junction::shield::ShieldPlan::new(&sc, &road);
-    let horizon = plan.plans.iter().flatten().filter_map(|p| p.steps).max().unwrap();
-    let cal = junction::shield::calibrate::calibrate(&sc, 1000, 300, horizon, 0);
-    for (fit, shipped) in cal.quadratic.iter().zip(sc.shield.traffic_quadratic) {
-        assert!(
-            (fit - shipped).abs() <= 5e-5,
-            "fit {:?} vs shipped {:?}",
-            cal.quadratic,
-            sc.shield.traffic_quadratic
-        );
+    for name in ["t-junction-left", "t-junction-left-paper"] {
+        let sc = Scenario::load(name).unwrap();
+        let road = junction::world::road::Road::build(&sc);
+        let plan = junction::shield::ShieldPlan::new(&sc, &road);
+        let horizon = plan.plans.iter().flatten().filter_map(|p| p.steps).max().unwrap();
+        let cal = junction::shield::calibrate::calibrate(&sc, 1000, 300, horizon, 0);
+        for (fit, shipped) in cal.quadratic.iter().zip(sc.shield.traffic_quadratic) {
+            assert!(
+                (fit - shipped).abs() <= 5e-5,
+                "fit {:?} vs shipped {:?}",
+                cal.quadratic,
+                sc.shield.traffic_quadratic
+            );
+        }
+        // And the fit covers the target it was made for over most horizons.
+        assert!(cal.worst_shortfall < 1.0, "{}", cal.worst_shortfall);
     }
-    // And the fit covers the target it was made for over most horizons.
-    assert!(cal.worst_shortfall < 1.0, "{}", cal.worst_shortfall);
 }
 
 #[test]
@@ -224,4 +226,31 @@ fn the_summary_counts_every_decision_step_and_d_over_all_trials() {
             assert!(s.timeouts > 0 && s.mean_min_distance_all < s.mean_min_distance, "{s:?}");
         }
     }
+}
+
+fn density(d: f64) -> toml::Table {
+    let mut t = toml::Table::new();
+    t.insert("traffic.density".into(), toml::Value::Float(d));
+    t
+}
+
+#[test]
+fn the_default_t_junctions_offer_two_go_profiles_and_the_paper_variant_one() {
+    // Random inside the shield at density 0.1 (the shield's 200 m sensor, the 100 m grid): the
+    // 1.0 and 1.5 m/s² goes are each offered at ≥ 5 % of the decision steps, without a
+    // collision; with the shield limited to the grid's 100 m only the fast go ever is.
+    for name in ["t-junction-left", "t-junction-right"] {
+        let sc = Scenario::load(name).unwrap().with_overrides(density(0.1)).unwrap();
+        assert_eq!((sc.sensing.range, sc.observation.reach(sc.sensing.range)), (200.0, 100.0));
+        let s = simulate(sc, &RANDOM, 400, 11, || {}).unwrap();
+        let n = s.offered_steps[0] as f64;
+        let share: Vec<f64> = s.offered_steps.iter().map(|&k| k as f64 / n).collect();
+        assert_eq!(s.collisions, 0, "{name}: {s:?}");
+        assert!(share[2] >= 0.05 && share[3] >= 0.05, "{name}: offered shares {share:?}");
+        assert!(s.chosen_steps[2] > 0 && s.chosen_steps[3] > 0, "{name}: both are taken: {s:?}");
+    }
+    let paper = Scenario::load("t-junction-left-paper").unwrap().with_overrides(density(0.1)).unwrap();
+    let s = simulate(paper, &RANDOM, 200, 11, || {}).unwrap();
+    assert_eq!((s.offered_steps[1], s.offered_steps[2]), (0, 0), "{s:?}");
+    assert!(s.offered_steps[3] > 0);
 }

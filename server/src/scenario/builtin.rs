@@ -3,6 +3,7 @@
 /// (name, TOML text) of every built-in scenario.
 pub const BUILTIN: &[(&str, &str)] = &[
     ("t-junction-left", include_str!("../../../scenarios/t-junction-left.toml")),
+    ("t-junction-left-paper", include_str!("../../../scenarios/t-junction-left-paper.toml")),
     ("t-junction-right", include_str!("../../../scenarios/t-junction-right.toml")),
     ("t-junction-two-egos", include_str!("../../../scenarios/t-junction-two-egos.toml")),
     ("four-way-two-egos", include_str!("../../../scenarios/four-way-two-egos.toml")),
