@@ -254,3 +254,23 @@ fn the_default_t_junctions_offer_two_go_profiles_and_the_paper_variant_one() {
     assert_eq!((s.offered_steps[1], s.offered_steps[2]), (0, 0), "{s:?}");
     assert!(s.offered_steps[3] > 0);
 }
+
+#[test]
+fn the_measured_certificate_of_the_default_scenario() {
+    let sc = Scenario::load("t-junction-left").unwrap();
+    let m = junction::shield::measure::measure(&sc, 20, 100, 0);
+    let json = serde_json::to_value(&m).unwrap();
+    for key in ["alpha_c", "kappa_c", "kappa_n", "delta", "delta_cantelli", "profiles"] {
+        assert!(json.get(key).is_some(), "{key} missing");
+    }
+    assert!(m.alpha_c > 0.0 && m.alpha_c < 1.0 && m.kappa_n.is_finite() && m.delta > 0.0, "{m:?}");
+    for p in &m.profiles {
+        assert!(p.cantelli > p.chebyshev_half, "Cantelli is the weaker (distribution-free) bound");
+        assert!((p.sigma_c.powi(2) + p.sigma_n.powi(2) - p.sigma_m.powi(2)).abs() < 1e-9);
+    }
+    // Why the slow go is never offered at 200 m: unseen traffic at 1.4 × the limit needs more.
+    let slow = &m.profiles[0];
+    assert_eq!(slow.accel, 0.5);
+    assert!(slow.unseen_range_needed > sc.sensing.range, "{slow:?}");
+    assert!(m.profiles[1].unseen_range_needed < sc.sensing.range, "{:?}", m.profiles[1]);
+}

@@ -138,23 +138,39 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
-    /// The paper's safety certificate: κ_n and the union-bound δ.
+    /// The paper's safety certificate: κ_n and the union-bound δ, from given σs or (--measure)
+    /// from σ_M, σ_c, σ_n, α_c and κ_c measured on the scenario's simulated traffic.
     Certificate {
+        /// Measure the inputs from simulated trajectories of --scenario instead.
+        #[arg(long)]
+        measure: bool,
+        /// With --measure: built-in scenario name or path to a TOML file.
+        #[arg(long, default_value = "t-junction-left")]
+        scenario: String,
+        /// With --measure: episodes of traffic to record (each run twice: with and without noise).
+        #[arg(long, default_value_t = 200)]
+        episodes: u32,
+        /// With --measure: steps recorded per episode after warm-up.
+        #[arg(long, default_value_t = 300)]
+        steps: u32,
+        /// With --measure: seed of the first episode.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
         /// Measured standard deviation of the trajectory, σ_M.
-        #[arg(long)]
-        sigma_m: f64,
+        #[arg(long, required_unless_present = "measure")]
+        sigma_m: Option<f64>,
         /// Its control part, σ_c (σ_c² + σ_n² = σ_M²).
-        #[arg(long)]
-        sigma_c: f64,
+        #[arg(long, required_unless_present = "measure")]
+        sigma_c: Option<f64>,
         /// Its noise part, σ_n.
-        #[arg(long)]
-        sigma_n: f64,
+        #[arg(long, required_unless_present = "measure")]
+        sigma_n: Option<f64>,
         /// Margin in measured standard deviations σ_M.
-        #[arg(long)]
-        k: f64,
+        #[arg(long, required_unless_present = "measure")]
+        k: Option<f64>,
         /// How far traffic controls away, in σ_c.
-        #[arg(long)]
-        kappa_c: f64,
+        #[arg(long, required_unless_present = "measure")]
+        kappa_c: Option<f64>,
         /// Agents in the union bound.
         #[arg(long, default_value_t = 1)]
         agents: u32,
@@ -296,6 +312,42 @@ fn simulate_recorded(
     Ok(summary)
 }
 
+/// The measured certificate as a few readable lines.
+fn measured_text(m: &junction::shield::measure::Measured) -> String {
+    let mut s = format!(
+        "{}: {} samples from {} episodes × {} steps; mean tracked vehicles (the union bound's m) {:.2}\n\
+         stated in the scenario: alpha_c {}, kappa_c {}\n",
+        m.scenario, m.samples, m.episodes, m.steps_per_episode, m.agents, m.stated_alpha_c, m.stated_kappa_c
+    );
+    s += "go (m/s²)  t* (s)  margin (m)  sigma_M  sigma_c  sigma_n  alpha_c  kappa_c      k  kappa_n  1/(2kn²)  1/(1+kn²)   delta  delta(Cantelli)  unseen range needed (m)\n";
+    for p in &m.profiles {
+        s += &format!(
+            "{:>9}  {:>6.1}  {:>10.2}  {:>7.3}  {:>7.3}  {:>7.3}  {:>7.3}  {:>7.3}  {:>5.2}  {:>7.2}  {:>8.2e}  {:>9.2e}  {:>6.2e}  {:>15.2e}  {:>23.0}{}\n",
+            p.accel,
+            p.t,
+            p.margin,
+            p.sigma_m,
+            p.sigma_c,
+            p.sigma_n,
+            p.alpha_c,
+            p.kappa_c,
+            p.k,
+            p.kappa_n,
+            p.chebyshev_half,
+            p.cantelli,
+            p.delta,
+            p.delta_cantelli,
+            p.unseen_range_needed,
+            if p.steps.is_none() { "  (cannot complete)" } else { "" }
+        );
+    }
+    s += &format!(
+        "worst profile: alpha_c {:.3}, kappa_c {:.3}, kappa_n {:.2}, delta {:.3e} (Cantelli {:.3e})\n",
+        m.alpha_c, m.kappa_c, m.kappa_n, m.delta, m.delta_cantelli
+    );
+    s
+}
+
 fn run(cmd: Command) -> Result<ExitCode> {
     match cmd {
         Command::Scenarios { show } => {
@@ -422,15 +474,43 @@ fn run(cmd: Command) -> Result<ExitCode> {
                 print!("{}", cal.to_toml(&scenario, seed));
             }
         }
-        Command::Certificate { sigma_m, sigma_c, sigma_n, k, kappa_c, agents, json } => {
-            let c = certificate(sigma_m, sigma_c, sigma_n, k, kappa_c, agents)?;
+        Command::Certificate { measure: true, scenario, episodes, steps, seed, json, .. } => {
+            if episodes == 0 || steps == 0 {
+                bail!("--episodes and --steps must be at least 1");
+            }
+            let sc = Scenario::load(&scenario)?;
+            eprintln!("measuring over {episodes} episodes of {steps} steps, with and without noise");
+            let m = junction::shield::measure::measure(&sc, episodes, steps, seed);
+            if json {
+                println!("{}", serde_json::to_string(&m)?);
+            } else {
+                print!("{}", measured_text(&m));
+            }
+        }
+        Command::Certificate { sigma_m, sigma_c, sigma_n, k, kappa_c, agents, json, .. } => {
+            let need = |v: Option<f64>, name: &str| v.with_context(|| format!("--{name} is required"));
+            let c = certificate(
+                need(sigma_m, "sigma-m")?,
+                need(sigma_c, "sigma-c")?,
+                need(sigma_n, "sigma-n")?,
+                need(k, "k")?,
+                need(kappa_c, "kappa-c")?,
+                agents,
+            )?;
             if json {
                 println!("{}", serde_json::to_string(&c)?);
             } else {
                 println!(
                     "alpha_c {:.4}, alpha_n {:.4}; kappa_n = (k + kappa_c·alpha_c)/alpha_n = {:.4}\n\
-                     per agent P[leave margin] <= 1/(2·kappa_n²) = {:.4e}; delta over {} agents = {:.4e}",
-                    c.alpha_c, c.alpha_n, c.kappa_n, c.per_agent, c.agents, c.delta
+                     per agent P[leave margin] <= 1/(2·kappa_n²) = {:.4e} (halved Chebyshev, symmetric); \
+                     <= 1/(1+kappa_n²) = {:.4e} (Cantelli, any distribution); delta over {} agents = {:.4e}",
+                    c.alpha_c,
+                    c.alpha_n,
+                    c.kappa_n,
+                    c.per_agent,
+                    1.0 / (1.0 + c.kappa_n * c.kappa_n),
+                    c.agents,
+                    c.delta
                 );
             }
         }

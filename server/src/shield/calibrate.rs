@@ -4,12 +4,8 @@
 //! `quadratic_sigmas` standard deviations by (non-negative) least squares.
 
 use crate::scenario::Scenario;
-use crate::sensing::Sensor;
-use crate::world::road::Road;
-use crate::world::World;
 use nalgebra::{Matrix3, Vector3};
 use serde::Serialize;
-use std::sync::Arc;
 
 #[derive(Debug, Clone, Serialize)]
 pub struct Calibration {
@@ -29,62 +25,14 @@ pub struct Calibration {
 
 /// Records `steps` steps after warm-up in each episode; predicts up to `horizon` steps ahead.
 pub fn calibrate(sc: &Scenario, episodes: u32, steps: u32, horizon: u32, seed: u64) -> Calibration {
-    let road = Arc::new(Road::build(sc));
-    let mut world = World::new(Arc::new(sc.clone()), road, seed);
-    let mut sensor = Sensor::new(&world, 0);
     let dt = sc.time.dt;
-    let len = sc.traffic.length;
     let h = horizon as usize;
     let mut sum_sq = vec![0.0f64; h + 1];
     let mut count = vec![0u64; h + 1];
-    let warmup = (sc.time.warmup / dt).round() as u64;
-    for ep in 0..episodes {
-        world.reset(seed.wrapping_add(ep as u64));
-        sensor.reset();
-        for _ in 0..warmup {
-            world.step();
-            sensor.observe(&world);
-        }
-        // truth[id] = (first recorded step, front positions from then on); predictions made at
-        // step i are compared with truth at i + k.
-        let mut truth: Vec<(u64, Vec<f64>)> = Vec::new();
-        let mut predictions: Vec<(u64, u32, f64, f64)> = Vec::new(); // (step, id, front, speed)
-        for _ in 0..steps + horizon {
-            world.step();
-            sensor.observe(&world);
-            for lane in &world.lanes {
-                for v in &lane.vehicles {
-                    let id = v.id.0 as usize;
-                    if truth.len() <= id {
-                        truth.resize(id + 1, (u64::MAX, Vec::new()));
-                    }
-                    let rec = &mut truth[id];
-                    if rec.0 == u64::MAX {
-                        rec.0 = world.step;
-                    }
-                    rec.1.push(v.pos);
-                }
-            }
-            if world.step <= warmup + steps as u64 {
-                for t in &sensor.tracks {
-                    let lane = &world.road.lanes[t.lane.0 as usize];
-                    let front = lane.along(t.position()) + len / 2.0;
-                    let speed = t.velocity().dot(lane.dir).max(0.0);
-                    predictions.push((world.step, t.vehicle.0, front, speed));
-                }
-            }
-        }
-        for &(at, id, front, speed) in &predictions {
-            let (first, pos) = &truth[id as usize];
-            for k in 1..=h {
-                let idx = (at + k as u64 - first) as usize;
-                let Some(&real) = pos.get(idx) else { break };
-                let e = real - (front + speed * k as f64 * dt);
-                sum_sq[k] += e * e;
-                count[k] += 1;
-            }
-        }
-    }
+    super::measure::record_errors(sc, episodes, steps, horizon, seed, |k, e| {
+        sum_sq[k] += e * e;
+        count[k] += 1;
+    });
     let horizon_s: Vec<f64> = (1..=h).map(|k| k as f64 * dt).collect();
     let rms: Vec<f64> = (1..=h).map(|k| (sum_sq[k] / count[k].max(1) as f64).sqrt()).collect();
     let target: Vec<f64> = rms.iter().map(|r| r * sc.shield.quadratic_sigmas).collect();

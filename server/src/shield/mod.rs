@@ -10,6 +10,7 @@
 pub mod audit;
 pub mod calibrate;
 pub mod certificate;
+pub mod measure;
 pub mod overlap;
 
 use crate::scenario::{Scenario, ShieldSpec};
