@@ -26,12 +26,13 @@ JUNCTION := target/release/junction
 export LIBTORCH := $(HOME)/.cache/junction/libtorch/torch
 
 # The reference experiment run by `make main`: a small sweep of the paper's experiment (Net B and
-# Net M for two z, the random and go-when-safe baselines, three densities), every episode played
-# through a `junction serve` that the sweep starts and stops. A rerun resumes (finished cells are
-# skipped). The full-size sweep: docs/sweeps.md.
+# Net M for two z, the random and go-when-safe baselines over margins 0–64 m, three densities),
+# every episode played through a `junction serve` that the sweep starts and stops: 1500 training
+# trials per net, one training seed (the full size, 20,000 trials × 3 seeds: docs/results.md,
+# docs/sweeps.md). About 8 minutes on 2 cores. A rerun resumes (finished cells are skipped).
 MAIN_OUT ?= out/main
 MAIN_CMD ?= target/release/junction-baselines sweep --serve --densities 0.05,0.1,0.2 --z -1,-5 \
-	--episodes 1000 --eval-episodes 200 --config baselines/dqn-quick.toml --out $(MAIN_OUT)
+	--episodes 1500 --eval-episodes 200 --seeds 1 --config baselines/dqn-quick.toml --out $(MAIN_OUT)
 
 .PHONY: help setup venv rust-tools libtorch build main test bench
 

@@ -393,6 +393,24 @@ pub fn write(spec: &SweepSpec, layout: &Layout) -> Result<Written> {
         num(spec.go_accel),
         list(&spec.margins),
     );
+    let reference = SweepSpec::default();
+    let _ = writeln!(
+        md,
+        "**Size:** {} training trials per net × {} training seed(s), {} evaluation trials per policy{}. \
+         The full-size reference run ({} trials × {} seeds) and the claims of the paper checked against \
+         it: docs/results.md.\n",
+        spec.train_episodes,
+        spec.seeds.len(),
+        spec.eval_episodes,
+        if spec.train_episodes < reference.train_episodes || spec.seeds.len() < reference.seeds.len() {
+            " — a **small** sweep: it shows the pipeline and the direction of the effects, not the \
+             paper's results"
+        } else {
+            ""
+        },
+        reference.train_episodes,
+        reference.seeds.len()
+    );
     let train_collisions: u64 =
         cells.iter().filter_map(|l| l.result.train.as_ref()).map(|t| t.totals.collisions).sum();
     let train_trials: u64 =
