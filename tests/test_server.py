@@ -37,6 +37,7 @@ EPISODE_KEYS = {
     "outcome",
     "min_distance",
     "braking_steps",
+    "ego_braking_steps",
     "decision_steps",
     "time_to_go",
     "delta_at_go",

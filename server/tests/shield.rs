@@ -47,9 +47,10 @@ fn a_wider_margin_waits_longer_and_keeps_more_distance() {
     };
     let (narrow, wide) = (run(0.0), run(10.0));
     assert_eq!(narrow.collisions + wide.collisions, 0);
-    // It waits longer: the trial's clock starts at the first offered go, so the extra wait
-    // shows in the steps simulated per episode (with the same warm-up for both), 10 % at least.
-    assert!(wide.env_steps as f64 > narrow.env_steps as f64 * 1.1, "{narrow:?}\n{wide:?}");
+    // It waits longer, on the same clock: the trial's clock starts at the first go the
+    // scenario's own shield offers, so the extra wait is counted as decision steps.
+    assert!(wide.mean_decision_steps > narrow.mean_decision_steps * 1.1 + 1.0, "{narrow:?}\n{wide:?}");
+    assert!(wide.timeouts >= narrow.timeouts, "{narrow:?}\n{wide:?}");
     assert!(wide.mean_min_distance > narrow.mean_min_distance + 0.5, "{narrow:?}\n{wide:?}");
 }
 
@@ -177,19 +178,99 @@ fn delta_follows_the_union_bound_over_the_agents_checked() {
 fn shipped_quadratic_is_what_calibrate_prints() {
     // docs/scenarios.md: `junction calibrate --scenario t-junction-left --episodes 1000` (seed 0,
     // 300 steps, horizon = the slowest go's steps) produced the shipped coefficients.
-    let sc = Scenario::load("t-junction-left").unwrap();
-    let road = junction::world::road::Road::build(&sc);
-    let plan = junction::shield::ShieldPlan::new(&sc, &road);
-    let horizon = plan.plans.iter().flatten().filter_map(|p| p.steps).max().unwrap();
-    let cal = junction::study::calibrate::calibrate(&sc, 1000, 300, horizon, 0);
-    for (fit, shipped) in cal.quadratic.iter().zip(sc.shield.traffic_quadratic) {
-        assert!(
-            (fit - shipped).abs() <= 5e-5,
-            "fit {:?} vs shipped {:?}",
-            cal.quadratic,
-            sc.shield.traffic_quadratic
-        );
+    for name in ["t-junction-left", "t-junction-left-paper"] {
+        let sc = Scenario::load(name).unwrap();
+        let road = junction::world::road::Road::build(&sc);
+        let plan = junction::shield::ShieldPlan::new(&sc, &road);
+        let horizon = plan.plans.iter().flatten().filter_map(|p| p.steps).max().unwrap();
+        let cal = junction::study::calibrate::calibrate(&sc, 1000, 300, horizon, 0);
+        for (fit, shipped) in cal.quadratic.iter().zip(sc.shield.traffic_quadratic) {
+            assert!(
+                (fit - shipped).abs() <= 5e-5,
+                "fit {:?} vs shipped {:?}",
+                cal.quadratic,
+                sc.shield.traffic_quadratic
+            );
+        }
+        // And the fit covers the target it was made for over most horizons.
+        assert!(cal.worst_shortfall < 1.0, "{}", cal.worst_shortfall);
     }
-    // And the fit covers the target it was made for over most horizons.
-    assert!(cal.worst_shortfall < 1.0, "{}", cal.worst_shortfall);
+}
+
+#[test]
+fn the_summary_counts_every_decision_step_and_d_over_all_trials() {
+    let go = Policy { kind: PolicyKind::GoWhenSafe, go_action: 3 };
+    for (policy, margin) in [(RANDOM, 0.0), (go, 16.0)] {
+        let sc = scenario(&[
+            ("traffic.density", toml::Value::Float(0.2)),
+            ("shield.extra_margin", toml::Value::Float(margin)),
+        ]);
+        let s = simulate(sc, &policy, 300, 5, || {}).unwrap();
+        let steps: u64 = s.chosen_steps.iter().sum();
+        assert_eq!(s.offered_steps.len(), 4);
+        assert_eq!(steps as f64, (s.mean_decision_steps * s.episodes as f64).round(), "{s:?}");
+        assert_eq!(s.offered_steps[0], steps, "wait is offered at every decision step: {s:?}");
+        for a in 1..4 {
+            assert!(s.chosen_steps[a] <= s.offered_steps[a], "{s:?}");
+        }
+        assert_eq!(
+            s.chosen_steps[1..].iter().sum::<u64>(),
+            s.successes + s.collisions,
+            "one go per trial that went"
+        );
+        let went = (s.successes + s.collisions) as f64;
+        let all = (s.mean_min_distance * went + s.timeout_distance * s.timeouts as f64) / s.episodes as f64;
+        assert!((s.mean_min_distance_all - all).abs() < 1e-9, "{s:?}");
+        assert!(s.mean_ego_braking_steps <= s.mean_braking_steps);
+        if margin > 0.0 {
+            assert!(s.timeouts > 0 && s.mean_min_distance_all < s.mean_min_distance, "{s:?}");
+        }
+    }
+}
+
+fn density(d: f64) -> toml::Table {
+    let mut t = toml::Table::new();
+    t.insert("traffic.density".into(), toml::Value::Float(d));
+    t
+}
+
+#[test]
+fn the_default_t_junctions_offer_two_go_profiles_and_the_paper_variant_one() {
+    // Random inside the shield at density 0.1 (the shield's 200 m sensor, the 100 m grid): the
+    // 1.0 and 1.5 m/s² goes are each offered at ≥ 5 % of the decision steps, without a
+    // collision; with the shield limited to the grid's 100 m only the fast go ever is.
+    for name in ["t-junction-left", "t-junction-right"] {
+        let sc = Scenario::load(name).unwrap().with_overrides(density(0.1)).unwrap();
+        assert_eq!((sc.sensing.range, sc.observation.reach(sc.sensing.range)), (200.0, 100.0));
+        let s = simulate(sc, &RANDOM, 400, 11, || {}).unwrap();
+        let n = s.offered_steps[0] as f64;
+        let share: Vec<f64> = s.offered_steps.iter().map(|&k| k as f64 / n).collect();
+        assert_eq!(s.collisions, 0, "{name}: {s:?}");
+        assert!(share[2] >= 0.05 && share[3] >= 0.05, "{name}: offered shares {share:?}");
+        assert!(s.chosen_steps[2] > 0 && s.chosen_steps[3] > 0, "{name}: both are taken: {s:?}");
+    }
+    let paper = Scenario::load("t-junction-left-paper").unwrap().with_overrides(density(0.1)).unwrap();
+    let s = simulate(paper, &RANDOM, 200, 11, || {}).unwrap();
+    assert_eq!((s.offered_steps[1], s.offered_steps[2]), (0, 0), "{s:?}");
+    assert!(s.offered_steps[3] > 0);
+}
+
+#[test]
+fn the_measured_certificate_of_the_default_scenario() {
+    let sc = Scenario::load("t-junction-left").unwrap();
+    let m = junction::shield::measure::measure(&sc, 20, 100, 0);
+    let json = serde_json::to_value(&m).unwrap();
+    for key in ["alpha_c", "kappa_c", "kappa_n", "delta", "delta_cantelli", "profiles"] {
+        assert!(json.get(key).is_some(), "{key} missing");
+    }
+    assert!(m.alpha_c > 0.0 && m.alpha_c < 1.0 && m.kappa_n.is_finite() && m.delta > 0.0, "{m:?}");
+    for p in &m.profiles {
+        assert!(p.cantelli > p.chebyshev_half, "Cantelli is the weaker (distribution-free) bound");
+        assert!((p.sigma_c.powi(2) + p.sigma_n.powi(2) - p.sigma_m.powi(2)).abs() < 1e-9);
+    }
+    // Why the slow go is never offered at 200 m: unseen traffic at 1.4 × the limit needs more.
+    let slow = &m.profiles[0];
+    assert_eq!(slow.accel, 0.5);
+    assert!(slow.unseen_range_needed > sc.sensing.range, "{slow:?}");
+    assert!(m.profiles[1].unseen_range_needed < sc.sensing.range, "{:?}", m.profiles[1]);
 }
