@@ -258,7 +258,7 @@ fn the_default_t_junctions_offer_two_go_profiles_and_the_paper_variant_one() {
 #[test]
 fn the_measured_certificate_of_the_default_scenario() {
     let sc = Scenario::load("t-junction-left").unwrap();
-    let m = junction::shield::measure::measure(&sc, 20, 100, 0);
+    let m = junction::study::measure::measure(&sc, 20, 100, 0);
     let json = serde_json::to_value(&m).unwrap();
     for key in ["alpha_c", "kappa_c", "kappa_n", "delta", "delta_cantelli", "profiles"] {
         assert!(json.get(key).is_some(), "{key} missing");

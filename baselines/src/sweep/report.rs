@@ -38,10 +38,10 @@ pub struct Trial {
 }
 
 impl Trial {
-    /// d over all trials: a timeout counts `junction::sim::TIMEOUT_DISTANCE`.
+    /// d over all trials: a timeout counts `junction::study::play::TIMEOUT_DISTANCE`.
     pub fn d_all(&self) -> f64 {
-        if self.outcome == junction::sim::Outcome::Timeout {
-            junction::sim::TIMEOUT_DISTANCE
+        if self.outcome == junction::env::Outcome::Timeout {
+            junction::study::play::TIMEOUT_DISTANCE
         } else {
             self.min_gap
         }
@@ -284,7 +284,7 @@ fn per_seed(cells: &[Loaded], density: f64, policy: &str, margin: f64) -> Vec<(u
                     t.d_all(),
                     t.braking_steps,
                     t.ego_braking_steps,
-                    100.0 * (t.outcome == junction::sim::Outcome::Timeout) as u8 as f64,
+                    100.0 * (t.outcome == junction::env::Outcome::Timeout) as u8 as f64,
                 ];
                 let e = acc.entry((seed, k)).or_insert(([0.0; 4], 0.0));
                 for (sum, xj) in e.0.iter_mut().zip(x) {
@@ -431,7 +431,7 @@ pub fn write(spec: &SweepSpec, layout: &Layout) -> Result<Written> {
          whose IDM leader was the ego. Decision steps count from the first go the scenario's own shield \
          offers (cap 100), whatever margin a policy adds. Every row, per seed, is also in `summary.csv`.\n",
         spec.seeds.len(),
-        junction::sim::TIMEOUT_DISTANCE
+        junction::study::play::TIMEOUT_DISTANCE
     );
     for &d in &spec.densities {
         let _ = writeln!(

@@ -319,7 +319,7 @@ fn simulate_recorded(
             s,
             |m| trials.push(*m),
             |e, m| rec.observe(e, m),
-            |e, a| junction::sim::count_decisions(&mut counts, e, a),
+            |e, a| junction::study::play::count_decisions(&mut counts, e, a),
         )?;
         summary = counts;
         for m in &trials {
@@ -333,7 +333,7 @@ fn simulate_recorded(
 }
 
 /// The measured certificate as a few readable lines.
-fn measured_text(m: &junction::shield::measure::Measured) -> String {
+fn measured_text(m: &junction::study::measure::Measured) -> String {
     let mut s = format!(
         "{}: {} samples from {} episodes × {} steps; mean tracked vehicles (the union bound's m) {:.2}\n\
          stated in the scenario: alpha_c {}, kappa_c {}\n",
@@ -500,7 +500,7 @@ fn run(cmd: Command) -> Result<ExitCode> {
             }
             let sc = Scenario::load(&scenario)?;
             eprintln!("measuring over {episodes} episodes of {steps} steps, with and without noise");
-            let m = junction::shield::measure::measure(&sc, episodes, steps, seed);
+            let m = junction::study::measure::measure(&sc, episodes, steps, seed);
             if json {
                 println!("{}", serde_json::to_string(&m)?);
             } else {

@@ -3,9 +3,9 @@
 
 use super::reply::{f32_bytes, ReplyBlocks};
 pub use super::workers::{Workers, PARALLEL_MIN_ENVS};
+use crate::env::Outcome;
 use crate::env::{AgentInfo as EnvAgentInfo, Env, EnvError, EpisodeMetrics};
 use crate::scenario::InvalidAction;
-use crate::env::Outcome;
 use bytes::BytesMut;
 #[cfg(test)]
 use junction_protocol::encode;

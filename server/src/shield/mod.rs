@@ -8,7 +8,6 @@
 //! (past every conflict zone at its target speed).
 
 pub mod certificate;
-pub mod measure;
 pub mod overlap;
 
 use crate::scenario::{Scenario, ShieldSpec};

@@ -5,4 +5,5 @@
 pub mod audit;
 pub mod calibrate;
 pub mod car_following;
+pub mod measure;
 pub mod play;

@@ -16,10 +16,10 @@
 //! the paper's halved Chebyshev 1/(2κ_n²), which assumes a symmetric distribution, it gives the
 //! one-sided Cantelli bound 1/(1+κ_n²), which holds for any distribution with that variance.
 
-use super::certificate::union_delta;
-use super::ShieldPlan;
 use crate::scenario::Scenario;
 use crate::sensing::Sensor;
+use crate::shield::certificate::union_delta;
+use crate::shield::ShieldPlan;
 use crate::world::road::Road;
 use crate::world::World;
 use serde::Serialize;
@@ -219,7 +219,7 @@ pub struct Measured {
 
 /// The profile's bound at its binding step given the measured spreads (index k − 1).
 pub fn profile_bound(
-    plan: &super::GoPlan,
+    plan: &crate::shield::GoPlan,
     lanes: &[crate::world::road::Lane],
     sc: &Scenario,
     spreads: &[Spread],
