@@ -1,7 +1,8 @@
 //! A handle's envs: batched reset and step over a worker pool, autoreset, and the reply's
 //! contiguous little-endian blocks.
 
-use super::reply::{f32_bytes, ReplyBlocks};
+use super::reply::{self, f32_bytes, ReplyBlocks, Shape};
+pub use super::reply::{Kept, SlotReport};
 pub use super::workers::{Workers, PARALLEL_MIN_ENVS};
 use crate::env::Outcome;
 use crate::env::{AgentInfo as EnvAgentInfo, Env, EnvError, EpisodeMetrics};
@@ -27,20 +28,6 @@ pub struct Slot {
 
 /// Seed of episode `k` of a sequence (defined by the protocol, docs/protocol.md §6).
 pub use junction_protocol::episode_seed;
-
-/// The finishing step's rewards and flags of an env reset in the same step.
-pub struct Kept {
-    pub(super) reward: Vec<f64>,
-    pub(super) terminated: Vec<bool>,
-    pub(super) truncated: Vec<bool>,
-}
-
-/// What one env adds to a batch reply beyond its arrays.
-#[derive(Default)]
-pub struct SlotReport {
-    pub info: Option<EnvInfo>,
-    pub kept: Option<Kept>,
-}
 
 fn episode_msg(m: &EpisodeMetrics) -> Episode {
     Episode {
@@ -120,6 +107,32 @@ impl Batch {
 
     pub fn n_agents(&self) -> usize {
         self.spec.agents.len()
+    }
+
+    fn shape(&self) -> Shape {
+        Shape {
+            n: self.slots.len(),
+            na: self.n_agents(),
+            obs_len: self.spec.obs_len,
+            n_actions: self.spec.n_actions,
+        }
+    }
+
+    /// Writes the batch reply (the kept infos of the last [`Batch::step`] or
+    /// [`Batch::set_reset_reports`]) to `out`: the bytes `encode(&self.reply(..))` gives,
+    /// written in place without the intermediate arrays.
+    pub fn write_reply(
+        &self,
+        id: Option<u64>,
+        handle: u64,
+        out: &mut BytesMut,
+    ) -> Result<(), rmp_serde::encode::Error> {
+        reply::write(self.shape(), self.slots.iter().map(|s| &s.env), &self.reports, id, handle, out)
+    }
+
+    /// The whole batch as one reply value (what [`Batch::write_reply`] encodes).
+    pub fn reply(&self, id: Option<u64>, handle: u64) -> junction_protocol::BatchReply {
+        reply::value(self.shape(), self.slots.iter().map(|s| &s.env), &self.reports, id, handle)
     }
 
     /// Resets the envs `which` (all when None). Seeds: explicit per env, `seed + i`, or each
@@ -257,7 +270,7 @@ impl Batch {
         let obs_len = self.spec.obs_len;
         let n = self.slots.len();
         self.reports.resize_with(n, SlotReport::default);
-        let at = self.begin_reply(id, handle, out);
+        let at = reply::begin(self.shape(), id, handle, out);
         let blocks = ReplyBlocks::new(out, at);
         let advance = |e: usize, slot: &mut Slot, rep: &mut SlotReport| -> Result<(), EnvError> {
             *rep = SlotReport::default();
@@ -309,7 +322,10 @@ impl Batch {
         };
         // The envs this step resets (next-step autoreset) are the costly ones.
         let stepped = workers.for_each(&mut self.slots, &mut self.reports, &mut self.order, |s| s.done, run);
-        if let Err(e) = stepped.map_err(StepError::from).and_then(|()| Ok(self.finish_reply(out)?)) {
+        if let Err(e) = stepped
+            .map_err(StepError::from)
+            .and_then(|()| Ok(reply::finish(&self.reports, self.slots.len(), out)?))
+        {
             out.clear();
             return Err(e);
         }

@@ -2,11 +2,10 @@
 //! by the threads that stepped each env (the unsafe part: disjoint byte ranges of one buffer),
 //! then the infos; and the same reply as a value, the reference it is tested against.
 
-use super::batch::{Batch, Kept};
 use super::wire::{put_array_len, put_bin_header, put_bool, put_map_len, put_opt_uint, put_str, put_uint};
 use crate::env::Env;
 use bytes::{BufMut, BytesMut};
-use junction_protocol::BatchReply;
+use junction_protocol::{BatchReply, EnvInfo};
 use serde_bytes::ByteBuf;
 
 pub(super) fn f32_bytes(values: impl Iterator<Item = f32>, out: &mut Vec<u8>) {
@@ -103,122 +102,152 @@ impl ReplyBlocks {
     }
 }
 
-impl Batch {
-    /// Writes the batch reply (the kept infos of the last [`Batch::step`] or
-    /// [`Batch::set_reset_reports`]) to `out`: the bytes `encode(&self.reply(..))` gives,
-    /// written in place without the intermediate arrays.
-    pub fn write_reply(
-        &self,
-        id: Option<u64>,
-        handle: u64,
-        out: &mut BytesMut,
-    ) -> Result<(), rmp_serde::encode::Error> {
-        let at = self.begin_reply(id, handle, out);
-        let blocks = ReplyBlocks::new(out, at);
-        for (e, slot) in self.slots.iter().enumerate() {
-            // SAFETY: one thread, each env once.
-            unsafe { blocks.fill(e, &slot.env, self.reports.get(e).and_then(|r| r.kept.as_ref())) };
-        }
-        self.finish_reply(out)
-    }
+/// The finishing step's rewards and flags of an env reset in the same step.
+pub struct Kept {
+    pub(super) reward: Vec<f64>,
+    pub(super) terminated: Vec<bool>,
+    pub(super) truncated: Vec<bool>,
+}
 
-    /// Writes a batch reply's fields up to its infos, with the per-env blocks zeroed, for
-    /// [`ReplyBlocks::fill`] to fill in.
-    pub(super) fn begin_reply(&self, id: Option<u64>, handle: u64, out: &mut BytesMut) -> Blocks {
-        let (n, na) = (self.slots.len(), self.n_agents());
-        let (obs_len, n_actions) = (self.spec.obs_len, self.spec.n_actions);
-        let flat = n * na;
-        out.reserve(256 + flat * (obs_len * 4 + n_actions + 7));
-        put_map_len(out, 14);
-        put_str(out, "ok");
-        put_bool(out, true);
-        put_str(out, "id");
-        put_opt_uint(out, id);
-        put_str(out, "handle");
-        put_uint(out, handle);
-        put_str(out, "num_envs");
-        put_uint(out, n as u64);
-        put_str(out, "num_agents");
-        put_uint(out, na as u64);
-        let shape = |out: &mut BytesMut, last: usize| {
-            put_array_len(out, 3);
-            for d in [n, na, last] {
-                put_uint(out, d as u64);
-            }
+/// What one env adds to a batch reply beyond its arrays.
+#[derive(Default)]
+pub struct SlotReport {
+    pub info: Option<EnvInfo>,
+    pub kept: Option<Kept>,
+}
+
+/// The sizes a batch reply is laid out by: envs, agents per env, and each agent's
+/// observation and mask lengths.
+#[derive(Clone, Copy)]
+pub(super) struct Shape {
+    pub n: usize,
+    pub na: usize,
+    pub obs_len: usize,
+    pub n_actions: usize,
+}
+
+/// Writes a batch reply (the kept infos in `reports`) to `out`: the bytes `encode(&value(..))`
+/// gives, written in place without the intermediate arrays.
+pub(super) fn write<'a>(
+    shape: Shape,
+    envs: impl Iterator<Item = &'a Env>,
+    reports: &[SlotReport],
+    id: Option<u64>,
+    handle: u64,
+    out: &mut BytesMut,
+) -> Result<(), rmp_serde::encode::Error> {
+    let at = begin(shape, id, handle, out);
+    let blocks = ReplyBlocks::new(out, at);
+    for (e, env) in envs.enumerate() {
+        // SAFETY: one thread, each env once.
+        unsafe { blocks.fill(e, env, reports.get(e).and_then(|r| r.kept.as_ref())) };
+    }
+    finish(reports, shape.n, out)
+}
+
+/// Writes a batch reply's fields up to its infos, with the per-env blocks zeroed, for
+/// [`ReplyBlocks::fill`] to fill in.
+pub(super) fn begin(shape: Shape, id: Option<u64>, handle: u64, out: &mut BytesMut) -> Blocks {
+    let Shape { n, na, obs_len, n_actions } = shape;
+    let flat = n * na;
+    out.reserve(256 + flat * (obs_len * 4 + n_actions + 7));
+    put_map_len(out, 14);
+    put_str(out, "ok");
+    put_bool(out, true);
+    put_str(out, "id");
+    put_opt_uint(out, id);
+    put_str(out, "handle");
+    put_uint(out, handle);
+    put_str(out, "num_envs");
+    put_uint(out, n as u64);
+    put_str(out, "num_agents");
+    put_uint(out, na as u64);
+    let shape = |out: &mut BytesMut, last: usize| {
+        put_array_len(out, 3);
+        for d in [n, na, last] {
+            put_uint(out, d as u64);
+        }
+    };
+    put_str(out, "obs");
+    let obs = bin_space(out, flat * obs_len * 4);
+    put_str(out, "obs_shape");
+    shape(out, obs_len);
+    put_str(out, "mask");
+    let mask = bin_space(out, flat * n_actions);
+    put_str(out, "mask_shape");
+    shape(out, n_actions);
+    put_str(out, "reward");
+    let reward = bin_space(out, flat * 4);
+    put_str(out, "terminated");
+    let terminated = bin_space(out, flat);
+    put_str(out, "truncated");
+    let truncated = bin_space(out, flat);
+    put_str(out, "active");
+    let active = bin_space(out, flat);
+    Blocks { obs, mask, reward, terminated, truncated, active, na, obs_len, n_actions }
+}
+
+/// Appends the infos of the first `n` reports, the last field of a batch reply.
+pub(super) fn finish(
+    reports: &[SlotReport],
+    n: usize,
+    out: &mut BytesMut,
+) -> Result<(), rmp_serde::encode::Error> {
+    put_str(out, "infos");
+    let infos = || reports.iter().take(n).filter_map(|r| r.info.as_ref());
+    put_array_len(out, infos().count());
+    let mut w = out.writer();
+    for info in infos() {
+        rmp_serde::encode::write_named(&mut w, info)?;
+    }
+    Ok(())
+}
+
+/// The whole batch as one reply value (what [`write`] encodes).
+pub(super) fn value<'a>(
+    shape: Shape,
+    envs: impl Iterator<Item = &'a Env>,
+    reports: &[SlotReport],
+    id: Option<u64>,
+    handle: u64,
+) -> BatchReply {
+    let Shape { n, na, obs_len, n_actions } = shape;
+    let mut obs = Vec::with_capacity(n * na * obs_len * 4);
+    let mut mask = Vec::with_capacity(n * na * n_actions);
+    let mut reward = Vec::with_capacity(n * na * 4);
+    let mut terminated = Vec::with_capacity(n * na);
+    let mut truncated = Vec::with_capacity(n * na);
+    let mut active = Vec::with_capacity(n * na);
+    let mut infos = Vec::new();
+    let mut reports = reports.iter();
+    for env in envs {
+        f32_bytes(env.observations().iter().copied(), &mut obs);
+        mask.extend_from_slice(env.masks());
+        let rep = reports.next();
+        let (r, t, u) = match rep.and_then(|r| r.kept.as_ref()) {
+            Some(k) => (&k.reward[..], &k.terminated[..], &k.truncated[..]),
+            None => (env.rewards(), env.terminated(), env.truncated()),
         };
-        put_str(out, "obs");
-        let obs = bin_space(out, flat * obs_len * 4);
-        put_str(out, "obs_shape");
-        shape(out, obs_len);
-        put_str(out, "mask");
-        let mask = bin_space(out, flat * n_actions);
-        put_str(out, "mask_shape");
-        shape(out, n_actions);
-        put_str(out, "reward");
-        let reward = bin_space(out, flat * 4);
-        put_str(out, "terminated");
-        let terminated = bin_space(out, flat);
-        put_str(out, "truncated");
-        let truncated = bin_space(out, flat);
-        put_str(out, "active");
-        let active = bin_space(out, flat);
-        Blocks { obs, mask, reward, terminated, truncated, active, na, obs_len, n_actions }
+        f32_bytes(r.iter().map(|&x| x as f32), &mut reward);
+        terminated.extend(t.iter().map(|&x| x as u8));
+        truncated.extend(u.iter().map(|&x| x as u8));
+        active.extend((0..na).map(|a| env.active(a) as u8));
+        infos.extend(rep.and_then(|r| r.info.clone()));
     }
-
-    /// Appends the infos, the last field of a batch reply.
-    pub(super) fn finish_reply(&self, out: &mut BytesMut) -> Result<(), rmp_serde::encode::Error> {
-        put_str(out, "infos");
-        let infos = || self.reports.iter().take(self.slots.len()).filter_map(|r| r.info.as_ref());
-        put_array_len(out, infos().count());
-        let mut w = out.writer();
-        for info in infos() {
-            rmp_serde::encode::write_named(&mut w, info)?;
-        }
-        Ok(())
-    }
-
-    /// The whole batch as one reply value (what [`Batch::write_reply`] encodes).
-    pub fn reply(&self, id: Option<u64>, handle: u64) -> BatchReply {
-        let (n, na) = (self.slots.len(), self.n_agents());
-        let (obs_len, n_actions) = (self.spec.obs_len, self.spec.n_actions);
-        let mut obs = Vec::with_capacity(n * na * obs_len * 4);
-        let mut mask = Vec::with_capacity(n * na * n_actions);
-        let mut reward = Vec::with_capacity(n * na * 4);
-        let mut terminated = Vec::with_capacity(n * na);
-        let mut truncated = Vec::with_capacity(n * na);
-        let mut active = Vec::with_capacity(n * na);
-        let mut infos = Vec::new();
-        let mut reports = self.reports.iter();
-        for slot in &self.slots {
-            let env = &slot.env;
-            f32_bytes(env.observations().iter().copied(), &mut obs);
-            mask.extend_from_slice(env.masks());
-            let rep = reports.next();
-            let (r, t, u) = match rep.and_then(|r| r.kept.as_ref()) {
-                Some(k) => (&k.reward[..], &k.terminated[..], &k.truncated[..]),
-                None => (env.rewards(), env.terminated(), env.truncated()),
-            };
-            f32_bytes(r.iter().map(|&x| x as f32), &mut reward);
-            terminated.extend(t.iter().map(|&x| x as u8));
-            truncated.extend(u.iter().map(|&x| x as u8));
-            active.extend((0..na).map(|a| env.active(a) as u8));
-            infos.extend(rep.and_then(|r| r.info.clone()));
-        }
-        BatchReply {
-            ok: true,
-            id,
-            handle,
-            num_envs: n as u32,
-            num_agents: na as u32,
-            obs: ByteBuf::from(obs),
-            obs_shape: [n as u32, na as u32, obs_len as u32],
-            mask: ByteBuf::from(mask),
-            mask_shape: [n as u32, na as u32, n_actions as u32],
-            reward: ByteBuf::from(reward),
-            terminated: ByteBuf::from(terminated),
-            truncated: ByteBuf::from(truncated),
-            active: ByteBuf::from(active),
-            infos,
-        }
+    BatchReply {
+        ok: true,
+        id,
+        handle,
+        num_envs: n as u32,
+        num_agents: na as u32,
+        obs: ByteBuf::from(obs),
+        obs_shape: [n as u32, na as u32, obs_len as u32],
+        mask: ByteBuf::from(mask),
+        mask_shape: [n as u32, na as u32, n_actions as u32],
+        reward: ByteBuf::from(reward),
+        terminated: ByteBuf::from(terminated),
+        truncated: ByteBuf::from(truncated),
+        active: ByteBuf::from(active),
+        infos,
     }
 }

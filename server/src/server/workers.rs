@@ -1,7 +1,6 @@
 //! The threads that step a handle's envs, and the one unsafe part of the scheduling: handing
 //! each thread distinct slots of one batch.
 
-use super::batch::Slot;
 use crate::env::EnvError;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Mutex, PoisonError};
@@ -34,13 +33,13 @@ impl Workers {
     /// no thread is left with one at the end while the others idle; `order` is the reused
     /// buffer for that order. Returns the error of the lowest-indexed env that failed, if any
     /// (the other envs are still stepped).
-    pub(super) fn for_each<T: Send>(
+    pub(super) fn for_each<S: Send, T: Send>(
         &self,
-        slots: &mut [Slot],
+        slots: &mut [S],
         items: &mut [T],
         order: &mut Vec<u32>,
-        costly: impl Fn(&Slot) -> bool,
-        f: impl Fn(usize, &mut Slot, &mut T) -> Result<(), EnvError> + Sync,
+        costly: impl Fn(&S) -> bool,
+        f: impl Fn(usize, &mut S, &mut T) -> Result<(), EnvError> + Sync,
     ) -> Result<(), EnvError> {
         assert_eq!(slots.len(), items.len());
         // Every index exactly once: the costly ones, then the others, each part in index order.
@@ -50,7 +49,7 @@ impl Workers {
             order.extend(part.map(|(i, _)| i as u32));
         }
         let failed: Mutex<Option<(usize, EnvError)>> = Mutex::new(None);
-        let run = |i: usize, slot: &mut Slot, item: &mut T| {
+        let run = |i: usize, slot: &mut S, item: &mut T| {
             if let Err(e) = f(i, slot, item) {
                 let mut first = failed.lock().unwrap_or_else(PoisonError::into_inner);
                 if first.as_ref().is_none_or(|(j, _)| i < *j) {
@@ -91,19 +90,19 @@ impl Workers {
 
 /// The slots and items of one [`Workers::for_each`], shared by its threads, each of which takes
 /// distinct indices.
-struct Disjoint<T> {
-    slots: *mut Slot,
+struct Disjoint<S, T> {
+    slots: *mut S,
     items: *mut T,
 }
 
 // SAFETY: the threads only reach the slots and items through `get`, with distinct indices.
-unsafe impl<T: Send> Sync for Disjoint<T> {}
+unsafe impl<S: Send, T: Send> Sync for Disjoint<S, T> {}
 
-impl<T> Disjoint<T> {
+impl<S, T> Disjoint<S, T> {
     /// # Safety
     /// `i` is in bounds, and no other reference to slot or item `i` is alive.
     #[allow(clippy::mut_from_ref)]
-    unsafe fn get(&self, i: usize) -> (&mut Slot, &mut T) {
+    unsafe fn get(&self, i: usize) -> (&mut S, &mut T) {
         unsafe { (&mut *self.slots.add(i), &mut *self.items.add(i)) }
     }
 }
