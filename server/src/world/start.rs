@@ -195,7 +195,9 @@ mod tests {
         let (d2, _) = ff.at(10.0, 300, 0.2);
         assert!((d - d2 - 100.0 * 0.2 * v).abs() < 1e-9);
         let sc0 = sc.with_overrides(toml::toml! { "traffic.imperfection" = 0.0 }).unwrap();
+        // Without imperfection a lone vehicle at its desired speed keeps it: 10 steps of 0.2 s
+        // at 10 m/s (up to the rounding of summing the steps).
         let (d, v) = FreeFlow::new(&sc0, 10).at(10.0, 10, 0.2);
-        assert_eq!((d, v), (20.0, 10.0));
+        assert!((d - 20.0).abs() < 1e-9 && (v - 10.0).abs() < 1e-9, "({d}, {v})");
     }
 }
