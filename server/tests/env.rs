@@ -1003,7 +1003,7 @@ fn reward_b_is_success_plus_the_braking_penalty_per_trial() {
     let b = env.scenario().reward.braking;
     let (mut successes, mut timeouts, mut braked) = (0, 0, 0);
     for seed in 0..150 {
-        let (m, t) = tallied_trial(&mut env, 1000 + seed, 0.02);
+        let (m, t) = tallied_trial(&mut env, 1000 + seed, 0.04);
         assert_eq!(m.braking_steps, t.braking, "seed {seed}");
         assert_eq!(m.min_distance, t.min_gap, "seed {seed}");
         assert!(m.min_distance <= 50.0);
