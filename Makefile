@@ -131,7 +131,7 @@ test: setup
 # `junction`, built in the workspace's target/ (after `make build` nothing is compiled again).
 # Tagged manylinux for this machine's glibc (maturin checks the binary's symbol versions).
 wheel: venv
-	$(VENV)/bin/maturin build --release --out dist
+	scripts/wheel.sh dist
 
 sdist: venv
 	$(VENV)/bin/maturin sdist --out dist

@@ -4,6 +4,7 @@ changed snippet cannot silently escape); and every documented keyword works on e
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import os
 import re
@@ -31,6 +32,10 @@ SMALL: dict[str, list[tuple[str, str]]] = {
 """Per file: (as documented, as run). Each must occur in some block of its file."""
 
 NEEDS_TORCH = ("stable_baselines3", "sb3_contrib")
+
+REMOTE_ENDPOINTS = '["tcp://10.0.0.2:5555", "tcp://10.0.0.3:5555"]'
+"""The multi-server snippet's hosts. The test never contacts them: it runs the snippet against
+two local servers on loopback instead (and at a small size)."""
 
 
 def _blocks(doc: str) -> list[tuple[int, str]]:
@@ -61,17 +66,27 @@ def test_python_block_runs(
     for documented, small in SMALL.get(doc, []):
         code = code.replace(documented, small)
     env = {**os.environ, "JUNCTION_BIN": str(junction_bin)}
-    result = subprocess.run(
+    with contextlib.ExitStack() as stack:
+        if REMOTE_ENDPOINTS in code:
+            local = [stack.enter_context(Server(binary=junction_bin)) for _ in range(2)]
+            code = code.replace(REMOTE_ENDPOINTS, repr([s.endpoint for s in local]))
+            code = code.replace("JunctionVectorEnv(\n    1024,", "JunctionVectorEnv(\n    16,")
+        assert "10.0.0." not in code, "a snippet would reach beyond loopback"
+        result = _run(code, tmp_path, env)
+    assert result.returncode == 0, (
+        f"{doc}:{line}\n{code}\n{result.stdout[-2000:]}\n{result.stderr[-4000:]}"
+    )
+
+
+def _run(code: str, cwd: Path, env: dict[str, str]) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
         [sys.executable, "-c", code],
-        cwd=tmp_path,  # what the snippets write (videos, episodes, models) stays there
+        cwd=cwd,  # what the snippets write (videos, episodes, models) stays there
         env=env,
         capture_output=True,
         text=True,
         timeout=300,
         check=False,
-    )
-    assert result.returncode == 0, (
-        f"{doc}:{line}\n{code}\n{result.stdout[-2000:]}\n{result.stderr[-4000:]}"
     )
 
 

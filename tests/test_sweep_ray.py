@@ -14,7 +14,7 @@ ray = pytest.importorskip("ray", reason="Ray is the optional extra `make setup` 
 
 # A small sweep (as baselines/tests/sweep.rs): 2 densities × (baselines, Net B, one Net M).
 SPEC = ["--densities", "0.1,0.2", "--z", "-5", "--margins", "0,4", "--episodes", "40"]
-SPEC += ["--eval-episodes", "12", "--seed", "3"]
+SPEC += ["--eval-episodes", "12", "--seeds", "3"]
 
 
 def _load(repo_root: Path):  # noqa: ANN202 (a module)

@@ -51,7 +51,10 @@ def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """``maturin build --release`` as ``make wheel`` runs it (reusing target/release)."""
     out = tmp_path_factory.mktemp("dist")
     assert MATURIN.is_file(), f"{MATURIN} is missing: run `make setup` (maturin is a dev tool)"
-    _run([MATURIN, "build", "--release", "--out", out], cwd=REPO, timeout=900)
+    # scripts/wheel.sh, as `make wheel` runs it: maturin with the patchelf beside it, and
+    # target/release/junction left as it was.
+    env = {**os.environ, "VENV": str(MATURIN.parent.parent)}
+    _run([REPO / "scripts" / "wheel.sh", out], cwd=REPO, timeout=900, env=env)
     (found,) = out.glob("junction_gym-*.whl")
     return found
 
@@ -62,7 +65,12 @@ def test_the_wheel_is_tagged_manylinux_and_holds_the_server(wheel: Path) -> None
     if sys.platform == "linux":
         assert re.search(r"-py3-none-manylinux_2_\d+_x86_64\.whl$", wheel.name), wheel.name
     names = zipfile.ZipFile(wheel).namelist()
+    # The server itself: in the scripts, or (when it links shared libraries the wheel carries)
+    # beside them, with a launcher in the scripts.
     assert "junction_gym-0.1.0.data/scripts/junction" in names
+    if any(n.startswith("junction_gym.libs/") for n in names):
+        assert "junction_gym.scripts/junction" in names
+        assert any(n.startswith("junction_gym.libs/libzmq") for n in names), names
     assert "junction_gym/__init__.py" in names and "junction_gym/py.typed" in names
 
 
@@ -89,7 +97,12 @@ import sys
 from gymnasium.utils.env_checker import check_env
 from junction_gym import JunctionEnv, find_binary
 
-assert find_binary() == (Path(sys.prefix) / "bin" / "junction").resolve(), find_binary()
+# The bundled server: in the venv's bin/, or beside the libraries the wheel carries.
+bundled = {
+    (Path(sys.prefix) / "bin" / "junction").resolve(),
+    *(p.resolve() for p in Path(sys.prefix).glob("lib/*/site-packages/junction_gym.scripts/*")),
+}
+assert find_binary() in bundled, find_binary()
 checked = JunctionEnv()
 check_env(checked, skip_render_check=True)
 checked.close()

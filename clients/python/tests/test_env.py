@@ -110,6 +110,7 @@ def test_an_episode(env: JunctionEnv) -> None:
         "outcome",
         "min_distance",
         "braking_steps",
+        "ego_braking_steps",
         "decision_steps",
         "time_to_go",
         "delta_at_go",

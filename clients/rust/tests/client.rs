@@ -383,7 +383,8 @@ fn the_random_example_prints_a_summary() {
     let n = |k: &str| summary[k].as_u64().unwrap();
     assert_eq!(n("episodes"), 12, "single agent: one trial per episode");
     assert_eq!(n("successes") + n("collisions") + n("timeouts"), 12);
-    assert!(n("env_steps") > 12 * 300, "each episode has a 300-step warm-up");
+    // Every episode simulates its fresh start (placed traffic, 150 steps of settling) first.
+    assert!(n("env_steps") > 12 * 150, "each episode has a 150-step fresh start");
 }
 
 #[test]

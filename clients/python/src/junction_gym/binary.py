@@ -99,12 +99,19 @@ def bundled_binary() -> Path | None:
         files = importlib.metadata.distribution(DISTRIBUTION).files or []
     except importlib.metadata.PackageNotFoundError:
         return None
-    for file in files:
-        # A wheel's scripts land in the environment's bin/ (Scripts\ on Windows).
-        if file.name == _EXE_NAME and file.parent.name in ("bin", "Scripts"):
-            path = Path(str(file.locate())).resolve()
-            if _is_executable(path):
-                return path
+    # A wheel whose server links shared libraries it carries (libzmq, libsodium) keeps the
+    # binary in site-packages/junction_gym.scripts/ beside junction_gym.libs/, with a small
+    # launcher in the environment's bin/; otherwise the binary itself is in bin/ (Scripts\ on
+    # Windows). The binary itself is preferred: a launcher adds a process start.
+    places = ("junction_gym.scripts", "bin", "Scripts")
+    candidates = sorted(
+        (f for f in files if f.name == _EXE_NAME and f.parent.name in places),
+        key=lambda f: places.index(f.parent.name),
+    )
+    for file in candidates:
+        path = Path(str(file.locate())).resolve()
+        if _is_executable(path):
+            return path
     return None
 
 

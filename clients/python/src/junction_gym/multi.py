@@ -349,10 +349,8 @@ def _blank(key: str, like: Any, n: int) -> Any:
     if isinstance(like, dict):
         return {}
     arr = np.asarray(like)
-    if key == "time_to_go":
-        return np.full(n, -1, dtype=arr.dtype)
-    if key == "delta_at_go":
-        return np.full(n, np.nan, dtype=arr.dtype)
+    # (time_to_go and delta_at_go too are zero for envs without metrics, as in vector.py: their
+    # -1 and NaN mark a finished trial that never went.)
     if arr.dtype == object:
         return np.full(n, None, dtype=object)
     return np.zeros((n, *arr.shape[1:]), dtype=arr.dtype)

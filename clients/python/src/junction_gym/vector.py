@@ -64,6 +64,7 @@ _METRIC_DTYPES: tuple[tuple[str, type[np.generic]], ...] = (
     ("min_distance", np.float64),
     ("episode_return", np.float64),
     ("braking_steps", np.int64),
+    ("ego_braking_steps", np.int64),
     ("decision_steps", np.int64),
     ("env_steps", np.int64),
 )
