@@ -541,8 +541,9 @@ def test_other_clients_are_answered_while_a_large_request_runs(
     stop.append(proc)
     big, other = Peer(endpoint), Peer(endpoint)
     slow = {"cmd": "make", "scenario": "t-junction-left", "num_envs": 64}
-    # The full warm-up (the placed start would make this reset cheap): 64 × 1500 s of traffic.
-    slow["overrides"] = {"time.warmup": 1500.0, "env.start": "warm-up"}
+    # The full warm-up (the placed start would make this reset cheap): 64 × 3600 s of traffic,
+    # about 1.2 M world steps, well inside the default max_request_cost of 16 M.
+    slow["overrides"] = {"time.warmup": 3600.0, "env.start": "warm-up"}
     made = big.call(slow)
     assert made["ok"], made
     small = other.call({"cmd": "make", "scenario": "t-junction-left"})
