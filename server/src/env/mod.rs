@@ -9,8 +9,8 @@
 
 mod episode;
 pub mod observe;
-pub mod reward;
-pub mod spec;
+pub(crate) mod reward;
+pub(crate) mod spec;
 
 use crate::scenario::{InvalidAction, Scenario, ScenarioError, StartMethod, TrafficBetweenEpisodes};
 use crate::sensing::Sensor;
@@ -286,7 +286,7 @@ impl Env {
 
     /// Whether the scenario's own shield (no extra margin) offers ego `ego` a go now: the
     /// moment the decision clock starts.
-    pub fn clock_offers_go(&self, ego: EgoId) -> bool {
+    pub(crate) fn clock_offers_go(&self, ego: EgoId) -> bool {
         if Arc::ptr_eq(&self.clock, &self.shield) {
             return self.decide(ego).any_go();
         }

@@ -5,7 +5,7 @@ use crate::env::Outcome;
 use crate::scenario::{RewardKind, RewardSpec};
 
 /// Reward for one world step of a trial in which `braking` traffic vehicles were braking.
-pub fn per_step(spec: &RewardSpec, braking: u32) -> f64 {
+pub(crate) fn per_step(spec: &RewardSpec, braking: u32) -> f64 {
     match spec.kind {
         RewardKind::Braking => spec.braking.per_braking_step * braking as f64,
         RewardKind::Margin => 0.0,
@@ -13,7 +13,7 @@ pub fn per_step(spec: &RewardSpec, braking: u32) -> f64 {
 }
 
 /// Reward at the end of a trial; `min_gap` is the trial's minimum gap, already capped.
-pub fn terminal(spec: &RewardSpec, outcome: Outcome, min_gap: f64) -> f64 {
+pub(crate) fn terminal(spec: &RewardSpec, outcome: Outcome, min_gap: f64) -> f64 {
     match (spec.kind, outcome) {
         (RewardKind::Braking, Outcome::Success) => spec.braking.success,
         (RewardKind::Braking, Outcome::Timeout) => spec.braking.timeout,

@@ -14,7 +14,7 @@ pub(crate) const GRID_CHANNELS: [&str; 3] = ["heading", "speed", "occupied"];
 pub(crate) const EGO_FEATURES: [&str; 4] = ["speed", "progress", "steps_left", "committed"];
 
 /// The spec of an env of `sc` whose main road has `lanes`.
-pub fn build(sc: &Scenario, lanes: &[&str]) -> EnvSpec {
+pub(crate) fn build(sc: &Scenario, lanes: &[&str]) -> EnvSpec {
     {
         let bins = sc.observation.bins as usize;
         let grid_len = lanes.len() * bins * GRID_CHANNELS.len();

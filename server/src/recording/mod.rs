@@ -3,7 +3,7 @@
 //! (`docs/recording.md`). `junction render --record`, `junction simulate --record` and the
 //! Python client's `junction_gym.RecordEpisode` write them; `junction replay` checks them.
 
-pub mod hash;
+pub(crate) mod hash;
 
 use crate::env::{Env, EnvError};
 use crate::env::{Moment, Outcome};
@@ -87,7 +87,7 @@ fn at(step: usize) -> String {
 impl Recording {
     /// An empty recording of an episode of `scenario` (stored whole, as TOML, so it replays
     /// even if the built-in it came from changes).
-    pub fn new(scenario: &Scenario, seed: u64) -> Result<Self, RecordingError> {
+    pub(crate) fn new(scenario: &Scenario, seed: u64) -> Result<Self, RecordingError> {
         let toml = toml::to_string(scenario).map_err(|e| RecordingError::Scenario(e.to_string()))?;
         Ok(Self {
             format: FORMAT.into(),

@@ -7,9 +7,9 @@ use crate::world::footprint::Footprint;
 use crate::world::geometry::Vec2;
 use tiny_skia::{FillRule, Paint, Path, PathBuilder, Pixmap, Stroke, StrokeDash, Transform};
 
-pub struct Canvas {
-    pub pixmap: Pixmap,
-    pub view: View,
+pub(crate) struct Canvas {
+    pub(crate) pixmap: Pixmap,
+    pub(crate) view: View,
 }
 
 fn paint(c: Rgba) -> Paint<'static> {
@@ -21,7 +21,7 @@ fn paint(c: Rgba) -> Paint<'static> {
 
 impl Canvas {
     /// A canvas filled with `background`; None if a side is 0 or the frame is too large.
-    pub fn new(view: View, background: Rgba) -> Option<Self> {
+    pub(crate) fn new(view: View, background: Rgba) -> Option<Self> {
         let mut pixmap = Pixmap::new(view.width, view.height)?;
         pixmap.fill(tiny_skia::Color::from_rgba8(background.r, background.g, background.b, 255));
         Some(Self { pixmap, view })
@@ -107,7 +107,7 @@ impl Canvas {
     }
 
     /// A line through world points, `width` pixels wide, dashed `[on, off]` pixels if given.
-    pub fn line(&mut self, points: &[Vec2], c: Rgba, width: f32, dash: Option<[f32; 2]>) {
+    pub(crate) fn line(&mut self, points: &[Vec2], c: Rgba, width: f32, dash: Option<[f32; 2]>) {
         self.stroke(self.polyline(points), c, width, dash);
     }
 

@@ -21,7 +21,7 @@ const PLAN_OUTLINE_EVERY: usize = 5;
 const TRACK_HEADING_MIN_SPEED: f64 = 3.0;
 
 /// Asphalt, the junction box, edges, centre lines and stop lines.
-pub fn road(c: &mut Canvas, s: &Scene) {
+pub(crate) fn road(c: &mut Canvas, s: &Scene) {
     let sc = &s.world.scenario;
     let (w, a) = (sc.road.lane_width, sc.road.arm_length);
     let bh = s.world.road.box_half;
@@ -64,7 +64,7 @@ pub fn road(c: &mut Canvas, s: &Scene) {
 }
 
 /// Each ego's path, through its centre line.
-pub fn paths(c: &mut Canvas, s: &Scene) {
+pub(crate) fn paths(c: &mut Canvas, s: &Scene) {
     for path in &s.world.road.paths {
         let n = (path.curve.length() / CURVE_STEP).ceil() as usize;
         let pts: Vec<Vec2> =
@@ -100,7 +100,7 @@ pub(crate) fn go_regions(c: &mut Canvas, s: &Scene) {
 
 /// Optional: where the shield predicted each tracked vehicle (constant velocity along its
 /// lane, grown by the traffic margin of each horizon a go plan covers that lane at).
-pub fn traffic_regions(c: &mut Canvas, s: &Scene) {
+pub(crate) fn traffic_regions(c: &mut Canvas, s: &Scene) {
     let t = &s.world.scenario.traffic;
     let lateral = s.world.scenario.shield.lateral_margin;
     for (i, d) in s.decisions.iter().enumerate() {
@@ -126,7 +126,7 @@ pub fn traffic_regions(c: &mut Canvas, s: &Scene) {
 }
 
 /// Traffic at its true footprints, brake lights on the rear of braking vehicles.
-pub fn traffic(c: &mut Canvas, s: &Scene) {
+pub(crate) fn traffic(c: &mut Canvas, s: &Scene) {
     let t = &s.world.scenario.traffic;
     let brake = (t.length * 0.15).min(0.8);
     for (lane, traffic) in s.world.road.lanes.iter().zip(&s.world.lanes) {
@@ -141,7 +141,7 @@ pub fn traffic(c: &mut Canvas, s: &Scene) {
 }
 
 /// Every ego's tracks, outlined at the estimated position and heading.
-pub fn tracks(c: &mut Canvas, s: &Scene) {
+pub(crate) fn tracks(c: &mut Canvas, s: &Scene) {
     let t = &s.world.scenario.traffic;
     for sensor in s.sensors {
         for track in &sensor.tracks {
@@ -157,7 +157,7 @@ pub fn tracks(c: &mut Canvas, s: &Scene) {
     }
 }
 
-pub fn egos(c: &mut Canvas, s: &Scene) {
+pub(crate) fn egos(c: &mut Canvas, s: &Scene) {
     for i in 0..s.world.egos.len() {
         c.fill_footprint(&s.world.ego_footprint(EgoId(i as u16)), colour::EGO);
     }
@@ -197,7 +197,7 @@ pub(crate) fn legend_colour(d: Option<&Decision>, waiting: bool, a: usize) -> Rg
 }
 
 /// One row per ego, one square per action (wait, then each go): the mask at a glance.
-pub fn legend(c: &mut Canvas, s: &Scene) {
+pub(crate) fn legend(c: &mut Canvas, s: &Scene) {
     for (i, d) in s.decisions.iter().enumerate() {
         let waiting = s.world.egos[i].motion == EgoMotion::Waiting;
         let n = s.shield.plans[i].len() + 1;

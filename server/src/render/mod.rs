@@ -8,12 +8,12 @@
 //! (top left, one row per ego) shows the mask: wait, then each go. The world-to-pixel transform
 //! is fixed: see [`view`].
 
-pub mod canvas;
+pub(crate) mod canvas;
 pub mod encode;
-pub mod film;
+pub(crate) mod film;
 pub mod layers;
 pub mod palette;
-pub mod view;
+pub(crate) mod view;
 
 use crate::env::Env;
 use crate::sensing::Sensor;
@@ -97,10 +97,10 @@ impl Frame {
 
 /// What a frame is drawn from: borrowed from an env, or put together by hand (tests).
 pub struct Scene<'a> {
-    pub world: &'a World,
+    pub(crate) world: &'a World,
     /// One per ego: its tracks are drawn, and its traffic regions are predicted from them.
-    pub sensors: &'a [Sensor],
-    pub shield: &'a ShieldPlan,
+    pub(crate) sensors: &'a [Sensor],
+    pub(crate) shield: &'a ShieldPlan,
     /// Per ego, the shield's verdict now; None for an ego that is not in a trial.
     pub decisions: Vec<Option<Decision>>,
 }

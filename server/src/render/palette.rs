@@ -6,17 +6,17 @@
 /// An sRGB colour with straight (not premultiplied) alpha.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Rgba {
-    pub r: u8,
-    pub g: u8,
-    pub b: u8,
-    pub a: u8,
+    pub(crate) r: u8,
+    pub(crate) g: u8,
+    pub(crate) b: u8,
+    pub(crate) a: u8,
 }
 
 impl Rgba {
-    pub const fn rgb(r: u8, g: u8, b: u8) -> Self {
+    pub(crate) const fn rgb(r: u8, g: u8, b: u8) -> Self {
         Self { r, g, b, a: 255 }
     }
-    pub const fn alpha(self, a: u8) -> Self {
+    pub(crate) const fn alpha(self, a: u8) -> Self {
         Self { a, ..self }
     }
     pub const fn to_rgb(self) -> [u8; 3] {

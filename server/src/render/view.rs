@@ -19,12 +19,12 @@ pub(crate) const DEFAULT_SPAN: f64 = 200.0;
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct View {
-    pub width: u32,
-    pub height: u32,
+    pub(crate) width: u32,
+    pub(crate) height: u32,
     /// The world point at the image centre, m.
-    pub centre: Vec2,
+    pub(crate) centre: Vec2,
     /// Pixels per metre.
-    pub scale: f64,
+    pub(crate) scale: f64,
 }
 
 impl View {
@@ -34,7 +34,7 @@ impl View {
     }
 
     /// Image coordinates (sub-pixel) of a world point.
-    pub fn px(&self, p: Vec2) -> (f32, f32) {
+    pub(crate) fn px(&self, p: Vec2) -> (f32, f32) {
         let x = self.width as f64 / 2.0 + (p.x - self.centre.x) * self.scale;
         let y = self.height as f64 / 2.0 - (p.y - self.centre.y) * self.scale;
         (x as f32, y as f32)
@@ -46,11 +46,6 @@ impl View {
         let (c, r) = (x.floor(), y.floor());
         let inside = c >= 0.0 && r >= 0.0 && c < self.width as f32 && r < self.height as f32;
         inside.then_some((c as u32, r as u32))
-    }
-
-    /// A world length in pixels.
-    pub fn len(&self, metres: f64) -> f32 {
-        (metres * self.scale) as f32
     }
 }
 

@@ -53,7 +53,7 @@ pub struct ObservationSpec {
     /// Reach of the observation grid either way along the main road, m; absent = the sensing
     /// range. The shield may look further (`sensing.range`) than the agent sees.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub range: Option<f64>,
+    pub(crate) range: Option<f64>,
 }
 
 impl ObservationSpec {
@@ -94,16 +94,16 @@ pub struct BrakingReward {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct MarginReward {
-    pub scale: f64,
-    pub offset: f64,
+    pub(crate) scale: f64,
+    pub(crate) offset: f64,
     /// The paper's z.
     pub timeout: f64,
-    pub collision: f64,
+    pub(crate) collision: f64,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
-pub enum InvalidAction {
+pub(crate) enum InvalidAction {
     /// An action the shield does not offer is replaced by wait (and reported).
     Wait,
     /// It is an error.
@@ -112,7 +112,7 @@ pub enum InvalidAction {
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
-pub enum TrafficBetweenEpisodes {
+pub(crate) enum TrafficBetweenEpisodes {
     /// Every episode starts from an empty road warmed up for `time.warmup`.
     Fresh,
     /// An episode that follows a finished one (autoreset, or reset without a seed) keeps the
@@ -123,7 +123,7 @@ pub enum TrafficBetweenEpisodes {
 /// How a fresh episode's road gets its traffic (docs/environment.md, "Fresh traffic").
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
-pub enum StartMethod {
+pub(crate) enum StartMethod {
     /// The vehicles the emission process would have put on the road over the last
     /// `time.warmup` seconds are placed at their free-flow positions and speeds, then the road
     /// runs for `time.settle` seconds.
@@ -139,12 +139,12 @@ pub enum StartMethod {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct EnvRules {
-    pub invalid_action: InvalidAction,
+    pub(crate) invalid_action: InvalidAction,
     /// Single agent: after a go, simulate to the outcome inside the same step.
     pub fast_forward: bool,
-    pub traffic: TrafficBetweenEpisodes,
+    pub(crate) traffic: TrafficBetweenEpisodes,
     #[serde(default)]
-    pub start: StartMethod,
+    pub(crate) start: StartMethod,
 }
 
 /// Car-following parameters of one vehicle type (SUMO's names and defaults).
@@ -190,9 +190,9 @@ pub struct SensingSpec {
     /// σ of the detection noise on each position axis, m.
     pub position_noise: f64,
     /// σ of the white acceleration the Kalman filter assumes, m/s².
-    pub process_noise: f64,
+    pub(crate) process_noise: f64,
     /// σ of the velocity prior of a new track (which starts at the lane's speed limit), m/s.
-    pub initial_speed_std: f64,
+    pub(crate) initial_speed_std: f64,
     /// The sensors run only during the last this-many seconds of the warm-up: enough for every
     /// track to converge, and the warm-up before it costs only the world.
     pub warmup: f64,
@@ -202,28 +202,28 @@ pub struct SensingSpec {
 #[serde(deny_unknown_fields)]
 pub struct ShieldSpec {
     /// Off: every action is offered (for showing what the shield prevents).
-    pub enabled: bool,
+    pub(crate) enabled: bool,
     /// Fixed margin around each traffic vehicle for detection uncertainty, m (the paper's 2 m).
-    pub detection_margin: f64,
+    pub(crate) detection_margin: f64,
     /// Growth of the traffic margin with the prediction horizon t: c0 + c1·t + c2·t², m.
     /// Fitted by `junction calibrate` to `quadratic_sigmas` standard deviations.
     pub traffic_quadratic: [f64; 3],
     /// How many standard deviations of the prediction error `traffic_quadratic` covers.
-    pub quadratic_sigmas: f64,
+    pub(crate) quadratic_sigmas: f64,
     /// Lateral margin around traffic (they keep their lanes), m.
-    pub lateral_margin: f64,
+    pub(crate) lateral_margin: f64,
     /// The margin knob: added to every traffic margin, m (the rule-based margin sweep).
-    pub extra_margin: f64,
+    pub(crate) extra_margin: f64,
     /// Beyond the paper: let a vehicle slower than the speed limit speed up to it at this rate
     /// (m/s²) in its predicted region's leading edge; 0 keeps pure constant velocity. For
     /// scenarios where other egos disturb traffic and it recovers faster than CV predicts.
-    pub acceleration_allowance: f64,
+    pub(crate) acceleration_allowance: f64,
     /// Traffic the sensor cannot see yet: a phantom vehicle just outside the sensing range on
     /// every lane a go covers, at the speed limit times this factor (0 = none). Without it a
     /// slow go that spends long in a lane can meet a car that was beyond the range.
-    pub unseen_speed_factor: f64,
+    pub(crate) unseen_speed_factor: f64,
     /// The ego's own margin with horizon t: c0 + c1·t + c2·t², m.
-    pub ego_quadratic: [f64; 3],
+    pub(crate) ego_quadratic: [f64; 3],
     /// Longest prediction horizon, steps; a go that cannot complete within it is unsafe.
     pub horizon_steps: u32,
     /// σ_c / σ_M of the certificate: the share of the spread that is the traffic's control.
@@ -243,11 +243,11 @@ pub struct TimeSpec {
     pub warmup: f64,
     /// Longest wait after warm-up for the shield's first offered go before the trial clock
     /// starts anyway, s.
-    pub max_start_wait: f64,
+    pub(crate) max_start_wait: f64,
     /// With `env.start = "placed"`: traffic simulated after the vehicles are placed, so their
     /// interactions resolve, s (the sensors run in its last `sensing.warmup` seconds).
     #[serde(default = "default_settle")]
-    pub settle: f64,
+    pub(crate) settle: f64,
 }
 
 fn default_settle() -> f64 {
@@ -256,7 +256,7 @@ fn default_settle() -> f64 {
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
-pub enum Layout {
+pub(crate) enum Layout {
     /// Main road east–west, one minor stem to the south.
     TJunction,
     /// Main road east–west, minor stems to the south and the north.
@@ -266,7 +266,7 @@ pub enum Layout {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RoadSpec {
-    pub layout: Layout,
+    pub(crate) layout: Layout,
     /// Width of every lane, m (one lane per direction).
     pub lane_width: f64,
     /// Length of each main-road arm from the junction centre, m.
@@ -287,11 +287,11 @@ pub struct TrafficSpec {
     pub length: f64,
     pub width: f64,
     /// Insertion speed as a fraction of the vehicle's desired speed.
-    pub depart_speed_factor: f64,
+    pub(crate) depart_speed_factor: f64,
     pub idm: IdmParams,
     pub speed_factor: SpeedFactorSpec,
     /// Krauss-style dawdling σ (SUMO's dawdle2); 0 gives SUMO's deterministic IDM.
-    pub imperfection: f64,
+    pub(crate) imperfection: f64,
     pub brake_light: BrakeLightSpec,
 }
 

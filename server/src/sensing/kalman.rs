@@ -81,21 +81,22 @@ impl Kalman {
         (innovation.transpose() * s_inv * innovation)[(0, 0)]
     }
 
-    pub fn position(&self) -> Vector2<f64> {
+    pub(crate) fn position(&self) -> Vector2<f64> {
         Vector2::new(self.x[0], self.x[1])
     }
 
-    pub fn velocity(&self) -> Vector2<f64> {
+    pub(crate) fn velocity(&self) -> Vector2<f64> {
         Vector2::new(self.x[2], self.x[3])
     }
 
     /// Heading of the estimated velocity, radians.
-    pub fn heading(&self) -> f64 {
+    pub(crate) fn heading(&self) -> f64 {
         self.x[3].atan2(self.x[2])
     }
 
     /// Normalised estimation error squared of the state against the truth.
-    pub fn nees(&self, truth: &Vector4<f64>) -> f64 {
+    #[cfg(test)]
+    pub(crate) fn nees(&self, truth: &Vector4<f64>) -> f64 {
         let e = truth - self.x;
         match self.p.try_inverse() {
             Some(p_inv) => (e.transpose() * p_inv * e)[(0, 0)],

@@ -67,7 +67,7 @@ fn normal_pair(seed: u64, ego: u16, vehicle: u32, step: u64) -> (f64, f64) {
 }
 
 impl Sensor {
-    pub fn new(world: &World, ego: u16) -> Self {
+    pub(crate) fn new(world: &World, ego: u16) -> Self {
         let s = &world.scenario.sensing;
         // Room for every vehicle that fits, nearly bumper to bumper, in the sensed stretch of each
         // lane (±range): tracks never outgrow it in practice, and a handle of many envs does not

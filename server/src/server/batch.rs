@@ -2,8 +2,8 @@
 //! contiguous little-endian blocks.
 
 use super::reply::{self, f32_bytes, ReplyBlocks, Shape};
-pub use super::reply::{Kept, SlotReport};
-pub use super::workers::{Workers, PARALLEL_MIN_ENVS};
+pub(crate) use super::reply::{Kept, SlotReport};
+pub(crate) use super::workers::Workers;
 use crate::env::Outcome;
 use crate::env::{AgentInfo as EnvAgentInfo, Env, EnvError, EpisodeMetrics};
 use crate::scenario::InvalidAction;
@@ -15,15 +15,15 @@ use serde_bytes::ByteBuf;
 use std::sync::Arc;
 
 /// One env of a handle and its place in its seed sequence.
-pub struct Slot {
-    pub env: Env,
+pub(crate) struct Slot {
+    pub(crate) env: Env,
     /// The seed the current sequence started from.
-    pub seed: u64,
+    pub(crate) seed: u64,
     /// Episodes started since `seed` was set (the current one included).
-    pub episode: u64,
+    pub(crate) episode: u64,
     /// The current episode has ended (waiting for autoreset or reset).
-    pub done: bool,
-    pub started: bool,
+    pub(crate) done: bool,
+    pub(crate) started: bool,
 }
 
 /// Seed of episode `k` of a sequence (defined by the protocol, docs/protocol.md §6).
@@ -68,10 +68,10 @@ fn agent_infos(infos: &[EnvAgentInfo]) -> Vec<AgentInfo> {
         .collect()
 }
 
-pub struct Batch {
-    pub slots: Vec<Slot>,
-    pub spec: Arc<EnvSpec>,
-    pub autoreset: Autoreset,
+pub(crate) struct Batch {
+    pub(crate) slots: Vec<Slot>,
+    pub(crate) spec: Arc<EnvSpec>,
+    pub(crate) autoreset: Autoreset,
     /// What each env adds to the next reply (reused from request to request).
     pub(super) reports: Vec<SlotReport>,
     /// The order the workers take the envs in (reused from request to request).
@@ -80,7 +80,7 @@ pub struct Batch {
 
 /// Why a step failed after its actions were accepted (a bug: an env or the reply's encoding).
 #[derive(Debug, thiserror::Error)]
-pub enum StepError {
+pub(crate) enum StepError {
     #[error(transparent)]
     Env(#[from] EnvError),
     #[error("encoding the reply: {0}")]
@@ -88,9 +88,9 @@ pub enum StepError {
 }
 
 /// Why a batched request was refused (nothing was changed).
-pub struct Refusal {
-    pub code: junction_protocol::ErrorCode,
-    pub message: String,
+pub(crate) struct Refusal {
+    pub(crate) code: junction_protocol::ErrorCode,
+    pub(crate) message: String,
 }
 
 impl Refusal {
@@ -100,12 +100,12 @@ impl Refusal {
 }
 
 impl Batch {
-    pub fn new(slots: Vec<Slot>, spec: Arc<EnvSpec>, autoreset: Autoreset) -> Self {
+    pub(crate) fn new(slots: Vec<Slot>, spec: Arc<EnvSpec>, autoreset: Autoreset) -> Self {
         let reports = (0..slots.len()).map(|_| SlotReport::default()).collect();
         Self { slots, spec, autoreset, reports, order: Vec::new() }
     }
 
-    pub fn n_agents(&self) -> usize {
+    pub(crate) fn n_agents(&self) -> usize {
         self.spec.agents.len()
     }
 
@@ -121,7 +121,7 @@ impl Batch {
     /// Writes the batch reply (the kept infos of the last [`Batch::step`] or
     /// [`Batch::set_reset_reports`]) to `out`: the bytes `encode(&self.reply(..))` gives,
     /// written in place without the intermediate arrays.
-    pub fn write_reply(
+    pub(crate) fn write_reply(
         &self,
         id: Option<u64>,
         handle: u64,
@@ -131,13 +131,14 @@ impl Batch {
     }
 
     /// The whole batch as one reply value (what [`Batch::write_reply`] encodes).
-    pub fn reply(&self, id: Option<u64>, handle: u64) -> junction_protocol::BatchReply {
+    #[cfg(test)]
+    pub(crate) fn reply(&self, id: Option<u64>, handle: u64) -> junction_protocol::BatchReply {
         reply::value(self.shape(), self.slots.iter().map(|s| &s.env), &self.reports, id, handle)
     }
 
     /// Resets the envs `which` (all when None). Seeds: explicit per env, `seed + i`, or each
     /// env's next episode in its own sequence.
-    pub fn reset(
+    pub(crate) fn reset(
         &mut self,
         workers: &Workers,
         which: Option<&[u32]>,
@@ -184,7 +185,7 @@ impl Batch {
     }
 
     /// Checks a step's actions against every env before any env moves.
-    pub fn check_actions(&self, actions: &[i64]) -> Result<(), Refusal> {
+    pub(crate) fn check_actions(&self, actions: &[i64]) -> Result<(), Refusal> {
         use junction_protocol::ErrorCode::{BadAction, EpisodeOver};
         let na = self.n_agents();
         let want = self.slots.len() * na;
@@ -245,7 +246,7 @@ impl Batch {
     }
 
     /// The infos of a reset reply: `chosen` envs report their new episode's seed.
-    pub fn set_reset_reports(&mut self, chosen: &[usize]) {
+    pub(crate) fn set_reset_reports(&mut self, chosen: &[usize]) {
         self.reports.clear();
         self.reports.resize_with(self.slots.len(), SlotReport::default);
         for &i in chosen {
@@ -257,7 +258,7 @@ impl Batch {
     /// Steps every env (actions already checked), applies the autoreset mode and writes the
     /// batch reply to `out`: each env's part of the reply's blocks is written by the thread that
     /// stepped it, while its data is in that core's cache. On an error `out` holds no reply.
-    pub fn step(
+    pub(crate) fn step(
         &mut self,
         workers: &Workers,
         actions: &[i64],

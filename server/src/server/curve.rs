@@ -12,13 +12,13 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 /// The ZAP domain the server's socket asks in.
-pub const ZAP_DOMAIN: &str = "junction";
+pub(crate) const ZAP_DOMAIN: &str = "junction";
 
 /// A certificate file's keys, Z85-encoded (40 characters each).
 #[derive(Debug, Clone)]
-pub struct Certificate {
-    pub public: String,
-    pub secret: Option<String>,
+pub(crate) struct Certificate {
+    pub(crate) public: String,
+    pub(crate) secret: Option<String>,
 }
 
 fn z85_key(value: &str, what: &str, path: &Path) -> Result<String> {
@@ -30,7 +30,7 @@ fn z85_key(value: &str, what: &str, path: &Path) -> Result<String> {
 }
 
 /// Reads a certificate (`public-key = "…"`, and `secret-key = "…"` in a secret file).
-pub fn read_certificate(path: &Path) -> Result<Certificate> {
+pub(crate) fn read_certificate(path: &Path) -> Result<Certificate> {
     let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     let (mut public, mut secret) = (None, None);
     for line in text.lines() {
@@ -94,8 +94,8 @@ pub fn keygen(name: &Path) -> Result<(PathBuf, PathBuf)> {
 #[derive(Debug, Clone)]
 pub struct ServerKeys {
     pub public: String,
-    pub secret: Vec<u8>,
-    pub authorized: Arc<HashSet<[u8; 32]>>,
+    pub(crate) secret: Vec<u8>,
+    pub(crate) authorized: Arc<HashSet<[u8; 32]>>,
 }
 
 impl ServerKeys {
@@ -125,12 +125,12 @@ impl ServerKeys {
 }
 
 /// The ZAP handler: answers libzmq's authentication requests (RFC 27) on its own thread.
-pub struct Zap {
+pub(crate) struct Zap {
     _thread: std::thread::JoinHandle<()>,
 }
 
 impl Zap {
-    pub fn start(ctx: &zmq::Context, authorized: Arc<HashSet<[u8; 32]>>) -> Result<Self> {
+    pub(crate) fn start(ctx: &zmq::Context, authorized: Arc<HashSet<[u8; 32]>>) -> Result<Self> {
         let sock = ctx.socket(zmq::REP).context("creating the ZAP socket")?;
         sock.set_linger(0)?;
         sock.bind("inproc://zeromq.zap.01").context("binding the ZAP handler")?;

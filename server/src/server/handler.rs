@@ -60,7 +60,7 @@ enum Answer {
 }
 
 /// What [`State::respond_in`] gives back.
-pub enum Response {
+pub(crate) enum Response {
     Reply(Bytes),
     /// A request too costly to run on the serving thread: run [`Job::run`] elsewhere, then
     /// hand its [`Done`] to [`State::finish`] for the reply. The handle travels with the job.
@@ -69,7 +69,7 @@ pub enum Response {
 
 /// World steps above which a request runs off the serving thread, so that the other clients
 /// keep being answered meanwhile (a few hundred ms of work).
-pub const OFFLOAD_COST: u64 = 100_000;
+pub(crate) const OFFLOAD_COST: u64 = 100_000;
 
 enum Work {
     Reset { envs: Option<Vec<u32>>, seeds: Option<Vec<u64>>, options: Option<toml::Table> },
@@ -77,7 +77,7 @@ enum Work {
 }
 
 /// A costly reset or step of one handle, run off the serving thread.
-pub struct Job {
+pub(crate) struct Job {
     id: Option<u64>,
     key: u64,
     handle: Handle,
@@ -86,7 +86,7 @@ pub struct Job {
 }
 
 /// A finished [`Job`]: its handle and its encoded reply.
-pub struct Done {
+pub(crate) struct Done {
     key: u64,
     handle: Handle,
     reply: Vec<u8>,
@@ -94,13 +94,13 @@ pub struct Done {
 
 impl Done {
     /// The peer whose request this was.
-    pub fn owner(&self) -> &[u8] {
+    pub(crate) fn owner(&self) -> &[u8] {
         &self.handle.owner
     }
 }
 
 impl Job {
-    pub fn run(self) -> Done {
+    pub(crate) fn run(self) -> Done {
         let Job { id, key, mut handle, work, pool } = self;
         let mut out = BytesMut::new();
         let result = match work {
@@ -142,7 +142,7 @@ fn err(id: Option<u64>, code: ErrorCode, msg: impl Into<String>) -> ErrorReply {
 
 /// Longest inline scenario accepted by `make`: scenarios are a few kB; parsing TOML costs
 /// several times its size.
-pub const MAX_TOML_BYTES: usize = 256 << 10;
+pub(crate) const MAX_TOML_BYTES: usize = 256 << 10;
 
 /// A name from a request as an error message quotes it: at most 64 characters.
 fn quoted(name: &str) -> String {
@@ -154,7 +154,7 @@ fn quoted(name: &str) -> String {
 
 /// World steps an episode start can cost: the warm-up, the longest wait for the first offered
 /// go, and one trial.
-pub fn episode_cost(sc: &Scenario) -> u64 {
+pub(crate) fn episode_cost(sc: &Scenario) -> u64 {
     let t = &sc.time;
     let steps = ((t.warmup + t.max_start_wait) / t.dt).ceil() + t.decision_steps as f64;
     if steps.is_finite() && steps >= 0.0 {
@@ -240,18 +240,18 @@ impl State {
     }
 
     /// The idle timeout `hello` reports (the sessions free idle peers' handles).
-    pub fn with_idle_timeout(mut self, after: Option<Duration>) -> Self {
+    pub(crate) fn with_idle_timeout(mut self, after: Option<Duration>) -> Self {
         self.idle_timeout = after;
         self
     }
 
     /// Connections are CURVE-authenticated (reported by `hello`).
-    pub fn with_curve(mut self, curve: bool) -> Self {
+    pub(crate) fn with_curve(mut self, curve: bool) -> Self {
         self.curve = curve;
         self
     }
 
-    pub fn limits(&self) -> &Limits {
+    pub(crate) fn limits(&self) -> &Limits {
         &self.config.limits
     }
 
@@ -269,7 +269,7 @@ impl State {
 
     /// Puts a finished job's handle back (unless its owner was forgotten meanwhile) and
     /// returns its reply.
-    pub fn finish(&mut self, done: Done) -> Vec<u8> {
+    pub(crate) fn finish(&mut self, done: Done) -> Vec<u8> {
         match self.busy.remove(&done.key) {
             Some(owner) if owner == done.handle.owner => {
                 self.handles.insert(done.key, done.handle);
@@ -282,7 +282,7 @@ impl State {
     /// Answers one request from `peer` on the connection of `session`, without copying the
     /// reply: batch replies are written into a buffer that is reused once the previous reply
     /// has been sent (and dropped).
-    pub fn respond_in(&mut self, peer: &[u8], session: &mut Session, payload: &[u8]) -> Response {
+    pub(crate) fn respond_in(&mut self, peer: &[u8], session: &mut Session, payload: &[u8]) -> Response {
         self.out.clear();
         match self.answer(peer, session, payload) {
             Answer::Encoded(v) => Response::Reply(Bytes::from(v)),

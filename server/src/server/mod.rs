@@ -16,10 +16,10 @@ pub mod curve;
 pub mod echo;
 pub mod handler;
 mod reply;
-pub mod session;
-pub mod signals;
-pub mod wire;
-pub mod workers;
+pub(crate) mod session;
+pub(crate) mod signals;
+pub(crate) mod wire;
+pub(crate) mod workers;
 
 use anyhow::{bail, Context, Result};
 use handler::{Config, Done, Job, Response, State};
@@ -56,7 +56,7 @@ pub fn is_local_endpoint(endpoint: &str) -> bool {
 
 /// Makes an ipc path free to bind: a socket file nobody listens on (left by a killed server) is
 /// removed; a socket another process answers on is never touched, and nor is any other file.
-pub fn prepare_ipc(endpoint: &str) -> Result<()> {
+pub(crate) fn prepare_ipc(endpoint: &str) -> Result<()> {
     let Some(path) = endpoint.strip_prefix("ipc://") else { return Ok(()) };
     let p = std::path::Path::new(path);
     let Ok(meta) = std::fs::symlink_metadata(p) else { return Ok(()) };

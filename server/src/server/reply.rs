@@ -5,7 +5,10 @@
 use super::wire::{put_array_len, put_bin_header, put_bool, put_map_len, put_opt_uint, put_str, put_uint};
 use crate::env::Env;
 use bytes::{BufMut, BytesMut};
-use junction_protocol::{BatchReply, EnvInfo};
+#[cfg(test)]
+use junction_protocol::BatchReply;
+use junction_protocol::EnvInfo;
+#[cfg(test)]
 use serde_bytes::ByteBuf;
 
 pub(super) fn f32_bytes(values: impl Iterator<Item = f32>, out: &mut Vec<u8>) {
@@ -103,7 +106,7 @@ impl ReplyBlocks {
 }
 
 /// The finishing step's rewards and flags of an env reset in the same step.
-pub struct Kept {
+pub(crate) struct Kept {
     pub(super) reward: Vec<f64>,
     pub(super) terminated: Vec<bool>,
     pub(super) truncated: Vec<bool>,
@@ -111,19 +114,19 @@ pub struct Kept {
 
 /// What one env adds to a batch reply beyond its arrays.
 #[derive(Default)]
-pub struct SlotReport {
-    pub info: Option<EnvInfo>,
-    pub kept: Option<Kept>,
+pub(crate) struct SlotReport {
+    pub(crate) info: Option<EnvInfo>,
+    pub(crate) kept: Option<Kept>,
 }
 
 /// The sizes a batch reply is laid out by: envs, agents per env, and each agent's
 /// observation and mask lengths.
 #[derive(Clone, Copy)]
 pub(super) struct Shape {
-    pub n: usize,
-    pub na: usize,
-    pub obs_len: usize,
-    pub n_actions: usize,
+    pub(crate) n: usize,
+    pub(crate) na: usize,
+    pub(crate) obs_len: usize,
+    pub(crate) n_actions: usize,
 }
 
 /// Writes a batch reply (the kept infos in `reports`) to `out`: the bytes `encode(&value(..))`
@@ -204,6 +207,7 @@ pub(super) fn finish(
 }
 
 /// The whole batch as one reply value (what [`write`] encodes).
+#[cfg(test)]
 pub(super) fn value<'a>(
     shape: Shape,
     envs: impl Iterator<Item = &'a Env>,

@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 
 /// The kernel socket a connection's requests arrive on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Conn {
+pub(crate) struct Conn {
     fd: i32,
     dev: u64,
     ino: u64,
@@ -23,7 +23,7 @@ pub struct Conn {
 
 impl Conn {
     /// The socket behind `fd`, as it is now.
-    pub fn of_fd(fd: i32) -> Option<Conn> {
+    pub(crate) fn of_fd(fd: i32) -> Option<Conn> {
         if fd < 0 {
             return None;
         }
@@ -39,34 +39,34 @@ impl Conn {
     }
 
     /// Whether this connection's socket still exists (its descriptor names the same inode).
-    pub fn alive(&self) -> bool {
+    pub(crate) fn alive(&self) -> bool {
         Conn::of_fd(self.fd) == Some(*self)
     }
 }
 
-pub struct Session {
+pub(crate) struct Session {
     /// `None` when libzmq did not say which socket the requests came on.
     conn: Option<Conn>,
-    pub last_seen: Instant,
+    pub(crate) last_seen: Instant,
     /// The peer gave the right token in `hello` on this connection.
-    pub authorized: bool,
+    pub(crate) authorized: bool,
     /// The CURVE public key (Z85) this connection authenticated with.
-    pub user: Option<String>,
+    pub(crate) user: Option<String>,
     /// The peer's send queue was found full; its replies are dropped until one fits again.
-    pub deaf: bool,
+    pub(crate) deaf: bool,
     /// The slow-reader warning was logged for this peer (once per peer).
-    pub warned: bool,
+    pub(crate) warned: bool,
 }
 
 impl Session {
-    pub fn new(conn: Option<Conn>, user: Option<String>) -> Self {
+    pub(crate) fn new(conn: Option<Conn>, user: Option<String>) -> Self {
         Self { conn, last_seen: Instant::now(), authorized: false, user, deaf: false, warned: false }
     }
 }
 
 /// How a request's connection relates to what the server knew of its routing id.
 #[derive(Debug, PartialEq, Eq)]
-pub enum Arrival {
+pub(crate) enum Arrival {
     New,
     Known,
     /// The routing id is known from another connection, which is therefore gone (libzmq
@@ -74,18 +74,18 @@ pub enum Arrival {
     Replaced,
 }
 
-pub struct Sessions {
+pub(crate) struct Sessions {
     peers: HashMap<Vec<u8>, Session>,
     idle_timeout: Option<Duration>,
 }
 
 impl Sessions {
-    pub fn new(idle_timeout: Option<Duration>) -> Self {
+    pub(crate) fn new(idle_timeout: Option<Duration>) -> Self {
         Self { peers: HashMap::new(), idle_timeout }
     }
 
     /// Records a request from `peer` on `conn`.
-    pub fn arrive(&mut self, peer: &[u8], conn: Option<Conn>, user: Option<String>) -> Arrival {
+    pub(crate) fn arrive(&mut self, peer: &[u8], conn: Option<Conn>, user: Option<String>) -> Arrival {
         match self.peers.get_mut(peer) {
             Some(s) if s.conn == conn && s.user == user => {
                 s.last_seen = Instant::now();
@@ -102,25 +102,21 @@ impl Sessions {
         }
     }
 
-    pub fn get_mut(&mut self, peer: &[u8]) -> Option<&mut Session> {
+    pub(crate) fn get_mut(&mut self, peer: &[u8]) -> Option<&mut Session> {
         self.peers.get_mut(peer)
     }
 
-    pub fn remove(&mut self, peer: &[u8]) {
+    pub(crate) fn remove(&mut self, peer: &[u8]) {
         self.peers.remove(peer);
     }
 
-    pub fn len(&self) -> usize {
+    pub(crate) fn len(&self) -> usize {
         self.peers.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.peers.is_empty()
     }
 
     /// Ends the sessions whose connection is gone and those silent for longer than the idle
     /// timeout; returns their peers (disconnected, idle) for their handles to be freed.
-    pub fn sweep(&mut self, now: Instant) -> (Vec<Vec<u8>>, Vec<Vec<u8>>) {
+    pub(crate) fn sweep(&mut self, now: Instant) -> (Vec<Vec<u8>>, Vec<Vec<u8>>) {
         let (mut gone, mut idle) = (Vec::new(), Vec::new());
         let limit = self.idle_timeout;
         self.peers.retain(|peer, s| {

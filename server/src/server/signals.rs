@@ -12,9 +12,9 @@ use std::sync::Arc;
 use std::time::Duration;
 
 /// How long a stop waits for the loop before ending the process.
-pub const GRACE: Duration = Duration::from_millis(800);
+pub(crate) const GRACE: Duration = Duration::from_millis(800);
 
-pub struct Stop {
+pub(crate) struct Stop {
     requested: Arc<AtomicBool>,
     finished: Arc<AtomicBool>,
 }
@@ -33,7 +33,7 @@ fn blocked_set() -> libc::sigset_t {
 impl Stop {
     /// Blocks SIGINT and SIGTERM in this thread (and so in every thread it starts later) and
     /// starts the thread that waits for them. `ipc_path` is removed on a forced exit.
-    pub fn install(ipc_path: Option<String>) -> Result<Self> {
+    pub(crate) fn install(ipc_path: Option<String>) -> Result<Self> {
         let set = blocked_set();
         // SAFETY: a valid, initialised set; the old mask is not wanted.
         if unsafe { libc::pthread_sigmask(libc::SIG_BLOCK, &set, std::ptr::null_mut()) } != 0 {
@@ -69,12 +69,12 @@ impl Stop {
         Ok(Self { requested, finished })
     }
 
-    pub fn requested(&self) -> bool {
+    pub(crate) fn requested(&self) -> bool {
         self.requested.load(Ordering::Relaxed)
     }
 
     /// The loop has finished: the signal thread lets the process end normally.
-    pub fn finished(&self) {
+    pub(crate) fn finished(&self) {
         self.finished.store(true, Ordering::SeqCst);
     }
 }

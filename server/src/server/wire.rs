@@ -86,11 +86,11 @@ pub(crate) fn put_map_len(out: &mut impl BufMut, len: usize) {
 /// A `step` request in its plain shape (see the module docs).
 #[derive(Debug, PartialEq, Eq)]
 pub(crate) struct StepRequest<'a> {
-    pub v: Option<u32>,
-    pub id: Option<u64>,
-    pub handle: u64,
+    pub(crate) v: Option<u32>,
+    pub(crate) id: Option<u64>,
+    pub(crate) handle: u64,
     /// The `bin` of int32 LE actions, as sent (its length is not checked here).
-    pub actions: &'a [u8],
+    pub(crate) actions: &'a [u8],
 }
 
 struct Reader<'a> {
@@ -198,7 +198,7 @@ pub(crate) fn read_step(payload: &[u8]) -> Option<StepRequest<'_>> {
 
 /// Why [`check_shape`] refused a request.
 #[derive(Debug, PartialEq, Eq, thiserror::Error)]
-pub enum ShapeError {
+pub(crate) enum ShapeError {
     #[error("a request is one MessagePack map with a string field 'cmd': {0}")]
     Malformed(&'static str),
     #[error("a request holds at most {max} MessagePack values (send actions as bin)")]
@@ -210,7 +210,7 @@ pub enum ShapeError {
 /// `max_values` values in all, nesting deeper than 16, a container announcing more elements than
 /// bytes remain. After it, what decoding allocates is bounded by the message's size plus a
 /// constant per value.
-pub fn check_shape(payload: &[u8], max_values: usize) -> Result<(), ShapeError> {
+pub(crate) fn check_shape(payload: &[u8], max_values: usize) -> Result<(), ShapeError> {
     use ShapeError::Malformed;
     const MAX_DEPTH: usize = 16;
     struct Open {

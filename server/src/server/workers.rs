@@ -7,7 +7,7 @@ use std::sync::{Mutex, PoisonError};
 
 /// Batches smaller than this are stepped and reset on the server's own thread: handing a few
 /// envs to the worker pool costs two thread wake-ups (tens of µs), more than their work.
-pub const PARALLEL_MIN_ENVS: usize = 8;
+pub(crate) const PARALLEL_MIN_ENVS: usize = 8;
 
 /// The threads that step a handle's envs: the server's own thread and `threads − 1` pool
 /// workers. The server's thread starts on the envs at once and the workers join as they wake,
@@ -16,13 +16,13 @@ pub const PARALLEL_MIN_ENVS: usize = 8;
 /// start (tens of µs on an idle VM) nor for one thread's late reset while another idles. Which
 /// thread runs an env changes nothing: every env is independent, so the results are the same
 /// for any thread count.
-pub struct Workers {
+pub(crate) struct Workers {
     pool: rayon::ThreadPool,
     threads: usize,
 }
 
 impl Workers {
-    pub fn new(threads: usize) -> Result<Self, rayon::ThreadPoolBuildError> {
+    pub(crate) fn new(threads: usize) -> Result<Self, rayon::ThreadPoolBuildError> {
         let threads = threads.max(1);
         let pool = rayon::ThreadPoolBuilder::new().num_threads((threads - 1).max(1)).build()?;
         Ok(Self { pool, threads })

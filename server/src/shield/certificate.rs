@@ -23,13 +23,13 @@ pub fn union_delta(agents: u32, kappa_n: f64) -> f64 {
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Certificate {
-    pub sigma_m: f64,
-    pub sigma_c: f64,
-    pub sigma_n: f64,
+    pub(crate) sigma_m: f64,
+    pub(crate) sigma_c: f64,
+    pub(crate) sigma_n: f64,
     pub alpha_c: f64,
     pub alpha_n: f64,
-    pub k: f64,
-    pub kappa_c: f64,
+    pub(crate) k: f64,
+    pub(crate) kappa_c: f64,
     pub kappa_n: f64,
     pub agents: u32,
     /// Bound on one agent leaving its margin: 1/(2κ_n²).

@@ -8,7 +8,7 @@
 //! (past every conflict zone at its target speed).
 
 pub mod certificate;
-pub mod overlap;
+pub(crate) mod overlap;
 
 use crate::scenario::{Scenario, ShieldSpec};
 use crate::sensing::Track;
@@ -33,18 +33,18 @@ fn quadratic(q: &[f64; 3], t: f64) -> f64 {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) struct LaneStep {
     /// Prediction horizon, s.
-    pub t: f64,
+    pub(crate) t: f64,
     /// Along-lane extent of the ego's inflated footprint inside the traffic band.
-    pub lo: f64,
-    pub hi: f64,
+    pub(crate) lo: f64,
+    pub(crate) hi: f64,
     /// Traffic margin along the lane at this horizon.
-    pub margin: f64,
+    pub(crate) margin: f64,
 }
 
 /// A go profile predicted from the stop line, computed once per scenario.
 #[derive(Debug, Clone)]
 pub struct GoPlan {
-    pub accel: f64,
+    pub(crate) accel: f64,
     /// Steps until the manoeuvre is complete; `None` if it cannot complete within the horizon.
     pub steps: Option<u32>,
     /// Per lane, the steps at which the ego covers it.
@@ -164,7 +164,7 @@ impl ShieldPlan {
     }
 
     /// The verdict for ego `me` given the tracks its sensor holds.
-    pub fn decide(&self, world: &World, me: EgoId, tracks: &[Track]) -> Decision {
+    pub(crate) fn decide(&self, world: &World, me: EgoId, tracks: &[Track]) -> Decision {
         let i = me.0 as usize;
         let plans = &self.plans[i];
         let n_actions = plans.len() + 1;

@@ -70,50 +70,50 @@ struct Watch {
 pub struct Tally {
     pub episodes: u64,
     /// Agent trials (episodes × agents).
-    pub trials: u64,
-    pub successes: u64,
+    pub(crate) trials: u64,
+    pub(crate) successes: u64,
     pub collisions: u64,
-    pub timeouts: u64,
+    pub(crate) timeouts: u64,
     /// Episode seeds of the first collisions (`junction simulate --seed S --episodes 1`
     /// replays one).
     pub collision_seeds: Vec<u64>,
-    pub env_steps: u64,
+    pub(crate) env_steps: u64,
     /// Gos the shield offered and the policy took.
     pub go_decisions: u64,
     /// Go decisions at which at least one checked vehicle left its envelope.
-    pub decisions_with_exit: u64,
+    pub(crate) decisions_with_exit: u64,
     /// Checked vehicles summed over go decisions (vehicle-decisions).
     pub vehicle_decisions: u64,
     /// Vehicle-decisions whose vehicle left its envelope at some checked step.
     pub vehicle_exits: u64,
     /// Of those, ahead of (earlier than) and behind (later than) the prediction.
-    pub exits_ahead: u64,
-    pub exits_behind: u64,
+    pub(crate) exits_ahead: u64,
+    pub(crate) exits_behind: u64,
     /// Vehicle-decisions whose vehicle left its envelope towards the ego's predicted footprint
     /// (ahead of the prediction while the ego is ahead of it, behind it while the ego is
     /// behind): the one-sided event the certificate's Chebyshev bound is about.
     pub vehicle_exits_toward: u64,
     /// Go decisions with at least one such exit.
-    pub decisions_with_exit_toward: u64,
+    pub(crate) decisions_with_exit_toward: u64,
     /// Vehicles not tracked at the decision that reached the ego's predicted footprint at a
     /// checked step (vehicle-decisions), and the go decisions with any.
     pub unseen_intrusions: u64,
-    pub decisions_with_unseen_intrusion: u64,
+    pub(crate) decisions_with_unseen_intrusion: u64,
     /// Go decisions, and those with an unseen intrusion, per go profile (action − 1).
-    pub gos_by_profile: Vec<u64>,
+    pub(crate) gos_by_profile: Vec<u64>,
     pub unseen_by_profile: Vec<u64>,
     /// Vehicle-steps compared with the envelope, and those that could not be (the vehicle
     /// had left the road, or the trial ended first).
     pub checked_steps: u64,
-    pub unobserved_steps: u64,
+    pub(crate) unobserved_steps: u64,
     /// Sums and maxima of the stated δ (union bound over m agents) and of the per-vehicle
     /// bound 1/(2κ_n²), over go decisions.
-    pub sum_delta: f64,
+    pub(crate) sum_delta: f64,
     pub max_delta: f64,
-    pub sum_vehicle_bound: f64,
-    pub max_vehicle_bound: f64,
+    pub(crate) sum_vehicle_bound: f64,
+    pub(crate) max_vehicle_bound: f64,
     /// Largest |true − predicted| / margin seen (1 = on the envelope's edge).
-    pub max_error_ratio: f64,
+    pub(crate) max_error_ratio: f64,
 }
 
 /// `acc[i] += more[i]`, growing `acc` as needed.
@@ -188,16 +188,16 @@ pub struct AuditReport {
     /// Go decisions with any exit, per go decision: the event δ bounds.
     pub exit_rate_per_decision: f64,
     /// The same counting only exits towards the ego (see `Tally::vehicle_exits_toward`).
-    pub toward_rate_per_vehicle: f64,
+    pub(crate) toward_rate_per_vehicle: f64,
     pub toward_rate_per_decision: f64,
     pub mean_delta: f64,
     pub mean_vehicle_bound: f64,
-    pub mean_vehicles_per_decision: f64,
+    pub(crate) mean_vehicles_per_decision: f64,
     pub seconds: f64,
 }
 
 impl AuditReport {
-    pub fn new(tally: Tally, seconds: f64) -> Self {
+    pub(crate) fn new(tally: Tally, seconds: f64) -> Self {
         let per = |a: u64, b: u64| if b > 0 { a as f64 / b as f64 } else { 0.0 };
         let mean = |s: f64, n: u64| if n > 0 { s / n as f64 } else { 0.0 };
         Self {

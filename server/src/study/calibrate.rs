@@ -9,14 +9,14 @@ use serde::Serialize;
 
 #[derive(Debug, Clone, Serialize)]
 pub struct Calibration {
-    pub episodes: u32,
-    pub steps_per_episode: u32,
-    pub horizon_steps: u32,
-    pub sigmas: f64,
+    pub(crate) episodes: u32,
+    pub(crate) steps_per_episode: u32,
+    pub(crate) horizon_steps: u32,
+    pub(crate) sigmas: f64,
     /// Horizon (s) and RMS prediction error along the lane (m), per horizon step.
-    pub horizon: Vec<f64>,
-    pub rms_error: Vec<f64>,
-    pub samples: Vec<u64>,
+    pub(crate) horizon: Vec<f64>,
+    pub(crate) rms_error: Vec<f64>,
+    pub(crate) samples: Vec<u64>,
     /// The fitted quadratic of `sigmas`·RMS error.
     pub quadratic: [f64; 3],
     /// Largest shortfall of the fit below the target, m (≤ 0 where the fit covers it).

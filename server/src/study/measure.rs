@@ -27,45 +27,48 @@ use std::sync::Arc;
 
 /// Per-horizon moments of prediction errors (index k = horizon in steps, 0 unused).
 #[derive(Debug, Clone, PartialEq)]
-pub struct ErrorMoments {
-    pub count: Vec<u64>,
-    pub sum: Vec<f64>,
-    pub sum_sq: Vec<f64>,
+pub(crate) struct ErrorMoments {
+    pub(crate) count: Vec<u64>,
+    pub(crate) sum: Vec<f64>,
+    pub(crate) sum_sq: Vec<f64>,
 }
 
 impl ErrorMoments {
-    pub fn new(horizon: usize) -> Self {
+    pub(crate) fn new(horizon: usize) -> Self {
         Self { count: vec![0; horizon + 1], sum: vec![0.0; horizon + 1], sum_sq: vec![0.0; horizon + 1] }
     }
-    pub fn add(&mut self, k: usize, e: f64) {
+    pub(crate) fn add(&mut self, k: usize, e: f64) {
         self.count[k] += 1;
         self.sum[k] += e;
         self.sum_sq[k] += e * e;
     }
     /// Mean signed error at horizon k (truth − prediction: negative = behind the prediction).
-    pub fn mean(&self, k: usize) -> f64 {
+    pub(crate) fn mean(&self, k: usize) -> f64 {
         self.sum[k] / self.count[k].max(1) as f64
     }
     /// Root mean square error at horizon k.
-    pub fn rms(&self, k: usize) -> f64 {
+    pub(crate) fn rms(&self, k: usize) -> f64 {
         (self.sum_sq[k] / self.count[k].max(1) as f64).sqrt()
-    }
-    pub fn horizon(&self) -> usize {
-        self.count.len() - 1
     }
 }
 
 /// One prediction and what happened: the predicted front and speed at the moment it was made,
 /// and the true fronts 1, 2, … steps later (as many as the vehicle stayed on the road).
+#[cfg(test)]
 #[derive(Debug, Clone, PartialEq)]
-pub struct Trajectory {
-    pub front: f64,
-    pub speed: f64,
-    pub truth: Vec<f64>,
+pub(crate) struct Trajectory {
+    pub(crate) front: f64,
+    pub(crate) speed: f64,
+    pub(crate) truth: Vec<f64>,
 }
 
 /// The errors of `trajectories` against constant velocity over steps of `dt`.
-pub fn moments(trajectories: impl IntoIterator<Item = Trajectory>, dt: f64, horizon: usize) -> ErrorMoments {
+#[cfg(test)]
+pub(crate) fn moments(
+    trajectories: impl IntoIterator<Item = Trajectory>,
+    dt: f64,
+    horizon: usize,
+) -> ErrorMoments {
     let mut m = ErrorMoments::new(horizon);
     for tr in trajectories {
         for (i, &real) in tr.truth.iter().take(horizon).enumerate() {
@@ -79,7 +82,7 @@ pub fn moments(trajectories: impl IntoIterator<Item = Trajectory>, dt: f64, hori
 /// Runs `episodes` episodes of traffic (no ego manoeuvre), `steps` steps after warm-up, and
 /// calls `each(k, error)` for every tracked vehicle's prediction at every horizon k ≤ `horizon`.
 /// Returns the mean number of tracks per recorded step.
-pub fn record_errors(
+pub(crate) fn record_errors(
     sc: &Scenario,
     episodes: u32,
     steps: u32,
@@ -147,17 +150,17 @@ pub fn record_errors(
 
 /// σ_M, σ_c, σ_n and κ_c at one horizon, from the errors with and without noise.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-pub struct Spread {
-    pub t: f64,
-    pub sigma_m: f64,
-    pub sigma_c: f64,
-    pub sigma_n: f64,
-    pub alpha_c: f64,
-    pub kappa_c: f64,
+pub(crate) struct Spread {
+    pub(crate) t: f64,
+    pub(crate) sigma_m: f64,
+    pub(crate) sigma_c: f64,
+    pub(crate) sigma_n: f64,
+    pub(crate) alpha_c: f64,
+    pub(crate) kappa_c: f64,
 }
 
 /// The spread at horizon k from the full errors and the control-only errors.
-pub fn spread(full: &ErrorMoments, control: &ErrorMoments, k: usize, dt: f64) -> Spread {
+pub(crate) fn spread(full: &ErrorMoments, control: &ErrorMoments, k: usize, dt: f64) -> Spread {
     let sigma_m = full.rms(k);
     let sigma_c = control.rms(k).min(sigma_m);
     let sigma_n = (sigma_m * sigma_m - sigma_c * sigma_c).max(0.0).sqrt();
@@ -214,11 +217,11 @@ pub struct Measured {
     pub stated_kappa_c: f64,
     pub profiles: Vec<ProfileBound>,
     /// The spread at every horizon, s.
-    pub spread: Vec<Spread>,
+    pub(crate) spread: Vec<Spread>,
 }
 
 /// The profile's bound at its binding step given the measured spreads (index k − 1).
-pub fn profile_bound(
+pub(crate) fn profile_bound(
     plan: &crate::shield::GoPlan,
     lanes: &[crate::world::road::Lane],
     sc: &Scenario,
@@ -274,7 +277,7 @@ pub fn profile_bound(
 }
 
 /// The scenario with the noise switched off: what is left of the prediction error is control.
-pub fn control_only(sc: &Scenario) -> Scenario {
+pub(crate) fn control_only(sc: &Scenario) -> Scenario {
     let mut c = sc.clone();
     c.traffic.imperfection = 0.0;
     c.sensing.position_noise = 0.0;

@@ -20,7 +20,7 @@ pub struct Ego {
 }
 
 impl Ego {
-    pub fn waiting(stop_s: f64, target_speed: f64) -> Self {
+    pub(crate) fn waiting(stop_s: f64, target_speed: f64) -> Self {
         Self { s: stop_s, speed: 0.0, motion: EgoMotion::Waiting, target_speed }
     }
 
@@ -31,21 +31,11 @@ impl Ego {
     }
 
     /// The same update as traffic (semi-implicit Euler): new speed first, then position.
-    pub fn step(&mut self, dt: f64) {
+    pub(crate) fn step(&mut self, dt: f64) {
         if let EgoMotion::Driving { accel } = self.motion {
             self.speed = (self.speed + accel * dt).min(self.target_speed);
             self.s += self.speed * dt;
         }
-    }
-
-    /// Front-bumper arc length after `k` more steps if it drives at `accel` from now on.
-    pub fn predicted_s(&self, accel: f64, dt: f64, k: u32) -> f64 {
-        let mut e = *self;
-        e.motion = EgoMotion::Driving { accel };
-        for _ in 0..k {
-            e.step(dt);
-        }
-        e.s
     }
 }
 

@@ -13,7 +13,7 @@ pub struct Footprint {
 
 impl Footprint {
     /// The footprint of a vehicle whose *centre* pose is `pose`.
-    pub fn new(pose: Pose, length: f64, width: f64) -> Self {
+    pub(crate) fn new(pose: Pose, length: f64, width: f64) -> Self {
         Self {
             centre: pose.pos,
             axis: Vec2::from_heading(pose.heading),
@@ -45,7 +45,7 @@ impl Footprint {
     }
 
     /// Separating-axis test; touching counts as overlap.
-    pub fn overlaps(&self, other: &Footprint) -> bool {
+    pub(crate) fn overlaps(&self, other: &Footprint) -> bool {
         let d = other.centre - self.centre;
         [self.axis, self.axis.left(), other.axis, other.axis.left()]
             .into_iter()

@@ -98,6 +98,7 @@ impl Segment {
 
     /// Arc length (clamped to the segment) and signed lateral offset (left positive) of the
     /// point of this segment nearest to `p`.
+    #[cfg(test)]
     fn project(&self, p: Vec2) -> (f64, f64) {
         match self.piece {
             Piece::Line { start, dir } => {
@@ -137,18 +138,18 @@ pub(crate) struct CurveBuilder {
 }
 
 impl CurveBuilder {
-    pub fn start(at: Vec2, heading: f64) -> Self {
+    pub(crate) fn start(at: Vec2, heading: f64) -> Self {
         Self { segments: Vec::new(), at: Pose { pos: at, heading }, length: 0.0 }
     }
 
-    pub fn line(mut self, length: f64) -> Self {
+    pub(crate) fn line(mut self, length: f64) -> Self {
         let dir = Vec2::from_heading(self.at.heading);
         self.push(Piece::Line { start: self.at.pos, dir }, length);
         self
     }
 
     /// A circular arc of `radius` turning by `sweep` radians (positive = left).
-    pub fn arc(mut self, radius: f64, sweep: f64) -> Self {
+    pub(crate) fn arc(mut self, radius: f64, sweep: f64) -> Self {
         let turn = sweep.signum();
         let centre = self.at.pos + Vec2::from_heading(self.at.heading).left().scale(turn * radius);
         let start_angle = self.at.heading - turn * PI / 2.0;
@@ -163,7 +164,7 @@ impl CurveBuilder {
         self.segments.push(seg);
     }
 
-    pub fn build(self) -> Curve {
+    pub(crate) fn build(self) -> Curve {
         assert!(!self.segments.is_empty(), "a curve needs at least one piece");
         Curve { segments: self.segments, length: self.length }
     }
@@ -193,7 +194,8 @@ impl Curve {
     }
 
     /// Arc length and signed lateral offset (left positive) of the nearest point to `p`.
-    pub fn project(&self, p: Vec2) -> (f64, f64) {
+    #[cfg(test)]
+    pub(crate) fn project(&self, p: Vec2) -> (f64, f64) {
         let mut best = (0.0, f64::INFINITY);
         let mut best_dist = f64::INFINITY;
         for seg in &self.segments {

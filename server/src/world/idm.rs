@@ -15,7 +15,7 @@ pub struct Leader {
 /// Per-type constants derived once, so the per-step code does no square roots or rounding.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Idm {
-    pub params: IdmParams,
+    pub(crate) params: IdmParams,
     dt: f64,
     iterations: u32,
     two_sqrt_ab: f64,
@@ -42,7 +42,7 @@ impl Idm {
 
     /// The IDM's next speed (before bounds), SUMO's `_v` with the leader speed held constant
     /// over the sub-steps. `leader = None` is the free road.
-    pub fn speed(&self, v: f64, v0: f64, leader: Option<Leader>) -> f64 {
+    pub(crate) fn speed(&self, v: f64, v0: f64, leader: Option<Leader>) -> f64 {
         let p = &self.params;
         let n = self.iterations as f64;
         let mut speed = v;
@@ -70,7 +70,7 @@ impl Idm {
 
     /// SUMO's bounds on the next speed: at most `accel·dt` faster and never above `v0`; at most
     /// `decel·dt` slower unless the model asks for more, then down to the emergency deceleration.
-    pub fn bound(&self, v: f64, v0: f64, v_model: f64) -> f64 {
+    pub(crate) fn bound(&self, v: f64, v0: f64, v_model: f64) -> f64 {
         let p = &self.params;
         let v_max = v_model.min(v + p.accel * self.dt).min(v0);
         let v_min = (v - p.decel * self.dt).max(0.0).min(v_model.max(v - p.emergency_decel * self.dt));

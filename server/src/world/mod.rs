@@ -8,12 +8,12 @@
 //! 5. truth: collisions and footprint gaps between every ego and every vehicle.
 
 pub mod ego;
-pub mod footprint;
+pub(crate) mod footprint;
 pub mod geometry;
 pub mod idm;
 pub mod rng;
 pub mod road;
-pub mod start;
+pub(crate) mod start;
 pub mod traffic;
 
 use crate::scenario::Scenario;
@@ -29,14 +29,14 @@ use traffic::{emits, Insertion, LaneTraffic, Obstacle, TrafficModel};
 /// Lane-independent constants derived from the scenario once.
 #[derive(Debug, Clone)]
 pub struct WorldParams {
-    pub dt: f64,
-    pub idm: Idm,
-    pub insertion: Insertion,
+    pub(crate) dt: f64,
+    pub(crate) idm: Idm,
+    pub(crate) insertion: Insertion,
     pub emit_per_step: f64,
 }
 
 impl WorldParams {
-    pub fn new(sc: &Scenario) -> Self {
+    pub(crate) fn new(sc: &Scenario) -> Self {
         let t = &sc.traffic;
         Self {
             dt: sc.time.dt,
@@ -80,7 +80,7 @@ pub struct World {
     pub scenario: Arc<Scenario>,
     pub road: Arc<Road>,
     pub params: WorldParams,
-    pub seed: u64,
+    pub(crate) seed: u64,
     /// Steps simulated since reset.
     pub step: u64,
     pub lanes: Vec<LaneTraffic>,
@@ -99,7 +99,7 @@ pub struct World {
 }
 
 impl World {
-    pub fn new(scenario: Arc<Scenario>, road: Arc<Road>, seed: u64) -> Self {
+    pub(crate) fn new(scenario: Arc<Scenario>, road: Arc<Road>, seed: u64) -> Self {
         let n_lanes = road.lanes.len();
         assert!(n_lanes <= MAX_LANES, "a road has at most {MAX_LANES} lanes");
         let n_egos = road.paths.len();
@@ -183,7 +183,7 @@ impl World {
 
     /// Prepares [`World::step_waiting`]: every ego must be waiting (as in the warm-up and the
     /// wait for the first go); returns false, and prepares nothing, if one is not.
-    pub fn begin_waiting(&mut self) -> bool {
+    pub(crate) fn begin_waiting(&mut self) -> bool {
         if self.egos.iter().any(|e| e.motion != ego::EgoMotion::Waiting) {
             return false;
         }
@@ -195,14 +195,14 @@ impl World {
     /// and random streams as [`World::step`], cheaper, because a waiting ego never moves (the
     /// lanes' obstacles stay as they are) and the truth (collisions, gaps) is left as it was
     /// until [`World::end_waiting`]. Sensors and the shield do not read the truth.
-    pub fn step_waiting(&mut self) {
+    pub(crate) fn step_waiting(&mut self) {
         debug_assert!(self.egos.iter().all(|e| e.motion == ego::EgoMotion::Waiting));
         self.move_traffic();
         self.insert_pending();
     }
 
     /// The truth after the waiting steps.
-    pub fn end_waiting(&mut self) {
+    pub(crate) fn end_waiting(&mut self) {
         self.update_truth();
     }
 

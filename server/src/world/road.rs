@@ -115,7 +115,7 @@ pub struct EgoPath {
     pub route: Route,
     pub curve: Curve,
     pub length: f64,
-    pub width: f64,
+    pub(crate) width: f64,
     /// Front-bumper arc length at the stop line, where the ego waits.
     pub stop_s: f64,
     /// Front-bumper arc length past which the ego has left every conflict zone.
@@ -145,7 +145,7 @@ pub struct Road {
     /// Half the side of the square junction box, m.
     pub box_half: f64,
     /// How lone traffic vehicles drive, for placed starts (`world::start`).
-    pub free_flow: super::start::FreeFlow,
+    pub(crate) free_flow: super::start::FreeFlow,
 }
 
 /// Resolution of the conflict-zone search along ego paths, m.

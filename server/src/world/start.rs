@@ -22,7 +22,7 @@ use rand::Rng;
 /// (about 0.93 of it at `traffic.imperfection` = 0.5), so placing at the desired speed would
 /// put vehicles too far and too fast.
 #[derive(Debug, Clone, Default, PartialEq)]
-pub struct FreeFlow {
+pub(crate) struct FreeFlow {
     /// `disp[m]`: mean distance after m moves, divided by the desired speed (s).
     disp: Vec<f64>,
     /// `speed[m]`: mean speed after m moves, divided by the desired speed.
@@ -34,7 +34,7 @@ const PROFILE_RUNS: u64 = 64;
 
 impl FreeFlow {
     /// The profile for `moves` steps (more are extrapolated at the last mean speed).
-    pub fn new(sc: &Scenario, moves: usize) -> Self {
+    pub(crate) fn new(sc: &Scenario, moves: usize) -> Self {
         let t = &sc.traffic;
         let dt = sc.time.dt;
         let idm = Idm::new(t.idm, dt);

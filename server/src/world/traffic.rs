@@ -25,13 +25,13 @@ pub struct Vehicle {
 
 /// An obstacle on the lane that is not a traffic vehicle (an ego on the lane), as the lane sees it.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Obstacle {
+pub(crate) struct Obstacle {
     /// Arc length of its rearmost point on the lane.
-    pub rear: f64,
+    pub(crate) rear: f64,
     /// Its speed along the lane (never negative).
-    pub speed: f64,
+    pub(crate) speed: f64,
     /// Which ego it is (its index).
-    pub ego: u16,
+    pub(crate) ego: u16,
 }
 
 /// The vehicles of one lane, front-most first (they cannot pass each other).
@@ -45,18 +45,18 @@ pub struct LaneTraffic {
 }
 
 /// Everything a lane step needs that is the same for all lanes.
-pub struct TrafficModel<'a> {
-    pub idm: &'a Idm,
-    pub length: f64,
-    pub brake_light: &'a BrakeLightSpec,
-    pub imperfection: f64,
-    pub seed: u64,
-    pub step: u64,
-    pub dt: f64,
+pub(crate) struct TrafficModel<'a> {
+    pub(crate) idm: &'a Idm,
+    pub(crate) length: f64,
+    pub(crate) brake_light: &'a BrakeLightSpec,
+    pub(crate) imperfection: f64,
+    pub(crate) seed: u64,
+    pub(crate) step: u64,
+    pub(crate) dt: f64,
 }
 
 impl LaneTraffic {
-    pub fn with_capacity(n: usize) -> Self {
+    pub(crate) fn with_capacity(n: usize) -> Self {
         Self { vehicles: Vec::with_capacity(n), pending: 0, next_factor: None }
     }
 
@@ -64,7 +64,7 @@ impl LaneTraffic {
     /// many are braking. `obstacles` are sorted by `rear`. A braking vehicle whose IDM leader
     /// is an ego (it follows the ego, or yields to it on the lane in the junction) also counts
     /// in `ego_braking[ego]`: braking that ego causes directly.
-    pub fn step(&mut self, m: &TrafficModel, obstacles: &[Obstacle], ego_braking: &mut [u32]) -> u32 {
+    pub(crate) fn step(&mut self, m: &TrafficModel, obstacles: &[Obstacle], ego_braking: &mut [u32]) -> u32 {
         let dt = m.dt;
         let mut braking = 0;
         // Back to front: each vehicle reads its leader before the leader moves.
@@ -158,18 +158,18 @@ impl LaneTraffic {
 
 /// How vehicles enter a lane.
 #[derive(Debug, Clone, Copy)]
-pub struct Insertion {
-    pub length: f64,
-    pub speed_limit: f64,
-    pub depart_speed_factor: f64,
-    pub min_gap: f64,
-    pub tau: f64,
-    pub speed_factor: SpeedFactorSpec,
+pub(crate) struct Insertion {
+    pub(crate) length: f64,
+    pub(crate) speed_limit: f64,
+    pub(crate) depart_speed_factor: f64,
+    pub(crate) min_gap: f64,
+    pub(crate) tau: f64,
+    pub(crate) speed_factor: SpeedFactorSpec,
     normal: Normal<f64>,
 }
 
 impl Insertion {
-    pub fn new(
+    pub(crate) fn new(
         length: f64,
         speed_limit: f64,
         depart_speed_factor: f64,
@@ -196,7 +196,7 @@ pub fn brakes(rule: &BrakeLightSpec, dt: f64, v_before: f64, v_after: f64) -> bo
 }
 
 /// Emission: a vehicle is due on a lane with probability `p·dt` in each step.
-pub fn emits(rng: &mut ChaCha8Rng, p_per_step: f64) -> bool {
+pub(crate) fn emits(rng: &mut ChaCha8Rng, p_per_step: f64) -> bool {
     // Draw every step, so the stream's position depends only on the step count.
     rng.random::<f64>() < p_per_step
 }
