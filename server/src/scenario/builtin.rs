@@ -9,10 +9,12 @@ pub(crate) const BUILTIN: &[(&str, &str)] = &[
     ("four-way-two-egos", include_str!("../../../scenarios/four-way-two-egos.toml")),
 ];
 
+/// The TOML text of the built-in scenario `name`, if there is one.
 pub fn builtin(name: &str) -> Option<&'static str> {
     BUILTIN.iter().find(|(n, _)| *n == name).map(|(_, t)| *t)
 }
 
+/// The names of the built-in scenarios, in the order `junction scenarios` lists them.
 pub fn builtin_names() -> impl Iterator<Item = &'static str> {
     BUILTIN.iter().map(|(n, _)| *n)
 }

@@ -14,37 +14,72 @@ pub use overrides::{overrides_table, parse_override};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
+/// Why a scenario could not be loaded; each message names the scenario, file or key at fault.
 #[derive(Debug, thiserror::Error)]
 pub enum ScenarioError {
+    /// The name is neither a built-in nor a path to a `.toml` file.
     #[error("unknown scenario '{name}' (built-in: {known}; or give a path to a .toml file)")]
-    Unknown { name: String, known: String },
+    Unknown {
+        /// The name given.
+        name: String,
+        /// The built-in names, comma-separated.
+        known: String,
+    },
+    /// The scenario file could not be read.
     #[error("cannot read scenario file {path}: {source}")]
-    Io { path: String, source: std::io::Error },
+    Io {
+        /// The file.
+        path: String,
+        /// Why it could not be read.
+        source: std::io::Error,
+    },
+    /// The text is not TOML.
     #[error("scenario is not valid TOML: {0}")]
     Syntax(String),
+    /// A key has the wrong type, an unknown name or is missing (serde's message).
     #[error("scenario key '{key}': {message}")]
-    Field { key: String, message: String },
+    Field {
+        /// The dotted key (`traffic.density`).
+        key: String,
+        /// What is wrong with it.
+        message: String,
+    },
+    /// Values out of range or inconsistent with each other, one message each.
     #[error("scenario is invalid:\n  {}", .0.join("\n  "))]
     Invalid(Vec<String>),
 }
 
+/// Every number the simulator uses, in the sections of a scenario file (docs/scenarios.md).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Scenario {
+    /// The scenario's name (a built-in is loaded by it).
     pub name: String,
+    /// One line for `junction scenarios`.
     pub description: String,
+    /// `[time]`: step, trial length and warm-up.
     pub time: TimeSpec,
+    /// `[road]`: the junction's geometry and speed limit.
     pub road: RoadSpec,
+    /// `[traffic]`: emission, vehicle size and the car-following model.
     pub traffic: TrafficSpec,
+    /// `[[ego]]`: one entry per agent, in agent order.
     pub ego: Vec<EgoSpec>,
+    /// `[sensing]`: what the ego's sensors detect and how noisily.
     pub sensing: SensingSpec,
+    /// `[shield]`: the prediction shield's margins and horizon.
     pub shield: ShieldSpec,
+    /// `[observation]`: the occupancy grid's resolution and reach.
     pub observation: ObservationSpec,
+    /// `[reward]`: which reward the env pays and its constants.
     pub reward: RewardSpec,
+    /// `[env]`: the rules the env follows when an agent acts and between episodes.
     pub env: EnvRules,
+    /// `[metrics]`: how episode metrics are capped.
     pub metrics: MetricsSpec,
 }
 
+/// The scenario's `[observation]` section: the occupancy grid the agent sees.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ObservationSpec {
@@ -63,6 +98,7 @@ impl ObservationSpec {
     }
 }
 
+/// Which reward the env pays (`reward.kind`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum RewardKind {
@@ -72,21 +108,29 @@ pub enum RewardKind {
     Margin,
 }
 
+/// The scenario's `[reward]` section: the reward paid and the constants of both kinds.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RewardSpec {
+    /// The reward paid.
     pub kind: RewardKind,
+    /// Constants of reward B.
     pub braking: BrakingReward,
+    /// Constants of reward M.
     pub margin: MarginReward,
 }
 
+/// Constants of reward B: the terminal rewards and the per-step braking cost.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct BrakingReward {
+    /// Paid when the ego clears the junction.
     pub success: f64,
     /// Added for every traffic vehicle braking in a step of the trial (negative).
     pub per_braking_step: f64,
+    /// Paid when the trial runs out of decision steps.
     pub timeout: f64,
+    /// Paid on a collision.
     pub collision: f64,
 }
 
@@ -181,6 +225,7 @@ impl Default for IdmParams {
     }
 }
 
+/// The scenario's `[sensing]` section: the detector and the Kalman tracker behind it.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SensingSpec {
@@ -198,6 +243,7 @@ pub struct SensingSpec {
     pub warmup: f64,
 }
 
+/// The scenario's `[shield]` section: the margins of the prediction shield and its certificate.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ShieldSpec {
@@ -232,6 +278,7 @@ pub struct ShieldSpec {
     pub kappa_c: f64,
 }
 
+/// The scenario's `[time]` section: the step and the lengths of a trial and its warm-up.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TimeSpec {
@@ -263,6 +310,7 @@ pub(crate) enum Layout {
     FourWay,
 }
 
+/// The scenario's `[road]` section: the junction's geometry.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RoadSpec {
@@ -279,28 +327,39 @@ pub struct RoadSpec {
     pub exit_length: f64,
 }
 
+/// The scenario's `[traffic]` section: how main-road traffic is emitted and drives.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TrafficSpec {
     /// Emission probability per second per main-road lane.
     pub density: f64,
+    /// Vehicle length, m.
     pub length: f64,
+    /// Vehicle width, m; also the width of a lane's traffic band.
     pub width: f64,
     /// Insertion speed as a fraction of the vehicle's desired speed.
     pub(crate) depart_speed_factor: f64,
+    /// Car-following parameters of every traffic vehicle.
     pub idm: IdmParams,
+    /// How each vehicle's desired speed is drawn.
     pub speed_factor: SpeedFactorSpec,
     /// Krauss-style dawdling σ (SUMO's dawdle2); 0 gives SUMO's deterministic IDM.
     pub(crate) imperfection: f64,
+    /// When a traffic vehicle counts as braking (reward B and the braking metrics).
     pub brake_light: BrakeLightSpec,
 }
 
+/// Desired speed = `road.speed_limit × f`, f normal, clipped to `[min, max]` (SUMO's `speedFactor`).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SpeedFactorSpec {
+    /// Mean of f.
     pub mean: f64,
+    /// Standard deviation of f (0: every vehicle drives at the limit).
     pub dev: f64,
+    /// Lower clip of f.
     pub min: f64,
+    /// Upper clip of f.
     pub max: f64,
 }
 
@@ -309,11 +368,15 @@ pub struct SpeedFactorSpec {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct BrakeLightSpec {
+    /// Constant part of the threshold, 1/s.
     pub base: f64,
+    /// Speed-proportional part of the threshold, s/m.
     pub per_speed: f64,
+    /// A standing vehicle counts as braking (SUMO keeps its lights on).
     pub when_stopped: bool,
 }
 
+/// An ego's route through the junction; the road builds its path from it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Route {
@@ -331,12 +394,17 @@ pub enum Route {
     WestLeft,
 }
 
+/// One `[[ego]]` entry: an agent's vehicle and its actions.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct EgoSpec {
+    /// The agent's name, unique among the egos (its key in multi-agent APIs).
     pub name: String,
+    /// Where it comes from and where it turns.
     pub route: Route,
+    /// Footprint length, m.
     pub length: f64,
+    /// Footprint width, m.
     pub width: f64,
     /// Distance from the stop line back to the junction box edge, m.
     pub stop_gap: f64,
@@ -346,6 +414,7 @@ pub struct EgoSpec {
     pub go_accels: Vec<f64>,
 }
 
+/// The scenario's `[metrics]` section.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct MetricsSpec {
@@ -429,10 +498,12 @@ impl Scenario {
         Self::from_table(table)
     }
 
+    /// The scenario as TOML, with every field written out (`junction scenarios --show`).
     pub fn to_toml(&self) -> String {
         toml::to_string(self).unwrap_or_default()
     }
 
+    /// Checks every range and cross-field constraint (docs/scenarios.md); what `from_toml` runs.
     pub fn validate(&self) -> Result<(), ScenarioError> {
         check::validate(self)
     }
