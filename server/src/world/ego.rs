@@ -7,15 +7,22 @@ pub enum EgoMotion {
     /// Stopped at the stop line.
     Waiting,
     /// Committed: accelerating at `accel` until `target_speed`, then holding it.
-    Driving { accel: f64 },
+    Driving {
+        /// The go profile's acceleration, m/s².
+        accel: f64,
+    },
 }
 
+/// An ego vehicle's state along its path.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Ego {
     /// Front-bumper arc length along its path.
     pub s: f64,
+    /// Speed along its path, m/s.
     pub speed: f64,
+    /// Waiting at the stop line or driving a go profile.
     pub motion: EgoMotion,
+    /// The speed it holds once reached, m/s.
     pub target_speed: f64,
 }
 
@@ -24,6 +31,7 @@ impl Ego {
         Self { s: stop_s, speed: 0.0, motion: EgoMotion::Waiting, target_speed }
     }
 
+    /// Starts a go at `accel` (m/s²); an ego already driving keeps its profile.
     pub fn commit(&mut self, accel: f64) {
         if self.motion == EgoMotion::Waiting {
             self.motion = EgoMotion::Driving { accel };

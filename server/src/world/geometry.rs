@@ -8,11 +8,14 @@ use std::f64::consts::PI;
 /// A point or direction in the junction frame: x east, y north, metres.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Vec2 {
+    /// East, m.
     pub x: f64,
+    /// North, m.
     pub y: f64,
 }
 
 impl Vec2 {
+    /// The vector (x, y).
     pub const fn new(x: f64, y: f64) -> Self {
         Self { x, y }
     }
@@ -20,12 +23,15 @@ impl Vec2 {
         let (s, c) = heading.sin_cos();
         Self::new(c, s)
     }
+    /// Dot product.
     pub fn dot(self, o: Self) -> f64 {
         self.x * o.x + self.y * o.y
     }
+    /// z component of the cross product: positive when `o` is counter-clockwise of `self`.
     pub fn cross(self, o: Self) -> f64 {
         self.x * o.y - self.y * o.x
     }
+    /// Euclidean length.
     pub fn norm(self) -> f64 {
         self.dot(self).sqrt()
     }
@@ -33,6 +39,7 @@ impl Vec2 {
     pub fn left(self) -> Self {
         Self::new(-self.y, self.x)
     }
+    /// The vector times `k`.
     pub fn scale(self, k: f64) -> Self {
         Self::new(self.x * k, self.y * k)
     }
@@ -55,7 +62,9 @@ impl std::ops::Sub for Vec2 {
 /// Position and heading (radians, counter-clockwise from +x) of a point on a curve.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Pose {
+    /// The point, m.
     pub pos: Vec2,
+    /// Direction of travel there, radians.
     pub heading: f64,
 }
 
@@ -171,6 +180,7 @@ impl CurveBuilder {
 }
 
 impl Curve {
+    /// Total arc length, m.
     pub fn length(&self) -> f64 {
         self.length
     }

@@ -8,7 +8,9 @@ use crate::scenario::IdmParams;
 /// What a follower sees ahead: the net bumper-to-bumper gap and the leader's speed.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Leader {
+    /// Net gap from the follower's front to the leader's rear, m.
     pub gap: f64,
+    /// The leader's speed, m/s.
     pub speed: f64,
 }
 
@@ -25,6 +27,7 @@ pub struct Idm {
 const NUMERICAL_EPS: f64 = 0.001;
 
 impl Idm {
+    /// The model for `params` at simulation step `dt` (s).
     pub fn new(params: IdmParams, dt: f64) -> Self {
         let iterations = ((dt / params.stepping).round() as u32).max(1);
         Self { params, dt, iterations, two_sqrt_ab: 2.0 * (params.accel * params.decel).sqrt() }

@@ -32,6 +32,7 @@ pub struct WorldParams {
     pub(crate) dt: f64,
     pub(crate) idm: Idm,
     pub(crate) insertion: Insertion,
+    /// Probability that a lane emits a vehicle in one step: `density · dt`.
     pub emit_per_step: f64,
 }
 
@@ -77,14 +78,20 @@ impl EgoTruth {
 /// The scene. `road` and `scenario` are shared between all worlds made from one scenario.
 #[derive(Debug, Clone)]
 pub struct World {
+    /// The scenario the world runs.
     pub scenario: Arc<Scenario>,
+    /// The road built from it.
     pub road: Arc<Road>,
+    /// Constants derived from the scenario.
     pub params: WorldParams,
     pub(crate) seed: u64,
     /// Steps simulated since reset.
     pub step: u64,
+    /// Traffic on each main-road lane, by lane id.
     pub lanes: Vec<LaneTraffic>,
+    /// The egos, by ego id.
     pub egos: Vec<Ego>,
+    /// What is true about each ego after the last step, by ego id.
     pub truth: Vec<EgoTruth>,
     /// Traffic vehicles braking in the last step.
     pub braking: u32,

@@ -11,17 +11,35 @@ use rand_chacha::ChaCha8Rng;
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Stream {
     /// Whether a lane emits a vehicle this step.
-    Emission { lane: u16 },
+    Emission {
+        /// The lane (its id).
+        lane: u16,
+    },
     /// The speed factor of each vehicle inserted on a lane.
-    SpeedFactor { lane: u16 },
+    SpeedFactor {
+        /// The lane (its id).
+        lane: u16,
+    },
     /// Detection noise of the sensor model (one per lane).
-    Sensor { lane: u16 },
+    Sensor {
+        /// The lane (its id).
+        lane: u16,
+    },
     /// Built-in policies (`random`) and anything else outside the world.
-    Policy { agent: u16 },
+    Policy {
+        /// The agent (index).
+        agent: u16,
+    },
     /// Emission history of a placed start (`env.start = "placed"`), per lane.
-    StartEmission { lane: u16 },
+    StartEmission {
+        /// The lane (its id).
+        lane: u16,
+    },
     /// Speed factors of the vehicles of a placed start, per lane.
-    StartSpeedFactor { lane: u16 },
+    StartSpeedFactor {
+        /// The lane (its id).
+        lane: u16,
+    },
 }
 
 impl Stream {
@@ -37,6 +55,8 @@ impl Stream {
         (kind << 32) | index
     }
 
+    /// This stream's generator for episode seed `seed`: ChaCha8 seeded with it, on the
+    /// stream's own id, so no two streams share draws.
     pub fn rng(self, seed: u64) -> ChaCha8Rng {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         rng.set_stream(self.id());

@@ -17,12 +17,19 @@ pub struct EgoId(pub u16);
 /// A straight main-road lane carrying traffic; positions on it are arc lengths from its start.
 #[derive(Debug, Clone)]
 pub struct Lane {
+    /// Its index in `Road::lanes`.
     pub id: LaneId,
+    /// A name for messages and figures ("eastbound", "westbound").
     pub name: &'static str,
+    /// The lane's centre line.
     pub curve: Curve,
+    /// Where the lane starts (its traffic enters here), m.
     pub start: Vec2,
+    /// Unit direction of travel.
     pub dir: Vec2,
+    /// Length, m.
     pub length: f64,
+    /// Speed limit, m/s.
     pub speed_limit: f64,
     /// Arc length of the point nearest the junction centre.
     pub centre_s: f64,
@@ -87,12 +94,15 @@ impl Lane {
 /// The stretch of an ego path on which the ego's footprint covers a lane.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LaneConflict {
+    /// The lane covered.
     pub lane: LaneId,
-    /// Front-bumper arc lengths on the ego path where the overlap begins and ends.
+    /// Front-bumper arc length on the ego path where the overlap begins, m.
     pub ego_enter: f64,
+    /// Front-bumper arc length on the ego path where it ends, m.
     pub ego_exit: f64,
-    /// The span of the lane the ego covers while in the conflict.
+    /// Lower end of the span of the lane (arc length along it) the ego covers in the conflict, m.
     pub lane_lo: f64,
+    /// Upper end of that span, m.
     pub lane_hi: f64,
     /// The ego joins this lane (stays on it after the conflict) rather than crossing it.
     pub joins: bool,
@@ -101,25 +111,35 @@ pub struct LaneConflict {
 /// The stretch of two ego paths on which their footprints can overlap.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PathConflict {
+    /// The first ego of the pair.
     pub a: EgoId,
+    /// The second ego (always a later id than `a`).
     pub b: EgoId,
+    /// Front-bumper arc length on `a`'s path where the overlap can begin, m.
     pub a_enter: f64,
+    /// Where it ends on `a`'s path, m.
     pub a_exit: f64,
+    /// Where the overlap can begin on `b`'s path, m.
     pub b_enter: f64,
+    /// Where it ends on `b`'s path, m.
     pub b_exit: f64,
 }
 
 /// An ego's route through the junction.
 #[derive(Debug, Clone)]
 pub struct EgoPath {
+    /// The route the path follows.
     pub route: Route,
+    /// The path's centre line, from the start of the approach to the end of the exit.
     pub curve: Curve,
+    /// Length of the ego's footprint, m.
     pub length: f64,
     pub(crate) width: f64,
     /// Front-bumper arc length at the stop line, where the ego waits.
     pub stop_s: f64,
     /// Front-bumper arc length past which the ego has left every conflict zone.
     pub clear_s: f64,
+    /// The lanes the path covers, and where.
     pub conflicts: Vec<LaneConflict>,
 }
 
@@ -137,10 +157,14 @@ impl EgoPath {
     }
 }
 
+/// The road of a scenario: its main-road lanes and the egos' paths, built once and shared.
 #[derive(Debug, Clone)]
 pub struct Road {
+    /// The main-road lanes, by lane id.
     pub lanes: Vec<Lane>,
+    /// The ego paths, by ego id.
     pub paths: Vec<EgoPath>,
+    /// The stretches where two ego paths overlap (for pairs that do).
     pub path_conflicts: Vec<PathConflict>,
     /// Half the side of the square junction box, m.
     pub box_half: f64,
@@ -152,6 +176,7 @@ pub struct Road {
 const CONFLICT_STEP: f64 = 0.02;
 
 impl Road {
+    /// Builds the lanes and ego paths of `sc`'s road and finds where they conflict.
     pub fn build(sc: &Scenario) -> Self {
         let r = &sc.road;
         let w = r.lane_width;

@@ -14,8 +14,11 @@ pub struct VehicleId(pub u32);
 /// One traffic vehicle; `pos` is its front bumper's arc length along its lane (SUMO's convention).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Vehicle {
+    /// Its id.
     pub id: VehicleId,
+    /// Front-bumper arc length along its lane, m.
     pub pos: f64,
+    /// Speed, m/s.
     pub speed: f64,
     /// Desired speed: lane limit × the vehicle's speed factor.
     pub v0: f64,
@@ -37,6 +40,7 @@ pub(crate) struct Obstacle {
 /// The vehicles of one lane, front-most first (they cannot pass each other).
 #[derive(Debug, Clone)]
 pub struct LaneTraffic {
+    /// Front-most first.
     pub vehicles: Vec<Vehicle>,
     /// Emitted vehicles waiting for room at the lane start.
     pub pending: u32,
