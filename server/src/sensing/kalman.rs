@@ -46,7 +46,9 @@ impl CvModel {
 /// One filter: mean and covariance of (x, y, vx, vy).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Kalman {
+    /// State mean (x, y, vx, vy): m and m/s.
     pub x: Vector4<f64>,
+    /// State covariance.
     pub p: Matrix4<f64>,
 }
 
@@ -61,6 +63,7 @@ impl Kalman {
         }
     }
 
+    /// Advances the estimate one step under the constant-velocity model.
     pub fn predict(&mut self, m: &CvModel) {
         self.x = m.f * self.x;
         self.p = m.f * self.p * m.f.transpose() + m.q;

@@ -16,22 +16,28 @@ use nalgebra::Vector2;
 /// What the ego believes about one traffic vehicle.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Track {
+    /// The lane the vehicle was detected on.
     pub lane: LaneId,
+    /// The true vehicle behind the track (detections are associated by id).
     pub vehicle: VehicleId,
+    /// The filter's estimate of the vehicle's position and velocity.
     pub filter: Kalman,
     /// Steps since the track was created (0 on its first detection).
     pub age: u32,
 }
 
 impl Track {
+    /// Estimated position of the vehicle's centre, m.
     pub fn position(&self) -> Vec2 {
         let p = self.filter.position();
         Vec2::new(p.x, p.y)
     }
+    /// Estimated velocity, m/s.
     pub fn velocity(&self) -> Vec2 {
         let v = self.filter.velocity();
         Vec2::new(v.x, v.y)
     }
+    /// Heading of the estimated velocity, radians (0 = east, counter-clockwise).
     pub fn heading(&self) -> f64 {
         self.filter.heading()
     }
@@ -48,6 +54,7 @@ pub struct Sensor {
     range: f64,
     noise: f64,
     initial_speed_std: f64,
+    /// The current tracks, in (lane, vehicle) order.
     pub tracks: Vec<Track>,
     /// Whose sensor this is: each ego's detections have their own noise.
     ego: u16,
@@ -87,6 +94,7 @@ impl Sensor {
         }
     }
 
+    /// Drops every track (a new episode's sensor starts blind).
     pub fn reset(&mut self) {
         self.tracks.clear();
     }

@@ -21,28 +21,43 @@ pub fn union_delta(agents: u32, kappa_n: f64) -> f64 {
     (agents as f64 / (2.0 * kappa_n * kappa_n)).min(1.0)
 }
 
+/// The guarantee's numbers for one margin: the split of the spread, κ_n and δ (module docs).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Certificate {
     pub(crate) sigma_m: f64,
     pub(crate) sigma_c: f64,
     pub(crate) sigma_n: f64,
+    /// α_c = σ_c/σ_M: the share of the spread that is the agents' control.
     pub alpha_c: f64,
+    /// α_n = σ_n/σ_M = √(1 − α_c²): the share that is noise.
     pub alpha_n: f64,
     pub(crate) k: f64,
     pub(crate) kappa_c: f64,
+    /// κ_n = (k + κ_c·α_c)/α_n: the margin in noise standard deviations.
     pub kappa_n: f64,
+    /// m, the agents the union bound runs over.
     pub agents: u32,
     /// Bound on one agent leaving its margin: 1/(2κ_n²).
     pub per_agent: f64,
+    /// δ = m/(2κ_n²), capped at 1: the bound on any agent leaving its margin.
     pub delta: f64,
 }
 
+/// Why a certificate could not be computed from the inputs given.
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum CertificateError {
+    /// A σ is zero, negative or not finite.
     #[error("sigma-m, sigma-c and sigma-n must be positive and finite")]
     NotPositive,
+    /// σ_c² + σ_n² differs from σ_M² by more than 1%.
     #[error("sigma-c² + sigma-n² = {sum} must equal sigma-m² = {m2} (within 1%)")]
-    Inconsistent { sum: f64, m2: f64 },
+    Inconsistent {
+        /// σ_c² + σ_n².
+        sum: f64,
+        /// σ_M².
+        m2: f64,
+    },
+    /// k or κ_c is negative or not finite.
     #[error("k and kappa-c must be non-negative and finite")]
     Negative,
 }

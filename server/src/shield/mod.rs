@@ -71,6 +71,7 @@ impl GoPlan {
 /// Per-scenario shield data shared by every env of that scenario.
 #[derive(Debug, Clone)]
 pub struct ShieldPlan {
+    /// The scenario's shield section the plan was built from.
     pub spec: ShieldSpec,
     /// `plans[ego][profile]`.
     pub plans: Vec<Vec<GoPlan>>,
@@ -84,6 +85,7 @@ pub struct ShieldPlan {
 pub struct Decision {
     /// `mask[a]`: action `a` is offered (0 = wait, then the go profiles).
     pub mask: [bool; MAX_ACTIONS],
+    /// Actions of the ego: wait plus its go profiles; `mask` beyond this is false.
     pub n_actions: usize,
     /// Union-bound δ of each go profile from the margins it was checked with (NaN if unchecked).
     pub delta: [f64; MAX_GO],
@@ -92,9 +94,11 @@ pub struct Decision {
 }
 
 impl Decision {
+    /// The shield offers at least one go.
     pub fn any_go(&self) -> bool {
         self.mask[1..self.n_actions].iter().any(|&m| m)
     }
+    /// Action `action` is in range and offered.
     pub fn offered(&self, action: usize) -> bool {
         action < self.n_actions && self.mask[action]
     }
@@ -116,6 +120,7 @@ fn drive(path: &EgoPath, target: f64, accel: f64, dt: f64, horizon: u32) -> (Vec
 }
 
 impl ShieldPlan {
+    /// Precomputes every ego's go profiles on `road` under the scenario's shield.
     pub fn new(sc: &Scenario, road: &Road) -> Self {
         let spec = sc.shield;
         let dt = sc.time.dt;
