@@ -25,5 +25,8 @@ pub enum Moment<'a> {
     /// A world step inside a decision step (a fast-forwarded go spans many).
     World,
     /// A decision step has ended, after these actions (one per agent).
-    Decision { actions: &'a [i64] },
+    Decision {
+        /// One per agent, as chosen (the env replaces an unoffered one itself).
+        actions: &'a [i64],
+    },
 }

@@ -24,16 +24,41 @@ use serde::Serialize;
 pub use spec::EnvSpec;
 use std::sync::Arc;
 
+/// Why the env refused a call; the message says what to send instead.
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum EnvError {
+    /// The action list must have one entry per agent.
     #[error("expected {expected} actions (one per agent), got {got}")]
-    ActionCount { expected: usize, got: usize },
+    ActionCount {
+        /// Agents in the env.
+        expected: usize,
+        /// Actions sent.
+        got: usize,
+    },
+    /// An action index is outside the agent's action space.
     #[error("agent {agent}: action {action} is outside Discrete({n})")]
-    ActionRange { agent: usize, action: i64, n: usize },
+    ActionRange {
+        /// The agent (index).
+        agent: usize,
+        /// The action sent.
+        action: i64,
+        /// Size of the agent's action space.
+        n: usize,
+    },
+    /// The action is masked off and `env.invalid_action = "error"`.
     #[error("agent {agent}: action {action} is not offered by the shield (mask {mask:?})")]
-    NotOffered { agent: usize, action: usize, mask: Vec<u8> },
+    NotOffered {
+        /// The agent (index).
+        agent: usize,
+        /// The action sent.
+        action: usize,
+        /// The mask the shield gave (1 = offered).
+        mask: Vec<u8>,
+    },
+    /// `step` after every agent's trial ended, before a `reset`.
     #[error("the episode is over: call reset")]
     EpisodeOver,
+    /// The scenario (or a reset's options) did not validate.
     #[error("{0}")]
     Scenario(String),
 }
@@ -47,13 +72,16 @@ impl From<ScenarioError> for EnvError {
 /// What a finished trial reports (names as in docs/environment.md "Metrics").
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct EpisodeMetrics {
+    /// How the trial ended.
     pub outcome: Outcome,
+    /// Smallest gap between the ego and traffic during the trial, m (capped at `metrics.distance_cap`).
     pub min_distance: f64,
     /// Traffic vehicle-steps braking, all of the road's traffic (the paper's measure).
     pub braking_steps: u64,
     /// Of those, the vehicle-steps braking with this ego as their IDM leader (following it or
     /// yielding to it on their lane): the braking the ego causes directly.
     pub ego_braking_steps: u64,
+    /// Decision steps the trial lasted.
     pub decision_steps: u32,
     /// Decision steps before the go; None if it never went.
     pub time_to_go: Option<u32>,
@@ -110,10 +138,13 @@ fn trial_gap(world: &World, i: usize) -> f64 {
         .fold(world.scenario.metrics.distance_cap, f64::min)
 }
 
+/// One environment: the world, each ego's sensor, the shield, and the outputs of the last reset or step.
 pub struct Env {
+    /// The truth: road, traffic and egos.
     pub world: World,
     /// One sensor per ego (each with its own detection noise).
     pub sensors: Vec<Sensor>,
+    /// The shield the agents act under (with a policy's `extra_margin`, if any).
     pub shield: Arc<ShieldPlan>,
     /// The scenario's own shield, without a policy's `extra_margin`: it starts the decision
     /// clock, so every policy is timed from the same moment whatever margin it adds (the same
@@ -136,6 +167,7 @@ pub struct Env {
 }
 
 impl Env {
+    /// Builds an env of `scenario`; it needs a `reset` before its first step.
     pub fn new(scenario: Scenario) -> Result<Self, EnvError> {
         let n_go = scenario.ego[0].go_accels.len();
         if scenario.ego.iter().any(|e| e.go_accels.len() != n_go) {
@@ -218,6 +250,7 @@ impl Env {
         self.nearest = vec![0.0; self.grid.lanes * self.grid.bins];
     }
 
+    /// The spaces this env declares (what `make` sends).
     pub fn spec(&self) -> &Arc<EnvSpec> {
         &self.spec
     }
@@ -225,9 +258,11 @@ impl Env {
     pub(crate) fn base_scenario(&self) -> &Arc<Scenario> {
         &self.base
     }
+    /// The scenario the current episode runs (the made one, with the reset's options applied).
     pub fn scenario(&self) -> &Arc<Scenario> {
         &self.world.scenario
     }
+    /// Agents (egos) in every episode.
     pub fn n_agents(&self) -> usize {
         self.spec.agents.len()
     }
@@ -239,15 +274,19 @@ impl Env {
     pub fn masks(&self) -> &[u8] {
         &self.mask
     }
+    /// Rewards of the last reset or step, one per agent.
     pub fn rewards(&self) -> &[f64] {
         &self.rewards
     }
+    /// Agents whose trial ended in the last step (success or collision), one per agent.
     pub fn terminated(&self) -> &[bool] {
         &self.terminated
     }
+    /// Agents whose trial ran out of decision steps in the last step, one per agent.
     pub fn truncated(&self) -> &[bool] {
         &self.truncated
     }
+    /// Per-agent infos of the last reset or step (the episode's metrics once its trial ends).
     pub fn infos(&self) -> &[AgentInfo] {
         &self.infos
     }
@@ -255,6 +294,7 @@ impl Env {
     pub fn active(&self, agent: usize) -> bool {
         self.agents.get(agent).is_some_and(|a| a.active)
     }
+    /// Every agent's trial has ended since the last reset: the next call must be `reset`.
     pub fn done(&self) -> bool {
         !self.needs_reset && self.agents.iter().all(|a| !a.active)
     }
@@ -280,6 +320,7 @@ impl Env {
         }
     }
 
+    /// The shield's verdict for `ego` now, from its own sensor's tracks.
     pub fn decide(&self, ego: EgoId) -> Decision {
         self.shield.decide(&self.world, ego, &self.sensors[ego.0 as usize].tracks)
     }

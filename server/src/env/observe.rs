@@ -10,6 +10,7 @@ use super::spec::{EGO_FEATURES, GRID_CHANNELS};
 use crate::sensing::Track;
 use std::f64::consts::{FRAC_PI_2, PI, TAU};
 
+/// A heading (radians, 0 = east, counter-clockwise) mapped to [-1, 1), north = 0.
 pub fn normalised_heading(h: f64) -> f32 {
     (((h + FRAC_PI_2).rem_euclid(TAU)) / PI - 1.0) as f32
 }
@@ -17,19 +18,28 @@ pub fn normalised_heading(h: f64) -> f32 {
 /// What the ego vector is made of.
 #[derive(Debug, Clone, Copy)]
 pub struct EgoFeatures {
+    /// Ego speed, m/s.
     pub speed: f64,
+    /// The speed the ego holds once through the turn, m/s (normalises `speed`).
     pub target_speed: f64,
+    /// How far the ego is from its stop line (0) to clear of the junction (1).
     pub progress: f64,
+    /// Share of the trial's decision steps still left, 1 at the start.
     pub steps_left: f64,
+    /// The ego has gone: it no longer waits at the stop line.
     pub committed: bool,
 }
 
 /// The grid's geometry.
 #[derive(Debug, Clone, Copy)]
 pub struct Grid {
+    /// Main-road lanes, one grid row each.
     pub lanes: usize,
+    /// Bins per row.
     pub bins: usize,
+    /// Reach either way along the main road, m.
     pub range: f64,
+    /// Speed limit, m/s (normalises the speed channel).
     pub speed_limit: f64,
 }
 

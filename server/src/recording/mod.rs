@@ -22,7 +22,9 @@ pub const VERSION: u32 = 1;
 /// One recorded episode. Exactly one of `scenario` and `toml` is set.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Recording {
+    /// Always [`FORMAT`]: what tells a recording from other JSON.
     pub format: String,
+    /// The recording format's [`VERSION`] it was written in.
     pub version: u32,
     /// Who wrote it ("junction 0.1.0", "junction-gym 0.1.0"); informational.
     #[serde(default)]
@@ -41,9 +43,11 @@ pub struct Recording {
     pub options: Option<Overrides>,
     /// The episode seed (what the reset info reports).
     pub seed: u64,
+    /// The agents' names, in agent order.
     pub agents: Vec<String>,
     /// Hash of the reset's outputs.
     pub reset_hash: StateHash,
+    /// Every decision step of the episode, in order.
     pub steps: Vec<RecordedStep>,
     /// How each agent's trial ended, if it did; informational (the hashes are the check).
     #[serde(default)]
@@ -54,26 +58,53 @@ pub struct Recording {
 /// hash of what came back.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RecordedStep {
+    /// One action per agent.
     pub actions: Vec<i64>,
+    /// Hash of the outputs this step returned.
     pub hash: StateHash,
 }
 
+/// Why a recording could not be read, written or replayed.
 #[derive(Debug, thiserror::Error)]
 pub enum RecordingError {
+    /// Reading or writing the file failed.
     #[error("{path}: {source}")]
-    Io { path: String, source: std::io::Error },
+    Io {
+        /// The file.
+        path: String,
+        /// Why reading or writing it failed.
+        source: std::io::Error,
+    },
+    /// The file is not JSON of a recording.
     #[error("not a junction recording: {0}")]
     Json(#[from] serde_json::Error),
+    /// Wrong `format` or `version`, or neither or both of `scenario` and `toml`.
     #[error("{0}")]
     Format(String),
+    /// The recorded scenario does not load or its overrides do not apply.
     #[error("the recording's scenario: {0}")]
     Scenario(String),
+    /// The env refused the reset or a recorded step.
     #[error(transparent)]
     Env(#[from] EnvError),
+    /// A replayed step's outputs differ from the recorded ones.
     #[error("{} differs: recorded {recorded}, replayed {replayed}", at(*.step))]
-    Mismatch { step: usize, recorded: StateHash, replayed: StateHash },
+    Mismatch {
+        /// The decision step (0 = the reset).
+        step: usize,
+        /// Hash in the recording.
+        recorded: StateHash,
+        /// Hash of the replay.
+        replayed: StateHash,
+    },
+    /// The episode ended before every recorded step was replayed.
     #[error("the episode ended after {done} steps but {recorded} were recorded")]
-    Ended { done: usize, recorded: usize },
+    Ended {
+        /// Decision steps replayed when the episode ended.
+        done: usize,
+        /// Decision steps in the recording.
+        recorded: usize,
+    },
 }
 
 fn at(step: usize) -> String {
@@ -105,6 +136,7 @@ impl Recording {
         })
     }
 
+    /// Parses a recording and checks its `format` and `version`.
     pub fn from_json(text: &str) -> Result<Self, RecordingError> {
         let rec: Recording = serde_json::from_str(text)?;
         if rec.format != FORMAT {
@@ -119,16 +151,19 @@ impl Recording {
         Ok(rec)
     }
 
+    /// The recording as pretty-printed JSON.
     pub fn to_json(&self) -> String {
         serde_json::to_string_pretty(self).expect("a recording always serialises")
     }
 
+    /// Reads and parses a recording file.
     pub fn load(path: &Path) -> Result<Self, RecordingError> {
         let text = std::fs::read_to_string(path)
             .map_err(|source| RecordingError::Io { path: path.display().to_string(), source })?;
         Self::from_json(&text)
     }
 
+    /// Writes the recording as JSON (with a final newline).
     pub fn save(&self, path: &Path) -> Result<(), RecordingError> {
         std::fs::write(path, self.to_json() + "\n")
             .map_err(|source| RecordingError::Io { path: path.display().to_string(), source })
@@ -161,10 +196,12 @@ pub struct Recorder {
 }
 
 impl Recorder {
+    /// A recorder for an episode of `scenario` with episode seed `seed`.
     pub fn new(scenario: &Scenario, seed: u64) -> Result<Self, RecordingError> {
         Ok(Self { rec: Recording::new(scenario, seed)? })
     }
 
+    /// Notes what the env shows at `moment`: the reset's hash, each decision step's actions and hash, the outcomes.
     pub fn observe(&mut self, env: &Env, moment: Moment<'_>) {
         match moment {
             Moment::Reset => {
@@ -180,6 +217,7 @@ impl Recorder {
         }
     }
 
+    /// The recording of the episode observed so far.
     pub fn finish(self) -> Recording {
         self.rec
     }
@@ -196,10 +234,13 @@ fn note_outcomes(env: &Env, outcomes: &mut [Option<Outcome>]) {
 /// What a replay found (it stops at the first difference, with an error).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Replayed {
+    /// Decision steps replayed, each matching its recorded hash.
     pub steps: usize,
     /// World steps since the reset, warm-up included.
     pub world_steps: u64,
+    /// Every agent's trial had ended after the last step.
     pub done: bool,
+    /// How each agent's trial ended in the replay, if it did.
     pub outcomes: Vec<Option<Outcome>>,
 }
 

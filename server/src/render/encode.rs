@@ -4,12 +4,16 @@ use super::palette::{gif_palette, quantise};
 use super::Frame;
 use std::io::Write;
 
+/// Why a frame could not be encoded.
 #[derive(Debug, thiserror::Error)]
 pub enum EncodeError {
+    /// The PNG encoder failed (its message).
     #[error("PNG: {0}")]
     Png(String),
+    /// The GIF encoder or its writer failed.
     #[error("GIF: {0}")]
     Gif(#[from] gif::EncodingError),
+    /// A frame too large for GIF, or of another size than the first.
     #[error("a GIF is at most 65535 pixels each way, and all its frames are one size")]
     GifSize,
 }
@@ -46,6 +50,7 @@ impl<W: Write> GifWriter<W> {
         Ok(Self { encoder, width, height, delay, indices: Vec::new() })
     }
 
+    /// Appends one frame, quantised to the fixed palette; it must be the size the writer was made for.
     pub fn push(&mut self, frame: &Frame) -> Result<(), EncodeError> {
         if frame.width != self.width as u32 || frame.height != self.height as u32 {
             return Err(EncodeError::GifSize);

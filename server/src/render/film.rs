@@ -35,6 +35,7 @@ impl<F: FnMut(&Frame)> Film<F> {
         }
     }
 
+    /// Renders what the env shows at `moment` and hands the finished frames to the sink (a `play_episode_with` or `replay` observer).
     pub fn observe(&mut self, env: &Env, moment: Moment<'_>) {
         match moment {
             Moment::Reset => {

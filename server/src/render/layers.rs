@@ -165,7 +165,9 @@ pub(crate) fn egos(c: &mut Canvas, s: &Scene) {
 
 /// Legend square side and pitch, pixels, and the legend's top-left corner.
 pub const LEGEND_SIDE: f32 = 10.0;
+/// Legend square pitch, pixels (side plus gap).
 pub const LEGEND_PITCH: f32 = 13.0;
+/// The legend's top-left corner, pixels from each edge.
 pub const LEGEND_ORIGIN: f32 = 6.0;
 
 /// The colour of action `a`'s legend square for an ego with decision `d`.

@@ -6,7 +6,7 @@
 //! inflated footprints the shield checked along that go's plan, green if the action is offered
 //! now and red if it is masked. Traffic's predicted regions are an optional layer. The legend
 //! (top left, one row per ego) shows the mask: wait, then each go. The world-to-pixel transform
-//! is fixed: see [`view`].
+//! is fixed: see [`View`].
 
 pub(crate) mod canvas;
 pub mod encode;
@@ -26,12 +26,17 @@ pub use view::View;
 
 /// Largest side of a frame, pixels (a 4096² frame is 48 MiB of RGB).
 pub(crate) const MAX_SIDE: u32 = 4096;
+/// Default frame width, pixels.
 pub const DEFAULT_WIDTH: u32 = 600;
+/// Default frame height, pixels.
 pub const DEFAULT_HEIGHT: u32 = 400;
 
+/// How frames are drawn: size, scale and optional layers.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RenderOptions {
+    /// Frame width, pixels.
     pub width: u32,
+    /// Frame height, pixels.
     pub height: u32,
     /// Pixels per metre; None: width / 200 m (the sensing range either way fills the width).
     pub scale: Option<f64>,
@@ -46,6 +51,7 @@ impl Default for RenderOptions {
 }
 
 impl RenderOptions {
+    /// The default options at another frame size.
     pub fn sized(width: u32, height: u32) -> Self {
         Self { width, height, ..Self::default() }
     }
@@ -62,6 +68,7 @@ impl RenderOptions {
         }
     }
 
+    /// The view (pixel mapping) these options give.
     pub fn view(&self) -> View {
         let mut v = View::new(self.width, self.height);
         if let Some(s) = self.scale {
@@ -71,10 +78,13 @@ impl RenderOptions {
     }
 }
 
+/// Why frames cannot be drawn with the options given.
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum RenderError {
+    /// Width or height outside 1..=4096 pixels.
     #[error("a frame is 1 to {MAX_SIDE} pixels each way, not {0}×{1}")]
     Size(u32, u32),
+    /// Scale not a positive finite number of pixels per metre.
     #[error("scale must be a positive number of pixels per metre, not {0}")]
     Scale(f64),
 }
@@ -82,8 +92,11 @@ pub enum RenderError {
 /// One frame: RGB8, row-major, `width · height · 3` bytes.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Frame {
+    /// Frame width, pixels.
     pub width: u32,
+    /// Frame height, pixels.
     pub height: u32,
+    /// The pixels, RGB8, row-major.
     pub rgb: Vec<u8>,
 }
 

@@ -19,13 +19,17 @@ impl Rgba {
     pub(crate) const fn alpha(self, a: u8) -> Self {
         Self { a, ..self }
     }
+    /// The colour without its alpha, as written into an RGB frame.
     pub const fn to_rgb(self) -> [u8; 3] {
         [self.r, self.g, self.b]
     }
 }
 
+/// Background outside the road.
 pub const GRASS: Rgba = Rgba::rgb(38, 58, 40);
+/// Lanes.
 pub const ASPHALT: Rgba = Rgba::rgb(64, 64, 70);
+/// The junction box where the lanes cross.
 pub const JUNCTION_BOX: Rgba = Rgba::rgb(80, 80, 88);
 pub(crate) const EDGE: Rgba = Rgba::rgb(225, 225, 225);
 pub(crate) const CENTRE_LINE: Rgba = Rgba::rgb(220, 190, 60);
@@ -36,6 +40,7 @@ pub const TRAFFIC: Rgba = Rgba::rgb(60, 130, 235);
 pub const BRAKE_LIGHT: Rgba = Rgba::rgb(255, 40, 40);
 /// Outline of what an ego's tracker believes (the estimated footprint).
 pub(crate) const TRACK: Rgba = Rgba::rgb(255, 225, 60);
+/// Ego footprints.
 pub const EGO: Rgba = Rgba::rgb(235, 70, 215);
 pub(crate) const EGO_PATH: Rgba = Rgba::rgb(120, 230, 240);
 /// A go action the shield offers: its predicted regions.

@@ -17,6 +17,7 @@ use crate::world::geometry::Vec2;
 /// Metres of main road across the default view: the paper's ±100 m sensing range.
 pub(crate) const DEFAULT_SPAN: f64 = 200.0;
 
+/// The mapping from world metres to frame pixels: centre, scale, north up.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct View {
     pub(crate) width: u32,
