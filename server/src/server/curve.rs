@@ -93,6 +93,7 @@ pub fn keygen(name: &Path) -> Result<(PathBuf, PathBuf)> {
 /// The server's CURVE settings: its secret key and the client keys it accepts.
 #[derive(Debug, Clone)]
 pub struct ServerKeys {
+    /// The server's public key, Z85 (40 characters): what clients need to connect.
     pub public: String,
     pub(crate) secret: Vec<u8>,
     pub(crate) authorized: Arc<HashSet<[u8; 32]>>,

@@ -18,6 +18,7 @@ struct EchoReply<'a> {
     payload: &'a [u8],
 }
 
+/// Serves `junction echo` on `endpoint` until SIGINT or SIGTERM.
 pub fn echo(endpoint: &str) -> Result<()> {
     let stop = super::signals::Stop::install(endpoint.strip_prefix("ipc://").map(str::to_string))?;
     let ctx = zmq::Context::new();

@@ -1,7 +1,7 @@
 //! Commands: decode a request, check it, act on the state, encode the reply. Nothing a client
 //! sends can panic this code or touch another client's handles. What the server knows of the
 //! connection a request came on (its authorisation, when it was last heard from) is its
-//! [`Session`]; this module only reads and sets its authorisation.
+//! `Session` (`session.rs`); this module only reads and sets its authorisation.
 
 use super::batch::{Batch, Refusal, Slot, Workers};
 use super::session::Session;
@@ -20,7 +20,9 @@ use std::time::Duration;
 /// Server settings that clients can see (`hello`).
 #[derive(Debug, Clone, Copy)]
 pub struct Config {
+    /// Caps on message size, envs, handles, request cost and frame size, as `hello` reports them.
     pub limits: Limits,
+    /// Worker threads that step a handle's envs.
     pub threads: usize,
 }
 
@@ -29,6 +31,7 @@ struct Handle {
     batch: Batch,
 }
 
+/// Everything the server holds between requests: the config, the handles and their envs; it answers each decoded request.
 pub struct State {
     config: Config,
     /// When set, a peer must give this token in `hello` before any other command.
@@ -215,6 +218,7 @@ fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
 }
 
 impl State {
+    /// Server state with no handles yet and a worker pool of `config.threads`.
     pub fn new(config: Config) -> Result<Self, rayon::ThreadPoolBuildError> {
         let pool = std::sync::Arc::new(Workers::new(config.threads)?);
         Ok(Self {
@@ -394,6 +398,7 @@ impl State {
         gone.len()
     }
 
+    /// Handles alive, idle or with a job running.
     pub fn handle_count(&self) -> usize {
         self.handles.len() + self.busy.len()
     }

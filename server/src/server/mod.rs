@@ -28,8 +28,11 @@ use std::collections::{HashMap, VecDeque};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
+/// What `junction serve` serves and how (its command-line options).
 pub struct ServeOptions {
+    /// The ZeroMQ endpoint to bind (`tcp://127.0.0.1:5555`, `ipc://...`).
     pub endpoint: String,
+    /// Limits and threads, as `hello` reports them.
     pub config: Config,
     /// A shared secret every client must give in `hello` (docs/security.md).
     pub token: Option<String>,
@@ -211,6 +214,7 @@ struct Serving<'a> {
     send_timeout: Duration,
 }
 
+/// Binds `opts.endpoint` and answers requests until SIGINT or SIGTERM.
 pub fn serve(opts: ServeOptions) -> Result<()> {
     // Before any thread starts (libzmq's, the worker pool's), so that the signal thread alone
     // takes SIGINT and SIGTERM.

@@ -68,10 +68,12 @@ struct Watch {
 /// Counts over go decisions; merged across workers.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
 pub struct Tally {
+    /// Episodes played.
     pub episodes: u64,
     /// Agent trials (episodes × agents).
     pub(crate) trials: u64,
     pub(crate) successes: u64,
+    /// Agent trials that ended in a collision.
     pub collisions: u64,
     pub(crate) timeouts: u64,
     /// Episode seeds of the first collisions (`junction simulate --seed S --episodes 1`
@@ -101,6 +103,7 @@ pub struct Tally {
     pub(crate) decisions_with_unseen_intrusion: u64,
     /// Go decisions, and those with an unseen intrusion, per go profile (action − 1).
     pub(crate) gos_by_profile: Vec<u64>,
+    /// Of those, the go decisions with an unseen intrusion.
     pub unseen_by_profile: Vec<u64>,
     /// Vehicle-steps compared with the envelope, and those that could not be (the vehicle
     /// had left the road, or the trial ended first).
@@ -109,6 +112,7 @@ pub struct Tally {
     /// Sums and maxima of the stated δ (union bound over m agents) and of the per-vehicle
     /// bound 1/(2κ_n²), over go decisions.
     pub(crate) sum_delta: f64,
+    /// Largest stated δ at a go decision.
     pub max_delta: f64,
     pub(crate) sum_vehicle_bound: f64,
     pub(crate) max_vehicle_bound: f64,
@@ -181,6 +185,7 @@ impl Tally {
 /// The audit of one scenario: the tally and the rates derived from it.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct AuditReport {
+    /// The counts the rates come from.
     #[serde(flatten)]
     pub tally: Tally,
     /// Envelope exits per vehicle-decision, to set beside `mean_vehicle_bound` (and δ).
@@ -189,10 +194,14 @@ pub struct AuditReport {
     pub exit_rate_per_decision: f64,
     /// The same counting only exits towards the ego (see `Tally::vehicle_exits_toward`).
     pub(crate) toward_rate_per_vehicle: f64,
+    /// Go decisions with an exit towards the ego, per go decision.
     pub toward_rate_per_decision: f64,
+    /// Mean stated δ over go decisions: the bound to set beside `exit_rate_per_decision`.
     pub mean_delta: f64,
+    /// Mean per-vehicle bound 1/(2κ_n²) over go decisions.
     pub mean_vehicle_bound: f64,
     pub(crate) mean_vehicles_per_decision: f64,
+    /// Wall-clock time of the audit, s.
     pub seconds: f64,
 }
 

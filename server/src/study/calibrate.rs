@@ -7,6 +7,7 @@ use crate::scenario::Scenario;
 use nalgebra::{Matrix3, Vector3};
 use serde::Serialize;
 
+/// What `junction calibrate` fits and prints: the prediction error per horizon and the margin quadratic fitted to it.
 #[derive(Debug, Clone, Serialize)]
 pub struct Calibration {
     pub(crate) episodes: u32,

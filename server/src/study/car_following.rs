@@ -6,10 +6,18 @@ use crate::scenario::IdmParams;
 use crate::world::idm::{Idm, Leader};
 use crate::world::traffic::brakes;
 
+/// Why a recorded trajectory could not be read.
 #[derive(Debug, thiserror::Error)]
 pub enum TrajectoryError {
+    /// The file could not be read.
     #[error("cannot read {path}: {source}")]
-    Io { path: String, source: std::io::Error },
+    Io {
+        /// The file.
+        path: String,
+        /// Why it could not be read.
+        source: std::io::Error,
+    },
+    /// A line is malformed; the message names it.
     #[error("{0}")]
     Format(String),
 }
@@ -17,11 +25,17 @@ pub enum TrajectoryError {
 /// One recorded step (columns of `tests/data/sumo/*.csv`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Row {
+    /// Time, s.
     pub t: f64,
+    /// Leader's front position, m.
     pub leader_pos: f64,
+    /// Leader's speed, m/s.
     pub leader_speed: f64,
+    /// Follower's front position, m.
     pub follower_pos: f64,
+    /// Follower's speed, m/s.
     pub follower_speed: f64,
+    /// The follower's brake light, where the recording has the column.
     pub brakelight: Option<bool>,
 }
 
@@ -77,20 +91,29 @@ pub fn read_trajectory(text: &str) -> Result<Vec<Row>, TrajectoryError> {
     Ok(rows)
 }
 
+/// The follower's car-following model, as in a scenario.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ReplayParams {
+    /// Car-following parameters of the follower.
     pub idm: IdmParams,
     /// The follower's desired speed (lane limit × speed factor), m/s.
     pub v0: f64,
+    /// The leader's length, m (the gap is measured to its rear).
     pub leader_length: f64,
+    /// When the follower counts as braking (compared with the recording's brake light).
     pub brake_light: BrakeLightSpec,
 }
 
+/// How closely the replay followed the recording.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct ReplayReport {
+    /// Steps replayed.
     pub steps: usize,
+    /// The recording's step, s.
     pub dt: f64,
+    /// Largest follower position error against the recording, m.
     pub max_position_error: f64,
+    /// Largest follower speed error against the recording, m/s.
     pub max_speed_error: f64,
     /// Steps whose brake light differs from the recording (if it has the column).
     pub brakelight_mismatches: Option<usize>,

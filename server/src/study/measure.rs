@@ -172,19 +172,27 @@ pub(crate) fn spread(full: &ErrorMoments, control: &ErrorMoments, k: usize, dt: 
 /// The measured certificate of one go profile at its binding step.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct ProfileBound {
+    /// The profile's acceleration, m/s².
     pub accel: f64,
     /// Steps to complete the profile (None: it cannot within the horizon, never offered).
     pub steps: Option<u32>,
     /// The binding step's horizon, s, and the shield's margin there, m.
     pub t: f64,
+    /// The binding step's margin, m.
     pub margin: f64,
+    /// σ_M, the measured spread of the prediction error there, m.
     pub sigma_m: f64,
+    /// σ_c, its control part (the RMS with the noise switched off), m.
     pub sigma_c: f64,
+    /// σ_n = √(σ_M² − σ_c²), its noise part, m.
     pub sigma_n: f64,
+    /// α_c = σ_c/σ_M.
     pub alpha_c: f64,
+    /// κ_c measured there: the control's mean displacement behind the prediction, in σ_c.
     pub kappa_c: f64,
     /// margin / σ_M.
     pub k: f64,
+    /// κ_n = (k + κ_c·α_c)/α_n.
     pub kappa_n: f64,
     /// The paper's halved Chebyshev, 1/(2κ_n²), per agent.
     pub chebyshev_half: f64,
@@ -192,6 +200,7 @@ pub struct ProfileBound {
     pub cantelli: f64,
     /// Union bounds over the measured mean number of tracked vehicles.
     pub delta: f64,
+    /// Cantelli's bound over the same agents.
     pub delta_cantelli: f64,
     /// The sensing range a phantom at the unseen speed needs not to rule this profile out, m.
     pub unseen_range_needed: f64,
@@ -200,21 +209,31 @@ pub struct ProfileBound {
 /// What `certificate --measure` prints.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Measured {
+    /// The scenario measured.
     pub scenario: String,
+    /// Episodes played.
     pub episodes: u32,
+    /// Steps recorded per episode after warm-up.
     pub steps_per_episode: u32,
+    /// Prediction-error samples measured.
     pub samples: u64,
     /// Mean tracked vehicles per step: the union bound's m.
     pub agents: f64,
     /// The worst profile's values (largest δ among the profiles that can complete).
     pub alpha_c: f64,
+    /// κ_c of the worst profile.
     pub kappa_c: f64,
+    /// κ_n of the worst profile.
     pub kappa_n: f64,
+    /// δ (halved Chebyshev, union bound) of the worst profile.
     pub delta: f64,
+    /// δ with Cantelli's bound, of the worst profile.
     pub delta_cantelli: f64,
     /// The scenario's stated (illustrative) α_c and κ_c, for comparison.
     pub stated_alpha_c: f64,
+    /// The scenario's stated κ_c.
     pub stated_kappa_c: f64,
+    /// Each go profile's measured certificate.
     pub profiles: Vec<ProfileBound>,
     /// The spread at every horizon, s.
     pub(crate) spread: Vec<Spread>,

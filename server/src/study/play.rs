@@ -9,6 +9,7 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+/// A built-in policy for `simulate`, the audits and the baselines.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum PolicyKind {
@@ -20,14 +21,17 @@ pub enum PolicyKind {
     Wait,
 }
 
+/// A built-in policy and its parameter.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Policy {
+    /// Which policy.
     pub kind: PolicyKind,
     /// Action index of `go-when-safe`'s profile (1 = the first go).
     pub go_action: usize,
 }
 
 impl Policy {
+    /// The action the policy takes on the shield's verdict `d`, drawing from `rng` where it is random.
     pub fn act(&self, d: &Decision, rng: &mut ChaCha8Rng) -> usize {
         self.act_on(|a| d.mask[a], d.n_actions, rng)
     }
@@ -60,9 +64,13 @@ pub const TIMEOUT_DISTANCE: f64 = 0.0;
 /// Aggregate over agent trials, with the key names of docs/environment.md "Metrics".
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct Summary {
+    /// Agent trials summarised.
     pub episodes: u64,
+    /// Trials that cleared the junction.
     pub successes: u64,
+    /// Trials that ended in a collision.
     pub collisions: u64,
+    /// Trials that ran out of decision steps.
     pub timeouts: u64,
     /// Mean distance d over the trials that went (timeouts have no manoeuvre).
     pub mean_min_distance: f64,
@@ -85,18 +93,24 @@ pub struct Summary {
     /// Per action, the decision steps at which it was taken (an action not offered counts as wait).
     #[serde(default)]
     pub chosen_steps: Vec<u64>,
+    /// Mean decision steps per trial.
     pub mean_decision_steps: f64,
+    /// World steps simulated, warm-ups included.
     pub env_steps: u64,
+    /// Wall-clock time, s.
     pub seconds: f64,
+    /// `env_steps / seconds`.
     pub env_steps_per_second: f64,
     /// Mean decision steps before the go, over trials that went.
     pub mean_time_to_go: f64,
     /// Largest δ the shield stated at a go.
     pub max_delta_at_go: f64,
+    /// Mean return per trial.
     pub mean_return: f64,
 }
 
 impl Summary {
+    /// Adds one finished trial, updating the running means.
     pub fn add(&mut self, m: &EpisodeMetrics) {
         let n = self.episodes as f64;
         let mean = |acc: f64, x: f64| (acc * n + x) / (n + 1.0);
@@ -140,6 +154,7 @@ impl Summary {
         self.chosen_steps[taken] += 1;
     }
 
+    /// Sets the timing fields once every trial is added.
     pub fn finish(&mut self, env_steps: u64, seconds: f64) {
         self.env_steps = env_steps;
         self.seconds = seconds;
