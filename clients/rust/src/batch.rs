@@ -112,14 +112,17 @@ impl Batch {
         })
     }
 
+    /// The handle this reply is for.
     pub fn handle(&self) -> u64 {
         self.handle
     }
 
+    /// Envs in the reply.
     pub fn num_envs(&self) -> usize {
         self.num_envs
     }
 
+    /// Agents per env.
     pub fn num_agents(&self) -> usize {
         self.num_agents
     }

@@ -8,11 +8,19 @@ use std::time::Duration;
 pub enum Error {
     /// The server answered with an error reply; `code` is stable, `message` is for people.
     #[error("server refused the request ({code:?}): {message}")]
-    Server { code: ErrorCode, message: String },
+    Server {
+        /// Stable: what a program branches on.
+        code: ErrorCode,
+        /// For people.
+        message: String,
+    },
     /// No reply within the client's timeout: the server is gone, stuck, or too slow. The
     /// client stays usable; a late reply to this request is recognised by its id and dropped.
     #[error("no reply within {after:?}")]
-    Timeout { after: Duration },
+    Timeout {
+        /// The client's timeout that ran out.
+        after: Duration,
+    },
     /// The socket failed (no peer to send to, connection lost, bad endpoint).
     #[error("transport: {0}")]
     Transport(#[source] zmq::Error),
@@ -47,4 +55,5 @@ impl From<rmp_serde::decode::Error> for Error {
     }
 }
 
+/// A `Result` whose error is this crate's [`Error`].
 pub type Result<T, E = Error> = std::result::Result<T, E>;

@@ -24,6 +24,8 @@
 //! # Ok::<(), junction_client::Error>(())
 //! ```
 
+#![warn(missing_docs)]
+
 mod batch;
 mod error;
 pub mod local;
@@ -40,8 +42,11 @@ pub use ndarray;
 /// A rendered frame: `rgb` is row-major RGB8, `height × width × 3` bytes.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Frame {
+    /// Frame width, pixels.
     pub width: u32,
+    /// Frame height, pixels.
     pub height: u32,
+    /// The pixels, RGB8, row-major.
     pub rgb: Vec<u8>,
 }
 
@@ -69,8 +74,11 @@ pub struct ConnectOptions {
 /// A CURVE client's keys, Z85-encoded (40 characters each).
 #[derive(Debug, Clone, PartialEq)]
 pub struct CurveKeys {
+    /// The server's public key.
     pub server_public: String,
+    /// This client's public key.
     pub public: String,
+    /// This client's secret key.
     pub secret: String,
 }
 
@@ -108,7 +116,9 @@ impl CurveKeys {
 /// Paths of a CURVE client's certificate files (see [`CurveKeys::from_files`]).
 #[derive(Debug, Clone, PartialEq)]
 pub struct CurveFiles {
+    /// The server's public certificate (`server.key`).
     pub server_public: PathBuf,
+    /// This client's secret certificate.
     pub client_secret: PathBuf,
 }
 
@@ -125,20 +135,25 @@ pub enum ScenarioSource {
 /// chained setters; the defaults are the protocol's (1 env, seed 0, next-step autoreset).
 #[derive(Debug, Clone, PartialEq)]
 pub struct MakeOptions {
+    /// A built-in name or inline TOML.
     pub scenario: ScenarioSource,
     /// Dotted scenario keys (`traffic.density`) or their aliases (`density`, `reward`, …).
     pub overrides: Overrides,
+    /// Envs in the handle.
     pub num_envs: u32,
     /// Env i's first episode uses `seed + i`.
     pub seed: u64,
+    /// What happens to an env whose episode ended (the protocol's autoreset modes).
     pub autoreset: Autoreset,
 }
 
 impl MakeOptions {
+    /// Options for the built-in scenario `name`.
     pub fn builtin(name: impl Into<String>) -> Self {
         Self::new(ScenarioSource::Builtin(name.into()))
     }
 
+    /// Options for an inline TOML scenario.
     pub fn toml(text: impl Into<String>) -> Self {
         Self::new(ScenarioSource::Toml(text.into()))
     }
@@ -147,16 +162,19 @@ impl MakeOptions {
         Self { scenario, overrides: Overrides::new(), num_envs: 1, seed: 0, autoreset: Autoreset::default() }
     }
 
+    /// Sets the number of envs.
     pub fn num_envs(mut self, n: u32) -> Self {
         self.num_envs = n;
         self
     }
 
+    /// Sets the seed: env i's first episode uses `seed + i`.
     pub fn seed(mut self, seed: u64) -> Self {
         self.seed = seed;
         self
     }
 
+    /// Sets the autoreset mode.
     pub fn autoreset(mut self, mode: Autoreset) -> Self {
         self.autoreset = mode;
         self
@@ -185,10 +203,12 @@ pub struct ResetOptions {
 }
 
 impl ResetOptions {
+    /// Resets every env, env i with `seed + i`.
     pub fn seed(seed: u64) -> Self {
         Self { seed: Some(seed), ..Self::default() }
     }
 
+    /// Resets every env with its own seed, one per env.
     pub fn seeds(seeds: Vec<u64>) -> Self {
         Self { seeds: Some(seeds), ..Self::default() }
     }
@@ -199,6 +219,7 @@ impl ResetOptions {
         self
     }
 
+    /// Sets scenario overrides for the episodes this reset starts.
     pub fn with_options(mut self, options: Overrides) -> Self {
         self.options = Some(options);
         self
@@ -209,8 +230,11 @@ impl ResetOptions {
 /// [`Client::close`] of the client that made it (handles belong to one connection).
 #[derive(Debug, Clone, PartialEq)]
 pub struct EnvSet {
+    /// The server's id for the handle.
     pub handle: u64,
+    /// Envs in the handle.
     pub num_envs: u32,
+    /// Its autoreset mode, as made.
     pub autoreset: Autoreset,
     /// Spaces: observation layout, number of actions, agents.
     pub spec: EnvSpec,
@@ -280,6 +304,7 @@ impl Client {
         })
     }
 
+    /// The deadline every request has.
     pub fn timeout(&self) -> Duration {
         self.timeout
     }

@@ -74,6 +74,7 @@ impl LocalServer {
         Err(io::Error::new(io::ErrorKind::TimedOut, format!("{} did not answer hello", self.endpoint)))
     }
 
+    /// The endpoint the server listens on (what [`Client::connect`] takes).
     pub fn endpoint(&self) -> &str {
         &self.endpoint
     }

@@ -99,6 +99,7 @@ impl Spread {
         Ok(Self { parts, num_envs: opts.num_envs })
     }
 
+    /// Envs over all the servers.
     pub fn num_envs(&self) -> usize {
         self.num_envs as usize
     }
@@ -227,6 +228,7 @@ impl Spread {
 }
 
 impl SpreadBatch {
+    /// Envs over all the servers' batches.
     pub fn num_envs(&self) -> usize {
         self.num_envs
     }
@@ -259,15 +261,19 @@ impl SpreadBatch {
         concatenate(Axis(0), &views).expect("blocks of one spec")
     }
 
+    /// `[num_envs, num_agents]` rewards, joined (a copy).
     pub fn rewards(&self) -> Array2<f32> {
         self.joined2(|b| b.rewards())
     }
+    /// `[num_envs, num_agents]` terminated flags, joined (a copy).
     pub fn terminated(&self) -> Array2<bool> {
         self.joined2(|b| b.terminated())
     }
+    /// `[num_envs, num_agents]` truncated flags, joined (a copy).
     pub fn truncated(&self) -> Array2<bool> {
         self.joined2(|b| b.truncated())
     }
+    /// `[num_envs, num_agents]` flags of agents still in their trial, joined (a copy).
     pub fn active(&self) -> Array2<bool> {
         self.joined2(|b| b.active())
     }
