@@ -6,6 +6,8 @@
 //! whole batch, with their shape beside them. These types are the one definition: the server
 //! decodes requests and encodes replies with them, the Rust client does the reverse.
 
+#![warn(missing_docs)]
+
 use serde::{Deserialize, Serialize};
 use serde_bytes::ByteBuf;
 use std::collections::BTreeMap;
@@ -16,9 +18,12 @@ pub const PROTOCOL_VERSION: u32 = 1;
 /// The fields every request has; decoded first to route it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Header {
+    /// The command's name.
     pub cmd: String,
+    /// The protocol version the client speaks; when given it must be [`PROTOCOL_VERSION`].
     #[serde(default)]
     pub v: Option<u32>,
+    /// Any number; the reply carries it back.
     #[serde(default)]
     pub id: Option<u64>,
 }
@@ -26,12 +31,16 @@ pub struct Header {
 // ----------------------------------------------------------------------------------------------
 // Requests. Unknown fields are refused, so a misspelt field is an error, not a silent default.
 
+/// `hello`: checks the protocol version, gives the token, asks for the limits.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Hello {
+    /// The command's name.
     pub cmd: String,
+    /// The protocol version the client speaks; when given it must be [`PROTOCOL_VERSION`].
     #[serde(default)]
     pub v: Option<u32>,
+    /// Any number; the reply carries it back.
     #[serde(default)]
     pub id: Option<u64>,
     /// Shared secret, when the server requires one.
@@ -46,9 +55,12 @@ pub struct Hello {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Bare {
+    /// The command's name.
     pub cmd: String,
+    /// The protocol version the client speaks; when given it must be [`PROTOCOL_VERSION`].
     #[serde(default)]
     pub v: Option<u32>,
+    /// Any number; the reply carries it back.
     #[serde(default)]
     pub id: Option<u64>,
 }
@@ -57,10 +69,15 @@ pub struct Bare {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(untagged)]
 pub enum Value {
+    /// A TOML boolean.
     Bool(bool),
+    /// A TOML integer.
     Int(i64),
+    /// A TOML float.
     Float(f64),
+    /// A TOML string.
     Str(String),
+    /// A TOML array.
     List(Vec<Value>),
 }
 
@@ -82,12 +99,16 @@ pub enum Autoreset {
     Disabled,
 }
 
+/// `make`: creates a handle of `num_envs` envs of one scenario.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Make {
+    /// The command's name.
     pub cmd: String,
+    /// The protocol version the client speaks; when given it must be [`PROTOCOL_VERSION`].
     #[serde(default)]
     pub v: Option<u32>,
+    /// Any number; the reply carries it back.
     #[serde(default)]
     pub id: Option<u64>,
     /// A built-in scenario name. Exactly one of `scenario` and `toml` is given.
@@ -96,13 +117,16 @@ pub struct Make {
     /// An inline scenario in TOML (may `extends` a built-in).
     #[serde(default)]
     pub toml: Option<String>,
+    /// Scenario overrides applied to every env of the handle.
     #[serde(default)]
     pub overrides: Option<Overrides>,
+    /// Envs in the handle (default 1).
     #[serde(default = "one")]
     pub num_envs: u32,
     /// Env i's first episode uses seed + i unless `reset` gives seeds.
     #[serde(default)]
     pub seed: u64,
+    /// How finished envs restart (default next-step).
     #[serde(default)]
     pub autoreset: Autoreset,
 }
@@ -111,14 +135,19 @@ fn one() -> u32 {
     1
 }
 
+/// `reset`: starts new episodes in a handle's envs.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Reset {
+    /// The command's name.
     pub cmd: String,
+    /// The protocol version the client speaks; when given it must be [`PROTOCOL_VERSION`].
     #[serde(default)]
     pub v: Option<u32>,
+    /// Any number; the reply carries it back.
     #[serde(default)]
     pub id: Option<u64>,
+    /// The handle, as `make` returned it.
     pub handle: u64,
     /// Env i gets seed + i. Without `seed` or `seeds`, each env continues its own seed sequence.
     #[serde(default)]
@@ -145,26 +174,37 @@ pub enum Actions {
     Bytes(ByteBuf),
 }
 
+/// `step`: one decision step of every env of a handle.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Step {
+    /// The command's name.
     pub cmd: String,
+    /// The protocol version the client speaks; when given it must be [`PROTOCOL_VERSION`].
     #[serde(default)]
     pub v: Option<u32>,
+    /// Any number; the reply carries it back.
     #[serde(default)]
     pub id: Option<u64>,
+    /// The handle, as `make` returned it.
     pub handle: u64,
+    /// One action per env and agent.
     pub actions: Actions,
 }
 
+/// `close`: frees a handle and its envs.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Close {
+    /// The command's name.
     pub cmd: String,
+    /// The protocol version the client speaks; when given it must be [`PROTOCOL_VERSION`].
     #[serde(default)]
     pub v: Option<u32>,
+    /// Any number; the reply carries it back.
     #[serde(default)]
     pub id: Option<u64>,
+    /// The handle to free.
     pub handle: u64,
 }
 
@@ -172,11 +212,15 @@ pub struct Close {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RenderRequest {
+    /// The command's name.
     pub cmd: String,
+    /// The protocol version the client speaks; when given it must be [`PROTOCOL_VERSION`].
     #[serde(default)]
     pub v: Option<u32>,
+    /// Any number; the reply carries it back.
     #[serde(default)]
     pub id: Option<u64>,
+    /// The handle, as `make` returned it.
     pub handle: u64,
     /// Which env of the handle.
     #[serde(default)]
@@ -184,6 +228,7 @@ pub struct RenderRequest {
     /// Frame size in pixels (default 600 × 400; each 1 to 4096).
     #[serde(default)]
     pub width: Option<u32>,
+    /// Frame height in pixels (default 400).
     #[serde(default)]
     pub height: Option<u32>,
 }
@@ -198,8 +243,11 @@ pub struct RenderRequest {
 pub struct Limits {
     /// Largest frame, bytes: a larger one closes its connection before it is read.
     pub max_message_bytes: u64,
+    /// Most envs one handle may hold.
     pub max_envs_per_handle: u32,
+    /// Most envs the server holds over all clients.
     pub max_envs_total: u32,
+    /// Most handles one client (connection) may hold.
     pub max_handles_per_client: u32,
     /// Most envs one client (connection) may hold over all its handles.
     pub max_envs_per_client: u32,
@@ -228,13 +276,20 @@ impl Default for Limits {
     }
 }
 
+/// The reply to `hello`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct HelloReply {
+    /// `true`: the request succeeded.
     pub ok: bool,
+    /// The request's `id`; `None` if it had none or could not be read that far.
     pub id: Option<u64>,
+    /// The protocol version the server speaks.
     pub protocol: u32,
+    /// The server's name and version (`"junction 0.1.0"`).
     pub server: String,
+    /// What the server accepts.
     pub limits: Limits,
+    /// Threads stepping a handle's envs (the server's own and `threads − 1` workers).
     pub threads: u32,
     /// Seconds of silence after which a client's handles are freed (`None`: never).
     #[serde(default)]
@@ -244,23 +299,32 @@ pub struct HelloReply {
     pub auth: String,
 }
 
+/// One built-in scenario, as `scenarios` lists it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ScenarioInfo {
+    /// Its name, for `make`'s `scenario`.
     pub name: String,
+    /// One line about it.
     pub description: String,
+    /// Its agents' names, in agent order.
     pub agents: Vec<String>,
 }
 
+/// The reply to `scenarios`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ScenariosReply {
+    /// `true`: the request succeeded.
     pub ok: bool,
+    /// The request's `id`; `None` if it had none or could not be read that far.
     pub id: Option<u64>,
+    /// Every built-in scenario.
     pub scenarios: Vec<ScenarioInfo>,
 }
 
 /// One named block of an agent's flat float32 observation.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ObsField {
+    /// The block's name (`grid`, `ego`).
     pub name: String,
     /// Offset into the flat observation, in elements.
     pub offset: usize,
@@ -270,33 +334,49 @@ pub struct ObsField {
     pub labels: Vec<String>,
     /// Every value lies in [low, high].
     pub low: f32,
+    /// Upper bound of every value of the block.
     pub high: f32,
 }
 
 /// What an agent sees and does: the env's spaces, declared once (server `env::spec`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EnvSpec {
+    /// The scenario's name.
     pub scenario: String,
+    /// The agents' names, in agent order.
     pub agents: Vec<String>,
     /// Length of one agent's flat float32 observation.
     pub obs_len: usize,
+    /// The named blocks of the observation, in order.
     pub obs_fields: Vec<ObsField>,
     /// Discrete(n): 0 = wait, 1.. = go with `go_accels[i - 1]`.
     pub n_actions: usize,
+    /// Acceleration of each go action, m/s² (action i ≥ 1 uses `go_accels[i - 1]`).
     pub go_accels: Vec<f64>,
+    /// The main-road lanes, one grid row each.
     pub lanes: Vec<String>,
+    /// Bins per grid row.
     pub bins: usize,
+    /// Decision steps per trial.
     pub decision_steps: u32,
+    /// Simulation step, s.
     pub dt: f64,
 }
 
+/// The reply to `make`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct MakeReply {
+    /// `true`: the request succeeded.
     pub ok: bool,
+    /// The request's `id`; `None` if it had none or could not be read that far.
     pub id: Option<u64>,
+    /// The new handle's id.
     pub handle: u64,
+    /// Envs in the handle.
     pub num_envs: u32,
+    /// Its autoreset mode.
     pub autoreset: Autoreset,
+    /// The spaces of every env of the handle.
     pub spec: EnvSpec,
 }
 
@@ -305,18 +385,26 @@ pub struct MakeReply {
 pub struct Episode {
     /// "success", "collision" or "timeout".
     pub outcome: String,
+    /// The trial's distance d, m, capped at `metrics.distance_cap`.
     pub min_distance: f64,
+    /// Braking traffic vehicle-steps over the trial, whole road (the paper's measure).
     pub braking_steps: u64,
     /// Braking vehicle-steps of the vehicles whose leader was this agent (absent from older servers).
     #[serde(default)]
     pub ego_braking_steps: u64,
+    /// Decision steps used: the waits (replaced goes included) plus the go.
     pub decision_steps: u32,
+    /// Decision steps before the go; `None` if it never went.
     pub time_to_go: Option<u32>,
+    /// The shield's δ for the go taken (NaN with the shield disabled); `None` if it never went.
     pub delta_at_go: Option<f64>,
+    /// The sum of the agent's rewards over the trial.
     pub episode_return: f64,
+    /// World steps since reset at the end of the trial, warm-up and start wait included.
     pub env_steps: u64,
 }
 
+/// What one agent reports in a reply.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct AgentInfo {
     /// The action was not offered by the shield and wait was taken instead.
@@ -328,68 +416,95 @@ pub struct AgentInfo {
 /// Per-env information, sent only for envs with something to say.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EnvInfo {
+    /// The env's index in the handle.
     pub env: u32,
+    /// One per agent.
     pub agents: Vec<AgentInfo>,
     /// This env was reset in this reply (autoreset or `reset`); `seed` is its episode seed.
     pub reset: bool,
+    /// The new episode's seed, when `reset` is set.
     pub seed: Option<u64>,
     /// Same-step autoreset: the observation (f32 LE `[num_agents, obs_len]`) and mask
     /// (u8 `[num_agents, n_actions]`) the env finished with.
     pub final_obs: Option<ByteBuf>,
+    /// Same-step autoreset: the mask the env finished with (u8 `[num_agents, n_actions]`).
     pub final_mask: Option<ByteBuf>,
 }
 
 /// The reply to `reset` and `step`: the whole batch, contiguous, little-endian.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct BatchReply {
+    /// `true`: the request succeeded.
     pub ok: bool,
+    /// The request's `id`; `None` if it had none or could not be read that far.
     pub id: Option<u64>,
+    /// The handle.
     pub handle: u64,
+    /// Envs in the reply.
     pub num_envs: u32,
+    /// Agents per env.
     pub num_agents: u32,
     /// f32 `[num_envs, num_agents, obs_len]`.
     pub obs: ByteBuf,
+    /// `[num_envs, num_agents, obs_len]`.
     pub obs_shape: [u32; 3],
     /// u8 `[num_envs, num_agents, n_actions]`, 1 = offered.
     pub mask: ByteBuf,
+    /// `[num_envs, num_agents, n_actions]`.
     pub mask_shape: [u32; 3],
     /// f32 `[num_envs, num_agents]`.
     pub reward: ByteBuf,
     /// u8 `[num_envs, num_agents]`.
     pub terminated: ByteBuf,
+    /// u8 `[num_envs, num_agents]`.
     pub truncated: ByteBuf,
     /// u8 `[num_envs, num_agents]`: the agent is still in its trial.
     pub active: ByteBuf,
+    /// Infos of the envs with something to report, by env index.
     pub infos: Vec<EnvInfo>,
 }
 
 /// One frame: RGB8, row-major (`rgb[3 · (row · width + column) + channel]`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RenderReply {
+    /// `true`: the request succeeded.
     pub ok: bool,
+    /// The request's `id`; `None` if it had none or could not be read that far.
     pub id: Option<u64>,
+    /// Frame width, pixels.
     pub width: u32,
+    /// Frame height, pixels.
     pub height: u32,
     /// `width · height · 3` bytes.
     pub rgb: ByteBuf,
 }
 
+/// The reply to `close`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct OkReply {
+    /// `true`: the request succeeded.
     pub ok: bool,
+    /// The request's `id`; `None` if it had none or could not be read that far.
     pub id: Option<u64>,
 }
 
+/// What went wrong: a stable code and a message for people.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ErrorBody {
+    /// Stable: what a program branches on.
     pub code: ErrorCode,
+    /// For people; at most [`MAX_ERROR_MESSAGE`] bytes.
     pub message: String,
 }
 
+/// The reply to any request that failed.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ErrorReply {
+    /// Always `false`.
     pub ok: bool,
+    /// The request's `id`; `None` if it had none or could not be read that far.
     pub id: Option<u64>,
+    /// The error.
     pub error: ErrorBody,
 }
 
@@ -402,11 +517,13 @@ pub enum ErrorCode {
     /// The request is larger than `limits.max_message_bytes`. A frame that large never reaches
     /// the server (its connection is closed); kept for a payload spread over several frames.
     MessageTooLarge,
+    /// `cmd` names no command.
     UnknownCommand,
     /// `v` names a protocol this server does not speak.
     UnsupportedVersion,
     /// The handle does not exist or belongs to another client.
     UnknownHandle,
+    /// `scenario` names no built-in scenario.
     UnknownScenario,
     /// The scenario TOML is invalid (syntax, unknown key, type or range).
     BadScenario,
@@ -464,6 +581,7 @@ pub fn encode<T: Serialize>(msg: &T) -> Vec<u8> {
     rmp_serde::to_vec_named(msg).expect("protocol types always serialise")
 }
 
+/// Decodes a MessagePack message into `T`.
 pub fn decode<'a, T: Deserialize<'a>>(bytes: &'a [u8]) -> Result<T, rmp_serde::decode::Error> {
     rmp_serde::from_slice(bytes)
 }
