@@ -74,14 +74,14 @@ impl From<ScenarioError> for EnvError {
 pub struct EpisodeMetrics {
     /// How the trial ended.
     pub outcome: Outcome,
-    /// Smallest gap between the ego and traffic during the trial, m (capped at `metrics.distance_cap`).
+    /// The trial's distance d (docs/environment.md, "Metrics"), m, capped at `metrics.distance_cap`.
     pub min_distance: f64,
     /// Traffic vehicle-steps braking, all of the road's traffic (the paper's measure).
     pub braking_steps: u64,
     /// Of those, the vehicle-steps braking with this ego as their IDM leader (following it or
     /// yielding to it on their lane): the braking the ego causes directly.
     pub ego_braking_steps: u64,
-    /// Decision steps the trial lasted.
+    /// Decision steps used: the waits (replaced goes included) plus the go.
     pub decision_steps: u32,
     /// Decision steps before the go; None if it never went.
     pub time_to_go: Option<u32>,
