@@ -278,11 +278,12 @@ impl Env {
     pub fn rewards(&self) -> &[f64] {
         &self.rewards
     }
-    /// Agents whose trial ended in the last step (success or collision), one per agent.
+    /// Agents whose trial ended in the last step, one per agent: success, collision and timeout
+    /// are all terminal (the time left is observed, so a timeout is a true terminal state).
     pub fn terminated(&self) -> &[bool] {
         &self.terminated
     }
-    /// Agents whose trial ran out of decision steps in the last step, one per agent.
+    /// Always false, one per agent: the env never truncates (kept for limits set outside it).
     pub fn truncated(&self) -> &[bool] {
         &self.truncated
     }
