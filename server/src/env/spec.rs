@@ -6,7 +6,8 @@ use crate::scenario::Scenario;
 /// The wire's types, re-exported rather than mirrored: the env declares its spaces in exactly
 /// the type `make` sends, so no conversion can drift. (The scenario's `[env]` section is
 /// another thing, [`EnvRules`](crate::scenario::EnvRules).)
-pub use junction_protocol::{EnvSpec, ObsField};
+pub use junction_protocol::EnvSpec;
+use junction_protocol::ObsField;
 
 /// Channels of an occupied grid bin, in order.
 pub(crate) const GRID_CHANNELS: [&str; 3] = ["heading", "speed", "occupied"];

@@ -33,7 +33,7 @@ pub struct Certificate {
     pub alpha_n: f64,
     pub(crate) k: f64,
     pub(crate) kappa_c: f64,
-    /// κ_n = (k + κ_c·α_c)/α_n: the margin in noise standard deviations.
+    /// κ_n = (k + κ_c·α_c)/α_n: how far, in σ_n, noise must move an agent out of its margin.
     pub kappa_n: f64,
     /// m, the agents the union bound runs over.
     pub agents: u32,
