@@ -6,7 +6,8 @@ use crate::scenario::Scenario;
 /// The wire's types, re-exported rather than mirrored: the env declares its spaces in exactly
 /// the type `make` sends, so no conversion can drift. (The scenario's `[env]` section is
 /// another thing, [`EnvRules`](crate::scenario::EnvRules).)
-pub use junction_protocol::{EnvSpec, ObsField};
+pub use junction_protocol::EnvSpec;
+use junction_protocol::ObsField;
 
 /// Channels of an occupied grid bin, in order.
 pub(crate) const GRID_CHANNELS: [&str; 3] = ["heading", "speed", "occupied"];
@@ -14,7 +15,7 @@ pub(crate) const GRID_CHANNELS: [&str; 3] = ["heading", "speed", "occupied"];
 pub(crate) const EGO_FEATURES: [&str; 4] = ["speed", "progress", "steps_left", "committed"];
 
 /// The spec of an env of `sc` whose main road has `lanes`.
-pub fn build(sc: &Scenario, lanes: &[&str]) -> EnvSpec {
+pub(crate) fn build(sc: &Scenario, lanes: &[&str]) -> EnvSpec {
     {
         let bins = sc.observation.bins as usize;
         let grid_len = lanes.len() * bins * GRID_CHANNELS.len();

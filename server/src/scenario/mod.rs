@@ -14,37 +14,72 @@ pub use overrides::{overrides_table, parse_override};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
+/// Why a scenario could not be loaded; each message names the scenario, file or key at fault.
 #[derive(Debug, thiserror::Error)]
 pub enum ScenarioError {
+    /// The name is neither a built-in nor a path to a `.toml` file.
     #[error("unknown scenario '{name}' (built-in: {known}; or give a path to a .toml file)")]
-    Unknown { name: String, known: String },
+    Unknown {
+        /// The name given.
+        name: String,
+        /// The built-in names, comma-separated.
+        known: String,
+    },
+    /// The scenario file could not be read.
     #[error("cannot read scenario file {path}: {source}")]
-    Io { path: String, source: std::io::Error },
+    Io {
+        /// The file.
+        path: String,
+        /// Why it could not be read.
+        source: std::io::Error,
+    },
+    /// The text is not TOML.
     #[error("scenario is not valid TOML: {0}")]
     Syntax(String),
+    /// A key has the wrong type, an unknown name or is missing (serde's message).
     #[error("scenario key '{key}': {message}")]
-    Field { key: String, message: String },
+    Field {
+        /// The dotted key (`traffic.density`).
+        key: String,
+        /// What is wrong with it.
+        message: String,
+    },
+    /// Values out of range or inconsistent with each other, one message each.
     #[error("scenario is invalid:\n  {}", .0.join("\n  "))]
     Invalid(Vec<String>),
 }
 
+/// Every number the simulator uses, in the sections of a scenario file (docs/scenarios.md).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Scenario {
+    /// The scenario's name (a built-in is loaded by it).
     pub name: String,
+    /// One line for `junction scenarios`.
     pub description: String,
+    /// `[time]`: step, trial length and warm-up.
     pub time: TimeSpec,
+    /// `[road]`: the junction's geometry and speed limit.
     pub road: RoadSpec,
+    /// `[traffic]`: emission, vehicle size and the car-following model.
     pub traffic: TrafficSpec,
+    /// `[[ego]]`: one entry per agent, in agent order.
     pub ego: Vec<EgoSpec>,
+    /// `[sensing]`: what the ego's sensors detect and how noisily.
     pub sensing: SensingSpec,
+    /// `[shield]`: the prediction shield's margins and horizon.
     pub shield: ShieldSpec,
+    /// `[observation]`: the occupancy grid's resolution and reach.
     pub observation: ObservationSpec,
+    /// `[reward]`: which reward the env pays and its constants.
     pub reward: RewardSpec,
+    /// `[env]`: the rules the env follows when an agent acts and between episodes.
     pub env: EnvRules,
+    /// `[metrics]`: how episode metrics are capped.
     pub metrics: MetricsSpec,
 }
 
+/// The scenario's `[observation]` section: the occupancy grid the agent sees.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ObservationSpec {
@@ -53,7 +88,7 @@ pub struct ObservationSpec {
     /// Reach of the observation grid either way along the main road, m; absent = the sensing
     /// range. The shield may look further (`sensing.range`) than the agent sees.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub range: Option<f64>,
+    pub(crate) range: Option<f64>,
 }
 
 impl ObservationSpec {
@@ -63,6 +98,7 @@ impl ObservationSpec {
     }
 }
 
+/// Which reward the env pays (`reward.kind`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum RewardKind {
@@ -72,21 +108,29 @@ pub enum RewardKind {
     Margin,
 }
 
+/// The scenario's `[reward]` section: the reward paid and the constants of both kinds.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RewardSpec {
+    /// The reward paid.
     pub kind: RewardKind,
+    /// Constants of reward B.
     pub braking: BrakingReward,
+    /// Constants of reward M.
     pub margin: MarginReward,
 }
 
+/// Constants of reward B: the terminal rewards and the per-step braking cost.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct BrakingReward {
+    /// Paid when the ego clears the junction.
     pub success: f64,
     /// Added for every traffic vehicle braking in a step of the trial (negative).
     pub per_braking_step: f64,
+    /// Paid when the trial runs out of decision steps.
     pub timeout: f64,
+    /// Paid on a collision.
     pub collision: f64,
 }
 
@@ -94,16 +138,16 @@ pub struct BrakingReward {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct MarginReward {
-    pub scale: f64,
-    pub offset: f64,
+    pub(crate) scale: f64,
+    pub(crate) offset: f64,
     /// The paper's z.
     pub timeout: f64,
-    pub collision: f64,
+    pub(crate) collision: f64,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
-pub enum InvalidAction {
+pub(crate) enum InvalidAction {
     /// An action the shield does not offer is replaced by wait (and reported).
     Wait,
     /// It is an error.
@@ -112,7 +156,7 @@ pub enum InvalidAction {
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
-pub enum TrafficBetweenEpisodes {
+pub(crate) enum TrafficBetweenEpisodes {
     /// Every episode starts from an empty road warmed up for `time.warmup`.
     Fresh,
     /// An episode that follows a finished one (autoreset, or reset without a seed) keeps the
@@ -123,7 +167,7 @@ pub enum TrafficBetweenEpisodes {
 /// How a fresh episode's road gets its traffic (docs/environment.md, "Fresh traffic").
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
-pub enum StartMethod {
+pub(crate) enum StartMethod {
     /// The vehicles the emission process would have put on the road over the last
     /// `time.warmup` seconds are placed at their free-flow positions and speeds, then the road
     /// runs for `time.settle` seconds.
@@ -139,12 +183,12 @@ pub enum StartMethod {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct EnvRules {
-    pub invalid_action: InvalidAction,
+    pub(crate) invalid_action: InvalidAction,
     /// Single agent: after a go, simulate to the outcome inside the same step.
     pub fast_forward: bool,
-    pub traffic: TrafficBetweenEpisodes,
+    pub(crate) traffic: TrafficBetweenEpisodes,
     #[serde(default)]
-    pub start: StartMethod,
+    pub(crate) start: StartMethod,
 }
 
 /// Car-following parameters of one vehicle type (SUMO's names and defaults).
@@ -181,6 +225,7 @@ impl Default for IdmParams {
     }
 }
 
+/// The scenario's `[sensing]` section: the detector and the Kalman tracker behind it.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SensingSpec {
@@ -190,40 +235,41 @@ pub struct SensingSpec {
     /// σ of the detection noise on each position axis, m.
     pub position_noise: f64,
     /// σ of the white acceleration the Kalman filter assumes, m/s².
-    pub process_noise: f64,
+    pub(crate) process_noise: f64,
     /// σ of the velocity prior of a new track (which starts at the lane's speed limit), m/s.
-    pub initial_speed_std: f64,
+    pub(crate) initial_speed_std: f64,
     /// The sensors run only during the last this-many seconds of the warm-up: enough for every
     /// track to converge, and the warm-up before it costs only the world.
     pub warmup: f64,
 }
 
+/// The scenario's `[shield]` section: the margins of the prediction shield and its certificate.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ShieldSpec {
     /// Off: every action is offered (for showing what the shield prevents).
-    pub enabled: bool,
+    pub(crate) enabled: bool,
     /// Fixed margin around each traffic vehicle for detection uncertainty, m (the paper's 2 m).
-    pub detection_margin: f64,
+    pub(crate) detection_margin: f64,
     /// Growth of the traffic margin with the prediction horizon t: c0 + c1·t + c2·t², m.
     /// Fitted by `junction calibrate` to `quadratic_sigmas` standard deviations.
     pub traffic_quadratic: [f64; 3],
     /// How many standard deviations of the prediction error `traffic_quadratic` covers.
-    pub quadratic_sigmas: f64,
+    pub(crate) quadratic_sigmas: f64,
     /// Lateral margin around traffic (they keep their lanes), m.
-    pub lateral_margin: f64,
+    pub(crate) lateral_margin: f64,
     /// The margin knob: added to every traffic margin, m (the rule-based margin sweep).
-    pub extra_margin: f64,
+    pub(crate) extra_margin: f64,
     /// Beyond the paper: let a vehicle slower than the speed limit speed up to it at this rate
     /// (m/s²) in its predicted region's leading edge; 0 keeps pure constant velocity. For
     /// scenarios where other egos disturb traffic and it recovers faster than CV predicts.
-    pub acceleration_allowance: f64,
+    pub(crate) acceleration_allowance: f64,
     /// Traffic the sensor cannot see yet: a phantom vehicle just outside the sensing range on
     /// every lane a go covers, at the speed limit times this factor (0 = none). Without it a
     /// slow go that spends long in a lane can meet a car that was beyond the range.
-    pub unseen_speed_factor: f64,
+    pub(crate) unseen_speed_factor: f64,
     /// The ego's own margin with horizon t: c0 + c1·t + c2·t², m.
-    pub ego_quadratic: [f64; 3],
+    pub(crate) ego_quadratic: [f64; 3],
     /// Longest prediction horizon, steps; a go that cannot complete within it is unsafe.
     pub horizon_steps: u32,
     /// σ_c / σ_M of the certificate: the share of the spread that is the traffic's control.
@@ -232,6 +278,7 @@ pub struct ShieldSpec {
     pub kappa_c: f64,
 }
 
+/// The scenario's `[time]` section: the step and the lengths of a trial and its warm-up.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TimeSpec {
@@ -243,11 +290,11 @@ pub struct TimeSpec {
     pub warmup: f64,
     /// Longest wait after warm-up for the shield's first offered go before the trial clock
     /// starts anyway, s.
-    pub max_start_wait: f64,
+    pub(crate) max_start_wait: f64,
     /// With `env.start = "placed"`: traffic simulated after the vehicles are placed, so their
     /// interactions resolve, s (the sensors run in its last `sensing.warmup` seconds).
     #[serde(default = "default_settle")]
-    pub settle: f64,
+    pub(crate) settle: f64,
 }
 
 fn default_settle() -> f64 {
@@ -256,17 +303,18 @@ fn default_settle() -> f64 {
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
-pub enum Layout {
+pub(crate) enum Layout {
     /// Main road east–west, one minor stem to the south.
     TJunction,
     /// Main road east–west, minor stems to the south and the north.
     FourWay,
 }
 
+/// The scenario's `[road]` section: the junction's geometry.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RoadSpec {
-    pub layout: Layout,
+    pub(crate) layout: Layout,
     /// Width of every lane, m (one lane per direction).
     pub lane_width: f64,
     /// Length of each main-road arm from the junction centre, m.
@@ -279,28 +327,39 @@ pub struct RoadSpec {
     pub exit_length: f64,
 }
 
+/// The scenario's `[traffic]` section: how main-road traffic is emitted and drives.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TrafficSpec {
     /// Emission probability per second per main-road lane.
     pub density: f64,
+    /// Vehicle length, m.
     pub length: f64,
+    /// Vehicle width, m; also the width of a lane's traffic band.
     pub width: f64,
     /// Insertion speed as a fraction of the vehicle's desired speed.
-    pub depart_speed_factor: f64,
+    pub(crate) depart_speed_factor: f64,
+    /// Car-following parameters of every traffic vehicle.
     pub idm: IdmParams,
+    /// How each vehicle's desired speed is drawn.
     pub speed_factor: SpeedFactorSpec,
     /// Krauss-style dawdling σ (SUMO's dawdle2); 0 gives SUMO's deterministic IDM.
-    pub imperfection: f64,
+    pub(crate) imperfection: f64,
+    /// When a traffic vehicle counts as braking (reward B and the braking metrics).
     pub brake_light: BrakeLightSpec,
 }
 
+/// Desired speed = `road.speed_limit × f`, f normal, clipped to `[min, max]` (SUMO's `speedFactor`).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SpeedFactorSpec {
+    /// Mean of f.
     pub mean: f64,
+    /// Standard deviation of f (0: every vehicle drives at the limit).
     pub dev: f64,
+    /// Lower clip of f.
     pub min: f64,
+    /// Upper clip of f.
     pub max: f64,
 }
 
@@ -309,11 +368,15 @@ pub struct SpeedFactorSpec {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct BrakeLightSpec {
+    /// Constant part of the threshold, 1/s.
     pub base: f64,
+    /// Speed-proportional part of the threshold, s/m.
     pub per_speed: f64,
+    /// A standing vehicle counts as braking (SUMO keeps its lights on).
     pub when_stopped: bool,
 }
 
+/// An ego's route through the junction; the road builds its path from it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Route {
@@ -331,12 +394,17 @@ pub enum Route {
     WestLeft,
 }
 
+/// One `[[ego]]` entry: an agent's vehicle and its actions.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct EgoSpec {
+    /// The agent's name, unique among the egos (its key in multi-agent APIs).
     pub name: String,
+    /// Where it comes from and where it turns.
     pub route: Route,
+    /// Footprint length, m.
     pub length: f64,
+    /// Footprint width, m.
     pub width: f64,
     /// Distance from the stop line back to the junction box edge, m.
     pub stop_gap: f64,
@@ -346,6 +414,7 @@ pub struct EgoSpec {
     pub go_accels: Vec<f64>,
 }
 
+/// The scenario's `[metrics]` section.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct MetricsSpec {
@@ -429,10 +498,12 @@ impl Scenario {
         Self::from_table(table)
     }
 
+    /// The scenario as TOML, with every field written out (`junction scenarios --show`).
     pub fn to_toml(&self) -> String {
         toml::to_string(self).unwrap_or_default()
     }
 
+    /// Checks every range and cross-field constraint (docs/scenarios.md); what `from_toml` runs.
     pub fn validate(&self) -> Result<(), ScenarioError> {
         check::validate(self)
     }

@@ -16,10 +16,10 @@ pub mod curve;
 pub mod echo;
 pub mod handler;
 mod reply;
-pub mod session;
-pub mod signals;
-pub mod wire;
-pub mod workers;
+pub(crate) mod session;
+pub(crate) mod signals;
+pub(crate) mod wire;
+pub(crate) mod workers;
 
 use anyhow::{bail, Context, Result};
 use handler::{Config, Done, Job, Response, State};
@@ -28,8 +28,11 @@ use std::collections::{HashMap, VecDeque};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
+/// What `junction serve` serves and how (its command-line options).
 pub struct ServeOptions {
+    /// The ZeroMQ endpoint to bind (`tcp://127.0.0.1:5555`, `ipc://...`).
     pub endpoint: String,
+    /// Limits and threads, as `hello` reports them.
     pub config: Config,
     /// A shared secret every client must give in `hello` (docs/security.md).
     pub token: Option<String>,
@@ -56,7 +59,7 @@ pub fn is_local_endpoint(endpoint: &str) -> bool {
 
 /// Makes an ipc path free to bind: a socket file nobody listens on (left by a killed server) is
 /// removed; a socket another process answers on is never touched, and nor is any other file.
-pub fn prepare_ipc(endpoint: &str) -> Result<()> {
+pub(crate) fn prepare_ipc(endpoint: &str) -> Result<()> {
     let Some(path) = endpoint.strip_prefix("ipc://") else { return Ok(()) };
     let p = std::path::Path::new(path);
     let Ok(meta) = std::fs::symlink_metadata(p) else { return Ok(()) };
@@ -211,6 +214,7 @@ struct Serving<'a> {
     send_timeout: Duration,
 }
 
+/// Binds `opts.endpoint` and answers requests until SIGINT or SIGTERM.
 pub fn serve(opts: ServeOptions) -> Result<()> {
     // Before any thread starts (libzmq's, the worker pool's), so that the signal thread alone
     // takes SIGINT and SIGTERM.

@@ -8,7 +8,7 @@
 //! (past every conflict zone at its target speed).
 
 pub mod certificate;
-pub mod overlap;
+pub(crate) mod overlap;
 
 use crate::scenario::{Scenario, ShieldSpec};
 use crate::sensing::Track;
@@ -33,18 +33,18 @@ fn quadratic(q: &[f64; 3], t: f64) -> f64 {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) struct LaneStep {
     /// Prediction horizon, s.
-    pub t: f64,
+    pub(crate) t: f64,
     /// Along-lane extent of the ego's inflated footprint inside the traffic band.
-    pub lo: f64,
-    pub hi: f64,
+    pub(crate) lo: f64,
+    pub(crate) hi: f64,
     /// Traffic margin along the lane at this horizon.
-    pub margin: f64,
+    pub(crate) margin: f64,
 }
 
 /// A go profile predicted from the stop line, computed once per scenario.
 #[derive(Debug, Clone)]
 pub struct GoPlan {
-    pub accel: f64,
+    pub(crate) accel: f64,
     /// Steps until the manoeuvre is complete; `None` if it cannot complete within the horizon.
     pub steps: Option<u32>,
     /// Per lane, the steps at which the ego covers it.
@@ -71,6 +71,7 @@ impl GoPlan {
 /// Per-scenario shield data shared by every env of that scenario.
 #[derive(Debug, Clone)]
 pub struct ShieldPlan {
+    /// The scenario's shield section the plan was built from.
     pub spec: ShieldSpec,
     /// `plans[ego][profile]`.
     pub plans: Vec<Vec<GoPlan>>,
@@ -84,6 +85,7 @@ pub struct ShieldPlan {
 pub struct Decision {
     /// `mask[a]`: action `a` is offered (0 = wait, then the go profiles).
     pub mask: [bool; MAX_ACTIONS],
+    /// Actions of the ego: wait plus its go profiles; `mask` beyond this is false.
     pub n_actions: usize,
     /// Union-bound δ of each go profile from the margins it was checked with (NaN if unchecked).
     pub delta: [f64; MAX_GO],
@@ -92,9 +94,11 @@ pub struct Decision {
 }
 
 impl Decision {
+    /// The shield offers at least one go.
     pub fn any_go(&self) -> bool {
         self.mask[1..self.n_actions].iter().any(|&m| m)
     }
+    /// Action `action` is in range and offered.
     pub fn offered(&self, action: usize) -> bool {
         action < self.n_actions && self.mask[action]
     }
@@ -116,6 +120,7 @@ fn drive(path: &EgoPath, target: f64, accel: f64, dt: f64, horizon: u32) -> (Vec
 }
 
 impl ShieldPlan {
+    /// Precomputes every ego's go profiles on `road` under the scenario's shield.
     pub fn new(sc: &Scenario, road: &Road) -> Self {
         let spec = sc.shield;
         let dt = sc.time.dt;
@@ -164,7 +169,7 @@ impl ShieldPlan {
     }
 
     /// The verdict for ego `me` given the tracks its sensor holds.
-    pub fn decide(&self, world: &World, me: EgoId, tracks: &[Track]) -> Decision {
+    pub(crate) fn decide(&self, world: &World, me: EgoId, tracks: &[Track]) -> Decision {
         let i = me.0 as usize;
         let plans = &self.plans[i];
         let n_actions = plans.len() + 1;

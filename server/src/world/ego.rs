@@ -7,23 +7,31 @@ pub enum EgoMotion {
     /// Stopped at the stop line.
     Waiting,
     /// Committed: accelerating at `accel` until `target_speed`, then holding it.
-    Driving { accel: f64 },
+    Driving {
+        /// The go profile's acceleration, m/s².
+        accel: f64,
+    },
 }
 
+/// An ego vehicle's state along its path.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Ego {
     /// Front-bumper arc length along its path.
     pub s: f64,
+    /// Speed along its path, m/s.
     pub speed: f64,
+    /// Waiting at the stop line or driving a go profile.
     pub motion: EgoMotion,
+    /// The speed it holds once reached, m/s.
     pub target_speed: f64,
 }
 
 impl Ego {
-    pub fn waiting(stop_s: f64, target_speed: f64) -> Self {
+    pub(crate) fn waiting(stop_s: f64, target_speed: f64) -> Self {
         Self { s: stop_s, speed: 0.0, motion: EgoMotion::Waiting, target_speed }
     }
 
+    /// Starts a go at `accel` (m/s²); an ego already driving keeps its profile.
     pub fn commit(&mut self, accel: f64) {
         if self.motion == EgoMotion::Waiting {
             self.motion = EgoMotion::Driving { accel };
@@ -31,21 +39,11 @@ impl Ego {
     }
 
     /// The same update as traffic (semi-implicit Euler): new speed first, then position.
-    pub fn step(&mut self, dt: f64) {
+    pub(crate) fn step(&mut self, dt: f64) {
         if let EgoMotion::Driving { accel } = self.motion {
             self.speed = (self.speed + accel * dt).min(self.target_speed);
             self.s += self.speed * dt;
         }
-    }
-
-    /// Front-bumper arc length after `k` more steps if it drives at `accel` from now on.
-    pub fn predicted_s(&self, accel: f64, dt: f64, k: u32) -> f64 {
-        let mut e = *self;
-        e.motion = EgoMotion::Driving { accel };
-        for _ in 0..k {
-            e.step(dt);
-        }
-        e.s
     }
 }
 

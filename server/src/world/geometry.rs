@@ -8,11 +8,14 @@ use std::f64::consts::PI;
 /// A point or direction in the junction frame: x east, y north, metres.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Vec2 {
+    /// East, m.
     pub x: f64,
+    /// North, m.
     pub y: f64,
 }
 
 impl Vec2 {
+    /// The vector (x, y).
     pub const fn new(x: f64, y: f64) -> Self {
         Self { x, y }
     }
@@ -20,12 +23,15 @@ impl Vec2 {
         let (s, c) = heading.sin_cos();
         Self::new(c, s)
     }
+    /// Dot product.
     pub fn dot(self, o: Self) -> f64 {
         self.x * o.x + self.y * o.y
     }
+    /// z component of the cross product: positive when `o` is counter-clockwise of `self`.
     pub fn cross(self, o: Self) -> f64 {
         self.x * o.y - self.y * o.x
     }
+    /// Euclidean length.
     pub fn norm(self) -> f64 {
         self.dot(self).sqrt()
     }
@@ -33,6 +39,7 @@ impl Vec2 {
     pub fn left(self) -> Self {
         Self::new(-self.y, self.x)
     }
+    /// The vector times `k`.
     pub fn scale(self, k: f64) -> Self {
         Self::new(self.x * k, self.y * k)
     }
@@ -55,7 +62,9 @@ impl std::ops::Sub for Vec2 {
 /// Position and heading (radians, counter-clockwise from +x) of a point on a curve.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Pose {
+    /// The point, m.
     pub pos: Vec2,
+    /// Direction of travel there, radians.
     pub heading: f64,
 }
 
@@ -98,6 +107,7 @@ impl Segment {
 
     /// Arc length (clamped to the segment) and signed lateral offset (left positive) of the
     /// point of this segment nearest to `p`.
+    #[cfg(test)]
     fn project(&self, p: Vec2) -> (f64, f64) {
         match self.piece {
             Piece::Line { start, dir } => {
@@ -137,18 +147,18 @@ pub(crate) struct CurveBuilder {
 }
 
 impl CurveBuilder {
-    pub fn start(at: Vec2, heading: f64) -> Self {
+    pub(crate) fn start(at: Vec2, heading: f64) -> Self {
         Self { segments: Vec::new(), at: Pose { pos: at, heading }, length: 0.0 }
     }
 
-    pub fn line(mut self, length: f64) -> Self {
+    pub(crate) fn line(mut self, length: f64) -> Self {
         let dir = Vec2::from_heading(self.at.heading);
         self.push(Piece::Line { start: self.at.pos, dir }, length);
         self
     }
 
     /// A circular arc of `radius` turning by `sweep` radians (positive = left).
-    pub fn arc(mut self, radius: f64, sweep: f64) -> Self {
+    pub(crate) fn arc(mut self, radius: f64, sweep: f64) -> Self {
         let turn = sweep.signum();
         let centre = self.at.pos + Vec2::from_heading(self.at.heading).left().scale(turn * radius);
         let start_angle = self.at.heading - turn * PI / 2.0;
@@ -163,13 +173,14 @@ impl CurveBuilder {
         self.segments.push(seg);
     }
 
-    pub fn build(self) -> Curve {
+    pub(crate) fn build(self) -> Curve {
         assert!(!self.segments.is_empty(), "a curve needs at least one piece");
         Curve { segments: self.segments, length: self.length }
     }
 }
 
 impl Curve {
+    /// Total arc length, m.
     pub fn length(&self) -> f64 {
         self.length
     }
@@ -193,7 +204,8 @@ impl Curve {
     }
 
     /// Arc length and signed lateral offset (left positive) of the nearest point to `p`.
-    pub fn project(&self, p: Vec2) -> (f64, f64) {
+    #[cfg(test)]
+    pub(crate) fn project(&self, p: Vec2) -> (f64, f64) {
         let mut best = (0.0, f64::INFINITY);
         let mut best_dist = f64::INFINITY;
         for seg in &self.segments {

@@ -8,14 +8,16 @@ use crate::scenario::IdmParams;
 /// What a follower sees ahead: the net bumper-to-bumper gap and the leader's speed.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Leader {
+    /// Net gap from the follower's front to the leader's rear, m.
     pub gap: f64,
+    /// The leader's speed, m/s.
     pub speed: f64,
 }
 
 /// Per-type constants derived once, so the per-step code does no square roots or rounding.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Idm {
-    pub params: IdmParams,
+    pub(crate) params: IdmParams,
     dt: f64,
     iterations: u32,
     two_sqrt_ab: f64,
@@ -25,6 +27,7 @@ pub struct Idm {
 const NUMERICAL_EPS: f64 = 0.001;
 
 impl Idm {
+    /// The model for `params` at simulation step `dt` (s).
     pub fn new(params: IdmParams, dt: f64) -> Self {
         let iterations = ((dt / params.stepping).round() as u32).max(1);
         Self { params, dt, iterations, two_sqrt_ab: 2.0 * (params.accel * params.decel).sqrt() }
@@ -42,7 +45,7 @@ impl Idm {
 
     /// The IDM's next speed (before bounds), SUMO's `_v` with the leader speed held constant
     /// over the sub-steps. `leader = None` is the free road.
-    pub fn speed(&self, v: f64, v0: f64, leader: Option<Leader>) -> f64 {
+    pub(crate) fn speed(&self, v: f64, v0: f64, leader: Option<Leader>) -> f64 {
         let p = &self.params;
         let n = self.iterations as f64;
         let mut speed = v;
@@ -70,7 +73,7 @@ impl Idm {
 
     /// SUMO's bounds on the next speed: at most `accel·dt` faster and never above `v0`; at most
     /// `decel·dt` slower unless the model asks for more, then down to the emergency deceleration.
-    pub fn bound(&self, v: f64, v0: f64, v_model: f64) -> f64 {
+    pub(crate) fn bound(&self, v: f64, v0: f64, v_model: f64) -> f64 {
         let p = &self.params;
         let v_max = v_model.min(v + p.accel * self.dt).min(v0);
         let v_min = (v - p.decel * self.dt).max(0.0).min(v_model.max(v - p.emergency_decel * self.dt));
