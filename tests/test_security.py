@@ -229,8 +229,10 @@ def test_a_peer_that_never_reads_costs_bounded_memory(
     junction_bin: Path, stop: list[subprocess.Popen[bytes]]
 ) -> None:
     """A peer floods the largest replies the server allows (2048 x 2048 renders, 12.6 MB each)
-    and never reads: the server's RSS stays within its steady state plus the per-peer queue
-    (16 replies), another client keeps its latency, and one warning is logged for the peer."""
+    for a minute and never reads: the server's RSS stays within its steady state plus the
+    per-peer queue (16 replies), another client keeps its latency (the renders are drawn off the
+    serving loop), and one warning is logged for the peer. After `--send-timeout` the peer's
+    handles are freed, so its later renders are answered (and dropped) as `unknown_handle`."""
     proc, endpoint = start(junction_bin, "--threads", "1")
     stop.append(proc)
     ctx = zmq.Context.instance()
@@ -245,9 +247,10 @@ def test_a_peer_that_never_reads_costs_bounded_memory(
     good = Peer(endpoint)
     steady = rss_mb(proc.pid)
     render = msgpack.packb({"cmd": "render", "handle": handle, "width": 2048, "height": 2048})
-    t_end = time.monotonic() + 12
+    t_end = time.monotonic() + 60
     worst_latency = 0.0
     peak = steady
+    hellos = 0
     while time.monotonic() < t_end:
         for _ in range(4):
             with contextlib.suppress(zmq.Again):
@@ -255,14 +258,17 @@ def test_a_peer_that_never_reads_costs_bounded_memory(
         t0 = time.monotonic()
         assert good.call({"cmd": "hello"}, timeout_ms=5000)["ok"]
         worst_latency = max(worst_latency, time.monotonic() - t0)
+        hellos += 1
         peak = max(peak, rss_mb(proc.pid))
         time.sleep(0.05)
     deaf.close(0)
     good.close()
     reply_mb = 2048 * 2048 * 3 / 1e6
     assert peak < steady + 18 * reply_mb + 64, f"RSS {steady:.0f} -> {peak:.0f} MB"
-    # One render at a time is queued ahead of the good client's request at most.
-    assert worst_latency < 2.0, f"a working client waited {worst_latency:.2f} s"
+    # The renders run off the serving loop: the good client waits for none of them (the bound
+    # leaves room for a loaded two-core machine).
+    assert worst_latency < 1.0, f"a working client waited {worst_latency:.2f} s"
+    assert hellos > 100, f"only {hellos} requests answered in a minute"
     proc.terminate()
     _, err = proc.communicate(timeout=10)
     assert err.decode().count("not reading its replies") == 1, err.decode()[-2000:]
@@ -324,26 +330,39 @@ def test_a_costly_request_is_refused_before_any_work(
     junction_bin: Path, stop: list[subprocess.Popen[bytes]]
 ) -> None:
     """64 envs warming up for an hour of traffic at dt 0.01 (a minute of CPU at the time this
-    was found) and a 4096 x 4096 render are refused with limit_exceeded at once."""
+    was found) and a 4096 x 4096 render are refused with limit_exceeded at once. An episode
+    start is costed by what it simulates: the warm-up with `env.start = "warm-up"`, the
+    settling with the placed start."""
     proc, endpoint = start(junction_bin)
     stop.append(proc)
     peer = Peer(endpoint)
+    hour = {"time.warmup": 3600.0, "time.dt": 0.01, "env.start": "warm-up"}
     costly = {
         "cmd": "make",
         "id": 4,
         "scenario": "t-junction-left",
         "num_envs": 64,
-        "overrides": {"time.warmup": 3600.0, "time.dt": 0.01},
+        "overrides": hour,
     }
     t0 = time.monotonic()
     r = peer.call(costly, timeout_ms=3000)
     assert r["ok"] is False and r["error"]["code"] == "limit_exceeded", r
     assert r["id"] == 4 and "max_request_cost" in r["error"]["message"]
+    # 360,000 warm-up steps, 60,000 of waiting for a go at most, a 100-step trial.
+    assert "64 envs x 420100 world steps" in r["error"]["message"], r
     assert time.monotonic() - t0 < 1
+    # Placed, the same road settles for 30 s (3,000 steps) instead: 64 such envs are accepted,
+    # 512 are not.
+    placed = {**hour, "env.start": "placed"}
+    made = peer.call({**costly, "overrides": placed}, timeout_ms=3000)
+    assert made["ok"], made
+    assert peer.call({"cmd": "close", "handle": made["handle"]})["ok"]
+    r = peer.call({**costly, "num_envs": 512, "overrides": placed}, timeout_ms=3000)
+    assert "512 envs x 63100 world steps" in r["error"]["message"], r
     # The same through reset options on a cheap handle.
     made = peer.call({"cmd": "make", "scenario": "t-junction-left", "num_envs": 64})
     assert made["ok"]
-    opts = {"time.warmup": 3600.0, "time.dt": 0.01}
+    opts = hour
     r = peer.call({"cmd": "reset", "handle": made["handle"], "options": opts}, timeout_ms=3000)
     assert r["error"]["code"] == "limit_exceeded", r
     r = peer.call({"cmd": "render", "handle": made["handle"], "width": 4096, "height": 4096})
@@ -567,3 +586,63 @@ def test_other_clients_are_answered_while_a_large_request_runs(
     assert took > 0.3 and answered >= 3, f"the reset took {took:.2f} s; {answered} steps meanwhile"
     big.close()
     other.close()
+
+
+def test_a_step_whose_episodes_all_end_does_not_hold_the_server(
+    junction_bin: Path,
+) -> None:
+    """A step that ends all 64 episodes of a handle with an hour of warm-up each at dt 0.1
+    (same-step autoreset, a one-decision trial) restarts them off the serving loop: another
+    client's steps
+    are answered meanwhile, the step's reply still comes before its client's next one, every
+    env is restarted in it, and SIGTERM during such a step stops the server within a second."""
+    proc, endpoint = start(junction_bin, "--threads", "1")
+    try:
+        big, other = Peer(endpoint), Peer(endpoint)
+        slow = {"cmd": "make", "scenario": "t-junction-left", "num_envs": 64}
+        slow["autoreset"] = "same-step"
+        slow["overrides"] = {
+            "time.warmup": 3600.0,
+            "env.start": "warm-up",
+            "time.decision_steps": 1,
+            "time.dt": 0.1,
+        }
+        made = big.call(slow)
+        assert made["ok"], made
+        handle = made["handle"]
+        assert big.call({"cmd": "reset", "handle": handle}, timeout_ms=120_000)["ok"]
+        small = other.call({"cmd": "make", "scenario": "t-junction-left"})
+        assert other.call({"cmd": "reset", "handle": small["handle"]})["ok"]
+        wait = {"cmd": "step", "handle": handle, "actions": bytes(4 * 64)}
+        t0 = time.monotonic()
+        big.sock.send(msgpack.packb({**wait, "id": 1}))
+        big.sock.send(msgpack.packb({"cmd": "hello", "id": 2}))
+        answered = 0
+        while not big.sock.poll(0):
+            t = time.monotonic()
+            r = other.call({"cmd": "step", "handle": small["handle"], "actions": [0]})
+            assert r["ok"] or r["error"]["code"] == "episode_over", r
+            assert time.monotonic() - t < 0.5, f"a step waited {time.monotonic() - t:.2f} s"
+            answered += 1
+            assert time.monotonic() - t0 < 120
+        took = time.monotonic() - t0
+        first = msgpack.unpackb(big.sock.recv())
+        assert first["id"] == 1 and first["ok"], first
+        assert sorted(i["env"] for i in first["infos"] if i["reset"]) == list(range(64))
+        assert big.sock.poll(5000)
+        assert msgpack.unpackb(big.sock.recv())["id"] == 2
+        assert took > 0.3 and answered >= 3, f"the step took {took:.2f} s; {answered} steps"
+        # The next step ends and restarts them all again: SIGTERM in the middle of it.
+        big.sock.send(msgpack.packb(wait))
+        time.sleep(0.3)
+        assert not big.sock.poll(0), "the step is still running"
+        t0 = time.monotonic()
+        proc.terminate()
+        proc.wait(timeout=5)
+        assert time.monotonic() - t0 < 1.0, f"stopped after {time.monotonic() - t0:.2f} s"
+        big.close()
+        other.close()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()

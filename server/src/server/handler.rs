@@ -3,7 +3,9 @@
 //! connection a request came on (its authorisation, when it was last heard from) is its
 //! [`Session`]; this module only reads and sets its authorisation.
 
-use super::batch::{Batch, Refusal, Slot, Workers};
+use super::batch::{Batch, Refusal, Slot, Stepped, Workers};
+pub use super::cost::{episode_cost, OFFLOAD_COST};
+use super::cost::{restart_cost, REBUILD_COST};
 use super::session::Session;
 use super::wire;
 use crate::env::{Env, EnvError};
@@ -56,7 +58,7 @@ pub struct State {
 enum Answer {
     Encoded(Vec<u8>),
     Batch,
-    Deferred(Job),
+    Deferred(Box<Job>),
 }
 
 /// What [`State::respond_in`] gives back.
@@ -64,19 +66,39 @@ pub enum Response {
     Reply(Bytes),
     /// A request too costly to run on the serving thread: run [`Job::run`] elsewhere, then
     /// hand its [`Done`] to [`State::finish`] for the reply. The handle travels with the job.
-    Deferred(Job),
+    Deferred(Box<Job>),
 }
 
-/// World steps above which a request runs off the serving thread, so that the other clients
-/// keep being answered meanwhile (a few hundred ms of work).
-pub const OFFLOAD_COST: u64 = 100_000;
+/// World steps of same-step restarts (by their bound) one step runs on the serving thread
+/// before it leaves the others to a [`Job`]: a quarter of [`OFFLOAD_COST`], as a step is what
+/// the other clients wait behind, and a warm-up start's bound is nearly all spent.
+pub const STEP_RESTART_BUDGET: u64 = OFFLOAD_COST / 4;
+
+/// Frames above this many pixels (1024 × 1024, about 0.1 s to draw) are rendered off the
+/// serving thread.
+pub const OFFLOAD_PIXELS: u64 = 1 << 20;
 
 enum Work {
-    Reset { envs: Option<Vec<u32>>, seeds: Option<Vec<u64>>, options: Option<toml::Table> },
-    Step { actions: Vec<i64> },
+    Reset {
+        envs: Option<Vec<u32>>,
+        seeds: Option<Vec<u64>>,
+        options: Option<toml::Table>,
+    },
+    Step {
+        actions: Vec<i64>,
+    },
+    /// The restarts a step left ([`Stepped::RestartsPending`]), and its reply so far.
+    Restarts {
+        out: BytesMut,
+    },
+    Render {
+        env: usize,
+        opts: crate::render::RenderOptions,
+    },
 }
 
-/// A costly reset or step of one handle, run off the serving thread.
+/// A costly request on one handle (a reset, a step, a step's restarts, a large render), run
+/// off the serving thread.
 pub struct Job {
     id: Option<u64>,
     key: u64,
@@ -119,6 +141,17 @@ impl Job {
                 .batch
                 .step(&pool, &actions, id, key, &mut out)
                 .map_err(|e| err(id, ErrorCode::Internal, e.to_string())),
+            Work::Restarts { out: mut so_far } => {
+                let done = handle.batch.finish_restarts(&pool, &mut so_far);
+                out = so_far;
+                done.map_err(|e| err(id, ErrorCode::Internal, e.to_string()))
+            }
+            Work::Render { env, opts } => {
+                // The frame's reply as it is encoded, without a copy through `out`.
+                let reply =
+                    render_reply(id, &handle.batch.slots[env].env, &opts).unwrap_or_else(|e| encode(&e));
+                return Done { key, handle, reply };
+            }
         };
         let reply = match result {
             Ok(()) => out.to_vec(),
@@ -152,16 +185,21 @@ fn quoted(name: &str) -> String {
     }
 }
 
-/// World steps an episode start can cost: the warm-up, the longest wait for the first offered
-/// go, and one trial.
-pub fn episode_cost(sc: &Scenario) -> u64 {
-    let t = &sc.time;
-    let steps = ((t.warmup + t.max_start_wait) / t.dt).ceil() + t.decision_steps as f64;
-    if steps.is_finite() && steps >= 0.0 {
-        steps.min(u64::MAX as f64) as u64
-    } else {
-        u64::MAX
-    }
+/// A `render` reply: the frame of `env`.
+fn render_reply(
+    id: Option<u64>,
+    env: &Env,
+    opts: &crate::render::RenderOptions,
+) -> Result<Vec<u8>, ErrorReply> {
+    let frame = crate::render::render(env, opts)
+        .map_err(|e| err(id, ErrorCode::Malformed, format!("width/height: {e}")))?;
+    Ok(encode(&RenderReply {
+        ok: true,
+        id,
+        width: frame.width,
+        height: frame.height,
+        rgb: serde_bytes::ByteBuf::from(frame.rgb),
+    }))
 }
 
 /// Refuses a request that would start `envs` episodes of `sc` when that costs more than `max`
@@ -174,8 +212,8 @@ fn check_cost(id: Option<u64>, sc: &Scenario, envs: u64, max: u64) -> Result<(),
             id,
             ErrorCode::LimitExceeded,
             format!(
-                "{envs} envs x {per_env} world steps per episode start (warm-up, wait for the first \
-                 go, one trial) = {cost} exceeds max_request_cost {max}"
+                "{envs} envs x {per_env} world steps per episode start (fresh start, wait for the \
+                 first go, one trial) = {cost} exceeds max_request_cost {max}"
             ),
         ));
     }
@@ -261,7 +299,7 @@ impl State {
         let mut session = self.local.remove(peer).unwrap_or_else(|| Session::new(None, None));
         let reply = match self.respond_in(peer, &mut session, payload) {
             Response::Reply(b) => b.to_vec(),
-            Response::Deferred(job) => self.finish(job.run()),
+            Response::Deferred(job) => self.finish((*job).run()),
         };
         self.local.insert(peer.to_vec(), session);
         reply
@@ -613,20 +651,33 @@ impl State {
             (None, s) => s,
         };
         let options = r.options.as_ref().map(overrides_table);
-        let mut per_env = episode_cost(h.batch.slots[0].env.base_scenario());
+        let mut work = match &r.envs {
+            Some(envs) => envs
+                .iter()
+                .map(|&i| restart_cost(&h.batch.slots[i as usize].env))
+                .fold(0, u64::saturating_add),
+            None => h.batch.slots.iter().map(|s| restart_cost(&s.env)).fold(0, u64::saturating_add),
+        };
         if let Some(o) = options.as_ref().filter(|o| !o.is_empty()) {
             // Options may make an episode dearer (a longer warm-up, a smaller dt): its cost is
             // checked before any env moves (invalid options are refused by the reset below).
             if let Ok(sc) = h.batch.slots[0].env.base_scenario().with_overrides(o.clone()) {
                 check_cost(id, &sc, count as u64, self.config.limits.max_request_cost)?;
-                per_env = episode_cost(&sc);
+                // Each env is rebuilt for the options, beside its world steps.
+                work = episode_cost(&sc).saturating_add(REBUILD_COST).saturating_mul(count as u64);
             }
         }
-        if per_env.saturating_mul(count as u64) > OFFLOAD_COST {
+        if work > OFFLOAD_COST {
             let handle =
                 self.take_busy(r.handle).ok_or_else(|| err(id, ErrorCode::Internal, "handle vanished"))?;
             let work = Work::Reset { envs: r.envs, seeds, options };
-            return Ok(Answer::Deferred(Job { id, key: r.handle, handle, work, pool: self.pool.clone() }));
+            return Ok(Answer::Deferred(Box::new(Job {
+                id,
+                key: r.handle,
+                handle,
+                work,
+                pool: self.pool.clone(),
+            })));
         }
         let chosen = h
             .batch
@@ -682,18 +733,38 @@ impl State {
         };
         h.batch.check_actions(actions).map_err(|Refusal { code, message }| err(id, code, message))?;
         // Envs whose episode is over start their next one in this step (next-step autoreset).
-        let starting = h.batch.slots.iter().filter(|s| s.done).count() as u64;
-        if starting.saturating_mul(episode_cost(h.batch.slots[0].env.base_scenario())) > OFFLOAD_COST {
+        let starting = h
+            .batch
+            .slots
+            .iter()
+            .filter(|s| s.done)
+            .map(|s| restart_cost(&s.env))
+            .fold(0, u64::saturating_add);
+        if starting > OFFLOAD_COST {
             let key = handle;
             let handle =
                 self.take_busy(key).ok_or_else(|| err(id, ErrorCode::Internal, "handle vanished"))?;
             let work = Work::Step { actions: actions.to_vec() };
-            return Ok(Answer::Deferred(Job { id, key, handle, work, pool: self.pool.clone() }));
+            return Ok(Answer::Deferred(Box::new(Job { id, key, handle, work, pool: self.pool.clone() })));
         }
-        h.batch
-            .step(pool, actions, id, handle, &mut self.out)
+        // Episodes that end in this step restart in it (same-step autoreset): those beyond the
+        // budget are left to a job, as it cannot be known before the step how many end.
+        let budget = STEP_RESTART_BUDGET.saturating_sub(starting);
+        let stepped = h
+            .batch
+            .step_within(pool, actions, id, handle, budget, &mut self.out)
             .map_err(|e| err(id, ErrorCode::Internal, e.to_string()))?;
-        Ok(Answer::Batch)
+        match stepped {
+            Stepped::Complete => Ok(Answer::Batch),
+            Stepped::RestartsPending => {
+                let key = handle;
+                let out = self.out.split();
+                let handle =
+                    self.take_busy(key).ok_or_else(|| err(id, ErrorCode::Internal, "handle vanished"))?;
+                let work = Work::Restarts { out };
+                Ok(Answer::Deferred(Box::new(Job { id, key, handle, work, pool: self.pool.clone() })))
+            }
+        }
     }
 
     fn render(&mut self, peer: &[u8], payload: &[u8], id: Option<u64>) -> Reply {
@@ -724,16 +795,20 @@ impl State {
             ));
         }
         let opts = crate::render::RenderOptions::sized(width, height);
-        let frame = crate::render::render(&slot.env, &opts)
-            .map_err(|e| err(id, ErrorCode::Malformed, format!("width/height: {e}")))?;
-        Ok(encode(&RenderReply {
-            ok: true,
-            id,
-            width: frame.width,
-            height: frame.height,
-            rgb: serde_bytes::ByteBuf::from(frame.rgb),
-        })
-        .into())
+        if pixels > OFFLOAD_PIXELS && sides.contains(&width) && sides.contains(&height) {
+            let env = r.env as usize;
+            let handle =
+                self.take_busy(r.handle).ok_or_else(|| err(id, ErrorCode::Internal, "handle vanished"))?;
+            let work = Work::Render { env, opts };
+            return Ok(Answer::Deferred(Box::new(Job {
+                id,
+                key: r.handle,
+                handle,
+                work,
+                pool: self.pool.clone(),
+            })));
+        }
+        Ok(render_reply(id, &slot.env, &opts)?.into())
     }
 
     fn close(&mut self, peer: &[u8], payload: &[u8], id: Option<u64>) -> Reply {

@@ -12,6 +12,7 @@
 //! connection is gone, checked from the connection itself rather than from an event queue.
 
 pub mod batch;
+pub mod cost;
 pub mod curve;
 pub mod echo;
 pub mod handler;
@@ -370,7 +371,7 @@ impl Serving<'_> {
         match response {
             Response::Reply(reply) => self.reply(&peer, delimited, &reply),
             Response::Deferred(job) => {
-                if self.jobs.to_run.send(job).is_ok() {
+                if self.jobs.to_run.send(*job).is_ok() {
                     self.jobs.in_flight += 1;
                     self.waiting.insert(peer, Waiting { delimited, queue: VecDeque::new(), warned: false });
                 }

@@ -1,0 +1,42 @@
+//! What a request costs, in world steps: for refusing requests dearer than `max_request_cost`
+//! before any work (docs/protocol.md §9), and for running large ones off the serving loop so
+//! that the other clients keep being answered meanwhile.
+
+use crate::env::Env;
+use crate::scenario::Scenario;
+use std::sync::Arc;
+
+/// World steps above which a request runs off the serving loop (a few hundred ms of work at
+/// most; an episode start's bound is mostly its longest wait for a go, rarely all spent).
+pub const OFFLOAD_COST: u64 = 100_000;
+
+/// What rebuilding an env for another scenario (a reset with options, or the first restart
+/// after one) costs beside its world steps, counted as world steps: its road and shield plans
+/// take 2 to 20 ms. Only where the work runs depends on it, never whether it is accepted.
+pub const REBUILD_COST: u64 = 10_000;
+
+/// World steps one episode start of `sc` can simulate: the fresh start (`time.settle` after a
+/// placed start, `time.warmup` for a warm-up: `env.start`), the longest wait for the first
+/// offered go, and one trial.
+pub fn episode_cost(sc: &Scenario) -> u64 {
+    let t = &sc.time;
+    let steps = sc.fresh_start_steps() as f64 + (t.max_start_wait / t.dt).round() + t.decision_steps as f64;
+    if steps.is_finite() && steps >= 0.0 {
+        steps.min(u64::MAX as f64) as u64
+    } else {
+        u64::MAX
+    }
+}
+
+/// Whether the env's next start without options rebuilds it (its episode ran with options).
+pub fn rebuilds(env: &Env) -> bool {
+    let (now, base) = (env.scenario(), env.base_scenario());
+    !Arc::ptr_eq(now, base) && **now != **base
+}
+
+/// What restarting the env in its handle's own scenario (an autoreset, a reset without
+/// options) can cost, for deciding where it runs.
+pub fn restart_cost(env: &Env) -> u64 {
+    let rebuild = if rebuilds(env) { REBUILD_COST } else { 0 };
+    episode_cost(env.base_scenario()).saturating_add(rebuild)
+}
