@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import re
 import subprocess
 from pathlib import Path
@@ -149,3 +150,29 @@ def test_recorded_episodes_replay_and_tampering_fails(junction_bin: Path, tmp_pa
     assert "the reset differs" in replayed.stderr
     (tmp_path / "junk.json").write_text("{}")
     assert_clean_failure(run_junction(junction_bin, "replay", str(tmp_path / "junk.json")))
+
+
+def test_a_closed_pipe_ends_the_output_quietly(junction_bin: Path, tmp_path: Path) -> None:
+    """`junction scenarios | head -1`: once the reader has gone, the command stops writing and
+    exits 0 without a panic or a message, whichever command was printing."""
+    commands = [
+        ["scenarios"],
+        ["scenarios", "--show", "t-junction-left"],
+        ["keygen", str(tmp_path / "k")],
+    ]
+    for args in commands:
+        read, write = os.pipe()
+        os.close(read)  # a reader that is gone before the first line
+        try:
+            result = subprocess.run(
+                [str(junction_bin), *args],
+                stdout=write,
+                stderr=subprocess.PIPE,
+                stdin=subprocess.DEVNULL,
+                text=True,
+                timeout=60,
+                check=False,
+            )
+        finally:
+            os.close(write)
+        assert result.returncode == 0 and result.stderr == "", (args, result)

@@ -57,12 +57,16 @@ struct Output<'a> {
     total: AuditReport,
 }
 
-fn print_table(out: &Output<'_>) {
-    println!(
+fn print_table(out: &Output<'_>) -> std::io::Result<()> {
+    outln!(
         "shield audit: {} × {} episodes per density, policy {:?}, seed {}, {} threads",
-        out.scenario, out.episodes_per_density, out.policy, out.seed, out.threads
-    );
-    println!(
+        out.scenario,
+        out.episodes_per_density,
+        out.policy,
+        out.seed,
+        out.threads
+    )?;
+    outln!(
         "{:>8} {:>9} {:>6} {:>9} {:>10} {:>6} {:>11} {:>11} {:>7} {:>11} {:>7} {:>10} {:>10} {:>11} {:>8}",
         "density",
         "episodes",
@@ -79,10 +83,10 @@ fn print_table(out: &Output<'_>) {
         "max δ",
         "1/(2κ²)",
         "seconds"
-    );
-    let line = |label: String, r: &AuditReport| {
+    )?;
+    let line = |label: String, r: &AuditReport| -> std::io::Result<()> {
         let t = &r.tally;
-        println!(
+        outln!(
             "{label:>8} {:>9} {:>6} {:>9} {:>10} {:>6} {:>11.3e} {:>11.3e} {:>7} {:>11.3e} {:>7} {:>10.3e} {:>10.3e} {:>11.3e} {:>8.1}",
             t.episodes,
             t.collisions,
@@ -98,15 +102,16 @@ fn print_table(out: &Output<'_>) {
             t.max_delta,
             r.mean_vehicle_bound,
             r.seconds
-        );
+        )
     };
     for row in &out.rows {
-        line(format!("{}", row.density), &row.report);
+        line(format!("{}", row.density), &row.report)?;
     }
-    line("all".into(), &out.total);
+    line("all".into(), &out.total)?;
     for row in out.rows.iter().filter(|r| !r.report.tally.collision_seeds.is_empty()) {
-        println!("collision seeds at density {}: {:?}", row.density, row.report.tally.collision_seeds);
+        outln!("collision seeds at density {}: {:?}", row.density, row.report.tally.collision_seeds)?;
     }
+    Ok(())
 }
 
 pub fn run(args: AuditArgs) -> Result<ExitCode> {
@@ -146,9 +151,9 @@ pub fn run(args: AuditArgs) -> Result<ExitCode> {
         total,
     };
     if args.json {
-        println!("{}", serde_json::to_string(&out)?);
+        outln!("{}", serde_json::to_string(&out)?)?;
     } else {
-        print_table(&out);
+        print_table(&out)?;
     }
     if collided {
         eprintln!("audit: {} collisions with the shield on", out.total.tally.collisions);

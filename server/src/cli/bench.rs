@@ -292,7 +292,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
         if !a.json {
             let cores =
                 if threads == 1 { "on one core".to_string() } else { format!("on {threads} threads") };
-            println!(
+            outln!(
                 "density {:>5}: {:>10.0} {} steps/s {cores} ({:>10.0} excluding episode restarts; {} steps, {} episodes, {:.1} vehicles on the road{})",
                 row.density,
                 row.steps_per_second,
@@ -306,19 +306,21 @@ pub fn run(a: BenchArgs) -> Result<()> {
                 row.episodes,
                 row.mean_vehicles,
                 row.mean_vehicles_in_range.map_or(String::new(), |m| format!(", {m:.1} in sensing range")),
-            );
+            )?;
             for b in &row.by_vehicles_in_range {
-                println!(
+                outln!(
                     "    {:>3} vehicles in range: {:>8.3} µs per step ({} steps)",
-                    b.vehicles_in_range, b.mean_us, b.steps
-                );
+                    b.vehicles_in_range,
+                    b.mean_us,
+                    b.steps
+                )?;
             }
         }
         rows.push(row);
     }
     if a.json {
         let at_01 = rows.iter().find(|r| (r.density - 0.1).abs() < 1e-12).or(rows.first());
-        println!(
+        outln!(
             "{}",
             serde_json::json!({
                 "scenario": a.scenario,
@@ -329,7 +331,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
                 "env_steps_per_second": at_01.map(|r| r.steps_per_second),
                 "rows": rows,
             })
-        );
+        )?;
     }
     Ok(())
 }

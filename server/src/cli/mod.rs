@@ -16,9 +16,33 @@ fn progress(n: u64, what: &str) -> Result<indicatif::ProgressBar> {
     Ok(indicatif::ProgressBar::new(n).with_style(style))
 }
 
+/// `println!` that returns the write's error instead of panicking on it: when the reader of a
+/// pipe has gone (`junction scenarios | head -1`) the command ends quietly ([`main`]).
+macro_rules! outln {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        writeln!(std::io::stdout().lock(), $($arg)*)
+    }};
+}
+
+/// `print!` as [`outln!`] is `println!`.
+macro_rules! out {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        write!(std::io::stdout().lock(), $($arg)*)
+    }};
+}
+
 mod audit;
 mod bench;
 mod render;
+
+/// Whether an error is a write to a pipe whose reader has gone.
+fn broken_pipe(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| {
+        c.downcast_ref::<std::io::Error>().is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
+    })
+}
 
 #[derive(Parser)]
 #[command(
@@ -268,6 +292,8 @@ pub fn main() -> ExitCode {
     };
     match run(cli.command) {
         Ok(code) => code,
+        // The reader stopped reading (`| head`): what it wanted was written.
+        Err(e) if broken_pipe(&e) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
             ExitCode::FAILURE
@@ -373,7 +399,7 @@ fn run(cmd: Command) -> Result<ExitCode> {
         Command::Scenarios { show } => {
             if let Some(name) = show {
                 match builtin(&name) {
-                    Some(text) => print!("{text}"),
+                    Some(text) => out!("{text}")?,
                     None => bail!(
                         "unknown scenario '{name}' (built-in: {})",
                         builtin_names().collect::<Vec<_>>().join(", ")
@@ -382,7 +408,7 @@ fn run(cmd: Command) -> Result<ExitCode> {
             } else {
                 for name in builtin_names() {
                     let sc = Scenario::load(name)?;
-                    println!("{name}\t{}", sc.description);
+                    outln!("{name}\t{}", sc.description)?;
                 }
             }
         }
@@ -424,9 +450,9 @@ fn run(cmd: Command) -> Result<ExitCode> {
             };
             bar.finish_and_clear();
             if json {
-                println!("{}", serde_json::to_string(&summary)?);
+                outln!("{}", serde_json::to_string(&summary)?)?;
             } else {
-                println!("{}", serde_json::to_string_pretty(&summary)?);
+                outln!("{}", serde_json::to_string_pretty(&summary)?)?;
             }
         }
         Command::ValidateCarFollowing {
@@ -454,14 +480,14 @@ fn run(cmd: Command) -> Result<ExitCode> {
                 && report.max_speed_error <= tolerance
                 && report.brakelight_mismatches.unwrap_or(0) == 0;
             if json {
-                println!(
+                outln!(
                     "{}",
                     serde_json::to_string(
                         &serde_json::json!({ "report": report, "tolerance": tolerance, "pass": ok })
                     )?
-                );
+                )?;
             } else {
-                println!(
+                outln!(
                     "{} steps at dt {} s: max |position error| {:.3e} m, max |speed error| {:.3e} m/s, brake-light mismatches {} (tolerance {:e}): {}",
                     report.steps,
                     report.dt,
@@ -470,7 +496,7 @@ fn run(cmd: Command) -> Result<ExitCode> {
                     report.brakelight_mismatches.map_or("n/a".into(), |m| m.to_string()),
                     tolerance,
                     if ok { "PASS" } else { "FAIL" }
-                );
+                )?;
             }
             return Ok(if ok { ExitCode::SUCCESS } else { ExitCode::FAILURE });
         }
@@ -489,9 +515,9 @@ fn run(cmd: Command) -> Result<ExitCode> {
             );
             let cal = calibrate(&sc, episodes, steps, horizon, seed);
             if json {
-                println!("{}", serde_json::to_string(&cal)?);
+                outln!("{}", serde_json::to_string(&cal)?)?;
             } else {
-                print!("{}", cal.to_toml(&scenario, seed));
+                out!("{}", cal.to_toml(&scenario, seed))?;
             }
         }
         Command::Certificate { measure: true, scenario, episodes, steps, seed, json, .. } => {
@@ -502,9 +528,9 @@ fn run(cmd: Command) -> Result<ExitCode> {
             eprintln!("measuring over {episodes} episodes of {steps} steps, with and without noise");
             let m = junction::study::measure::measure(&sc, episodes, steps, seed);
             if json {
-                println!("{}", serde_json::to_string(&m)?);
+                outln!("{}", serde_json::to_string(&m)?)?;
             } else {
-                print!("{}", measured_text(&m));
+                out!("{}", measured_text(&m))?;
             }
         }
         Command::Certificate { sigma_m, sigma_c, sigma_n, k, kappa_c, agents, json, .. } => {
@@ -518,9 +544,9 @@ fn run(cmd: Command) -> Result<ExitCode> {
                 agents,
             )?;
             if json {
-                println!("{}", serde_json::to_string(&c)?);
+                outln!("{}", serde_json::to_string(&c)?)?;
             } else {
-                println!(
+                outln!(
                     "alpha_c {:.4}, alpha_n {:.4}; kappa_n = (k + kappa_c·alpha_c)/alpha_n = {:.4}\n\
                      per agent P[leave margin] <= 1/(2·kappa_n²) = {:.4e} (halved Chebyshev, symmetric); \
                      <= 1/(1+kappa_n²) = {:.4e} (Cantelli, any distribution); delta over {} agents = {:.4e}",
@@ -531,7 +557,7 @@ fn run(cmd: Command) -> Result<ExitCode> {
                     1.0 / (1.0 + c.kappa_n * c.kappa_n),
                     c.agents,
                     c.delta
-                );
+                )?;
             }
         }
         Command::Audit(args) => return audit::run(args),
@@ -541,7 +567,7 @@ fn run(cmd: Command) -> Result<ExitCode> {
         Command::Echo { endpoint } => junction::server::echo::echo(&endpoint)?,
         Command::Keygen { name } => {
             let (public, secret) = junction::server::curve::keygen(&name)?;
-            println!("public key: {}\nsecret key: {}", public.display(), secret.display());
+            outln!("public key: {}\nsecret key: {}", public.display(), secret.display())?;
         }
         Command::Serve {
             endpoint,

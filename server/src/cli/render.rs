@@ -201,17 +201,17 @@ pub fn render(args: RenderArgs) -> Result<ExitCode> {
     let frames = film.finish();
     output.finish(&args.out)?;
     let shown = if out_kind == Kind::Png { 1 } else { frames };
-    println!(
+    outln!(
         "{}: {shown} frame(s) of {}×{}, {} episode(s): {outcomes:?}",
         args.out.display(),
         opts.width,
         opts.height,
         args.episodes
-    );
+    )?;
     if let (Some(path), Some(rec)) = (&args.record, recorder) {
         let rec = rec.finish();
         rec.save(path)?;
-        println!("{}: recorded {} steps (seed {})", path.display(), rec.steps.len(), rec.seed);
+        outln!("{}: recorded {} steps (seed {})", path.display(), rec.steps.len(), rec.seed)?;
     }
     Ok(ExitCode::SUCCESS)
 }
@@ -241,18 +241,18 @@ pub fn replay_cmd(args: ReplayArgs) -> Result<ExitCode> {
     let frames = film.map(Film::finish);
     if let (Some(o), Some(path)) = (output, &args.gif) {
         o.finish(path)?;
-        println!("{}: {} frame(s)", path.display(), frames.unwrap_or(0));
+        outln!("{}: {} frame(s)", path.display(), frames.unwrap_or(0))?;
     }
     match result {
         Ok(r) => {
-            println!(
+            outln!(
                 "{}: {} steps replayed, every hash equal ({} world steps; outcomes {:?}{})",
                 args.file.display(),
                 r.steps,
                 r.world_steps,
                 r.outcomes,
                 if r.done { "" } else { "; the episode had not ended" }
-            );
+            )?;
             Ok(ExitCode::SUCCESS)
         }
         Err(e @ (RecordingError::Mismatch { .. } | RecordingError::Ended { .. })) => {
