@@ -12,8 +12,9 @@ pub const OFFLOAD_COST: u64 = 100_000;
 
 /// What rebuilding an env for another scenario (a reset with options, or the first restart
 /// after one) costs beside its world steps, counted as world steps: its road and shield plans
-/// take 2 to 20 ms. Only where the work runs depends on it, never whether it is accepted.
-pub const REBUILD_COST: u64 = 10_000;
+/// take about 13 ms for `t-junction-left`, as long as 25,000 waiting world steps. Only where
+/// the work runs depends on it, never whether it is accepted.
+pub const REBUILD_COST: u64 = 25_000;
 
 /// World steps one episode start of `sc` can simulate: the fresh start (`time.settle` after a
 /// placed start, `time.warmup` for a warm-up: `env.start`), the longest wait for the first

@@ -74,9 +74,9 @@ pub enum Response {
 /// the other clients wait behind, and a warm-up start's bound is nearly all spent.
 pub const STEP_RESTART_BUDGET: u64 = OFFLOAD_COST / 4;
 
-/// Frames above this many pixels (1024 × 1024, about 0.1 s to draw) are rendered off the
-/// serving thread.
-pub const OFFLOAD_PIXELS: u64 = 1 << 20;
+/// Frames above this many pixels (724 × 724, some 30 ms to draw) are rendered off the serving
+/// thread; the default 600 × 400 frame is drawn on it.
+pub const OFFLOAD_PIXELS: u64 = 1 << 19;
 
 enum Work {
     Reset {
