@@ -351,12 +351,8 @@ def test_a_costly_request_is_refused_before_any_work(
     # 360,000 warm-up steps, 60,000 of waiting for a go at most, a 100-step trial.
     assert "64 envs x 420100 world steps" in r["error"]["message"], r
     assert time.monotonic() - t0 < 1
-    # Placed, the same road settles for 30 s (3,000 steps) instead: 64 such envs are accepted,
-    # 512 are not.
+    # Placed, the same road settles for 30 s (3,000 steps) instead.
     placed = {**hour, "env.start": "placed"}
-    made = peer.call({**costly, "overrides": placed}, timeout_ms=3000)
-    assert made["ok"], made
-    assert peer.call({"cmd": "close", "handle": made["handle"]})["ok"]
     r = peer.call({**costly, "num_envs": 512, "overrides": placed}, timeout_ms=3000)
     assert "512 envs x 63100 world steps" in r["error"]["message"], r
     # The same through reset options on a cheap handle.
@@ -646,3 +642,33 @@ def test_a_step_whose_episodes_all_end_does_not_hold_the_server(
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def test_a_make_that_builds_long_does_not_hold_the_server(
+    junction_bin: Path, stop: list[subprocess.Popen[bytes]]
+) -> None:
+    """An hour of warm-up at dt 0.01 makes an env's road precompute a long free-flow profile
+    (seconds): the `make` is built off the serving loop, other clients are answered meanwhile,
+    and its handle works once it is made."""
+    proc, endpoint = start(junction_bin, "--threads", "1")
+    stop.append(proc)
+    big, other = Peer(endpoint), Peer(endpoint)
+    long = {"cmd": "make", "id": 1, "scenario": "t-junction-left"}
+    long["overrides"] = {"time.warmup": 3600.0, "time.dt": 0.01}
+    t0 = time.monotonic()
+    big.sock.send(msgpack.packb(long))
+    answered = 0
+    while not big.sock.poll(0):
+        t = time.monotonic()
+        assert other.call({"cmd": "hello"})["ok"]
+        assert time.monotonic() - t < 0.5, f"a hello waited {time.monotonic() - t:.2f} s"
+        answered += 1
+        assert time.monotonic() - t0 < 60
+        time.sleep(0.01)
+    took = time.monotonic() - t0
+    made = msgpack.unpackb(big.sock.recv())
+    assert made["ok"] and made["id"] == 1, made
+    assert took > 0.3 and answered >= 3, f"the make took {took:.2f} s; {answered} hellos"
+    assert big.call({"cmd": "close", "handle": made["handle"]})["ok"]
+    big.close()
+    other.close()

@@ -10,11 +10,23 @@ use std::sync::Arc;
 /// most; an episode start's bound is mostly its longest wait for a go, rarely all spent).
 pub const OFFLOAD_COST: u64 = 100_000;
 
-/// What rebuilding an env for another scenario (a reset with options, or the first restart
-/// after one) costs beside its world steps, counted as world steps: its road and shield plans
-/// take about 13 ms for `t-junction-left`, as long as 25,000 waiting world steps. Only where
-/// the work runs depends on it, never whether it is accepted.
+/// What building an env (a `make`, a reset with options, the first restart after one) costs
+/// beside its world steps, counted as world steps: its road and shield plans take about 13 ms
+/// for `t-junction-left`, as long as 25,000 waiting world steps.
 pub const REBUILD_COST: u64 = 25_000;
+
+/// What one step of the road's free-flow profile costs, in world steps (64 runs of a lone
+/// vehicle over `time.warmup`: 3 s for an hour at dt 0.01).
+const PROFILE_STEP_COST: u64 = 16;
+
+/// What building an env of `sc` costs, counted as world steps: only where the work runs
+/// depends on it, never whether it is accepted.
+pub fn build_cost(sc: &Scenario) -> u64 {
+    let t = &sc.time;
+    let moves = (t.warmup / t.dt).round();
+    let moves = if moves.is_finite() && moves >= 0.0 { moves.min(u64::MAX as f64) as u64 } else { u64::MAX };
+    REBUILD_COST.saturating_add(moves.saturating_mul(PROFILE_STEP_COST))
+}
 
 /// World steps one episode start of `sc` can simulate: the fresh start (`time.settle` after a
 /// placed start, `time.warmup` for a warm-up: `env.start`), the longest wait for the first
@@ -38,6 +50,6 @@ pub fn rebuilds(env: &Env) -> bool {
 /// What restarting the env in its handle's own scenario (an autoreset, a reset without
 /// options) can cost, for deciding where it runs.
 pub fn restart_cost(env: &Env) -> u64 {
-    let rebuild = if rebuilds(env) { REBUILD_COST } else { 0 };
+    let rebuild = if rebuilds(env) { build_cost(env.base_scenario()) } else { 0 };
     episode_cost(env.base_scenario()).saturating_add(rebuild)
 }

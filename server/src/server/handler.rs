@@ -4,8 +4,8 @@
 //! [`Session`]; this module only reads and sets its authorisation.
 
 use super::batch::{Batch, Refusal, Slot, Stepped, Workers};
+use super::cost::{build_cost, restart_cost};
 pub use super::cost::{episode_cost, OFFLOAD_COST};
-use super::cost::{restart_cost, REBUILD_COST};
 use super::session::Session;
 use super::wire;
 use crate::env::{Env, EnvError};
@@ -97,33 +97,65 @@ enum Work {
     },
 }
 
-/// A costly request on one handle (a reset, a step, a step's restarts, a large render), run
-/// off the serving thread.
+/// A `make` whose envs take long to build (a long free-flow profile to precompute).
+struct Making {
+    scenario: Scenario,
+    n: u32,
+    seed: u64,
+    autoreset: junction_protocol::Autoreset,
+}
+
+// A task lives in a boxed `Job`: its size is moved once.
+#[allow(clippy::large_enum_variant)]
+enum Task {
+    /// Work on an existing handle, which travels with the job.
+    On(Handle, Work),
+    /// A new handle to build; its key and envs are reserved until it is done.
+    Make(Box<Making>),
+}
+
+/// A costly request (a reset, a step, a step's restarts, a large render, a `make` of a long
+/// profile), run off the serving thread.
 pub struct Job {
     id: Option<u64>,
     key: u64,
-    handle: Handle,
-    work: Work,
+    owner: Vec<u8>,
+    task: Task,
     pool: std::sync::Arc<Workers>,
 }
 
-/// A finished [`Job`]: its handle and its encoded reply.
+/// A finished [`Job`]: its handle (none when a `make` failed), the envs it accounts for, and
+/// its encoded reply.
 pub struct Done {
     key: u64,
-    handle: Handle,
+    owner: Vec<u8>,
+    handle: Option<Handle>,
+    envs: u64,
     reply: Vec<u8>,
 }
 
 impl Done {
     /// The peer whose request this was.
     pub fn owner(&self) -> &[u8] {
-        &self.handle.owner
+        &self.owner
     }
 }
 
 impl Job {
     pub fn run(self) -> Done {
-        let Job { id, key, mut handle, work, pool } = self;
+        let Job { id, key, owner, task, pool } = self;
+        let (mut handle, work) = match task {
+            Task::On(handle, work) => (handle, work),
+            Task::Make(making) => {
+                let envs = making.n as u64;
+                let (handle, reply) = match build(id, key, &owner, *making) {
+                    Ok((h, reply)) => (Some(h), reply),
+                    Err(e) => (None, encode(&e)),
+                };
+                return Done { key, owner, handle, envs, reply };
+            }
+        };
+        let envs = handle.batch.slots.len() as u64;
         let mut out = BytesMut::new();
         let result = match work {
             Work::Reset { envs, seeds, options } => handle
@@ -150,15 +182,32 @@ impl Job {
                 // The frame's reply as it is encoded, without a copy through `out`.
                 let reply =
                     render_reply(id, &handle.batch.slots[env].env, &opts).unwrap_or_else(|e| encode(&e));
-                return Done { key, handle, reply };
+                return Done { key, owner, handle: Some(handle), envs, reply };
             }
         };
         let reply = match result {
             Ok(()) => out.to_vec(),
             Err(e) => encode(&e),
         };
-        Done { key, handle, reply }
+        Done { key, owner, handle: Some(handle), envs, reply }
     }
+}
+
+/// Builds a handle's envs (the first from the scenario, the others sharing its road and plans)
+/// and the `make` reply.
+fn build(id: Option<u64>, key: u64, owner: &[u8], m: Making) -> Result<(Handle, Vec<u8>), ErrorReply> {
+    let Making { scenario, n, seed, autoreset } = m;
+    let first = Env::new(scenario).map_err(|e| env_error(id, e, ErrorCode::BadScenario))?;
+    let spec = first.spec().clone();
+    let replicas: Vec<Env> = (1..n).map(|_| first.replica()).collect();
+    let mut slots = Vec::with_capacity(n as usize);
+    slots.push(Slot { env: first, seed, episode: 0, done: false, started: false });
+    for (i, env) in (1u64..).zip(replicas) {
+        slots.push(Slot { env, seed: seed.wrapping_add(i), episode: 0, done: false, started: false });
+    }
+    let reply =
+        encode(&MakeReply { ok: true, id, handle: key, num_envs: n, autoreset, spec: (*spec).clone() });
+    Ok((Handle { owner: owner.to_vec(), batch: Batch::new(slots, spec, autoreset) }, reply))
 }
 
 type Reply = Result<Answer, ErrorReply>;
@@ -308,11 +357,11 @@ impl State {
     /// Puts a finished job's handle back (unless its owner was forgotten meanwhile) and
     /// returns its reply.
     pub fn finish(&mut self, done: Done) -> Vec<u8> {
-        match self.busy.remove(&done.key) {
-            Some(owner) if owner == done.handle.owner => {
-                self.handles.insert(done.key, done.handle);
+        match (self.busy.remove(&done.key), done.handle) {
+            (Some(owner), Some(handle)) if owner == done.owner => {
+                self.handles.insert(done.key, handle);
             }
-            _ => self.envs_total -= done.handle.batch.slots.len() as u64,
+            _ => self.envs_total -= done.envs,
         }
         done.reply
     }
@@ -581,30 +630,29 @@ impl State {
                 .map_err(|e| err(id, ErrorCode::BadOverride, e.to_string()))?;
         }
         check_cost(id, &scenario, n as u64, limits.max_request_cost)?;
-        let first = Env::new(scenario).map_err(|e| env_error(id, e, ErrorCode::BadScenario))?;
-        let spec = first.spec().clone();
-        let replicas: Vec<Env> = (1..n).map(|_| first.replica()).collect();
-        let mut slots = Vec::with_capacity(n as usize);
-        slots.push(Slot { env: first, seed: m.seed, episode: 0, done: false, started: false });
-        for (i, env) in (1u64..).zip(replicas) {
-            slots.push(Slot { env, seed: m.seed.wrapping_add(i), episode: 0, done: false, started: false });
+        let long = build_cost(&scenario) > OFFLOAD_COST;
+        let making = Making { scenario, n, seed: m.seed, autoreset: m.autoreset };
+        let key = self.next_handle;
+        if long {
+            // The key and the envs are taken now; a failed build gives the envs back.
+            self.next_handle += 1;
+            self.envs_total += n as u64;
+            self.busy.insert(key, peer.to_vec());
+            let (owner, task, pool) = (peer.to_vec(), Task::Make(Box::new(making)), self.pool.clone());
+            return Ok(Answer::Deferred(Box::new(Job { id, key, owner, task, pool })));
         }
-        let handle = self.next_handle;
+        let (handle, reply) = build(id, key, peer, making)?;
         self.next_handle += 1;
         self.envs_total += n as u64;
-        self.handles.insert(
-            handle,
-            Handle { owner: peer.to_vec(), batch: Batch::new(slots, spec.clone(), m.autoreset) },
-        );
-        Ok(encode(&MakeReply {
-            ok: true,
-            id,
-            handle,
-            num_envs: n,
-            autoreset: m.autoreset,
-            spec: (*spec).clone(),
-        })
-        .into())
+        self.handles.insert(key, handle);
+        Ok(reply.into())
+    }
+
+    /// Takes the handle `key` (known to exist) out for a job doing `work` on it.
+    fn defer(&mut self, id: Option<u64>, key: u64, work: Work) -> Reply {
+        let handle = self.take_busy(key).ok_or_else(|| err(id, ErrorCode::Internal, "handle vanished"))?;
+        let (owner, pool) = (handle.owner.clone(), self.pool.clone());
+        Ok(Answer::Deferred(Box::new(Job { id, key, owner, task: Task::On(handle, work), pool })))
     }
 
     fn reset(&mut self, peer: &[u8], payload: &[u8], id: Option<u64>) -> Reply {
@@ -664,20 +712,11 @@ impl State {
             if let Ok(sc) = h.batch.slots[0].env.base_scenario().with_overrides(o.clone()) {
                 check_cost(id, &sc, count as u64, self.config.limits.max_request_cost)?;
                 // Each env is rebuilt for the options, beside its world steps.
-                work = episode_cost(&sc).saturating_add(REBUILD_COST).saturating_mul(count as u64);
+                work = episode_cost(&sc).saturating_add(build_cost(&sc)).saturating_mul(count as u64);
             }
         }
         if work > OFFLOAD_COST {
-            let handle =
-                self.take_busy(r.handle).ok_or_else(|| err(id, ErrorCode::Internal, "handle vanished"))?;
-            let work = Work::Reset { envs: r.envs, seeds, options };
-            return Ok(Answer::Deferred(Box::new(Job {
-                id,
-                key: r.handle,
-                handle,
-                work,
-                pool: self.pool.clone(),
-            })));
+            return self.defer(id, r.handle, Work::Reset { envs: r.envs, seeds, options });
         }
         let chosen = h
             .batch
@@ -741,11 +780,7 @@ impl State {
             .map(|s| restart_cost(&s.env))
             .fold(0, u64::saturating_add);
         if starting > OFFLOAD_COST {
-            let key = handle;
-            let handle =
-                self.take_busy(key).ok_or_else(|| err(id, ErrorCode::Internal, "handle vanished"))?;
-            let work = Work::Step { actions: actions.to_vec() };
-            return Ok(Answer::Deferred(Box::new(Job { id, key, handle, work, pool: self.pool.clone() })));
+            return self.defer(id, handle, Work::Step { actions: actions.to_vec() });
         }
         // Episodes that end in this step restart in it (same-step autoreset): those beyond the
         // budget are left to a job, as it cannot be known before the step how many end.
@@ -757,12 +792,8 @@ impl State {
         match stepped {
             Stepped::Complete => Ok(Answer::Batch),
             Stepped::RestartsPending => {
-                let key = handle;
                 let out = self.out.split();
-                let handle =
-                    self.take_busy(key).ok_or_else(|| err(id, ErrorCode::Internal, "handle vanished"))?;
-                let work = Work::Restarts { out };
-                Ok(Answer::Deferred(Box::new(Job { id, key, handle, work, pool: self.pool.clone() })))
+                self.defer(id, handle, Work::Restarts { out })
             }
         }
     }
@@ -796,17 +827,7 @@ impl State {
         }
         let opts = crate::render::RenderOptions::sized(width, height);
         if pixels > OFFLOAD_PIXELS && sides.contains(&width) && sides.contains(&height) {
-            let env = r.env as usize;
-            let handle =
-                self.take_busy(r.handle).ok_or_else(|| err(id, ErrorCode::Internal, "handle vanished"))?;
-            let work = Work::Render { env, opts };
-            return Ok(Answer::Deferred(Box::new(Job {
-                id,
-                key: r.handle,
-                handle,
-                work,
-                pool: self.pool.clone(),
-            })));
+            return self.defer(id, r.handle, Work::Render { env: r.env as usize, opts });
         }
         Ok(render_reply(id, &slot.env, &opts)?.into())
     }
