@@ -3,7 +3,9 @@
 //! connection a request came on (its authorisation, when it was last heard from) is its
 //! `Session` (`session.rs`); this module only reads and sets its authorisation.
 
-use super::batch::{Batch, Refusal, Slot, Workers};
+use super::batch::{Batch, Refusal, Slot, Stepped, Workers};
+use super::cost::{build_cost, restart_cost};
+pub(crate) use super::cost::{episode_cost, OFFLOAD_COST};
 use super::session::Session;
 use super::wire;
 use crate::env::{Env, EnvError};
@@ -59,7 +61,7 @@ pub struct State {
 enum Answer {
     Encoded(Vec<u8>),
     Batch,
-    Deferred(Job),
+    Deferred(Box<Job>),
 }
 
 /// What [`State::respond_in`] gives back.
@@ -67,44 +69,96 @@ pub(crate) enum Response {
     Reply(Bytes),
     /// A request too costly to run on the serving thread: run [`Job::run`] elsewhere, then
     /// hand its [`Done`] to [`State::finish`] for the reply. The handle travels with the job.
-    Deferred(Job),
+    Deferred(Box<Job>),
 }
 
-/// World steps above which a request runs off the serving thread, so that the other clients
-/// keep being answered meanwhile (a few hundred ms of work).
-pub(crate) const OFFLOAD_COST: u64 = 100_000;
+/// World steps of same-step restarts (by their bound) one step runs on the serving thread
+/// before it leaves the others to a [`Job`]: a quarter of [`OFFLOAD_COST`], as a step is what
+/// the other clients wait behind, and a warm-up start's bound is nearly all spent.
+pub(crate) const STEP_RESTART_BUDGET: u64 = OFFLOAD_COST / 4;
+
+/// Frames above this many pixels (724 × 724, some 30 ms to draw) are rendered off the serving
+/// thread; the default 600 × 400 frame is drawn on it.
+pub(crate) const OFFLOAD_PIXELS: u64 = 1 << 19;
 
 enum Work {
-    Reset { envs: Option<Vec<u32>>, seeds: Option<Vec<u64>>, options: Option<toml::Table> },
-    Step { actions: Vec<i64> },
+    Reset {
+        envs: Option<Vec<u32>>,
+        seeds: Option<Vec<u64>>,
+        options: Option<toml::Table>,
+    },
+    Step {
+        actions: Vec<i64>,
+    },
+    /// The restarts a step left ([`Stepped::RestartsPending`]), and its reply so far.
+    Restarts {
+        out: BytesMut,
+    },
+    Render {
+        env: usize,
+        opts: crate::render::RenderOptions,
+    },
 }
 
-/// A costly reset or step of one handle, run off the serving thread.
+/// A `make` whose envs take long to build (a long free-flow profile to precompute).
+struct Making {
+    scenario: Scenario,
+    n: u32,
+    seed: u64,
+    autoreset: junction_protocol::Autoreset,
+}
+
+// A task lives in a boxed `Job`: its size is moved once.
+#[allow(clippy::large_enum_variant)]
+enum Task {
+    /// Work on an existing handle, which travels with the job.
+    On(Handle, Work),
+    /// A new handle to build; its key and envs are reserved until it is done.
+    Make(Box<Making>),
+}
+
+/// A costly request (a reset, a step, a step's restarts, a large render, a `make` of a long
+/// profile), run off the serving thread.
 pub(crate) struct Job {
     id: Option<u64>,
     key: u64,
-    handle: Handle,
-    work: Work,
+    owner: Vec<u8>,
+    task: Task,
     pool: std::sync::Arc<Workers>,
 }
 
-/// A finished [`Job`]: its handle and its encoded reply.
+/// A finished [`Job`]: its handle (none when a `make` failed), the envs it accounts for, and
+/// its encoded reply.
 pub(crate) struct Done {
     key: u64,
-    handle: Handle,
+    owner: Vec<u8>,
+    handle: Option<Handle>,
+    envs: u64,
     reply: Vec<u8>,
 }
 
 impl Done {
     /// The peer whose request this was.
     pub(crate) fn owner(&self) -> &[u8] {
-        &self.handle.owner
+        &self.owner
     }
 }
 
 impl Job {
     pub(crate) fn run(self) -> Done {
-        let Job { id, key, mut handle, work, pool } = self;
+        let Job { id, key, owner, task, pool } = self;
+        let (mut handle, work) = match task {
+            Task::On(handle, work) => (handle, work),
+            Task::Make(making) => {
+                let envs = making.n as u64;
+                let (handle, reply) = match build(id, key, &owner, *making) {
+                    Ok((h, reply)) => (Some(h), reply),
+                    Err(e) => (None, encode(&e)),
+                };
+                return Done { key, owner, handle, envs, reply };
+            }
+        };
+        let envs = handle.batch.slots.len() as u64;
         let mut out = BytesMut::new();
         let result = match work {
             Work::Reset { envs, seeds, options } => handle
@@ -122,13 +176,41 @@ impl Job {
                 .batch
                 .step(&pool, &actions, id, key, &mut out)
                 .map_err(|e| err(id, ErrorCode::Internal, e.to_string())),
+            Work::Restarts { out: mut so_far } => {
+                let done = handle.batch.finish_restarts(&pool, &mut so_far);
+                out = so_far;
+                done.map_err(|e| err(id, ErrorCode::Internal, e.to_string()))
+            }
+            Work::Render { env, opts } => {
+                // The frame's reply as it is encoded, without a copy through `out`.
+                let reply =
+                    render_reply(id, &handle.batch.slots[env].env, &opts).unwrap_or_else(|e| encode(&e));
+                return Done { key, owner, handle: Some(handle), envs, reply };
+            }
         };
         let reply = match result {
             Ok(()) => out.to_vec(),
             Err(e) => encode(&e),
         };
-        Done { key, handle, reply }
+        Done { key, owner, handle: Some(handle), envs, reply }
     }
+}
+
+/// Builds a handle's envs (the first from the scenario, the others sharing its road and plans)
+/// and the `make` reply.
+fn build(id: Option<u64>, key: u64, owner: &[u8], m: Making) -> Result<(Handle, Vec<u8>), ErrorReply> {
+    let Making { scenario, n, seed, autoreset } = m;
+    let first = Env::new(scenario).map_err(|e| env_error(id, e, ErrorCode::BadScenario))?;
+    let spec = first.spec().clone();
+    let replicas: Vec<Env> = (1..n).map(|_| first.replica()).collect();
+    let mut slots = Vec::with_capacity(n as usize);
+    slots.push(Slot { env: first, seed, episode: 0, done: false, started: false });
+    for (i, env) in (1u64..).zip(replicas) {
+        slots.push(Slot { env, seed: seed.wrapping_add(i), episode: 0, done: false, started: false });
+    }
+    let reply =
+        encode(&MakeReply { ok: true, id, handle: key, num_envs: n, autoreset, spec: (*spec).clone() });
+    Ok((Handle { owner: owner.to_vec(), batch: Batch::new(slots, spec, autoreset) }, reply))
 }
 
 type Reply = Result<Answer, ErrorReply>;
@@ -155,16 +237,21 @@ fn quoted(name: &str) -> String {
     }
 }
 
-/// World steps an episode start can cost: the warm-up, the longest wait for the first offered
-/// go, and one trial.
-pub(crate) fn episode_cost(sc: &Scenario) -> u64 {
-    let t = &sc.time;
-    let steps = ((t.warmup + t.max_start_wait) / t.dt).ceil() + t.decision_steps as f64;
-    if steps.is_finite() && steps >= 0.0 {
-        steps.min(u64::MAX as f64) as u64
-    } else {
-        u64::MAX
-    }
+/// A `render` reply: the frame of `env`.
+fn render_reply(
+    id: Option<u64>,
+    env: &Env,
+    opts: &crate::render::RenderOptions,
+) -> Result<Vec<u8>, ErrorReply> {
+    let frame = crate::render::render(env, opts)
+        .map_err(|e| err(id, ErrorCode::Malformed, format!("width/height: {e}")))?;
+    Ok(encode(&RenderReply {
+        ok: true,
+        id,
+        width: frame.width,
+        height: frame.height,
+        rgb: serde_bytes::ByteBuf::from(frame.rgb),
+    }))
 }
 
 /// Refuses a request that would start `envs` episodes of `sc` when that costs more than `max`
@@ -177,8 +264,8 @@ fn check_cost(id: Option<u64>, sc: &Scenario, envs: u64, max: u64) -> Result<(),
             id,
             ErrorCode::LimitExceeded,
             format!(
-                "{envs} envs x {per_env} world steps per episode start (warm-up, wait for the first \
-                 go, one trial) = {cost} exceeds max_request_cost {max}"
+                "{envs} envs x {per_env} world steps per episode start (fresh start, wait for the \
+                 first go, one trial) = {cost} exceeds max_request_cost {max}"
             ),
         ));
     }
@@ -265,7 +352,7 @@ impl State {
         let mut session = self.local.remove(peer).unwrap_or_else(|| Session::new(None, None));
         let reply = match self.respond_in(peer, &mut session, payload) {
             Response::Reply(b) => b.to_vec(),
-            Response::Deferred(job) => self.finish(job.run()),
+            Response::Deferred(job) => self.finish((*job).run()),
         };
         self.local.insert(peer.to_vec(), session);
         reply
@@ -274,11 +361,11 @@ impl State {
     /// Puts a finished job's handle back (unless its owner was forgotten meanwhile) and
     /// returns its reply.
     pub(crate) fn finish(&mut self, done: Done) -> Vec<u8> {
-        match self.busy.remove(&done.key) {
-            Some(owner) if owner == done.handle.owner => {
-                self.handles.insert(done.key, done.handle);
+        match (self.busy.remove(&done.key), done.handle) {
+            (Some(owner), Some(handle)) if owner == done.owner => {
+                self.handles.insert(done.key, handle);
             }
-            _ => self.envs_total -= done.handle.batch.slots.len() as u64,
+            _ => self.envs_total -= done.envs,
         }
         done.reply
     }
@@ -548,30 +635,29 @@ impl State {
                 .map_err(|e| err(id, ErrorCode::BadOverride, e.to_string()))?;
         }
         check_cost(id, &scenario, n as u64, limits.max_request_cost)?;
-        let first = Env::new(scenario).map_err(|e| env_error(id, e, ErrorCode::BadScenario))?;
-        let spec = first.spec().clone();
-        let replicas: Vec<Env> = (1..n).map(|_| first.replica()).collect();
-        let mut slots = Vec::with_capacity(n as usize);
-        slots.push(Slot { env: first, seed: m.seed, episode: 0, done: false, started: false });
-        for (i, env) in (1u64..).zip(replicas) {
-            slots.push(Slot { env, seed: m.seed.wrapping_add(i), episode: 0, done: false, started: false });
+        let long = build_cost(&scenario) > OFFLOAD_COST;
+        let making = Making { scenario, n, seed: m.seed, autoreset: m.autoreset };
+        let key = self.next_handle;
+        if long {
+            // The key and the envs are taken now; a failed build gives the envs back.
+            self.next_handle += 1;
+            self.envs_total += n as u64;
+            self.busy.insert(key, peer.to_vec());
+            let (owner, task, pool) = (peer.to_vec(), Task::Make(Box::new(making)), self.pool.clone());
+            return Ok(Answer::Deferred(Box::new(Job { id, key, owner, task, pool })));
         }
-        let handle = self.next_handle;
+        let (handle, reply) = build(id, key, peer, making)?;
         self.next_handle += 1;
         self.envs_total += n as u64;
-        self.handles.insert(
-            handle,
-            Handle { owner: peer.to_vec(), batch: Batch::new(slots, spec.clone(), m.autoreset) },
-        );
-        Ok(encode(&MakeReply {
-            ok: true,
-            id,
-            handle,
-            num_envs: n,
-            autoreset: m.autoreset,
-            spec: (*spec).clone(),
-        })
-        .into())
+        self.handles.insert(key, handle);
+        Ok(reply.into())
+    }
+
+    /// Takes the handle `key` (known to exist) out for a job doing `work` on it.
+    fn defer(&mut self, id: Option<u64>, key: u64, work: Work) -> Reply {
+        let handle = self.take_busy(key).ok_or_else(|| err(id, ErrorCode::Internal, "handle vanished"))?;
+        let (owner, pool) = (handle.owner.clone(), self.pool.clone());
+        Ok(Answer::Deferred(Box::new(Job { id, key, owner, task: Task::On(handle, work), pool })))
     }
 
     fn reset(&mut self, peer: &[u8], payload: &[u8], id: Option<u64>) -> Reply {
@@ -618,20 +704,24 @@ impl State {
             (None, s) => s,
         };
         let options = r.options.as_ref().map(overrides_table);
-        let mut per_env = episode_cost(h.batch.slots[0].env.base_scenario());
+        let mut work = match &r.envs {
+            Some(envs) => envs
+                .iter()
+                .map(|&i| restart_cost(&h.batch.slots[i as usize].env))
+                .fold(0, u64::saturating_add),
+            None => h.batch.slots.iter().map(|s| restart_cost(&s.env)).fold(0, u64::saturating_add),
+        };
         if let Some(o) = options.as_ref().filter(|o| !o.is_empty()) {
             // Options may make an episode dearer (a longer warm-up, a smaller dt): its cost is
             // checked before any env moves (invalid options are refused by the reset below).
             if let Ok(sc) = h.batch.slots[0].env.base_scenario().with_overrides(o.clone()) {
                 check_cost(id, &sc, count as u64, self.config.limits.max_request_cost)?;
-                per_env = episode_cost(&sc);
+                // Each env is rebuilt for the options, beside its world steps.
+                work = episode_cost(&sc).saturating_add(build_cost(&sc)).saturating_mul(count as u64);
             }
         }
-        if per_env.saturating_mul(count as u64) > OFFLOAD_COST {
-            let handle =
-                self.take_busy(r.handle).ok_or_else(|| err(id, ErrorCode::Internal, "handle vanished"))?;
-            let work = Work::Reset { envs: r.envs, seeds, options };
-            return Ok(Answer::Deferred(Job { id, key: r.handle, handle, work, pool: self.pool.clone() }));
+        if work > OFFLOAD_COST {
+            return self.defer(id, r.handle, Work::Reset { envs: r.envs, seeds, options });
         }
         let chosen = h
             .batch
@@ -687,18 +777,30 @@ impl State {
         };
         h.batch.check_actions(actions).map_err(|Refusal { code, message }| err(id, code, message))?;
         // Envs whose episode is over start their next one in this step (next-step autoreset).
-        let starting = h.batch.slots.iter().filter(|s| s.done).count() as u64;
-        if starting.saturating_mul(episode_cost(h.batch.slots[0].env.base_scenario())) > OFFLOAD_COST {
-            let key = handle;
-            let handle =
-                self.take_busy(key).ok_or_else(|| err(id, ErrorCode::Internal, "handle vanished"))?;
-            let work = Work::Step { actions: actions.to_vec() };
-            return Ok(Answer::Deferred(Job { id, key, handle, work, pool: self.pool.clone() }));
+        let starting = h
+            .batch
+            .slots
+            .iter()
+            .filter(|s| s.done)
+            .map(|s| restart_cost(&s.env))
+            .fold(0, u64::saturating_add);
+        if starting > OFFLOAD_COST {
+            return self.defer(id, handle, Work::Step { actions: actions.to_vec() });
         }
-        h.batch
-            .step(pool, actions, id, handle, &mut self.out)
+        // Episodes that end in this step restart in it (same-step autoreset): those beyond the
+        // budget are left to a job, as it cannot be known before the step how many end.
+        let budget = STEP_RESTART_BUDGET.saturating_sub(starting);
+        let stepped = h
+            .batch
+            .step_within(pool, actions, id, handle, budget, &mut self.out)
             .map_err(|e| err(id, ErrorCode::Internal, e.to_string()))?;
-        Ok(Answer::Batch)
+        match stepped {
+            Stepped::Complete => Ok(Answer::Batch),
+            Stepped::RestartsPending => {
+                let out = self.out.split();
+                self.defer(id, handle, Work::Restarts { out })
+            }
+        }
     }
 
     fn render(&mut self, peer: &[u8], payload: &[u8], id: Option<u64>) -> Reply {
@@ -729,16 +831,10 @@ impl State {
             ));
         }
         let opts = crate::render::RenderOptions::sized(width, height);
-        let frame = crate::render::render(&slot.env, &opts)
-            .map_err(|e| err(id, ErrorCode::Malformed, format!("width/height: {e}")))?;
-        Ok(encode(&RenderReply {
-            ok: true,
-            id,
-            width: frame.width,
-            height: frame.height,
-            rgb: serde_bytes::ByteBuf::from(frame.rgb),
-        })
-        .into())
+        if pixels > OFFLOAD_PIXELS && sides.contains(&width) && sides.contains(&height) {
+            return self.defer(id, r.handle, Work::Render { env: r.env as usize, opts });
+        }
+        Ok(render_reply(id, &slot.env, &opts)?.into())
     }
 
     fn close(&mut self, peer: &[u8], payload: &[u8], id: Option<u64>) -> Reply {
