@@ -13,6 +13,7 @@ pub mod reward;
 pub mod spec;
 
 use crate::scenario::{InvalidAction, Scenario, ScenarioError, StartMethod, TrafficBetweenEpisodes};
+use crate::sensing::kalman::Gains;
 use crate::sensing::Sensor;
 use crate::shield::{Decision, ShieldPlan, MAX_ACTIONS};
 use crate::world::ego::EgoMotion;
@@ -146,7 +147,8 @@ impl Env {
         let shield = Arc::new(ShieldPlan::new(&base, &road));
         let clock = clock_plan(&base, &road, &shield);
         let spec = Arc::new(spec::build(&base, &road.lanes.iter().map(|l| l.name).collect::<Vec<_>>()));
-        Ok(Self::from_parts(base, road, shield, clock, spec))
+        let gains = Arc::new(Sensor::gains_for(&base));
+        Ok(Self::from_parts(base, road, shield, clock, spec, gains))
     }
 
     /// Another env of the same scenario, in its initial state (reset it before use), sharing the
@@ -154,19 +156,25 @@ impl Env {
     /// handle of many envs holds those once (they are most of an env's memory).
     pub(crate) fn replica(&self) -> Self {
         if Arc::ptr_eq(&self.world.scenario, &self.base) {
+            let gains = match self.sensors.first() {
+                Some(s) => s.gains().clone(),
+                None => Arc::new(Sensor::gains_for(&self.base)),
+            };
             Self::from_parts(
                 self.base.clone(),
                 self.world.road.clone(),
                 self.shield.clone(),
                 self.clock.clone(),
                 self.spec.clone(),
+                gains,
             )
         } else {
             // Rebuilt by per-episode options: the shared parts are of another scenario.
             let road = Arc::new(Road::build(&self.base));
             let shield = Arc::new(ShieldPlan::new(&self.base, &road));
             let clock = clock_plan(&self.base, &road, &shield);
-            Self::from_parts(self.base.clone(), road, shield, clock, self.spec.clone())
+            let gains = Arc::new(Sensor::gains_for(&self.base));
+            Self::from_parts(self.base.clone(), road, shield, clock, self.spec.clone(), gains)
         }
     }
 
@@ -176,10 +184,13 @@ impl Env {
         shield: Arc<ShieldPlan>,
         clock: Arc<ShieldPlan>,
         spec: Arc<EnvSpec>,
+        gains: Arc<Gains>,
     ) -> Self {
         let world = World::new(base.clone(), road, 0);
         let mut env = Self {
-            sensors: (0..base.ego.len()).map(|i| Sensor::new(&world, i as u16)).collect(),
+            sensors: (0..base.ego.len())
+                .map(|i| Sensor::with_gains(&world, i as u16, gains.clone()))
+                .collect(),
             spec,
             grid: Grid { lanes: 0, bins: 0, range: 0.0, speed_limit: 0.0 },
             world,

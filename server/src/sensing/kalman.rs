@@ -3,7 +3,7 @@
 //! Process noise is the white-acceleration model: each axis gets
 //! Q = q²·[[dt⁴/4, dt³/2], [dt³/2, dt²]], with q the acceleration standard deviation.
 
-use nalgebra::{Matrix2, Matrix2x4, Matrix4, Vector2, Vector4};
+use nalgebra::{Matrix2, Matrix2x4, Matrix4, Matrix4x2, Vector2, Vector4};
 
 /// Model constants shared by every track of a sensor.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -43,6 +43,95 @@ impl CvModel {
     }
 }
 
+/// The predicted covariance F·P·Fᵀ + Q.
+fn predicted(m: &CvModel, p: &Matrix4<f64>) -> Matrix4<f64> {
+    m.f * p * m.f.transpose() + m.q
+}
+
+/// The Kalman gain for the predicted covariance `p`, with S⁻¹; `None` if S is singular.
+fn gain(m: &CvModel, p: &Matrix4<f64>) -> Option<(Matrix4x2<f64>, Matrix2<f64>)> {
+    let s = m.h * p * m.h.transpose() + m.r;
+    let s_inv = s.try_inverse()?;
+    Some((p * m.h.transpose() * s_inv, s_inv))
+}
+
+/// The covariance after the update with gain `k` (Joseph form: it keeps P symmetric and
+/// positive definite in floating point).
+fn updated(m: &CvModel, p: &Matrix4<f64>, k: &Matrix4x2<f64>) -> Matrix4<f64> {
+    let i_kh = Matrix4::identity() - k * m.h;
+    i_kh * p * i_kh.transpose() + k * m.r * k.transpose()
+}
+
+fn same_bits(a: &Matrix4<f64>, b: &Matrix4<f64>) -> bool {
+    a.iter().zip(b.iter()).all(|(x, y)| x.to_bits() == y.to_bits())
+}
+
+/// One predict + update of the covariance, from a given covariance.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GainStep {
+    before: Matrix4<f64>,
+    /// `None` where S was singular (the update then leaves the prediction as it is).
+    gain: Option<Matrix4x2<f64>>,
+    after: Matrix4<f64>,
+}
+
+/// The covariance of a constant-velocity filter never depends on its measurements: every track
+/// started with the same prior goes through the same covariances and gains, one per update.
+/// `Gains` holds that sequence, computed once with the filter's own code, until it reaches a
+/// fixed point (bit for bit), so a track's update only moves its mean.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Gains {
+    /// `steps[a]`: the update of a track that has had `a` updates.
+    steps: Vec<GainStep>,
+    /// The last step leaves its covariance unchanged: it holds for every later update too.
+    fixed_point: bool,
+}
+
+/// Updates a table follows at most before it gives up looking for the fixed point (older
+/// tracks then take the full computation).
+const MAX_GAIN_STEPS: usize = 4096;
+
+impl Gains {
+    /// The sequence for tracks started by [`Kalman::start`] with `velocity_std`.
+    pub fn new(model: &CvModel, velocity_std: f64) -> Self {
+        let mut p = Kalman::start(model, Vector2::zeros(), Vector2::zeros(), velocity_std).p;
+        let mut steps = Vec::new();
+        let mut fixed_point = false;
+        while steps.len() < MAX_GAIN_STEPS {
+            let before = p;
+            let pred = predicted(model, &before);
+            let (gain, after) = match gain(model, &pred) {
+                Some((k, _)) => (Some(k), updated(model, &pred, &k)),
+                None => (None, pred),
+            };
+            steps.push(GainStep { before, gain, after });
+            p = after;
+            if same_bits(&after, &before) {
+                fixed_point = true;
+                break;
+            }
+        }
+        Self { steps, fixed_point }
+    }
+
+    /// Updates held before the fixed point (or the cap).
+    pub fn len(&self) -> usize {
+        self.steps.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.steps.is_empty()
+    }
+
+    fn step(&self, age: u32) -> Option<&GainStep> {
+        match self.steps.get(age as usize) {
+            Some(s) => Some(s),
+            None if self.fixed_point => self.steps.last(),
+            None => None,
+        }
+    }
+}
+
 /// One filter: mean and covariance of (x, y, vx, vy).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Kalman {
@@ -63,22 +152,38 @@ impl Kalman {
 
     pub fn predict(&mut self, m: &CvModel) {
         self.x = m.f * self.x;
-        self.p = m.f * self.p * m.f.transpose() + m.q;
+        self.p = predicted(m, &self.p);
     }
 
     /// Measurement update; returns the normalised innovation squared (for consistency checks).
     pub fn update(&mut self, m: &CvModel, z: Vector2<f64>) -> f64 {
         let innovation = z - m.h * self.x;
-        let s = m.h * self.p * m.h.transpose() + m.r;
-        let Some(s_inv) = s.try_inverse() else {
+        let Some((k, s_inv)) = gain(m, &self.p) else {
             return f64::NAN;
         };
-        let k = self.p * m.h.transpose() * s_inv;
         self.x += k * innovation;
-        // Joseph form keeps P symmetric and positive definite in floating point.
-        let i_kh = Matrix4::identity() - k * m.h;
-        self.p = i_kh * self.p * i_kh.transpose() + k * m.r * k.transpose();
+        self.p = updated(m, &self.p, &k);
         (innovation.transpose() * s_inv * innovation)[(0, 0)]
+    }
+
+    /// [`Kalman::predict`] then [`Kalman::update`], with the covariance and gain taken from
+    /// `gains` when this filter's covariance is the one it holds for the filter's `age`
+    /// (updates so far): the same result to the bit, without the covariance algebra.
+    pub fn predict_update(&mut self, m: &CvModel, z: Vector2<f64>, gains: &Gains, age: u32) {
+        match gains.step(age) {
+            Some(s) if same_bits(&s.before, &self.p) => {
+                self.x = m.f * self.x;
+                if let Some(k) = &s.gain {
+                    let innovation = z - m.h * self.x;
+                    self.x += k * innovation;
+                }
+                self.p = s.after;
+            }
+            _ => {
+                self.predict(m);
+                self.update(m, z);
+            }
+        }
     }
 
     pub fn position(&self) -> Vector2<f64> {
@@ -162,6 +267,38 @@ mod tests {
         }
         // At 99% per step, a consistent filter leaves the band at about 1 step in 100.
         assert!(outside <= 3, "{outside} of {steps} steps outside the 99% band");
+    }
+
+    /// The table path gives the full computation's mean and covariance to the bit, over a
+    /// track's whole life (past the fixed point), and a filter whose covariance is not the
+    /// table's takes the full computation.
+    #[test]
+    fn gain_table_updates_are_the_full_updates_to_the_bit() {
+        let bits = |k: &Kalman| k.x.iter().chain(k.p.iter()).map(|v| v.to_bits()).collect::<Vec<_>>();
+        for (dt, q, r, v_std) in [(0.2, 1.0, 0.3, 4.0), (0.1, 2.0, 0.05, 1.0), (1.0, 0.5, 1.0, 0.0)] {
+            let m = CvModel::new(dt, q, r);
+            let gains = Gains::new(&m, v_std);
+            assert!(gains.fixed_point && gains.len() < MAX_GAIN_STEPS, "{} steps", gains.len());
+            let mut rng = ChaCha8Rng::seed_from_u64(3);
+            let unit = Normal::new(0.0, 1.0).unwrap();
+            let z0 = Vector2::new(10.0 * unit.sample(&mut rng), unit.sample(&mut rng));
+            let mut full = Kalman::start(&m, z0, Vector2::new(13.4, 0.0), v_std);
+            let mut fast = full;
+            for age in 0..(gains.len() as u32 + 50) {
+                let z = Vector2::new(13.4 * dt * age as f64 + unit.sample(&mut rng), unit.sample(&mut rng));
+                full.predict(&m);
+                full.update(&m, z);
+                fast.predict_update(&m, z, &gains, age);
+                assert_eq!(bits(&full), bits(&fast), "age {age}");
+            }
+            // Not the table's covariance: the full computation.
+            let mut odd = Kalman { x: full.x, p: Matrix4::identity() };
+            let mut odd_full = odd;
+            odd.predict_update(&m, z0, &gains, 3);
+            odd_full.predict(&m);
+            odd_full.update(&m, z0);
+            assert_eq!(bits(&odd), bits(&odd_full));
+        }
     }
 
     #[test]

@@ -5,13 +5,15 @@
 
 pub mod kalman;
 
+use crate::scenario::Scenario;
 use crate::world::geometry::Vec2;
 use crate::world::rng::unit_hash;
 use crate::world::road::LaneId;
 use crate::world::traffic::VehicleId;
 use crate::world::World;
-use kalman::{CvModel, Kalman};
+use kalman::{CvModel, Gains, Kalman};
 use nalgebra::Vector2;
+use std::sync::Arc;
 
 /// What the ego believes about one traffic vehicle.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -51,6 +53,8 @@ pub struct Sensor {
     pub tracks: Vec<Track>,
     /// Whose sensor this is: each ego's detections have their own noise.
     ego: u16,
+    /// The covariances and gains every track goes through (shared by the sensors of a scenario).
+    gains: Arc<Gains>,
 }
 
 /// Salt of the detection-noise draws (see [`unit_hash`]).
@@ -68,6 +72,18 @@ fn normal_pair(seed: u64, ego: u16, vehicle: u32, step: u64) -> (f64, f64) {
 
 impl Sensor {
     pub fn new(world: &World, ego: u16) -> Self {
+        let gains = Arc::new(Self::gains_for(&world.scenario));
+        Self::with_gains(world, ego, gains)
+    }
+
+    /// The gain table of a scenario's sensors (see [`Gains`]), to share between them.
+    pub(crate) fn gains_for(sc: &Scenario) -> Gains {
+        let s = &sc.sensing;
+        Gains::new(&CvModel::new(sc.time.dt, s.process_noise, s.position_noise), s.initial_speed_std)
+    }
+
+    /// [`Sensor::new`] with a gain table made by [`Sensor::gains_for`] for the same scenario.
+    pub(crate) fn with_gains(world: &World, ego: u16, gains: Arc<Gains>) -> Self {
         let s = &world.scenario.sensing;
         // Room for every vehicle that fits, nearly bumper to bumper, in the sensed stretch of each
         // lane (±range): tracks never outgrow it in practice, and a handle of many envs does not
@@ -84,7 +100,13 @@ impl Sensor {
             // The old list and the new one side by side during `observe`.
             tracks: Vec::with_capacity(2 * cap),
             ego,
+            gains,
         }
+    }
+
+    /// The gain table this sensor uses (shared with the env's other sensors and replicas).
+    pub(crate) fn gains(&self) -> &Arc<Gains> {
+        &self.gains
     }
 
     pub fn reset(&mut self) {
@@ -112,8 +134,7 @@ impl Sensor {
                 let track = if old < n_old && (self.tracks[old].lane, self.tracks[old].vehicle) == key {
                     let mut t = self.tracks[old];
                     old += 1;
-                    t.filter.predict(&self.model);
-                    t.filter.update(&self.model, z);
+                    t.filter.predict_update(&self.model, z, &self.gains, t.age);
                     t.age += 1;
                     t
                 } else {
