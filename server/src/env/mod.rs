@@ -298,10 +298,7 @@ impl Env {
     /// Whether the scenario's own shield (no extra margin) offers ego `ego` a go now: the
     /// moment the decision clock starts.
     pub fn clock_offers_go(&self, ego: EgoId) -> bool {
-        if Arc::ptr_eq(&self.clock, &self.shield) {
-            return self.decide(ego).any_go();
-        }
-        self.clock.decide(&self.world, ego, &self.sensors[ego.0 as usize].tracks).any_go()
+        self.clock.offers_go(&self.world, ego, &self.sensors[ego.0 as usize].tracks)
     }
 
     /// Starts episode `seed`. `options` are scenario overrides for this episode only (dotted
@@ -362,7 +359,7 @@ impl Env {
         let n = self.n_agents();
         let cap = self.world.scenario.metrics.distance_cap;
         self.agents.clear();
-        for i in 0..n {
+        for _ in 0..n {
             self.agents.push(AgentState {
                 active: true,
                 decision_steps: 0,
@@ -373,7 +370,8 @@ impl Env {
                 time_to_go: None,
                 delta_at_go: None,
                 ret: 0.0,
-                decision: self.decide(EgoId(i as u16)),
+                // Decided once the wait below is over.
+                decision: Decision::none(),
             });
         }
         let mut waited = 0;

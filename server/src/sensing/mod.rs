@@ -7,7 +7,7 @@ pub mod kalman;
 
 use crate::scenario::Scenario;
 use crate::world::geometry::Vec2;
-use crate::world::rng::unit_hash;
+use crate::world::rng::UnitHash;
 use crate::world::road::LaneId;
 use crate::world::traffic::VehicleId;
 use crate::world::World;
@@ -57,14 +57,20 @@ pub struct Sensor {
     gains: Arc<Gains>,
 }
 
-/// Salt of the detection-noise draws (see [`unit_hash`]).
+/// Salt of the detection-noise draws (see [`UnitHash`]).
 const SENSOR_SALT: u64 = 0x5e_9507;
 
-/// Two independent standard normals from counter-based uniforms (Box–Muller).
-fn normal_pair(seed: u64, ego: u16, vehicle: u32, step: u64) -> (f64, f64) {
+/// The two uniform sources of an ego's detection noise in an episode.
+fn noise_sources(seed: u64, ego: u16) -> (UnitHash, UnitHash) {
     let salt = SENSOR_SALT + 2 * ego as u64 * 0x1_0000;
-    let u1 = unit_hash(seed, salt, vehicle as u64, step);
-    let u2 = unit_hash(seed, salt + 1, vehicle as u64, step);
+    (UnitHash::new(seed, salt), UnitHash::new(seed, salt + 1))
+}
+
+/// Two independent standard normals from counter-based uniforms (Box–Muller).
+#[inline]
+fn normal_pair((h1, h2): (UnitHash, UnitHash), vehicle: u32, step: u64) -> (f64, f64) {
+    let u1 = h1.at(vehicle as u64, step);
+    let u2 = h2.at(vehicle as u64, step);
     let r = (-2.0 * (1.0 - u1).ln()).sqrt();
     let (s, c) = (std::f64::consts::TAU * u2).sin_cos();
     (r * c, r * s)
@@ -118,6 +124,7 @@ impl Sensor {
         let length = world.scenario.traffic.length;
         let n_old = self.tracks.len();
         let mut old = 0;
+        let noise = noise_sources(world.seed, self.ego);
         for (lane, traffic) in world.road.lanes.iter().zip(&world.lanes) {
             for v in &traffic.vehicles {
                 let centre = v.pos - length / 2.0;
@@ -129,7 +136,7 @@ impl Sensor {
                     old += 1; // its vehicle left the range: dropped
                 }
                 let truth = lane.start + lane.dir.scale(centre);
-                let (nx, ny) = normal_pair(world.seed, self.ego, v.id.0, world.step);
+                let (nx, ny) = normal_pair(noise, v.id.0, world.step);
                 let z = Vector2::new(truth.x + self.noise * nx, truth.y + self.noise * ny);
                 let track = if old < n_old && (self.tracks[old].lane, self.tracks[old].vehicle) == key {
                     let mut t = self.tracks[old];

@@ -41,6 +41,50 @@ pub(crate) struct LaneStep {
     pub margin: f64,
 }
 
+/// Bounds over a plan's steps on one lane, for a test that rules a vehicle out without
+/// checking each step (see `ShieldPlan::track_clear`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct StepBounds {
+    t_first: f64,
+    t_last: f64,
+    lo_min: f64,
+    hi_max: f64,
+    margin_max: f64,
+}
+
+impl StepBounds {
+    fn of(steps: &[LaneStep]) -> Option<Self> {
+        let first = steps.first()?;
+        Some(steps.iter().fold(
+            Self {
+                t_first: first.t,
+                t_last: first.t,
+                lo_min: first.lo,
+                hi_max: first.hi,
+                margin_max: first.margin,
+            },
+            |b, s| Self {
+                t_first: b.t_first.min(s.t),
+                t_last: b.t_last.max(s.t),
+                lo_min: b.lo_min.min(s.lo),
+                hi_max: b.hi_max.max(s.hi),
+                margin_max: b.margin_max.max(s.margin),
+            },
+        ))
+    }
+
+    /// Whether a vehicle of `length` whose front is at `front` and moves forward at `v` (≥ 0)
+    /// surely meets none of the steps under constant velocity: it is past the plan's span at
+    /// the first step, or short of it at the last. Exact in floating point, because rounding is
+    /// monotone: every step's `front + v·t` lies between the first's and the last's, so the
+    /// per-step comparisons of `spans_meet` fail whenever these fail.
+    #[inline]
+    fn rule_out(&self, front: f64, v: f64, length: f64) -> bool {
+        front + v * self.t_first - length - self.margin_max > self.hi_max
+            || front + v * self.t_last + self.margin_max < self.lo_min
+    }
+}
+
 /// A go profile predicted from the stop line, computed once per scenario.
 #[derive(Debug, Clone)]
 pub struct GoPlan {
@@ -49,6 +93,8 @@ pub struct GoPlan {
     pub steps: Option<u32>,
     /// Per lane, the steps at which the ego covers it.
     pub(crate) lane_steps: Vec<Vec<LaneStep>>,
+    /// Per lane, bounds over `lane_steps` (`None` where the plan does not cover the lane).
+    bounds: Vec<Option<StepBounds>>,
     /// The ego's inflated footprint at each step 1..=steps (for checks against other egos).
     footprints: Vec<Footprint>,
     /// Smallest k = margin / σ_M over the steps in conflict (∞ if σ_M is 0 there).
@@ -92,6 +138,11 @@ pub struct Decision {
 }
 
 impl Decision {
+    /// Nothing offered, nothing checked: a placeholder until the shield decides.
+    pub(crate) fn none() -> Self {
+        Self { mask: [false; MAX_ACTIONS], n_actions: 0, delta: [f64::NAN; MAX_GO], agents_checked: 0 }
+    }
+
     pub fn any_go(&self) -> bool {
         self.mask[1..self.n_actions].iter().any(|&m| m)
     }
@@ -149,7 +200,8 @@ impl ShieldPlan {
                                 }
                             }
                         }
-                        GoPlan { accel, steps, lane_steps, footprints, k_min }
+                        let bounds = lane_steps.iter().map(|l| StepBounds::of(l)).collect();
+                        GoPlan { accel, steps, lane_steps, bounds, footprints, k_min }
                     })
                     .collect()
             })
@@ -196,12 +248,31 @@ impl ShieldPlan {
             if plan.steps.is_none() {
                 continue;
             }
-            let safe = tracks.iter().all(|t| self.track_clear(world, i, plan, t))
-                && self.unseen_clear(world, plan)
-                && (0..world.egos.len()).filter(|&o| o != i).all(|o| self.ego_clear(world, plan, o));
-            d.mask[j + 1] = safe;
+            d.mask[j + 1] = self.plan_safe(world, i, plan, tracks);
         }
         d
+    }
+
+    /// `decide(world, me, tracks).any_go()`, stopping at the first safe go (the wait for the
+    /// first offered go asks only this).
+    pub fn offers_go(&self, world: &World, me: EgoId, tracks: &[Track]) -> bool {
+        let i = me.0 as usize;
+        let plans = &self.plans[i];
+        if let EgoMotion::Driving { accel } = world.egos[i].motion {
+            return plans.iter().any(|p| p.accel == accel);
+        }
+        if !self.spec.enabled {
+            return !plans.is_empty();
+        }
+        plans.iter().any(|plan| plan.steps.is_some() && self.plan_safe(world, i, plan, tracks))
+    }
+
+    /// Whether go `plan` of waiting ego `i` is clear of every track, of unseen traffic and of
+    /// the other egos.
+    fn plan_safe(&self, world: &World, i: usize, plan: &GoPlan, tracks: &[Track]) -> bool {
+        tracks.iter().all(|t| self.track_clear(world, i, plan, t))
+            && self.unseen_clear(world, plan)
+            && (0..world.egos.len()).filter(|&o| o != i).all(|o| self.ego_clear(world, plan, o))
     }
 
     /// Traffic not yet in range: on every lane the plan covers, a phantom vehicle centred just
@@ -262,6 +333,9 @@ impl ShieldPlan {
         let obstructed = self.obstructed(world, me, t, front);
         if !obstructed && (a == 0.0 || v >= lane.speed_limit) {
             // The paper's case: constant velocity, symmetric margins.
+            if plan.bounds[t.lane.0 as usize].is_some_and(|b| b.rule_out(front, v, len)) {
+                return true;
+            }
             return !steps.iter().any(|s| spans_meet(front + v * s.t, len, s.margin, s.lo, s.hi));
         }
         let (dv, t_up) =

@@ -40,17 +40,27 @@ impl Idm {
         }
     }
 
+    /// `x` divided by the number of sub-steps; one sub-step (the usual case) skips the division,
+    /// which is exact then.
+    #[inline]
+    fn per_sub_step(&self, x: f64) -> f64 {
+        if self.iterations == 1 {
+            x
+        } else {
+            x / self.iterations as f64
+        }
+    }
+
     /// The IDM's next speed (before bounds), SUMO's `_v` with the leader speed held constant
     /// over the sub-steps. `leader = None` is the free road.
     pub fn speed(&self, v: f64, v0: f64, leader: Option<Leader>) -> f64 {
         let p = &self.params;
-        let n = self.iterations as f64;
         let mut speed = v;
         match leader {
             None => {
                 for _ in 0..self.iterations {
                     let acc = p.accel * (1.0 - self.free_term(speed, v0));
-                    speed = (speed + acc * self.dt / n).max(0.0);
+                    speed = (speed + self.per_sub_step(acc * self.dt)).max(0.0);
                 }
             }
             Some(Leader { gap, speed: v_l }) => {
@@ -60,8 +70,8 @@ impl Idm {
                         (speed * p.tau + speed * (speed - v_l) / self.two_sqrt_ab).max(0.0) + p.min_gap;
                     let g = gap.max(NUMERICAL_EPS);
                     let acc = p.accel * (1.0 - self.free_term(speed, v0) - (s_star * s_star) / (g * g));
-                    speed = (speed + acc * self.dt / n).max(0.0);
-                    gap -= ((speed - v_l) * self.dt / n).max(0.0);
+                    speed = (speed + self.per_sub_step(acc * self.dt)).max(0.0);
+                    gap -= self.per_sub_step((speed - v_l) * self.dt).max(0.0);
                 }
             }
         }

@@ -53,9 +53,26 @@ fn mix(mut z: u64) -> u64 {
 
 /// A uniform draw in [0, 1) that depends only on its arguments (counter-based).
 pub(crate) fn unit_hash(seed: u64, salt: u64, a: u64, b: u64) -> f64 {
-    let h = mix(mix(mix(seed ^ 0x9e37_79b9_7f4a_7c15) ^ salt) ^ a).wrapping_add(b);
-    let h = mix(h ^ (b << 17));
-    (h >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
+    UnitHash::new(seed, salt).at(a, b)
+}
+
+/// [`unit_hash`] with its (seed, salt) part mixed once, for many draws of one source.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct UnitHash(u64);
+
+impl UnitHash {
+    #[inline]
+    pub(crate) fn new(seed: u64, salt: u64) -> Self {
+        Self(mix(mix(seed ^ 0x9e37_79b9_7f4a_7c15) ^ salt))
+    }
+
+    /// `unit_hash(seed, salt, a, b)`.
+    #[inline]
+    pub(crate) fn at(self, a: u64, b: u64) -> f64 {
+        let h = mix(self.0 ^ a).wrapping_add(b);
+        let h = mix(h ^ (b << 17));
+        (h >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
+    }
 }
 
 #[cfg(test)]

@@ -1,7 +1,7 @@
 //! Main-road traffic: vehicles on a lane, their IDM step, emission and removal.
 
 use super::idm::{Idm, Leader};
-use super::rng::unit_hash;
+use super::rng::UnitHash;
 use crate::scenario::{BrakeLightSpec, SpeedFactorSpec};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
@@ -67,6 +67,7 @@ impl LaneTraffic {
     pub fn step(&mut self, m: &TrafficModel, obstacles: &[Obstacle], ego_braking: &mut [u32]) -> u32 {
         let dt = m.dt;
         let mut braking = 0;
+        let dawdles = UnitHash::new(m.seed, 0x1d);
         // Back to front: each vehicle reads its leader before the leader moves.
         for i in (0..self.vehicles.len()).rev() {
             let me = self.vehicles[i];
@@ -83,11 +84,8 @@ impl LaneTraffic {
                     led_by = Some(o.ego as usize);
                 }
             }
-            let dawdle = if m.imperfection > 0.0 {
-                m.imperfection * unit_hash(m.seed, 0x1d, me.id.0 as u64, m.step)
-            } else {
-                0.0
-            };
+            let dawdle =
+                if m.imperfection > 0.0 { m.imperfection * dawdles.at(me.id.0 as u64, m.step) } else { 0.0 };
             let v = m.idm.step(me.speed, me.v0, leader, dawdle);
             let is_braking = brakes(m.brake_light, dt, me.speed, v);
             braking += is_braking as u32;
