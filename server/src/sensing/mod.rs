@@ -138,16 +138,17 @@ impl Sensor {
                 let truth = lane.start + lane.dir.scale(centre);
                 let (nx, ny) = normal_pair(noise, v.id.0, world.step);
                 let z = Vector2::new(truth.x + self.noise * nx, truth.y + self.noise * ny);
-                let track = if old < n_old && (self.tracks[old].lane, self.tracks[old].vehicle) == key {
-                    let mut t = self.tracks[old];
+                if old < n_old && (self.tracks[old].lane, self.tracks[old].vehicle) == key {
+                    // Copied to its place in the new list and updated there.
+                    self.tracks.extend_from_within(old..old + 1);
                     old += 1;
+                    let t = self.tracks.last_mut().expect("just pushed");
                     t.filter.predict_update(&self.model, z, &self.gains, t.age);
                     t.age += 1;
-                    t
                 } else {
                     // Prior: moving along the lane at its speed limit.
                     let v_prior = lane.dir.scale(lane.speed_limit);
-                    Track {
+                    self.tracks.push(Track {
                         lane: lane.id,
                         vehicle: v.id,
                         filter: Kalman::start(
@@ -157,9 +158,8 @@ impl Sensor {
                             self.initial_speed_std,
                         ),
                         age: 0,
-                    }
-                };
-                self.tracks.push(track);
+                    });
+                }
             }
         }
         self.tracks.drain(..n_old);

@@ -96,6 +96,10 @@ pub struct World {
     next_id: u32,
     /// Per-lane obstacle lists, reused every step.
     obstacles: Vec<Vec<Obstacle>>,
+    /// The egos' (s, speed), as bits, that `obstacles` were collected for (empty: not
+    /// collected yet): the obstacles depend on nothing else, so a step whose egos have not
+    /// moved keeps them.
+    obstacles_for: Vec<(u64, u64)>,
 }
 
 impl World {
@@ -119,6 +123,7 @@ impl World {
             factor_rng: Vec::new(),
             next_id: 0,
             obstacles: (0..n_lanes).map(|_| Vec::with_capacity(n_egos)).collect(),
+            obstacles_for: Vec::with_capacity(n_egos),
             scenario,
             road,
         };
@@ -134,6 +139,7 @@ impl World {
         self.ego_braking.clear();
         self.ego_braking.resize(self.road.paths.len(), 0);
         self.next_id = 0;
+        self.obstacles_for.clear();
         for l in &mut self.lanes {
             l.vehicles.clear();
             l.pending = 0;
@@ -268,19 +274,33 @@ impl World {
 
     /// For every lane, the egos whose footprints are on it, sorted by their rear on the lane.
     pub(crate) fn collect_obstacles(&mut self) {
-        for (lane, obs) in self.road.lanes.iter().zip(self.obstacles.iter_mut()) {
-            obs.clear();
-            for (i, ego) in self.egos.iter().enumerate() {
-                let path = &self.road.paths[i];
-                let fp = path.footprint(ego.s);
+        let key = |e: &Ego| (e.s.to_bits(), e.speed.to_bits());
+        if !self.obstacles_for.is_empty()
+            && self.obstacles_for.len() == self.egos.len()
+            && self.egos.iter().zip(&self.obstacles_for).all(|(e, k)| key(e) == *k)
+        {
+            return;
+        }
+        self.obstacles.iter_mut().for_each(Vec::clear);
+        // Ego by ego (each footprint once), so each lane's list is in ego order, as sorted below.
+        for (i, ego) in self.egos.iter().enumerate() {
+            let path = &self.road.paths[i];
+            let fp = path.footprint(ego.s);
+            let mut heading = None;
+            for (lane, obs) in self.road.lanes.iter().zip(self.obstacles.iter_mut()) {
                 if let Some((rear, _)) = lane.occupancy(&fp) {
-                    let heading = path.curve.pose(ego.s - path.length / 2.0).heading;
+                    let heading =
+                        *heading.get_or_insert_with(|| path.curve.pose(ego.s - path.length / 2.0).heading);
                     let along = crate::world::geometry::Vec2::from_heading(heading).dot(lane.dir);
                     obs.push(Obstacle { rear, speed: (ego.speed * along).max(0.0), ego: i as u16 });
                 }
             }
+        }
+        for obs in &mut self.obstacles {
             obs.sort_by(|a, b| a.rear.total_cmp(&b.rear));
         }
+        self.obstacles_for.clear();
+        self.obstacles_for.extend(self.egos.iter().map(key));
     }
 
     pub(crate) fn update_truth(&mut self) {
