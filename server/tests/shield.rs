@@ -274,3 +274,46 @@ fn the_measured_certificate_of_the_default_scenario() {
     assert!(slow.unseen_range_needed > sc.sensing.range, "{slow:?}");
     assert!(m.profiles[1].unseen_range_needed < sc.sensing.range, "{:?}", m.profiles[1]);
 }
+
+/// The wait for the first go asks `offers_go`; it must be exactly `decide(..).any_go()`, in
+/// every scenario and shield variant, at every step of real episodes (waiting, driving, ended).
+#[test]
+fn offers_go_is_decide_any_go() {
+    let variants: [&[(&str, toml::Value)]; 4] = [
+        &[],
+        &[("shield.acceleration_allowance", toml::Value::Float(1.0))],
+        &[("shield.extra_margin", toml::Value::Float(3.0)), ("traffic.density", toml::Value::Float(0.3))],
+        &[("shield.enabled", toml::Value::Boolean(false))],
+    ];
+    let (mut offered, mut masked) = (0, 0);
+    for name in ["t-junction-left", "t-junction-right", "t-junction-two-egos", "four-way-two-egos"] {
+        for overrides in variants {
+            let mut t = toml::Table::new();
+            t.insert("env.fast_forward".into(), toml::Value::Boolean(false));
+            for (k, v) in overrides {
+                t.insert(k.to_string(), v.clone());
+            }
+            let mut env = Env::new(Scenario::load(name).unwrap().with_overrides(t).unwrap()).unwrap();
+            let mut rng = junction::world::rng::Stream::Policy { agent: 0 }.rng(5);
+            for seed in 0..12 {
+                env.reset(seed, None).unwrap();
+                while !env.done() {
+                    for i in 0..env.n_agents() {
+                        let (ego, tracks) = (EgoId(i as u16), &env.sensors[i].tracks);
+                        let any = env.shield.decide(&env.world, ego, tracks).any_go();
+                        assert_eq!(env.shield.offers_go(&env.world, ego, tracks), any, "{name} seed {seed}");
+                        if any {
+                            offered += 1;
+                        } else {
+                            masked += 1;
+                        }
+                    }
+                    let actions: Vec<i64> =
+                        (0..env.n_agents()).map(|i| RANDOM.act(env.decision(i), &mut rng) as i64).collect();
+                    env.step(&actions).unwrap();
+                }
+            }
+        }
+    }
+    assert!(offered > 1000 && masked > 1000, "offered {offered}, masked {masked}");
+}

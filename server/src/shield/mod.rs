@@ -382,3 +382,42 @@ impl ShieldPlan {
         true
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::world::rng::unit_hash;
+
+    /// Wherever the bounds rule a vehicle out, no step of the plan meets it (so the per-step
+    /// loop would have said the same), and they rule out most vehicles far from the plan.
+    #[test]
+    fn step_bounds_rule_out_only_vehicles_no_step_meets() {
+        let sc = Scenario::load("t-junction-left").unwrap();
+        let road = Road::build(&sc);
+        let shield = ShieldPlan::new(&sc, &road);
+        let len = sc.traffic.length;
+        let (mut ruled_out, mut checked) = (0, 0);
+        for plan in &shield.plans[0] {
+            for (steps, bounds) in plan.lane_steps.iter().zip(&plan.bounds) {
+                let Some(b) = bounds else { continue };
+                for k in 0..20_000u64 {
+                    let u = |salt: u64| unit_hash(7, salt, k, plan.accel.to_bits());
+                    // Fronts around the plan's span, some exactly at the bounds' edges.
+                    let front = match k % 4 {
+                        0 => b.hi_max + len + b.margin_max - b.t_first * u(2),
+                        1 => b.lo_min - b.margin_max - 300.0 * u(2),
+                        _ => b.lo_min - 400.0 + 500.0 * u(2),
+                    };
+                    let v = if k % 8 == 0 { 0.0 } else { 20.0 * u(3) };
+                    let meets = steps.iter().any(|s| spans_meet(front + v * s.t, len, s.margin, s.lo, s.hi));
+                    if b.rule_out(front, v, len) {
+                        assert!(!meets, "front {front}, v {v}: ruled out but a step meets");
+                        ruled_out += 1;
+                    }
+                    checked += 1;
+                }
+            }
+        }
+        assert!(ruled_out > checked / 4, "{ruled_out} of {checked} ruled out");
+    }
+}
