@@ -146,8 +146,11 @@ impl World {
             l.clear_next_factor();
         }
         let n = self.road.lanes.len() as u16;
-        self.emission_rng = (0..n).map(|lane| Stream::Emission { lane }.rng(seed)).collect();
-        self.factor_rng = (0..n).map(|lane| Stream::SpeedFactor { lane }.rng(seed)).collect();
+        // Refilled in place: a reset allocates nothing.
+        self.emission_rng.clear();
+        self.emission_rng.extend((0..n).map(|lane| Stream::Emission { lane }.rng(seed)));
+        self.factor_rng.clear();
+        self.factor_rng.extend((0..n).map(|lane| Stream::SpeedFactor { lane }.rng(seed)));
         self.egos.clear();
         self.truth.clear();
         for (spec, path) in self.scenario.ego.iter().zip(&self.road.paths) {
