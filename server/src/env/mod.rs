@@ -13,6 +13,7 @@ pub(crate) mod reward;
 pub(crate) mod spec;
 
 use crate::scenario::{InvalidAction, Scenario, ScenarioError, StartMethod, TrafficBetweenEpisodes};
+use crate::sensing::kalman::Gains;
 use crate::sensing::Sensor;
 use crate::shield::{Decision, ShieldPlan, MAX_ACTIONS};
 use crate::world::ego::EgoMotion;
@@ -178,7 +179,8 @@ impl Env {
         let shield = Arc::new(ShieldPlan::new(&base, &road));
         let clock = clock_plan(&base, &road, &shield);
         let spec = Arc::new(spec::build(&base, &road.lanes.iter().map(|l| l.name).collect::<Vec<_>>()));
-        Ok(Self::from_parts(base, road, shield, clock, spec))
+        let gains = Arc::new(Sensor::gains_for(&base));
+        Ok(Self::from_parts(base, road, shield, clock, spec, gains))
     }
 
     /// Another env of the same scenario, in its initial state (reset it before use), sharing the
@@ -186,19 +188,25 @@ impl Env {
     /// handle of many envs holds those once (they are most of an env's memory).
     pub(crate) fn replica(&self) -> Self {
         if Arc::ptr_eq(&self.world.scenario, &self.base) {
+            let gains = match self.sensors.first() {
+                Some(s) => s.gains().clone(),
+                None => Arc::new(Sensor::gains_for(&self.base)),
+            };
             Self::from_parts(
                 self.base.clone(),
                 self.world.road.clone(),
                 self.shield.clone(),
                 self.clock.clone(),
                 self.spec.clone(),
+                gains,
             )
         } else {
             // Rebuilt by per-episode options: the shared parts are of another scenario.
             let road = Arc::new(Road::build(&self.base));
             let shield = Arc::new(ShieldPlan::new(&self.base, &road));
             let clock = clock_plan(&self.base, &road, &shield);
-            Self::from_parts(self.base.clone(), road, shield, clock, self.spec.clone())
+            let gains = Arc::new(Sensor::gains_for(&self.base));
+            Self::from_parts(self.base.clone(), road, shield, clock, self.spec.clone(), gains)
         }
     }
 
@@ -208,10 +216,13 @@ impl Env {
         shield: Arc<ShieldPlan>,
         clock: Arc<ShieldPlan>,
         spec: Arc<EnvSpec>,
+        gains: Arc<Gains>,
     ) -> Self {
         let world = World::new(base.clone(), road, 0);
         let mut env = Self {
-            sensors: (0..base.ego.len()).map(|i| Sensor::new(&world, i as u16)).collect(),
+            sensors: (0..base.ego.len())
+                .map(|i| Sensor::with_gains(&world, i as u16, gains.clone()))
+                .collect(),
             spec,
             grid: Grid { lanes: 0, bins: 0, range: 0.0, speed_limit: 0.0 },
             world,
@@ -329,10 +340,7 @@ impl Env {
     /// Whether the scenario's own shield (no extra margin) offers ego `ego` a go now: the
     /// moment the decision clock starts.
     pub(crate) fn clock_offers_go(&self, ego: EgoId) -> bool {
-        if Arc::ptr_eq(&self.clock, &self.shield) {
-            return self.decide(ego).any_go();
-        }
-        self.clock.decide(&self.world, ego, &self.sensors[ego.0 as usize].tracks).any_go()
+        self.clock.offers_go(&self.world, ego, &self.sensors[ego.0 as usize].tracks)
     }
 
     /// Starts episode `seed`. `options` are scenario overrides for this episode only (dotted
@@ -393,7 +401,7 @@ impl Env {
         let n = self.n_agents();
         let cap = self.world.scenario.metrics.distance_cap;
         self.agents.clear();
-        for i in 0..n {
+        for _ in 0..n {
             self.agents.push(AgentState {
                 active: true,
                 decision_steps: 0,
@@ -404,7 +412,8 @@ impl Env {
                 time_to_go: None,
                 delta_at_go: None,
                 ret: 0.0,
-                decision: self.decide(EgoId(i as u16)),
+                // Decided once the wait below is over.
+                decision: Decision::none(),
             });
         }
         let mut waited = 0;

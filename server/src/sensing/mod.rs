@@ -5,13 +5,15 @@
 
 pub mod kalman;
 
+use crate::scenario::Scenario;
 use crate::world::geometry::Vec2;
-use crate::world::rng::unit_hash;
+use crate::world::rng::UnitHash;
 use crate::world::road::LaneId;
 use crate::world::traffic::VehicleId;
 use crate::world::World;
-use kalman::{CvModel, Kalman};
+use kalman::{CvModel, Gains, Kalman};
 use nalgebra::Vector2;
+use std::sync::Arc;
 
 /// What the ego believes about one traffic vehicle.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -58,16 +60,24 @@ pub struct Sensor {
     pub tracks: Vec<Track>,
     /// Whose sensor this is: each ego's detections have their own noise.
     ego: u16,
+    /// The covariances and gains every track goes through (shared by the sensors of a scenario).
+    gains: Arc<Gains>,
 }
 
-/// Salt of the detection-noise draws (see [`unit_hash`]).
+/// Salt of the detection-noise draws (see [`UnitHash`]).
 const SENSOR_SALT: u64 = 0x5e_9507;
 
-/// Two independent standard normals from counter-based uniforms (Box–Muller).
-fn normal_pair(seed: u64, ego: u16, vehicle: u32, step: u64) -> (f64, f64) {
+/// The two uniform sources of an ego's detection noise in an episode.
+fn noise_sources(seed: u64, ego: u16) -> (UnitHash, UnitHash) {
     let salt = SENSOR_SALT + 2 * ego as u64 * 0x1_0000;
-    let u1 = unit_hash(seed, salt, vehicle as u64, step);
-    let u2 = unit_hash(seed, salt + 1, vehicle as u64, step);
+    (UnitHash::new(seed, salt), UnitHash::new(seed, salt + 1))
+}
+
+/// Two independent standard normals from counter-based uniforms (Box–Muller).
+#[inline]
+fn normal_pair((h1, h2): (UnitHash, UnitHash), vehicle: u32, step: u64) -> (f64, f64) {
+    let u1 = h1.at(vehicle as u64, step);
+    let u2 = h2.at(vehicle as u64, step);
     let r = (-2.0 * (1.0 - u1).ln()).sqrt();
     let (s, c) = (std::f64::consts::TAU * u2).sin_cos();
     (r * c, r * s)
@@ -75,6 +85,18 @@ fn normal_pair(seed: u64, ego: u16, vehicle: u32, step: u64) -> (f64, f64) {
 
 impl Sensor {
     pub(crate) fn new(world: &World, ego: u16) -> Self {
+        let gains = Arc::new(Self::gains_for(&world.scenario));
+        Self::with_gains(world, ego, gains)
+    }
+
+    /// The gain table of a scenario's sensors (see [`Gains`]), to share between them.
+    pub(crate) fn gains_for(sc: &Scenario) -> Gains {
+        let s = &sc.sensing;
+        Gains::new(&CvModel::new(sc.time.dt, s.process_noise, s.position_noise), s.initial_speed_std)
+    }
+
+    /// [`Sensor::new`] with a gain table made by [`Sensor::gains_for`] for the same scenario.
+    pub(crate) fn with_gains(world: &World, ego: u16, gains: Arc<Gains>) -> Self {
         let s = &world.scenario.sensing;
         // Room for every vehicle that fits, nearly bumper to bumper, in the sensed stretch of each
         // lane (±range): tracks never outgrow it in practice, and a handle of many envs does not
@@ -91,7 +113,13 @@ impl Sensor {
             // The old list and the new one side by side during `observe`.
             tracks: Vec::with_capacity(2 * cap),
             ego,
+            gains,
         }
+    }
+
+    /// The gain table this sensor uses (shared with the env's other sensors and replicas).
+    pub(crate) fn gains(&self) -> &Arc<Gains> {
+        &self.gains
     }
 
     /// Drops every track (a new episode's sensor starts blind).
@@ -104,6 +132,7 @@ impl Sensor {
         let length = world.scenario.traffic.length;
         let n_old = self.tracks.len();
         let mut old = 0;
+        let noise = noise_sources(world.seed, self.ego);
         for (lane, traffic) in world.road.lanes.iter().zip(&world.lanes) {
             for v in &traffic.vehicles {
                 let centre = v.pos - length / 2.0;
@@ -115,19 +144,19 @@ impl Sensor {
                     old += 1; // its vehicle left the range: dropped
                 }
                 let truth = lane.start + lane.dir.scale(centre);
-                let (nx, ny) = normal_pair(world.seed, self.ego, v.id.0, world.step);
+                let (nx, ny) = normal_pair(noise, v.id.0, world.step);
                 let z = Vector2::new(truth.x + self.noise * nx, truth.y + self.noise * ny);
-                let track = if old < n_old && (self.tracks[old].lane, self.tracks[old].vehicle) == key {
-                    let mut t = self.tracks[old];
+                if old < n_old && (self.tracks[old].lane, self.tracks[old].vehicle) == key {
+                    // Copied to its place in the new list and updated there.
+                    self.tracks.extend_from_within(old..old + 1);
                     old += 1;
-                    t.filter.predict(&self.model);
-                    t.filter.update(&self.model, z);
+                    let t = self.tracks.last_mut().expect("just pushed");
+                    t.filter.predict_update(&self.model, z, &self.gains, t.age);
                     t.age += 1;
-                    t
                 } else {
                     // Prior: moving along the lane at its speed limit.
                     let v_prior = lane.dir.scale(lane.speed_limit);
-                    Track {
+                    self.tracks.push(Track {
                         lane: lane.id,
                         vehicle: v.id,
                         filter: Kalman::start(
@@ -137,9 +166,8 @@ impl Sensor {
                             self.initial_speed_std,
                         ),
                         age: 0,
-                    }
-                };
-                self.tracks.push(track);
+                    });
+                }
             }
         }
         self.tracks.drain(..n_old);

@@ -41,6 +41,50 @@ pub(crate) struct LaneStep {
     pub(crate) margin: f64,
 }
 
+/// Bounds over a plan's steps on one lane, for a test that rules a vehicle out without
+/// checking each step (see `ShieldPlan::track_clear`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct StepBounds {
+    t_first: f64,
+    t_last: f64,
+    lo_min: f64,
+    hi_max: f64,
+    margin_max: f64,
+}
+
+impl StepBounds {
+    fn of(steps: &[LaneStep]) -> Option<Self> {
+        let first = steps.first()?;
+        Some(steps.iter().fold(
+            Self {
+                t_first: first.t,
+                t_last: first.t,
+                lo_min: first.lo,
+                hi_max: first.hi,
+                margin_max: first.margin,
+            },
+            |b, s| Self {
+                t_first: b.t_first.min(s.t),
+                t_last: b.t_last.max(s.t),
+                lo_min: b.lo_min.min(s.lo),
+                hi_max: b.hi_max.max(s.hi),
+                margin_max: b.margin_max.max(s.margin),
+            },
+        ))
+    }
+
+    /// Whether a vehicle of `length` whose front is at `front` and moves forward at `v` (≥ 0)
+    /// surely meets none of the steps under constant velocity: it is past the plan's span at
+    /// the first step, or short of it at the last. Exact in floating point, because rounding is
+    /// monotone: every step's `front + v·t` lies between the first's and the last's, so the
+    /// per-step comparisons of `spans_meet` fail whenever these fail.
+    #[inline]
+    fn rule_out(&self, front: f64, v: f64, length: f64) -> bool {
+        front + v * self.t_first - length - self.margin_max > self.hi_max
+            || front + v * self.t_last + self.margin_max < self.lo_min
+    }
+}
+
 /// A go profile predicted from the stop line, computed once per scenario.
 #[derive(Debug, Clone)]
 pub struct GoPlan {
@@ -49,6 +93,8 @@ pub struct GoPlan {
     pub steps: Option<u32>,
     /// Per lane, the steps at which the ego covers it.
     pub(crate) lane_steps: Vec<Vec<LaneStep>>,
+    /// Per lane, bounds over `lane_steps` (`None` where the plan does not cover the lane).
+    bounds: Vec<Option<StepBounds>>,
     /// The ego's inflated footprint at each step 1..=steps (for checks against other egos).
     footprints: Vec<Footprint>,
     /// Smallest k = margin / σ_M over the steps in conflict (∞ if σ_M is 0 there).
@@ -94,6 +140,11 @@ pub struct Decision {
 }
 
 impl Decision {
+    /// Nothing offered, nothing checked: a placeholder until the shield decides.
+    pub(crate) fn none() -> Self {
+        Self { mask: [false; MAX_ACTIONS], n_actions: 0, delta: [f64::NAN; MAX_GO], agents_checked: 0 }
+    }
+
     /// The shield offers at least one go.
     pub fn any_go(&self) -> bool {
         self.mask[1..self.n_actions].iter().any(|&m| m)
@@ -154,7 +205,8 @@ impl ShieldPlan {
                                 }
                             }
                         }
-                        GoPlan { accel, steps, lane_steps, footprints, k_min }
+                        let bounds = lane_steps.iter().map(|l| StepBounds::of(l)).collect();
+                        GoPlan { accel, steps, lane_steps, bounds, footprints, k_min }
                     })
                     .collect()
             })
@@ -169,7 +221,7 @@ impl ShieldPlan {
     }
 
     /// The verdict for ego `me` given the tracks its sensor holds.
-    pub(crate) fn decide(&self, world: &World, me: EgoId, tracks: &[Track]) -> Decision {
+    pub fn decide(&self, world: &World, me: EgoId, tracks: &[Track]) -> Decision {
         let i = me.0 as usize;
         let plans = &self.plans[i];
         let n_actions = plans.len() + 1;
@@ -201,12 +253,31 @@ impl ShieldPlan {
             if plan.steps.is_none() {
                 continue;
             }
-            let safe = tracks.iter().all(|t| self.track_clear(world, i, plan, t))
-                && self.unseen_clear(world, plan)
-                && (0..world.egos.len()).filter(|&o| o != i).all(|o| self.ego_clear(world, plan, o));
-            d.mask[j + 1] = safe;
+            d.mask[j + 1] = self.plan_safe(world, i, plan, tracks);
         }
         d
+    }
+
+    /// `decide(world, me, tracks).any_go()`, stopping at the first safe go (the wait for the
+    /// first offered go asks only this).
+    pub fn offers_go(&self, world: &World, me: EgoId, tracks: &[Track]) -> bool {
+        let i = me.0 as usize;
+        let plans = &self.plans[i];
+        if let EgoMotion::Driving { accel } = world.egos[i].motion {
+            return plans.iter().any(|p| p.accel == accel);
+        }
+        if !self.spec.enabled {
+            return !plans.is_empty();
+        }
+        plans.iter().any(|plan| plan.steps.is_some() && self.plan_safe(world, i, plan, tracks))
+    }
+
+    /// Whether go `plan` of waiting ego `i` is clear of every track, of unseen traffic and of
+    /// the other egos.
+    fn plan_safe(&self, world: &World, i: usize, plan: &GoPlan, tracks: &[Track]) -> bool {
+        tracks.iter().all(|t| self.track_clear(world, i, plan, t))
+            && self.unseen_clear(world, plan)
+            && (0..world.egos.len()).filter(|&o| o != i).all(|o| self.ego_clear(world, plan, o))
     }
 
     /// Traffic not yet in range: on every lane the plan covers, a phantom vehicle centred just
@@ -267,6 +338,9 @@ impl ShieldPlan {
         let obstructed = self.obstructed(world, me, t, front);
         if !obstructed && (a == 0.0 || v >= lane.speed_limit) {
             // The paper's case: constant velocity, symmetric margins.
+            if plan.bounds[t.lane.0 as usize].is_some_and(|b| b.rule_out(front, v, len)) {
+                return true;
+            }
             return !steps.iter().any(|s| spans_meet(front + v * s.t, len, s.margin, s.lo, s.hi));
         }
         let (dv, t_up) =
@@ -311,5 +385,44 @@ impl ShieldPlan {
             }
         }
         true
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::world::rng::unit_hash;
+
+    /// Wherever the bounds rule a vehicle out, no step of the plan meets it (so the per-step
+    /// loop would have said the same), and they rule out most vehicles far from the plan.
+    #[test]
+    fn step_bounds_rule_out_only_vehicles_no_step_meets() {
+        let sc = Scenario::load("t-junction-left").unwrap();
+        let road = Road::build(&sc);
+        let shield = ShieldPlan::new(&sc, &road);
+        let len = sc.traffic.length;
+        let (mut ruled_out, mut checked) = (0, 0);
+        for plan in &shield.plans[0] {
+            for (steps, bounds) in plan.lane_steps.iter().zip(&plan.bounds) {
+                let Some(b) = bounds else { continue };
+                for k in 0..20_000u64 {
+                    let u = |salt: u64| unit_hash(7, salt, k, plan.accel.to_bits());
+                    // Fronts around the plan's span, some exactly at the bounds' edges.
+                    let front = match k % 4 {
+                        0 => b.hi_max + len + b.margin_max - b.t_first * u(2),
+                        1 => b.lo_min - b.margin_max - 300.0 * u(2),
+                        _ => b.lo_min - 400.0 + 500.0 * u(2),
+                    };
+                    let v = if k % 8 == 0 { 0.0 } else { 20.0 * u(3) };
+                    let meets = steps.iter().any(|s| spans_meet(front + v * s.t, len, s.margin, s.lo, s.hi));
+                    if b.rule_out(front, v, len) {
+                        assert!(!meets, "front {front}, v {v}: ruled out but a step meets");
+                        ruled_out += 1;
+                    }
+                    checked += 1;
+                }
+            }
+        }
+        assert!(ruled_out > checked / 4, "{ruled_out} of {checked} ruled out");
     }
 }
