@@ -396,7 +396,10 @@ def memory() -> list[Json]:
         endpoint = f"tcp://127.0.0.1:{port}"
         serve = subprocess.Popen(
             [str(JUNCTION), "serve", "--endpoint", endpoint, "--threads", "1", "--log-level"]
-            + ["warn", "--max-envs-per-handle", str(max(MEMORY_ENVS))],
+            + ["warn", "--max-envs-per-handle", str(max(MEMORY_ENVS))]
+            # 10,000 episode starts are over the default bound on one request's work (envs x
+            # an episode start's worst-case world steps, docs/protocol.md §9).
+            + ["--max-request-cost", str(10**10)],
             stdout=subprocess.DEVNULL,
         )
         sock = zmq.Context.instance().socket(zmq.DEALER)
