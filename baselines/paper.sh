@@ -2,8 +2,8 @@
 # The paper's experiment (docs/results.md): Net B (braking reward) and Net M for
 # z = -1, -5, -10, each trained for 20,000 trials at density 0.1; then 1000 evaluation trials
 # (seeds 0..999, the same traffic for every policy) of each net, of random-inside-the-shield and
-# of go-when-safe over the margin sweep 0, 2, 4, 8 m. Writes OUT/<run>/ (checkpoints, train.csv),
-# OUT/eval/*.json, OUT/timing.tsv and OUT/results.md.
+# of go-when-safe over the margin sweep 0, 2, 4, 8, 16, 32, 64 m (the sweep's default). Writes
+# OUT/<run>/ (checkpoints, train.csv), OUT/eval/*.json, OUT/timing.tsv and OUT/results.md.
 #
 #   baselines/paper.sh OUT [TRAIN_EPISODES] [EVAL_EPISODES]
 set -euo pipefail
@@ -43,7 +43,7 @@ train net-b --reward braking
 for z in -1 -5 -10; do train "net-m$z" --reward margin --z "$z"; done
 
 for run in net-b net-m-1 net-m-5 net-m-10; do evaluate "$run" --policy "$OUT/$run"; done
-for m in 0 2 4 8; do
+for m in 0 2 4 8 16 32 64; do
   evaluate "random-margin$m" --policy random --margin "$m"
   evaluate "go-when-safe-margin$m" --policy go-when-safe --margin "$m"
 done
@@ -51,7 +51,7 @@ done
 python3 - "$OUT" <<'PY'
 import json, pathlib, sys
 out = pathlib.Path(sys.argv[1])
-rows = ["net-b", "net-m-1", "net-m-5", "net-m-10"] + [f"{p}-margin{m}" for p in ("random", "go-when-safe") for m in (0, 2, 4, 8)]
+rows = ["net-b", "net-m-1", "net-m-5", "net-m-10"] + [f"{p}-margin{m}" for p in ("random", "go-when-safe") for m in (0, 2, 4, 8, 16, 32, 64)]
 lines = ["| policy | successes | collisions | timeouts | mean min distance d (m, trials that went) | mean braking steps | mean decision steps | mean time to go |",
          "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
 for r in rows:

@@ -10,11 +10,12 @@
 //!
 //! Pixel `(c, r)` covers `[c, c + 1) × [r, r + 1)`, so the world point `p` lands in pixel
 //! `(floor(px), floor(py))`. With the defaults (`centre` = the junction centre, `scale` =
-//! width / 200 m) the image spans the sensing range, 100 m, either way along the main road.
+//! width / 200 m) the image spans the observation grid's reach, 100 m, either way along the
+//! main road (the shield's sensing range, 200 m in the default scenarios, reaches past it).
 
 use crate::world::geometry::Vec2;
 
-/// Metres of main road across the default view: the paper's ±100 m sensing range.
+/// Metres of main road across the default view: the paper's ±100 m observation grid.
 pub(crate) const DEFAULT_SPAN: f64 = 200.0;
 
 /// The mapping from world metres to frame pixels: centre, scale, north up.
