@@ -7,7 +7,7 @@ import contextlib
 import socket
 import subprocess
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -366,6 +366,31 @@ def test_a_costly_request_is_refused_before_any_work(
     peer.close()
 
 
+def terminates_within_a_second(proc: subprocess.Popen[bytes]) -> None:
+    """SIGTERM, then the server must be gone within a second."""
+    t0 = time.monotonic()
+    proc.terminate()
+    proc.wait(timeout=5)
+    assert time.monotonic() - t0 < 1.0, f"stopped after {time.monotonic() - t0:.2f} s"
+
+
+def answered_meanwhile(
+    busy: Peer, ask: Callable[[], None], limit_s: float, pause_s: float = 0.0
+) -> tuple[float, int]:
+    """Runs `ask` (another client's request, asserting its reply) until `busy` has a reply
+    waiting; each must come back within 0.5 s. Returns the seconds waited and the count."""
+    t0 = time.monotonic()
+    answered = 0
+    while not busy.sock.poll(0):
+        t = time.monotonic()
+        ask()
+        assert time.monotonic() - t < 0.5, f"a request waited {time.monotonic() - t:.2f} s"
+        answered += 1
+        assert time.monotonic() - t0 < limit_s
+        time.sleep(pause_s)
+    return time.monotonic() - t0, answered
+
+
 def test_sigterm_stops_the_server_within_a_second_during_a_long_request(
     junction_bin: Path,
 ) -> None:
@@ -378,10 +403,7 @@ def test_sigterm_stops_the_server_within_a_second_during_a_long_request(
         assert made["ok"], made
         peer.sock.send(msgpack.packb({"cmd": "reset", "handle": made["handle"]}))
         time.sleep(0.3)  # the reset (seconds of warm-up) is running
-        t0 = time.monotonic()
-        proc.terminate()
-        proc.wait(timeout=5)
-        assert time.monotonic() - t0 < 1.0, f"stopped after {time.monotonic() - t0:.2f} s"
+        terminates_within_a_second(proc)
         peer.close()
     finally:
         if proc.poll() is None:
@@ -563,18 +585,14 @@ def test_other_clients_are_answered_while_a_large_request_runs(
     assert made["ok"], made
     small = other.call({"cmd": "make", "scenario": "t-junction-left"})
     assert other.call({"cmd": "reset", "handle": small["handle"]})["ok"]
-    t0 = time.monotonic()
     big.sock.send(msgpack.packb({"cmd": "reset", "id": 1, "handle": made["handle"]}))
     big.sock.send(msgpack.packb({"cmd": "hello", "id": 2}))
-    answered = 0
-    while not big.sock.poll(0):
-        t = time.monotonic()
+
+    def step() -> None:
         r = other.call({"cmd": "step", "handle": small["handle"], "actions": [0]}, timeout_ms=3000)
         assert r["ok"] or r["error"]["code"] == "episode_over", r
-        assert time.monotonic() - t < 0.5, f"a step waited {time.monotonic() - t:.2f} s"
-        answered += 1
-        assert time.monotonic() - t0 < 60
-    took = time.monotonic() - t0
+
+    took, answered = answered_meanwhile(big, step, limit_s=60)
     first = msgpack.unpackb(big.sock.recv())
     assert first["id"] == 1 and first["ok"], "the reset's reply comes first"
     assert big.sock.poll(5000)
@@ -610,18 +628,14 @@ def test_a_step_whose_episodes_all_end_does_not_hold_the_server(
         small = other.call({"cmd": "make", "scenario": "t-junction-left"})
         assert other.call({"cmd": "reset", "handle": small["handle"]})["ok"]
         wait = {"cmd": "step", "handle": handle, "actions": bytes(4 * 64)}
-        t0 = time.monotonic()
         big.sock.send(msgpack.packb({**wait, "id": 1}))
         big.sock.send(msgpack.packb({"cmd": "hello", "id": 2}))
-        answered = 0
-        while not big.sock.poll(0):
-            t = time.monotonic()
+
+        def step() -> None:
             r = other.call({"cmd": "step", "handle": small["handle"], "actions": [0]})
             assert r["ok"] or r["error"]["code"] == "episode_over", r
-            assert time.monotonic() - t < 0.5, f"a step waited {time.monotonic() - t:.2f} s"
-            answered += 1
-            assert time.monotonic() - t0 < 120
-        took = time.monotonic() - t0
+
+        took, answered = answered_meanwhile(big, step, limit_s=120)
         first = msgpack.unpackb(big.sock.recv())
         assert first["id"] == 1 and first["ok"], first
         assert sorted(i["env"] for i in first["infos"] if i["reset"]) == list(range(64))
@@ -632,10 +646,7 @@ def test_a_step_whose_episodes_all_end_does_not_hold_the_server(
         big.sock.send(msgpack.packb(wait))
         time.sleep(0.3)
         assert not big.sock.poll(0), "the step is still running"
-        t0 = time.monotonic()
-        proc.terminate()
-        proc.wait(timeout=5)
-        assert time.monotonic() - t0 < 1.0, f"stopped after {time.monotonic() - t0:.2f} s"
+        terminates_within_a_second(proc)
         big.close()
         other.close()
     finally:
@@ -655,17 +666,12 @@ def test_a_make_that_builds_long_does_not_hold_the_server(
     big, other = Peer(endpoint), Peer(endpoint)
     long = {"cmd": "make", "id": 1, "scenario": "t-junction-left"}
     long["overrides"] = {"time.warmup": 3600.0, "time.dt": 0.01}
-    t0 = time.monotonic()
     big.sock.send(msgpack.packb(long))
-    answered = 0
-    while not big.sock.poll(0):
-        t = time.monotonic()
+
+    def hello() -> None:
         assert other.call({"cmd": "hello"})["ok"]
-        assert time.monotonic() - t < 0.5, f"a hello waited {time.monotonic() - t:.2f} s"
-        answered += 1
-        assert time.monotonic() - t0 < 60
-        time.sleep(0.01)
-    took = time.monotonic() - t0
+
+    took, answered = answered_meanwhile(big, hello, limit_s=60, pause_s=0.01)
     made = msgpack.unpackb(big.sock.recv())
     assert made["ok"] and made["id"] == 1, made
     assert took > 0.3 and answered >= 3, f"the make took {took:.2f} s; {answered} hellos"

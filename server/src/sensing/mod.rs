@@ -150,9 +150,10 @@ impl Sensor {
                     // Copied to its place in the new list and updated there.
                     self.tracks.extend_from_within(old..old + 1);
                     old += 1;
-                    let t = self.tracks.last_mut().expect("just pushed");
-                    t.filter.predict_update(&self.model, z, &self.gains, t.age);
-                    t.age += 1;
+                    if let Some(t) = self.tracks.last_mut() {
+                        t.filter.predict_update(&self.model, z, &self.gains, t.age);
+                        t.age += 1;
+                    }
                 } else {
                     // Prior: moving along the lane at its speed limit.
                     let v_prior = lane.dir.scale(lane.speed_limit);
