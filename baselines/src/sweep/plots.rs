@@ -139,8 +139,9 @@ pub fn all(spec: &SweepSpec, cells: &[Loaded], dir: &Path) -> Result<Vec<Figure>
             "a_training.png",
             "(a) Minimum gap of every training trial",
             format!(
-                "One dot per training trial (the first agent's minimum footprint gap, m); timeouts drawn at −1 in \
-                 black; dark red: the mean gap over the last 200 trials that went (a timeout has no gap); blue \
+                "The training trials' minimum footprint gaps (the first agent's, m) as a density: each column \
+                 holds 1/100 of the trials, shaded by the share of them per 1 m of gap (darker: more; √ scale, 8 shades); \
+                 timeouts fill the row at −1 in black, collisions would be red dots; dark red: the mean gap over the last 200 trials that went (a timeout has no gap); blue \
                  line: the share of timeouts over the last 200 trials, drawn ×50 (50 = every trial timed out). Rows: densities; columns: \
                  nets, training seed {} (of {}).",
                 first.unwrap_or_default(),
@@ -217,6 +218,17 @@ fn grid(spec: &SweepSpec, nets: &[&Loaded]) -> (usize, usize) {
     (rows, nets.len().div_ceil(rows.max(1)).max(1))
 }
 
+/// Columns of training trials in a panel of (a): about four pixels each.
+const TRAINING_COLUMNS: usize = 100;
+/// 1 m rows of gap, 0–50 m (the cap); one row more holds the timeouts.
+const GAP_ROWS: usize = 51;
+
+/// `colour` mixed with white: `strength` 0 is white, 1 the colour itself (opaque, so no blending).
+fn shade(colour: RGBColor, strength: f64) -> RGBColor {
+    let mix = |c: u8| (255.0 - (255.0 - c as f64) * strength).round() as u8;
+    RGBColor(mix(colour.0), mix(colour.1), mix(colour.2))
+}
+
 fn training(spec: &SweepSpec, nets: &[&Loaded], path: &Path) -> R {
     let (rows, cols) = grid(spec, nets);
     let root = BitMapBackend::new(path, (420 * cols as u32, 280 * rows as u32)).into_drawing_area();
@@ -237,13 +249,38 @@ fn training(spec: &SweepSpec, nets: &[&Loaded], path: &Path) -> R {
             .y_desc("min gap (m)")
             .light_line_style(WHITE)
             .draw()?;
-        let pts = l.train.iter().enumerate().filter(|(_, t)| t.outcome != Outcome::Timeout);
-        chart.draw_series(pts.map(|(i, t)| {
-            let c = if t.outcome == Outcome::Collision { RED } else { PALETTE[0] };
-            Circle::new((i as f64, t.min_gap), 1, c.mix(0.5).filled())
-        }))?;
-        let timeouts = l.train.iter().enumerate().filter(|(_, t)| t.outcome == Outcome::Timeout);
-        chart.draw_series(timeouts.map(|(i, _)| Circle::new((i as f64, -1.0), 1, BLACK.filled())))?;
+        // The trials as a binned density (share of each column's trials per 1 m of gap) rather than
+        // one dot each: 20,000 dots per panel blur into noise that a PNG cannot compress, while flat
+        // cells keep the figure small enough to commit. Timeouts fill the row at −1 in grey-black.
+        let columns = (n as usize).clamp(1, TRAINING_COLUMNS);
+        let width = n / columns as f64;
+        let mut counts = vec![[0u32; GAP_ROWS + 1]; columns];
+        let mut per_column = vec![0u32; columns];
+        for (i, t) in l.train.iter().enumerate() {
+            let c = ((i as f64 / width) as usize).min(columns - 1);
+            let r = match t.outcome {
+                Outcome::Timeout => GAP_ROWS,
+                _ => (t.min_gap.max(0.0) as usize).min(GAP_ROWS - 1),
+            };
+            counts[c][r] += 1;
+            per_column[c] += 1;
+        }
+        let cells = counts.iter().zip(&per_column).enumerate().flat_map(|(c, (rows, &total))| {
+            rows.iter().enumerate().filter(|(_, &k)| k > 0).map(move |(r, &k)| {
+                let share = k as f64 / total.max(1) as f64;
+                // √ so that a few trials in a bin still show; full colour at a quarter of the column;
+                // eight shades, which is what keeps the PNG small.
+                let strength = ((share / 0.25).sqrt().min(1.0) * 8.0).ceil() / 8.0;
+                let (y0, y1, colour) =
+                    if r == GAP_ROWS { (-1.5, -0.5, BLACK) } else { (r as f64, r as f64 + 1.0, PALETTE[0]) };
+                let x0 = c as f64 * width;
+                Rectangle::new([(x0, y0), (x0 + width, y1)], shade(colour, strength).filled())
+            })
+        });
+        chart.draw_series(cells)?;
+        // Collisions (there should be none) as red dots on top, each one visible.
+        let hits = l.train.iter().enumerate().filter(|(_, t)| t.outcome == Outcome::Collision);
+        chart.draw_series(hits.map(|(i, t)| Circle::new((i as f64, t.min_gap), 3, RED.filled())))?;
         // Mean gap of the trials that went among the last 200.
         let mut ma = Vec::new();
         let (mut sum, mut cnt) = (0.0, 0usize);
