@@ -122,7 +122,9 @@ test: setup
 	cargo fmt --all -- --check
 	cargo clippy --workspace --all-targets --release -- -D warnings
 	cargo test --workspace --release
-	cargo bench -p junction --benches --no-run
+	# Each criterion benchmark once, in test mode (built with the release artifacts above, where
+	# `cargo bench --no-run` would rebuild the workspace in the bench profile).
+	cargo test --workspace --release --benches
 	$(VENV)/bin/ruff check clients/python tests bench
 	$(VENV)/bin/ruff format --check clients/python tests bench
 	$(VENV)/bin/pytest -q tests clients/python/tests
