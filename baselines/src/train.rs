@@ -16,7 +16,7 @@ use crate::source::Source;
 use anyhow::{bail, Result};
 use junction::env::Outcome;
 use junction::scenario::Scenario;
-use junction::server::batch::episode_seed;
+use junction::server::episode_seed;
 use junction::study::play::Summary;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;

@@ -8,7 +8,7 @@
 use junction::env::Outcome;
 use junction::env::{Env, EpisodeMetrics};
 use junction::scenario::Scenario;
-use junction::server::batch::episode_seed;
+use junction::server::episode_seed;
 use junction_client::local::LocalServer;
 use junction_client::ndarray::s;
 use junction_client::{Autoreset, Batch, Client, Episode, MakeOptions, ResetOptions, Value};

@@ -25,11 +25,12 @@ pub(crate) struct Slot {
     pub(crate) episode: u64,
     /// The current episode has ended (waiting for autoreset or reset).
     pub(crate) done: bool,
+    /// The env has been reset at least once: until then `seed` and `episode` mean nothing, a
+    /// `step` is refused, and the first reset starts episode 0 of its sequence.
     pub(crate) started: bool,
 }
 
-/// Seed of episode `k` of a sequence (defined by the protocol, docs/protocol.md §6).
-pub use junction_protocol::episode_seed;
+use junction_protocol::episode_seed;
 
 fn episode_msg(m: &EpisodeMetrics) -> Episode {
     Episode {

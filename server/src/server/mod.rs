@@ -11,7 +11,7 @@
 //! authorisation and handles to the connection a request came on, and free them once that
 //! connection is gone, checked from the connection itself rather than from an event queue.
 
-pub mod batch;
+pub(crate) mod batch;
 pub(crate) mod cost;
 pub mod curve;
 pub mod echo;
@@ -21,6 +21,10 @@ pub(crate) mod session;
 pub(crate) mod signals;
 pub(crate) mod wire;
 pub(crate) mod workers;
+
+/// Seed of episode `k` of a sequence started from `seed` (defined by the protocol, docs/protocol.md
+/// §6): what a client needs to replay a handle's episodes in process.
+pub use junction_protocol::episode_seed;
 
 use anyhow::{bail, Context, Result};
 use handler::{Config, Done, Job, Response, State};
