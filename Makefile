@@ -123,8 +123,9 @@ test: setup
 	cargo clippy --workspace --all-targets --release -- -D warnings
 	cargo test --workspace --release
 	# Each criterion benchmark once, in test mode (built with the release artifacts above, where
-	# `cargo bench --no-run` would rebuild the workspace in the bench profile).
-	cargo test --workspace --release --benches
+	# `cargo bench --no-run` would rebuild the workspace in the bench profile); `--bench` names
+	# the one bench target, as `--benches` would also rerun every library's unit tests.
+	cargo test --release -p junction --bench hot_paths
 	$(VENV)/bin/ruff check clients/python tests bench
 	$(VENV)/bin/ruff format --check clients/python tests bench
 	$(VENV)/bin/pytest -q tests clients/python/tests

@@ -18,14 +18,11 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import subprocess
 import sys
 from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parents[1]
-JUNCTION = ROOT / "target" / "release" / "junction"
-Json = dict[str, Any]
+from harness import JUNCTION, Json, run_json
 
 STARTS: dict[str, list[str]] = {
     "placed": ["--set", "env.start=placed"],
@@ -39,10 +36,9 @@ def measure(seconds: float, repeats: int, junction: Path = JUNCTION) -> Json:
     out: Json = {name: [] for name in STARTS}
     for _ in range(repeats):
         for name, extra in STARTS.items():
-            cmd = [str(junction), "bench", "--stage", "env", "--densities", "0.1"]
+            cmd = [junction, "bench", "--stage", "env", "--densities", "0.1"]
             cmd += ["--seconds", str(seconds), "--json", *extra]
-            done = subprocess.run(cmd, capture_output=True, text=True, check=True, timeout=600)
-            row = json.loads(done.stdout.strip().splitlines()[-1])["rows"][0]
+            row = run_json(cmd, timeout=600)["rows"][0]
             out[name].append(
                 {
                     "with_restarts": float(row["steps_per_second"]),

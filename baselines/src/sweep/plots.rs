@@ -229,6 +229,23 @@ fn shade(colour: RGBColor, strength: f64) -> RGBColor {
     RGBColor(mix(colour.0), mix(colour.1), mix(colour.2))
 }
 
+/// The trials in order, cut into at most `columns` equal columns, each counted per 1 m row of gap
+/// (rows `0..GAP_ROWS`, the capped 50 m in the last) with the timeouts in row `GAP_ROWS`.
+fn bin_trials(trials: &[Trial], columns: usize) -> Vec<[u32; GAP_ROWS + 1]> {
+    let columns = trials.len().clamp(1, columns.max(1));
+    let width = trials.len().max(1) as f64 / columns as f64;
+    let mut counts = vec![[0u32; GAP_ROWS + 1]; columns];
+    for (i, t) in trials.iter().enumerate() {
+        let c = ((i as f64 / width) as usize).min(columns - 1);
+        let r = match t.outcome {
+            Outcome::Timeout => GAP_ROWS,
+            _ => (t.min_gap.max(0.0) as usize).min(GAP_ROWS - 1),
+        };
+        counts[c][r] += 1;
+    }
+    counts
+}
+
 fn training(spec: &SweepSpec, nets: &[&Loaded], path: &Path) -> R {
     let (rows, cols) = grid(spec, nets);
     let root = BitMapBackend::new(path, (420 * cols as u32, 280 * rows as u32)).into_drawing_area();
@@ -251,26 +268,15 @@ fn training(spec: &SweepSpec, nets: &[&Loaded], path: &Path) -> R {
             .draw()?;
         // The trials as a binned density (share of each column's trials per 1 m of gap) rather than
         // one dot each: 20,000 dots per panel blur into noise that a PNG cannot compress, while flat
-        // cells keep the figure small enough to commit. Timeouts fill the row at −1 in grey-black.
-        let columns = (n as usize).clamp(1, TRAINING_COLUMNS);
-        let width = n / columns as f64;
-        let mut counts = vec![[0u32; GAP_ROWS + 1]; columns];
-        let mut per_column = vec![0u32; columns];
-        for (i, t) in l.train.iter().enumerate() {
-            let c = ((i as f64 / width) as usize).min(columns - 1);
-            let r = match t.outcome {
-                Outcome::Timeout => GAP_ROWS,
-                _ => (t.min_gap.max(0.0) as usize).min(GAP_ROWS - 1),
-            };
-            counts[c][r] += 1;
-            per_column[c] += 1;
-        }
-        let cells = counts.iter().zip(&per_column).enumerate().flat_map(|(c, (rows, &total))| {
+        // cells keep the figure small enough to commit. Timeouts fill the row at −1 in black.
+        let columns = bin_trials(&l.train, TRAINING_COLUMNS);
+        let width = n / columns.len() as f64;
+        let cells = columns.iter().enumerate().flat_map(|(c, rows)| {
+            let total = rows.iter().sum::<u32>().max(1) as f64;
             rows.iter().enumerate().filter(|(_, &k)| k > 0).map(move |(r, &k)| {
-                let share = k as f64 / total.max(1) as f64;
                 // √ so that a few trials in a bin still show; full colour at a quarter of the column;
                 // eight shades, which is what keeps the PNG small.
-                let strength = ((share / 0.25).sqrt().min(1.0) * 8.0).ceil() / 8.0;
+                let strength = ((k as f64 / total / 0.25).sqrt().min(1.0) * 8.0).ceil() / 8.0;
                 let (y0, y1, colour) =
                     if r == GAP_ROWS { (-1.5, -0.5, BLACK) } else { (r as f64, r as f64 + 1.0, PALETTE[0]) };
                 let x0 = c as f64 * width;
@@ -576,4 +582,38 @@ pub fn png_size(path: &Path) -> Result<(u32, u32)> {
     }
     let be = |i: usize| u32::from_be_bytes([b[i], b[i + 1], b[i + 2], b[i + 3]]);
     Ok((be(16), be(20)))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn trial(outcome: Outcome, min_gap: f64) -> Trial {
+        Trial { outcome, min_gap, braking_steps: 0.0, ego_braking_steps: 0.0, seed: None }
+    }
+
+    #[test]
+    fn every_training_trial_lands_in_one_bin_of_its_column() {
+        // 250 trials into 100 columns: 2 or 3 per column, in order.
+        let trials: Vec<Trial> = (0..250)
+            .map(|i| match i % 5 {
+                0 => trial(Outcome::Timeout, 0.0),
+                1 => trial(Outcome::Success, 50.0),
+                _ => trial(Outcome::Success, (i % 47) as f64 + 0.5),
+            })
+            .collect();
+        let bins = bin_trials(&trials, TRAINING_COLUMNS);
+        assert_eq!(bins.len(), TRAINING_COLUMNS);
+        assert_eq!(bins.iter().flatten().sum::<u32>(), 250);
+        assert!(bins.iter().all(|c| (2..=3).contains(&c.iter().sum::<u32>())));
+        assert_eq!(bins.iter().map(|c| c[GAP_ROWS]).sum::<u32>(), 50, "timeouts in their own row");
+        assert_eq!(bins.iter().map(|c| c[GAP_ROWS - 1]).sum::<u32>(), 50, "the 50 m cap in the top row");
+        // Trial 2 (gap 2.5 m) is in the first column (trials 0–2), row 2; the last column holds
+        // trials 248 and 249.
+        assert_eq!(bins[0][2], 1);
+        assert_eq!(bins[TRAINING_COLUMNS - 1].iter().sum::<u32>(), 2);
+        // Fewer trials than columns: one column per trial.
+        assert_eq!(bin_trials(&trials[..7], TRAINING_COLUMNS).len(), 7);
+        assert_eq!(bin_trials(&[], TRAINING_COLUMNS).len(), 1);
+    }
 }
