@@ -23,6 +23,9 @@ pub struct AuditArgs {
     /// The policy played inside the shield.
     #[arg(long, value_enum, default_value = "random")]
     policy: PolicyKind,
+    /// Acceleration of go-when-safe's go, m/s² (one of the scenario's go_accels).
+    #[arg(long, default_value_t = 1.5)]
+    go_accel: f64,
     /// Override any scenario field: --set traffic.imperfection=0 (repeatable).
     #[arg(long = "set", value_name = "KEY=VALUE", value_parser = junction::scenario::parse_override)]
     set: Vec<(String, toml::Value)>,
@@ -127,7 +130,8 @@ pub fn run(args: AuditArgs) -> Result<ExitCode> {
     if !args.set.is_empty() {
         base = base.with_overrides(args.set.iter().cloned().collect())?;
     }
-    let policy = Policy { kind: args.policy, go_action: 1 };
+    let policy =
+        Policy { kind: args.policy, go_action: super::go_action(&base, args.policy, args.go_accel)? };
     let bar = super::progress(args.episodes * args.densities.len() as u64, "episodes")?;
     let mut rows = Vec::new();
     for &density in &args.densities {

@@ -434,14 +434,7 @@ fn run(cmd: Command) -> Result<ExitCode> {
                 ],
                 &set,
             )?;
-            let accels = &sc.ego[0].go_accels;
-            let go_action = match accels.iter().position(|a| (a - go_accel).abs() < 1e-9) {
-                Some(j) => j + 1,
-                None if policy == PolicyKind::GoWhenSafe => {
-                    bail!("--go-accel {go_accel} is not one of the scenario's go_accels {accels:?}")
-                }
-                None => 1,
-            };
+            let go_action = go_action(&sc, policy, go_accel)?;
             let bar = progress(episodes, "episodes")?;
             let policy = Policy { kind: policy, go_action };
             let summary = match record {
@@ -646,4 +639,21 @@ fn run(cmd: Command) -> Result<ExitCode> {
         }
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// The action index of go-when-safe's profile `go_accel` (one of the first ego's go_accels);
+/// other policies do not use it.
+pub(crate) fn go_action(
+    sc: &junction::scenario::Scenario,
+    policy: PolicyKind,
+    go_accel: f64,
+) -> Result<usize> {
+    let accels = &sc.ego[0].go_accels;
+    match accels.iter().position(|a| (a - go_accel).abs() < 1e-9) {
+        Some(j) => Ok(j + 1),
+        None if policy == PolicyKind::GoWhenSafe => {
+            bail!("--go-accel {go_accel} is not one of the scenario's go_accels {accels:?}")
+        }
+        None => Ok(1),
+    }
 }

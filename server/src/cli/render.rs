@@ -147,17 +147,6 @@ impl Output {
     }
 }
 
-fn go_action(sc: &junction::scenario::Scenario, policy: PolicyKind, go_accel: f64) -> Result<usize> {
-    let accels = &sc.ego[0].go_accels;
-    match accels.iter().position(|a| (a - go_accel).abs() < 1e-9) {
-        Some(j) => Ok(j + 1),
-        None if policy == PolicyKind::GoWhenSafe => {
-            bail!("--go-accel {go_accel} is not one of the scenario's go_accels {accels:?}")
-        }
-        None => Ok(1),
-    }
-}
-
 pub fn render(args: RenderArgs) -> Result<ExitCode> {
     let out_kind = kind(&args.out)?;
     if args.episodes == 0 {
@@ -170,7 +159,7 @@ pub fn render(args: RenderArgs) -> Result<ExitCode> {
         bail!("--record saves one episode: use --episodes 1 (or `junction simulate --record DIR`)");
     }
     let sc = super::load(&args.scenario, &[], &args.set)?;
-    let policy = Policy { kind: args.policy, go_action: go_action(&sc, args.policy, args.go_accel)? };
+    let policy = Policy { kind: args.policy, go_action: super::go_action(&sc, args.policy, args.go_accel)? };
     let opts = args.frames.options();
     opts.check()?;
     let mut output = Output::new(&args.out, out_kind, &opts, sc.time.dt, args.last)?;
