@@ -146,16 +146,18 @@ def ended(run: list[Record]) -> int:
     )
 
 
+# Two-ego episodes last longer: the second agent's trial starts at its own first offered go.
 @pytest.mark.parametrize(
-    ("scenario", "num_envs"), [("t-junction-left", 16), ("t-junction-two-egos", 8)]
+    ("scenario", "num_envs", "steps"),
+    [("t-junction-left", 16, STEPS), ("t-junction-two-egos", 8, 3 * STEPS)],
 )
 def test_thread_counts_give_identical_trajectories(
-    servers: dict[int, Server], scenario: str, num_envs: int
+    servers: dict[int, Server], scenario: str, num_envs: int, steps: int
 ) -> None:
     runs = {}
     for threads, server in servers.items():
         with server.client() as c:
-            runs[threads] = play(c, scenario, num_envs, SEED)
+            runs[threads] = play(c, scenario, num_envs, SEED, steps=steps)
     assert_same(runs[1], runs[2], f"{scenario}: --threads 1 vs 2")
     assert ended(runs[1]) >= num_envs, "few episodes ended: the comparison would be weak"
 

@@ -1229,9 +1229,18 @@ fn two_agents_finish_separately_and_the_episode_ends_when_both_have() {
                     // A finished agent may send anything, even an out-of-range action.
                     *a = if finished_at[i].is_some() { 99 } else { act(&mut rng, agent_mask(&env, i), 0.2) };
                 }
+                let was_on_clock = [env.on_clock(0), env.on_clock(1)];
                 env.step(&actions).unwrap();
                 k += 1;
-                assert_eq!(env.world.step, before + 1, "{name}: no fast-forward with two agents");
+                if env.world.step != before + 1 {
+                    // No fast-forward with two agents, except the wait that no agent's clock
+                    // covers: the agents on their clocks have finished, the others wait for a go.
+                    assert!(
+                        (0..2).all(|i| !was_on_clock[i] || !env.active(i)),
+                        "{name} seed {seed}: ran on while an agent was on its clock"
+                    );
+                    assert!(env.done() || (0..2).any(|i| env.on_clock(i)), "{name} seed {seed}");
+                }
                 for (i, finished) in finished_at.iter_mut().enumerate() {
                     match (*finished, metrics(&env, i)) {
                         (None, Some(m)) => {
@@ -1267,6 +1276,119 @@ fn two_agents_finish_separately_and_the_episode_ends_when_both_have() {
         }
         assert!(separate_finish > 20, "{name}: {separate_finish}");
         assert!(different_obs > 20, "{name}: each agent has its own sensor: {different_obs}");
+    }
+}
+
+/// Each agent's clock starts at the first go the scenario's own shield offers it, not at the
+/// other agent's: before that its mask is wait alone, its steps are no decision steps and earn
+/// nothing, and when no agent is on its clock the env runs on to the next offered go.
+#[test]
+fn each_agents_clock_starts_at_its_own_first_offered_go() {
+    for name in [TWO_EGOS, FOUR_WAY] {
+        let mut env = make(name, &[("traffic.density", v(0.1))]);
+        let (mut started_late, mut ran_on) = (0, 0);
+        for seed in 0..60 {
+            env.reset(seed, None).unwrap();
+            assert!((0..2).any(|i| env.on_clock(i)), "{name} seed {seed}: the trial starts at a go");
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            // Per agent: steps on its clock while waiting, plus its go.
+            let mut counted = [0u32; 2];
+            let mut late = [false; 2];
+            while !env.done() {
+                let mut actions = [0i64; 2];
+                for (i, a) in actions.iter_mut().enumerate() {
+                    if !env.active(i) {
+                        continue;
+                    }
+                    let mask = agent_mask(&env, i);
+                    if env.on_clock(i) {
+                        if env.world.egos[i].motion == EgoMotion::Waiting {
+                            counted[i] += 1;
+                        }
+                    } else {
+                        late[i] = true;
+                        assert_eq!(mask, &[1, 0, 0, 0], "{name} seed {seed}: off its clock, only wait");
+                        // The clock is not started by a go sent off it: that go is replaced.
+                        *a = 3;
+                        continue;
+                    }
+                    *a = act(&mut rng, mask, 0.3);
+                }
+                let (before, was_on) = (env.world.step, [env.on_clock(0), env.on_clock(1)]);
+                let bound = env.run_on_bound();
+                assert_eq!(bound == 0, was_on.iter().zip(0..2).all(|(&on, i)| on || !env.active(i)));
+                env.step(&actions).unwrap();
+                assert!(env.world.step - before <= 1 + bound, "{name} seed {seed}: the server's cost bound");
+                for i in 0..2 {
+                    if env.active(i) && !was_on[i] {
+                        assert!(env.infos()[i].replaced && env.rewards()[i] == 0.0, "{name} seed {seed}");
+                    }
+                    if env.on_clock(i) && !was_on[i] && env.world.egos[i].motion == EgoMotion::Waiting {
+                        assert!(
+                            agent_mask(&env, i)[1..].contains(&1),
+                            "{name} seed {seed}: a clock starts at an offered go"
+                        );
+                    }
+                    if let Some(m) = metrics(&env, i) {
+                        assert_eq!(m.decision_steps, counted[i], "{name} seed {seed} agent {i}: {m:?}");
+                        assert_ne!(m.outcome, Outcome::Collision);
+                    }
+                }
+                ran_on += (env.world.step > before + 1) as u32;
+            }
+            started_late += late.iter().filter(|&&l| l).count();
+        }
+        assert!(started_late >= 10, "{name}: {started_late} agents started after the other");
+        assert!(ran_on >= 1, "{name}: the env never ran on to a later agent's first go");
+    }
+}
+
+/// An ego that waits on a main-road lane is off the road through the warm-up (no traffic queues
+/// behind it for a minute before its trial), pulls up when its sensor starts, and from then on
+/// is a stopped leader that traffic brakes for.
+#[test]
+fn a_main_road_ego_is_on_the_road_only_from_when_its_sensor_starts() {
+    let mut env = make(TWO_EGOS, &[("traffic.density", v(0.2))]);
+    let main = 1;
+    let (mut braked_after, mut queued) = (0u64, 0usize);
+    for seed in 0..30 {
+        env.world.reset(seed);
+        for _ in 0..300 {
+            env.world.run(1);
+            assert_eq!(
+                env.world.ego_braking[main], 0,
+                "seed {seed}: traffic braked for an ego not yet there"
+            );
+        }
+        env.reset(seed, None).unwrap();
+        let fp = env.world.ego_footprint(EgoId(main as u16));
+        let lane = env.world.road.lanes.iter().position(|l| l.occupancy(&fp).is_some()).unwrap();
+        // Only the traffic of the sensors' 10 s and the start wait stands behind it.
+        queued += env.world.lanes[lane].vehicles.iter().filter(|v| v.speed == 0.0).count();
+        for _ in 0..100 {
+            env.world.run(1);
+            braked_after += env.world.ego_braking[main] as u64;
+        }
+    }
+    assert!(braked_after > 0, "once it is there, traffic brakes for it");
+    assert!(queued < 60, "{queued} vehicles standing behind it over 30 trials");
+}
+
+/// In saturated flow a main-road ego never finds room to pull up; the episode then starts again
+/// with the egos on the road from its first step (the traffic queues behind), and nothing
+/// collides.
+#[test]
+fn saturated_flow_puts_a_main_road_ego_on_the_road_from_the_start() {
+    let mut env = make(TWO_EGOS, &[("traffic.density", v(1.0)), ("time.max_start_wait", v(60.0))]);
+    for seed in 0..5 {
+        env.reset(seed, None).unwrap();
+        while !env.done() {
+            env.step(&[0, 0]).unwrap();
+        }
+        for i in 0..2 {
+            let m = metrics(&env, i).unwrap();
+            assert_eq!(m.outcome, Outcome::Timeout, "seed {seed}: {m:?}");
+        }
     }
 }
 

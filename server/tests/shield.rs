@@ -249,6 +249,19 @@ fn the_default_t_junctions_offer_two_go_profiles_and_the_paper_variant_one() {
         assert!(share[2] >= 0.05 && share[3] >= 0.05, "{name}: offered shares {share:?}");
         assert!(s.chosen_steps[2] > 0 && s.chosen_steps[3] > 0, "{name}: both are taken: {s:?}");
     }
+    // The two-ego scenarios too, over each agent's own decision steps (its clock starts at its
+    // own first offered go): a standing ego is no growing obstacle, and the main-road ego is
+    // not on its lane before its sensor starts, so no warm-up queue discharges into the stem
+    // ego's lane.
+    for name in ["t-junction-two-egos", "four-way-two-egos"] {
+        let sc = Scenario::load(name).unwrap().with_overrides(density(0.1)).unwrap();
+        let s = simulate(sc, &RANDOM, 200, 11, || {}).unwrap();
+        let n = s.offered_steps[0] as f64;
+        let share: Vec<f64> = s.offered_steps.iter().map(|&k| k as f64 / n).collect();
+        assert_eq!(s.collisions, 0, "{name}: {s:?}");
+        assert!(share[2] >= 0.05 && share[3] >= 0.05, "{name}: offered shares {share:?}");
+        assert!(s.chosen_steps[2] > 0 && s.chosen_steps[3] > 0, "{name}: both are taken: {s:?}");
+    }
     let paper = Scenario::load("t-junction-left-paper").unwrap().with_overrides(density(0.1)).unwrap();
     let s = simulate(paper, &RANDOM, 200, 11, || {}).unwrap();
     assert_eq!((s.offered_steps[1], s.offered_steps[2]), (0, 0), "{s:?}");

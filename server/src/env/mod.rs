@@ -106,6 +106,12 @@ pub struct AgentInfo {
 #[derive(Debug, Clone, Copy)]
 struct AgentState {
     active: bool,
+    /// Its decision clock runs: the scenario's own shield has offered it a go (or it waited
+    /// `time.max_start_wait` for one). Before that it waits for its trial: its steps are not
+    /// decision steps and earn nothing.
+    on_clock: bool,
+    /// World steps it has waited for its clock to start.
+    start_wait: u64,
     decision_steps: u32,
     /// Smallest distance d since the go (the manoeuvre's), and while waiting before it.
     min_gap: f64,
@@ -306,6 +312,23 @@ impl Env {
     pub fn active(&self, agent: usize) -> bool {
         self.agents.get(agent).is_some_and(|a| a.active)
     }
+    /// Agent `agent`'s decision clock runs: its trial has started at the first go the
+    /// scenario's own shield offered it. Before that its steps are not decision steps.
+    pub fn on_clock(&self, agent: usize) -> bool {
+        self.agents.get(agent).is_some_and(|a| a.active && a.on_clock)
+    }
+    /// The most world steps the next `step` can run on beyond its own while an agent waits for
+    /// its clock (step 6 of docs/environment.md's `step`): 0 unless some active agent is off it.
+    pub fn run_on_bound(&self) -> u64 {
+        let t = &self.world.scenario.time;
+        let max_wait = (t.max_start_wait / t.dt).round() as u64;
+        self.agents
+            .iter()
+            .filter(|a| a.active && !a.on_clock)
+            .map(|a| max_wait.saturating_sub(a.start_wait))
+            .max()
+            .unwrap_or(0)
+    }
     /// Every agent's trial has ended since the last reset: the next call must be `reset`.
     pub fn done(&self) -> bool {
         !self.needs_reset && self.agents.iter().all(|a| !a.active)
@@ -353,12 +376,29 @@ impl Env {
         if *wanted != *self.world.scenario {
             self.rebuild(wanted)?;
         }
+        if !self.warm_up(seed, true) {
+            // Saturated flow: no room for a main-road ego in `max_start_wait`. The same episode
+            // again with the egos on the road from the first step (the traffic queues behind).
+            self.warm_up(seed, false);
+        }
+        self.begin_trial();
+        Ok(())
+    }
+
+    /// Fresh traffic for episode `seed`, up to the wait for the first go: a placed road that
+    /// settles, or an empty road that warms up; the sensors run over its last
+    /// `sensing.warmup` seconds. With `arrive`, an ego that waits on a lane is off the road
+    /// until its sensor starts, then pulls up at its stop line at the first step with room for
+    /// it (`World::arrive`); false if there was none within `time.max_start_wait`.
+    fn warm_up(&mut self, seed: u64, arrive: bool) -> bool {
         self.world.reset(seed);
+        if !arrive {
+            self.world.off_road.fill(false);
+        }
         for s in &mut self.sensors {
             s.reset();
         }
         let t = self.world.scenario.time.clone();
-        // Fresh traffic: a placed road that settles, or an empty road that warms up.
         if self.world.scenario.env.start == StartMethod::Placed {
             self.world.place_traffic();
         }
@@ -369,11 +409,20 @@ impl Env {
         for _ in 0..warmup - sensed {
             self.world.step_waiting();
         }
+        let max_wait = (t.max_start_wait / t.dt).round() as u64;
+        let mut waited = 0;
+        while !self.world.arrive() {
+            if waited >= max_wait {
+                return false;
+            }
+            self.world.step_waiting();
+            waited += 1;
+        }
+        self.world.begin_waiting();
         for _ in 0..sensed {
             self.advance_waiting();
         }
-        self.begin_trial();
-        Ok(())
+        true
     }
 
     /// The next episode of a finished one. With `env.traffic = "continue"` the traffic keeps
@@ -404,6 +453,8 @@ impl Env {
         for _ in 0..n {
             self.agents.push(AgentState {
                 active: true,
+                on_clock: false,
+                start_wait: 0,
                 decision_steps: 0,
                 min_gap: cap,
                 wait_gap: cap,
@@ -418,22 +469,33 @@ impl Env {
         }
         let mut waited = 0;
         let waiting = self.world.begin_waiting();
-        while waited < max_wait && !(0..n).any(|i| self.clock_offers_go(EgoId(i as u16))) {
+        // The first agent offered a go (those before it were asked and were not).
+        let first = loop {
+            if let Some(j) = (0..n).find(|&i| self.clock_offers_go(EgoId(i as u16))) {
+                break j;
+            }
+            if waited >= max_wait {
+                break n;
+            }
             if waiting {
                 self.advance_waiting();
             } else {
                 self.advance();
             }
             waited += 1;
-        }
+        };
         if waiting {
             self.world.end_waiting();
         }
         for i in 0..n {
-            self.agents[i].decision = self.decide(EgoId(i as u16));
-        }
-        for i in 0..n {
-            self.agents[i].wait_gap = self.trial_gap(i);
+            let on = waited >= max_wait || i == first || (i > first && self.clock_offers_go(EgoId(i as u16)));
+            let gap = self.trial_gap(i);
+            let decision = self.decide(EgoId(i as u16));
+            let a = &mut self.agents[i];
+            a.start_wait = waited;
+            a.decision = decision;
+            a.on_clock = on;
+            a.wait_gap = gap;
         }
         self.rewards.fill(0.0);
         self.terminated.fill(false);
@@ -515,6 +577,16 @@ impl Env {
                 self.infos[i].replaced = true;
                 action = 0;
             }
+            if !a.on_clock {
+                if action == 0 {
+                    // Waiting for its trial (its shield offers no go): not a decision step.
+                    continue;
+                }
+                // A go offered under a policy's margin is offered by the scenario's own shield
+                // too, so this does not happen; if it did, the go would start the clock.
+                a.on_clock = true;
+                a.wait_gap = trial_gap(&self.world, i);
+            }
             a.decision_steps += 1;
             if action > 0 {
                 a.time_to_go = Some(a.decision_steps.saturating_sub(1));
@@ -534,6 +606,21 @@ impl Env {
             if !fast || any_waiting || self.done() {
                 break;
             }
+        }
+        for a in self.agents.iter_mut().filter(|a| a.active && !a.on_clock) {
+            a.start_wait += 1;
+        }
+        self.start_clocks();
+        // No agent left on its clock (the others have finished): as at the trial's start, the
+        // wait for a go is not shown; the env runs on until some agent's clock starts.
+        while !self.done() && !self.agents.iter().any(|a| a.active && a.on_clock) {
+            self.advance();
+            self.account();
+            each_world_step(self);
+            for a in self.agents.iter_mut().filter(|a| a.active && !a.on_clock) {
+                a.start_wait += 1;
+            }
+            self.start_clocks();
         }
         // Timeouts: an agent that used its last decision step waiting.
         let cap = self.world.scenario.time.decision_steps;
@@ -556,6 +643,26 @@ impl Env {
         trial_gap(&self.world, i)
     }
 
+    /// Starts the clock of every agent still waiting for its trial whose own shield (the
+    /// scenario's, without a policy's extra margin) now offers a go, or that has waited
+    /// `time.max_start_wait` for one: each agent's trial starts at its own first offered go.
+    fn start_clocks(&mut self) {
+        let t = &self.world.scenario.time;
+        let max_wait = (t.max_start_wait / t.dt).round() as u64;
+        for i in 0..self.n_agents() {
+            let a = &self.agents[i];
+            if !a.active || a.on_clock {
+                continue;
+            }
+            if a.start_wait >= max_wait || self.clock_offers_go(EgoId(i as u16)) {
+                let gap = self.trial_gap(i);
+                let a = &mut self.agents[i];
+                a.on_clock = true;
+                a.wait_gap = gap;
+            }
+        }
+    }
+
     /// Starts the manoeuvre's distance d at the moment of the go.
     fn start_gap(&mut self, i: usize) {
         let gap = trial_gap(&self.world, i);
@@ -569,6 +676,14 @@ impl Env {
         for i in 0..self.n_agents() {
             let a = &mut self.agents[i];
             if !a.active {
+                continue;
+            }
+            if !a.on_clock {
+                // Before its trial only a collision (which the shield cannot prevent for an ego
+                // that has not gone) would end it.
+                if self.world.truth[i].collided {
+                    self.finish(i, Outcome::Collision);
+                }
                 continue;
             }
             a.braking_steps += braking as u64;

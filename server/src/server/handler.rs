@@ -776,13 +776,13 @@ impl State {
             }
         };
         h.batch.check_actions(actions).map_err(|Refusal { code, message }| err(id, code, message))?;
-        // Envs whose episode is over start their next one in this step (next-step autoreset).
+        // Envs whose episode is over start their next one in this step (next-step autoreset);
+        // an env with an agent still waiting for its clock may run on to that agent's first go.
         let starting = h
             .batch
             .slots
             .iter()
-            .filter(|s| s.done)
-            .map(|s| restart_cost(&s.env))
+            .map(|s| if s.done { restart_cost(&s.env) } else { s.env.run_on_bound() })
             .fold(0, u64::saturating_add);
         if starting > OFFLOAD_COST {
             return self.defer(id, handle, Work::Step { actions: actions.to_vec() });

@@ -373,9 +373,16 @@ impl ShieldPlan {
     }
 
     /// Another ego: along its committed plan, or standing at its stop line while it waits.
+    /// A standing ego is where it stands, so it keeps only the constant part of
+    /// `ego_quadratic`: the growth with time is a moving ego's tracking error. If it goes
+    /// later, its own shield checks that go against this one's committed plan.
     fn ego_clear(&self, world: &World, plan: &GoPlan, other: usize) -> bool {
         let path = &world.road.paths[other];
         let mut e = world.egos[other];
+        if e.motion == EgoMotion::Waiting {
+            let standing = path.footprint(e.s).inflated(self.spec.ego_quadratic[0]);
+            return !plan.footprints.iter().any(|mine| mine.overlaps(&standing));
+        }
         for (k, mine) in plan.footprints.iter().enumerate() {
             e.step(self.dt);
             let t = (k + 1) as f64 * self.dt;

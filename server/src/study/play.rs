@@ -172,11 +172,12 @@ pub fn play_episode(
     play_episode_with(env, policy, seed, on_trial, |_, _| {})
 }
 
-/// Counts, into `summary`, what the shield offers each waiting agent and what it takes, at the
-/// decision step about to be played with `actions`.
+/// Counts, into `summary`, what the shield offers each waiting agent on its clock and what it
+/// takes, at the decision step about to be played with `actions` (an agent still waiting for
+/// its trial to start is at no decision step).
 pub fn count_decisions(summary: &mut Summary, env: &Env, actions: &[i64]) {
     for (i, &a) in actions.iter().enumerate() {
-        if env.active(i) && env.world.egos[i].motion == crate::world::ego::EgoMotion::Waiting {
+        if env.on_clock(i) && env.world.egos[i].motion == crate::world::ego::EgoMotion::Waiting {
             let d = env.decision(i);
             summary.count_decision(|k| d.offered(k), d.n_actions, a.max(0) as usize);
         }

@@ -91,6 +91,10 @@ pub struct World {
     pub lanes: Vec<LaneTraffic>,
     /// The egos, by ego id.
     pub egos: Vec<Ego>,
+    /// Per ego, whether it is not on the road yet: an ego that waits on a main-road lane is
+    /// off the road through the warm-up, so no traffic queues behind it before it has arrived
+    /// (see [`World::arrive`]).
+    pub(crate) off_road: Vec<bool>,
     /// What is true about each ego after the last step, by ego id.
     pub truth: Vec<EgoTruth>,
     /// Traffic vehicles braking in the last step.
@@ -123,6 +127,7 @@ impl World {
             step: 0,
             lanes: (0..n_lanes).map(|_| LaneTraffic::with_capacity(cap.ceil() as usize + 1)).collect(),
             egos: Vec::with_capacity(n_egos),
+            off_road: Vec::with_capacity(n_egos),
             truth: Vec::with_capacity(n_egos),
             braking: 0,
             ego_braking: vec![0; n_egos],
@@ -160,11 +165,65 @@ impl World {
         self.factor_rng.extend((0..n).map(|lane| Stream::SpeedFactor { lane }.rng(seed)));
         self.egos.clear();
         self.truth.clear();
+        self.off_road.clear();
         for (spec, path) in self.scenario.ego.iter().zip(&self.road.paths) {
             self.egos.push(Ego::waiting(path.stop_s, spec.target_speed));
             self.truth.push(EgoTruth::clear(self.scenario.metrics.distance_cap));
+            self.off_road.push(false);
+        }
+        for i in 0..self.egos.len() {
+            self.off_road[i] = self.stands_on_lane(i);
         }
         self.update_truth();
+    }
+
+    /// Whether ego `i` waits on a main-road lane (its footprint at the stop line is on one).
+    fn stands_on_lane(&self, i: usize) -> bool {
+        let path = &self.road.paths[i];
+        let fp = path.footprint(path.stop_s);
+        self.road.lanes.iter().any(|l| l.occupancy(&fp).is_some())
+    }
+
+    /// Whether ego `i`, standing at its stop line, leaves room on every lane it stands in: no
+    /// vehicle overlaps it, and the vehicle behind it needs to brake no harder than the IDM's
+    /// comfortable deceleration to stop for it (SUMO inserts a vehicle only where its follower
+    /// can brake safely; this is that rule for an ego that pulls up at its stop line).
+    fn room_at_stop_line(&self, i: usize) -> bool {
+        let fp = self.ego_footprint(EgoId(i as u16));
+        let len = self.scenario.traffic.length;
+        let idm = &self.params.idm;
+        let dt = self.params.dt;
+        self.road.lanes.iter().zip(&self.lanes).all(|(lane, traffic)| {
+            let Some((rear, front)) = lane.occupancy(&fp) else { return true };
+            // Front-most first: the first vehicle whose front is behind our rear follows us.
+            let mut behind = traffic.vehicles.iter().skip_while(|v| v.pos - len >= front);
+            match behind.next() {
+                None => true,
+                Some(v) if v.pos > rear => false,
+                Some(v) => {
+                    let leader = idm::Leader { gap: rear - v.pos, speed: 0.0 };
+                    idm.speed(v.speed, v.v0, Some(leader)) >= v.speed - idm.params.decel * dt
+                }
+            }
+        })
+    }
+
+    /// Puts the egos that are still off the road at their stop lines where there is room for
+    /// them. Returns whether every ego is on the road.
+    pub(crate) fn arrive(&mut self) -> bool {
+        let mut changed = false;
+        for i in 0..self.egos.len() {
+            if self.off_road[i] && self.room_at_stop_line(i) {
+                self.off_road[i] = false;
+                changed = true;
+            }
+        }
+        if changed {
+            // The lanes' obstacles change with who is on the road.
+            self.obstacles_for.clear();
+            self.update_truth();
+        }
+        !self.off_road.iter().any(|&o| o)
     }
 
     /// Puts every ego back at its stop line, waiting, in the running traffic. Returns false
@@ -175,7 +234,8 @@ impl World {
             *e = Ego::waiting(path.stop_s, spec.target_speed);
         }
         self.update_truth();
-        if self.truth.iter().any(|t| t.collided) {
+        let no_room = (0..self.egos.len()).any(|i| self.stands_on_lane(i) && !self.room_at_stop_line(i));
+        if no_room || self.truth.iter().any(|t| t.collided) {
             self.egos = before;
             self.update_truth();
             return false;
@@ -294,6 +354,9 @@ impl World {
         self.obstacles.iter_mut().for_each(Vec::clear);
         // Ego by ego (each footprint once), so each lane's list is in ego order, as sorted below.
         for (i, ego) in self.egos.iter().enumerate() {
+            if self.off_road[i] {
+                continue;
+            }
             let path = &self.road.paths[i];
             let fp = path.footprint(ego.s);
             let mut heading = None;
@@ -318,8 +381,12 @@ impl World {
         let len = self.scenario.traffic.length;
         let width = self.scenario.traffic.width;
         for i in 0..self.egos.len() {
-            let fp = self.ego_footprint(EgoId(i as u16));
             let mut t = EgoTruth::clear(cap);
+            if self.off_road[i] {
+                self.truth[i] = t;
+                continue;
+            }
+            let fp = self.ego_footprint(EgoId(i as u16));
             let reach = cap + fp.bounding_radius() + len.hypot(width) / 2.0;
             for (l, (lane, traffic)) in self.road.lanes.iter().zip(&self.lanes).enumerate() {
                 // Along the lane first: most vehicles are far beyond the cap.
@@ -335,7 +402,7 @@ impl World {
             }
             t.collided = t.min_gap == 0.0;
             for j in 0..self.egos.len() {
-                if j != i && fp.overlaps(&self.ego_footprint(EgoId(j as u16))) {
+                if j != i && !self.off_road[j] && fp.overlaps(&self.ego_footprint(EgoId(j as u16))) {
                     t.collided = true;
                 }
             }
