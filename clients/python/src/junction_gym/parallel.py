@@ -50,6 +50,8 @@ class JunctionParallelEnv(ParallelEnv[str, AgentObs, int]):  # type: ignore[misc
     Its last step's info holds ``episode_metrics`` and ``is_success`` (and its last observation's
     ``action_mask`` offers only wait); every step's info says whether its action was
     ``replaced`` by wait and which ``action`` was carried out. A missing action counts as wait.
+    Each agent's 100-step clock starts at the first go the shield offers *it*; until then its
+    mask offers wait alone and its steps earn nothing and are not counted as decision steps.
 
     Arguments as for :class:`~junction_gym.JunctionEnv` (default scenario
     ``t-junction-two-egos``); single-agent scenarios work too.
