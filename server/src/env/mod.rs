@@ -2,7 +2,7 @@
 //! more egos (agents), reused across episodes without allocating per step.
 //!
 //! Episode: reset warms traffic up, then advances to the first moment the shield offers some
-//! ego a go; every agent's 100-step clock starts there. An agent's trial
+//! ego a go; each agent's 100-step clock starts at the first go offered to it. An agent's trial
 //! ends in success (past every conflict zone at target speed), collision, or timeout (its clock
 //! ran out while waiting); all three are `terminated`. A finished agent leaves; the episode ends
 //! when every agent has finished.
@@ -320,8 +320,7 @@ impl Env {
     /// The most world steps the next `step` can run on beyond its own while an agent waits for
     /// its clock (step 6 of docs/environment.md's `step`): 0 unless some active agent is off it.
     pub fn run_on_bound(&self) -> u64 {
-        let t = &self.world.scenario.time;
-        let max_wait = (t.max_start_wait / t.dt).round() as u64;
+        let max_wait = self.world.scenario.max_start_wait_steps();
         self.agents
             .iter()
             .filter(|a| a.active && !a.on_clock)
@@ -409,7 +408,7 @@ impl Env {
         for _ in 0..warmup - sensed {
             self.world.step_waiting();
         }
-        let max_wait = (t.max_start_wait / t.dt).round() as u64;
+        let max_wait = self.world.scenario.max_start_wait_steps();
         let mut waited = 0;
         while !self.world.arrive() {
             if waited >= max_wait {
@@ -442,11 +441,10 @@ impl Env {
     }
 
     /// Waits for the first go offered by the scenario's own shield (without a policy's extra
-    /// margin: one clock for every policy), starts every agent's clock and writes the first
-    /// observations. A policy that widens the margin may then have to wait, on the clock.
+    /// margin: one clock for every policy), starts the clock of every agent offered a go then
+    /// and writes the first observations. A policy that widens the margin may then have to wait, on the clock.
     fn begin_trial(&mut self) {
-        let t = &self.world.scenario.time;
-        let max_wait = (t.max_start_wait / t.dt).round() as u64;
+        let max_wait = self.world.scenario.max_start_wait_steps();
         let n = self.n_agents();
         let cap = self.world.scenario.metrics.distance_cap;
         self.agents.clear();
@@ -647,8 +645,7 @@ impl Env {
     /// scenario's, without a policy's extra margin) now offers a go, or that has waited
     /// `time.max_start_wait` for one: each agent's trial starts at its own first offered go.
     fn start_clocks(&mut self) {
-        let t = &self.world.scenario.time;
-        let max_wait = (t.max_start_wait / t.dt).round() as u64;
+        let max_wait = self.world.scenario.max_start_wait_steps();
         for i in 0..self.n_agents() {
             let a = &self.agents[i];
             if !a.active || a.on_clock {

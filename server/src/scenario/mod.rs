@@ -394,6 +394,14 @@ pub enum Route {
     WestLeft,
 }
 
+impl Route {
+    /// It starts on a main-road lane, so the ego waits in traffic (and arrives at its stop line
+    /// only when its sensor starts: docs/environment.md, "The episode").
+    pub fn starts_on_main_road(self) -> bool {
+        matches!(self, Route::EastLeft | Route::WestLeft)
+    }
+}
+
 /// One `[[ego]]` entry: an agent's vehicle and its actions.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -474,6 +482,12 @@ impl Scenario {
             })?;
         scenario.validate()?;
         Ok(scenario)
+    }
+
+    /// World steps of `time.max_start_wait`: the longest wait for a first offered go (and for
+    /// room for an ego that pulls up on a lane).
+    pub fn max_start_wait_steps(&self) -> u64 {
+        (self.time.max_start_wait / self.time.dt).round() as u64
     }
 
     /// World steps a fresh episode simulates before the wait for the first go: `time.settle`

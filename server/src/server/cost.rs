@@ -30,10 +30,13 @@ pub(crate) fn build_cost(sc: &Scenario) -> u64 {
 
 /// World steps one episode start of `sc` can simulate: the fresh start (`time.settle` after a
 /// placed start, `time.warmup` for a warm-up: `env.start`), the longest wait for the first
-/// offered go, and one trial.
+/// offered go, and one trial; with an ego on the main road, also a fresh start and a wait for
+/// room that found none (the start is then made again with the ego on the road).
 pub(crate) fn episode_cost(sc: &Scenario) -> u64 {
     let t = &sc.time;
-    let steps = sc.fresh_start_steps() as f64 + (t.max_start_wait / t.dt).round() + t.decision_steps as f64;
+    let start = sc.fresh_start_steps() as f64 + (t.max_start_wait / t.dt).round();
+    let starts = if sc.ego.iter().any(|e| e.route.starts_on_main_road()) { 2.0 } else { 1.0 };
+    let steps = starts * start + t.decision_steps as f64;
     if steps.is_finite() && steps >= 0.0 {
         steps.min(u64::MAX as f64) as u64
     } else {
@@ -52,4 +55,21 @@ pub(crate) fn rebuilds(env: &Env) -> bool {
 pub(crate) fn restart_cost(env: &Env) -> u64 {
     let rebuild = if rebuilds(env) { build_cost(env.base_scenario()) } else { 0 };
     episode_cost(env.base_scenario()).saturating_add(rebuild)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The bound covers the longest start an env can make: a main-road ego's second start
+    /// after its wait for room found none is counted (docs/protocol.md, `max_request_cost`).
+    #[test]
+    fn an_episode_start_with_a_main_road_ego_counts_the_start_twice() {
+        let left = Scenario::load("t-junction-left").unwrap();
+        assert_eq!(episode_cost(&left), 150 + 3000 + 100);
+        let two = Scenario::load("t-junction-two-egos").unwrap();
+        assert_eq!(episode_cost(&two), 2 * (300 + 3000) + 100);
+        let four = Scenario::load("four-way-two-egos").unwrap();
+        assert_eq!(episode_cost(&four), 300 + 3000 + 100);
+    }
 }

@@ -169,19 +169,9 @@ impl World {
         for (spec, path) in self.scenario.ego.iter().zip(&self.road.paths) {
             self.egos.push(Ego::waiting(path.stop_s, spec.target_speed));
             self.truth.push(EgoTruth::clear(self.scenario.metrics.distance_cap));
-            self.off_road.push(false);
-        }
-        for i in 0..self.egos.len() {
-            self.off_road[i] = self.stands_on_lane(i);
+            self.off_road.push(spec.route.starts_on_main_road());
         }
         self.update_truth();
-    }
-
-    /// Whether ego `i` waits on a main-road lane (its footprint at the stop line is on one).
-    fn stands_on_lane(&self, i: usize) -> bool {
-        let path = &self.road.paths[i];
-        let fp = path.footprint(path.stop_s);
-        self.road.lanes.iter().any(|l| l.occupancy(&fp).is_some())
     }
 
     /// Whether ego `i`, standing at its stop line, leaves room on every lane it stands in: no
@@ -234,7 +224,8 @@ impl World {
             *e = Ego::waiting(path.stop_s, spec.target_speed);
         }
         self.update_truth();
-        let no_room = (0..self.egos.len()).any(|i| self.stands_on_lane(i) && !self.room_at_stop_line(i));
+        let no_room = (0..self.egos.len())
+            .any(|i| self.scenario.ego[i].route.starts_on_main_road() && !self.room_at_stop_line(i));
         if no_room || self.truth.iter().any(|t| t.collided) {
             self.egos = before;
             self.update_truth();
