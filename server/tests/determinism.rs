@@ -196,6 +196,11 @@ fn run_is_exactly_repeated_steps() {
             for seed in 0..5 {
                 let mut a = world_for(sc.clone(), seed);
                 let mut b = world_for(sc.clone(), seed);
+                // A main-road ego pulls up first, so traffic queues behind it below.
+                while !(a.arrive() & b.arrive()) {
+                    a.step();
+                    b.step();
+                }
                 for _ in 0..300 {
                     a.step();
                 }

@@ -1279,13 +1279,75 @@ fn two_agents_finish_separately_and_the_episode_ends_when_both_have() {
     }
 }
 
+/// A built-in scenario as shipped (unseen traffic included), with `overrides`.
+fn built_in(name: &str, overrides: &[(&str, toml::Value)]) -> Env {
+    Env::new(Scenario::load(name).unwrap().with_overrides(table(overrides)).unwrap()).unwrap()
+}
+
+/// A timed-out main-road ego leaves the road, so it does not block its lane (and the other
+/// ego's trial) for the rest of the episode; a stem ego that times out stays at its stop line.
+#[test]
+fn a_timed_out_main_road_ego_leaves_the_road() {
+    let mut env = built_in(TWO_EGOS, &[("traffic.density", v(0.1))]);
+    let (stem, main) = (EgoId(0), EgoId(1));
+    for seed in 0..10 {
+        env.reset(seed, None).unwrap();
+        let mut after = None;
+        while !env.done() {
+            env.step(&[0, 0]).unwrap();
+            if let Some(m) = metrics(&env, 1) {
+                assert_eq!(m.outcome, Outcome::Timeout);
+                assert!(!env.world.on_road(main), "seed {seed}: it left");
+                assert!(env.world.truth[1].min_gap == env.world.scenario.metrics.distance_cap);
+                after = Some(env.world.step);
+            }
+            if metrics(&env, 0).is_some() {
+                assert!(env.world.on_road(stem), "seed {seed}: a stem ego stays");
+            }
+        }
+        // Nothing stops for it any more.
+        let at = after.unwrap();
+        for _ in 0..50 {
+            env.world.step();
+            assert_eq!(env.world.ego_braking[1], 0, "seed {seed}: braking for an ego that left at {at}");
+        }
+    }
+}
+
+/// Two egos on the main road (a custom four-way scenario): each pulls up when there is room, and
+/// traffic sees each from then on, so nothing runs into either.
+#[test]
+fn two_main_road_egos_both_arrive_and_nothing_runs_into_them() {
+    let mut text = Scenario::load(FOUR_WAY).unwrap().to_toml();
+    text = text.replace("\"south-left\"", "\"east-left\"").replace("\"north-left\"", "\"west-left\"");
+    let sc =
+        Scenario::from_toml(&text).unwrap().with_overrides(table(&[("traffic.density", v(0.3))])).unwrap();
+    assert!(sc.ego.iter().all(|e| e.route.starts_on_main_road()));
+    let mut env = Env::new(sc).unwrap();
+    for seed in 0..40 {
+        env.reset(seed, None).unwrap();
+        assert!(env.world.on_road(EgoId(0)) && env.world.on_road(EgoId(1)));
+        let mut ended = 0;
+        while !env.done() {
+            env.step(&[0, 0]).unwrap();
+            for i in 0..2 {
+                if let Some(m) = metrics(&env, i) {
+                    assert_eq!(m.outcome, Outcome::Timeout, "seed {seed} agent {i}");
+                    ended += 1;
+                }
+            }
+        }
+        assert_eq!(ended, 2);
+    }
+}
+
 /// Each agent's clock starts at the first go the scenario's own shield offers it, not at the
 /// other agent's: before that its mask is wait alone, its steps are no decision steps and earn
 /// nothing, and when no agent is on its clock the env runs on to the next offered go.
 #[test]
 fn each_agents_clock_starts_at_its_own_first_offered_go() {
     for name in [TWO_EGOS, FOUR_WAY] {
-        let mut env = make(name, &[("traffic.density", v(0.1))]);
+        let mut env = built_in(name, &[("traffic.density", v(0.1))]);
         let (mut started_late, mut ran_on) = (0, 0);
         for seed in 0..60 {
             env.reset(seed, None).unwrap();
@@ -1335,6 +1397,10 @@ fn each_agents_clock_starts_at_its_own_first_offered_go() {
                     }
                 }
                 ran_on += (env.world.step > before + 1) as u32;
+                assert!(
+                    env.done() || (0..2).any(|i| env.on_clock(i)),
+                    "{name} seed {seed}: a reply with no clock"
+                );
             }
             started_late += late.iter().filter(|&&l| l).count();
         }
@@ -1348,7 +1414,7 @@ fn each_agents_clock_starts_at_its_own_first_offered_go() {
 /// is a stopped leader that traffic brakes for.
 #[test]
 fn a_main_road_ego_is_on_the_road_only_from_when_its_sensor_starts() {
-    let mut env = make(TWO_EGOS, &[("traffic.density", v(0.2))]);
+    let mut env = built_in(TWO_EGOS, &[("traffic.density", v(0.2))]);
     let main = 1;
     let (mut braked_after, mut queued) = (0u64, 0usize);
     for seed in 0..30 {
@@ -1361,6 +1427,7 @@ fn a_main_road_ego_is_on_the_road_only_from_when_its_sensor_starts() {
             );
         }
         env.reset(seed, None).unwrap();
+        assert!(env.world.on_road(EgoId(main as u16)), "seed {seed}: it has arrived");
         let fp = env.world.ego_footprint(EgoId(main as u16));
         let lane = env.world.road.lanes.iter().position(|l| l.occupancy(&fp).is_some()).unwrap();
         // Only the traffic of the sensors' 10 s and the start wait stands behind it.
@@ -1379,9 +1446,16 @@ fn a_main_road_ego_is_on_the_road_only_from_when_its_sensor_starts() {
 /// collides.
 #[test]
 fn saturated_flow_puts_a_main_road_ego_on_the_road_from_the_start() {
-    let mut env = make(TWO_EGOS, &[("traffic.density", v(1.0)), ("time.max_start_wait", v(60.0))]);
+    let mut env = built_in(TWO_EGOS, &[("traffic.density", v(1.0)), ("time.max_start_wait", v(60.0))]);
+    let main = EgoId(1);
     for seed in 0..5 {
         env.reset(seed, None).unwrap();
+        assert!(env.world.on_road(main), "seed {seed}");
+        // It has stood there since the first step: the traffic queued behind it is long.
+        let fp = env.world.ego_footprint(main);
+        let lane = env.world.road.lanes.iter().position(|l| l.occupancy(&fp).is_some()).unwrap();
+        let standing = env.world.lanes[lane].vehicles.iter().filter(|v| v.speed == 0.0).count();
+        assert!(standing >= 20, "seed {seed}: {standing} standing behind it");
         while !env.done() {
             env.step(&[0, 0]).unwrap();
         }

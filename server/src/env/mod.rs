@@ -566,12 +566,15 @@ impl Env {
                 continue;
             }
             let mut action = chosen as usize;
+            let mut offered = a.decision.offered(action);
             if action > 0 && i > 0 {
                 // Egos commit in agent order: a go must still be safe given the goes committed
-                // by earlier agents in this same step (they were waiting when it was offered).
+                // by earlier agents in this same step (they were waiting when it was offered);
+                // it must have been offered too (the new verdict never widens the mask seen).
                 a.decision = self.shield.decide(&self.world, EgoId(i as u16), &self.sensors[i].tracks);
+                offered &= a.decision.offered(action);
             }
-            if !a.decision.offered(action) {
+            if !offered {
                 self.infos[i].replaced = true;
                 action = 0;
             }
@@ -605,6 +608,14 @@ impl Env {
                 break;
             }
         }
+        // Timeouts: an agent that used its last decision step waiting.
+        let cap = self.world.scenario.time.decision_steps;
+        for i in 0..n {
+            let a = &self.agents[i];
+            if a.active && a.decision_steps >= cap && self.world.egos[i].motion == EgoMotion::Waiting {
+                self.finish(i, Outcome::Timeout);
+            }
+        }
         for a in self.agents.iter_mut().filter(|a| a.active && !a.on_clock) {
             a.start_wait += 1;
         }
@@ -619,14 +630,6 @@ impl Env {
                 a.start_wait += 1;
             }
             self.start_clocks();
-        }
-        // Timeouts: an agent that used its last decision step waiting.
-        let cap = self.world.scenario.time.decision_steps;
-        for i in 0..n {
-            let a = &self.agents[i];
-            if a.active && a.decision_steps >= cap && self.world.egos[i].motion == EgoMotion::Waiting {
-                self.finish(i, Outcome::Timeout);
-            }
         }
         for i in 0..n {
             if self.agents[i].active {
@@ -704,6 +707,11 @@ impl Env {
     }
 
     fn finish(&mut self, i: usize, outcome: Outcome) {
+        if outcome == Outcome::Timeout {
+            // A timed-out ego would stand where it waits for the rest of the episode; on a lane
+            // it would block the traffic (and the other egos' trials) for good: it leaves.
+            self.world.leave_road(EgoId(i as u16));
+        }
         let spec = self.world.scenario.reward;
         let a = &mut self.agents[i];
         let r = reward::terminal(&spec, outcome, a.min_gap);

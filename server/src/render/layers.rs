@@ -158,8 +158,8 @@ pub(crate) fn tracks(c: &mut Canvas, s: &Scene) {
 }
 
 pub(crate) fn egos(c: &mut Canvas, s: &Scene) {
-    for i in 0..s.world.egos.len() {
-        c.fill_footprint(&s.world.ego_footprint(EgoId(i as u16)), colour::EGO);
+    for i in (0..s.world.egos.len()).map(|i| EgoId(i as u16)).filter(|&i| s.world.on_road(i)) {
+        c.fill_footprint(&s.world.ego_footprint(i), colour::EGO);
     }
 }
 

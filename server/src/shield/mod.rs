@@ -377,6 +377,9 @@ impl ShieldPlan {
     /// `ego_quadratic`: the growth with time is a moving ego's tracking error. If it goes
     /// later, its own shield checks that go against this one's committed plan.
     fn ego_clear(&self, world: &World, plan: &GoPlan, other: usize) -> bool {
+        if !world.on_road(EgoId(other as u16)) {
+            return true;
+        }
         let path = &world.road.paths[other];
         let mut e = world.egos[other];
         if e.motion == EgoMotion::Waiting {

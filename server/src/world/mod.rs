@@ -200,7 +200,7 @@ impl World {
 
     /// Puts the egos that are still off the road at their stop lines where there is room for
     /// them. Returns whether every ego is on the road.
-    pub(crate) fn arrive(&mut self) -> bool {
+    pub fn arrive(&mut self) -> bool {
         let mut changed = false;
         for i in 0..self.egos.len() {
             if self.off_road[i] && self.room_at_stop_line(i) {
@@ -211,9 +211,27 @@ impl World {
         if changed {
             // The lanes' obstacles change with who is on the road.
             self.obstacles_for.clear();
+            self.collect_obstacles();
             self.update_truth();
         }
         !self.off_road.iter().any(|&o| o)
+    }
+
+    /// Ego `i` is on the road (not waiting to arrive, and has not left).
+    pub fn on_road(&self, i: EgoId) -> bool {
+        !self.off_road.get(i.0 as usize).copied().unwrap_or(true)
+    }
+
+    /// Takes a waiting ego that stands on a lane off the road (its trial timed out); other
+    /// egos stay, since they block no lane.
+    pub(crate) fn leave_road(&mut self, i: EgoId) {
+        let i = i.0 as usize;
+        if self.scenario.ego[i].route.starts_on_main_road() && !self.off_road[i] {
+            self.off_road[i] = true;
+            self.obstacles_for.clear();
+            self.collect_obstacles();
+            self.update_truth();
+        }
     }
 
     /// Puts every ego back at its stop line, waiting, in the running traffic. Returns false
@@ -223,11 +241,17 @@ impl World {
         for ((e, spec), path) in self.egos.iter_mut().zip(&self.scenario.ego).zip(&self.road.paths) {
             *e = Ego::waiting(path.stop_s, spec.target_speed);
         }
+        // Every ego is back on the road (one that timed out had left it).
+        let left = self.off_road.clone();
+        self.off_road.fill(false);
+        self.obstacles_for.clear();
         self.update_truth();
         let no_room = (0..self.egos.len())
             .any(|i| self.scenario.ego[i].route.starts_on_main_road() && !self.room_at_stop_line(i));
         if no_room || self.truth.iter().any(|t| t.collided) {
             self.egos = before;
+            self.off_road = left;
+            self.obstacles_for.clear();
             self.update_truth();
             return false;
         }
