@@ -238,24 +238,20 @@ fn density(d: f64) -> toml::Table {
 fn the_default_t_junctions_offer_two_go_profiles_and_the_paper_variant_one() {
     // Random inside the shield at density 0.1 (the shield's 200 m sensor, the 100 m grid): the
     // 1.0 and 1.5 m/s² goes are each offered at ≥ 5 % of the decision steps, without a
-    // collision; with the shield limited to the grid's 100 m only the fast go ever is.
-    for name in ["t-junction-left", "t-junction-right"] {
+    // collision; with the shield limited to the grid's 100 m only the fast go ever is. The
+    // two-ego scenarios too (200 episodes: two trials each), over each agent's own decision
+    // steps (its clock starts at its own first offered go): a standing ego is no growing
+    // obstacle, and the main-road ego is not on its lane before its sensor starts, so no
+    // warm-up queue discharges into the stem ego's lane.
+    for (name, episodes) in [
+        ("t-junction-left", 400),
+        ("t-junction-right", 400),
+        ("t-junction-two-egos", 200),
+        ("four-way-two-egos", 200),
+    ] {
         let sc = Scenario::load(name).unwrap().with_overrides(density(0.1)).unwrap();
         assert_eq!((sc.sensing.range, sc.observation.reach(sc.sensing.range)), (200.0, 100.0));
-        let s = simulate(sc, &RANDOM, 400, 11, || {}).unwrap();
-        let n = s.offered_steps[0] as f64;
-        let share: Vec<f64> = s.offered_steps.iter().map(|&k| k as f64 / n).collect();
-        assert_eq!(s.collisions, 0, "{name}: {s:?}");
-        assert!(share[2] >= 0.05 && share[3] >= 0.05, "{name}: offered shares {share:?}");
-        assert!(s.chosen_steps[2] > 0 && s.chosen_steps[3] > 0, "{name}: both are taken: {s:?}");
-    }
-    // The two-ego scenarios too, over each agent's own decision steps (its clock starts at its
-    // own first offered go): a standing ego is no growing obstacle, and the main-road ego is
-    // not on its lane before its sensor starts, so no warm-up queue discharges into the stem
-    // ego's lane.
-    for name in ["t-junction-two-egos", "four-way-two-egos"] {
-        let sc = Scenario::load(name).unwrap().with_overrides(density(0.1)).unwrap();
-        let s = simulate(sc, &RANDOM, 200, 11, || {}).unwrap();
+        let s = simulate(sc, &RANDOM, episodes, 11, || {}).unwrap();
         let n = s.offered_steps[0] as f64;
         let share: Vec<f64> = s.offered_steps.iter().map(|&k| k as f64 / n).collect();
         assert_eq!(s.collisions, 0, "{name}: {s:?}");

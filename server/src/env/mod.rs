@@ -467,7 +467,7 @@ impl Env {
         }
         let mut waited = 0;
         let waiting = self.world.begin_waiting();
-        // The first agent offered a go (those before it were asked and were not).
+        // The first agent offered a go; `start_clocks` asks the others below.
         let first = loop {
             if let Some(j) = (0..n).find(|&i| self.clock_offers_go(EgoId(i as u16))) {
                 break j;
@@ -486,15 +486,16 @@ impl Env {
             self.world.end_waiting();
         }
         for i in 0..n {
-            let on = waited >= max_wait || i == first || (i > first && self.clock_offers_go(EgoId(i as u16)));
             let gap = self.trial_gap(i);
             let decision = self.decide(EgoId(i as u16));
             let a = &mut self.agents[i];
             a.start_wait = waited;
             a.decision = decision;
-            a.on_clock = on;
+            a.on_clock = i == first;
             a.wait_gap = gap;
         }
+        // The others (all of them after `max_start_wait`) by the rule of every later step.
+        self.start_clocks();
         self.rewards.fill(0.0);
         self.terminated.fill(false);
         self.truncated.fill(false);
@@ -616,20 +617,14 @@ impl Env {
                 self.finish(i, Outcome::Timeout);
             }
         }
-        for a in self.agents.iter_mut().filter(|a| a.active && !a.on_clock) {
-            a.start_wait += 1;
-        }
-        self.start_clocks();
+        self.tick_clocks();
         // No agent left on its clock (the others have finished): as at the trial's start, the
         // wait for a go is not shown; the env runs on until some agent's clock starts.
         while !self.done() && !self.agents.iter().any(|a| a.active && a.on_clock) {
             self.advance();
             self.account();
             each_world_step(self);
-            for a in self.agents.iter_mut().filter(|a| a.active && !a.on_clock) {
-                a.start_wait += 1;
-            }
-            self.start_clocks();
+            self.tick_clocks();
         }
         for i in 0..n {
             if self.agents[i].active {
@@ -642,6 +637,15 @@ impl Env {
 
     fn trial_gap(&self, i: usize) -> f64 {
         trial_gap(&self.world, i)
+    }
+
+    /// One world step more waited by every agent still waiting for its trial, then
+    /// [`Env::start_clocks`].
+    fn tick_clocks(&mut self) {
+        for a in self.agents.iter_mut().filter(|a| a.active && !a.on_clock) {
+            a.start_wait += 1;
+        }
+        self.start_clocks();
     }
 
     /// Starts the clock of every agent still waiting for its trial whose own shield (the

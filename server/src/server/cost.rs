@@ -33,15 +33,9 @@ pub(crate) fn build_cost(sc: &Scenario) -> u64 {
 /// offered go, and one trial; with an ego on the main road, also a fresh start and a wait for
 /// room that found none (the start is then made again with the ego on the road).
 pub(crate) fn episode_cost(sc: &Scenario) -> u64 {
-    let t = &sc.time;
-    let start = sc.fresh_start_steps() as f64 + (t.max_start_wait / t.dt).round();
-    let starts = if sc.ego.iter().any(|e| e.route.starts_on_main_road()) { 2.0 } else { 1.0 };
-    let steps = starts * start + t.decision_steps as f64;
-    if steps.is_finite() && steps >= 0.0 {
-        steps.min(u64::MAX as f64) as u64
-    } else {
-        u64::MAX
-    }
+    let start = sc.fresh_start_steps().saturating_add(sc.max_start_wait_steps());
+    let starts = if sc.ego.iter().any(|e| e.route.starts_on_main_road()) { 2 } else { 1 };
+    start.saturating_mul(starts).saturating_add(sc.time.decision_steps as u64)
 }
 
 /// Whether the env's next start without options rebuilds it (its episode ran with options).

@@ -107,10 +107,10 @@ pub struct World {
     next_id: u32,
     /// Per-lane obstacle lists, reused every step.
     obstacles: Vec<Vec<Obstacle>>,
-    /// The egos' (s, speed), as bits, that `obstacles` were collected for (empty: not
-    /// collected yet): the obstacles depend on nothing else, so a step whose egos have not
-    /// moved keeps them.
-    obstacles_for: Vec<(u64, u64)>,
+    /// The egos' (s, speed, on the road), s and speed as bits, that `obstacles` were collected
+    /// for (empty: not collected yet): the obstacles depend on nothing else, so a step whose
+    /// egos have not moved, arrived or left keeps them.
+    obstacles_for: Vec<(u64, u64, bool)>,
 }
 
 impl World {
@@ -209,8 +209,7 @@ impl World {
             }
         }
         if changed {
-            // The lanes' obstacles change with who is on the road.
-            self.obstacles_for.clear();
+            // The waiting fast path steps on without collecting: the lanes see it from now on.
             self.collect_obstacles();
             self.update_truth();
         }
@@ -228,8 +227,6 @@ impl World {
         let i = i.0 as usize;
         if self.scenario.ego[i].route.starts_on_main_road() && !self.off_road[i] {
             self.off_road[i] = true;
-            self.obstacles_for.clear();
-            self.collect_obstacles();
             self.update_truth();
         }
     }
@@ -244,14 +241,12 @@ impl World {
         // Every ego is back on the road (one that timed out had left it).
         let left = self.off_road.clone();
         self.off_road.fill(false);
-        self.obstacles_for.clear();
         self.update_truth();
         let no_room = (0..self.egos.len())
             .any(|i| self.scenario.ego[i].route.starts_on_main_road() && !self.room_at_stop_line(i));
         if no_room || self.truth.iter().any(|t| t.collided) {
             self.egos = before;
             self.off_road = left;
-            self.obstacles_for.clear();
             self.update_truth();
             return false;
         }
@@ -359,10 +354,10 @@ impl World {
 
     /// For every lane, the egos whose footprints are on it, sorted by their rear on the lane.
     pub(crate) fn collect_obstacles(&mut self) {
-        let key = |e: &Ego| (e.s.to_bits(), e.speed.to_bits());
+        let key = |(e, off): (&Ego, &bool)| (e.s.to_bits(), e.speed.to_bits(), !off);
         if !self.obstacles_for.is_empty()
             && self.obstacles_for.len() == self.egos.len()
-            && self.egos.iter().zip(&self.obstacles_for).all(|(e, k)| key(e) == *k)
+            && self.egos.iter().zip(&self.off_road).zip(&self.obstacles_for).all(|(e, k)| key(e) == *k)
         {
             return;
         }
@@ -388,7 +383,7 @@ impl World {
             obs.sort_by(|a, b| a.rear.total_cmp(&b.rear));
         }
         self.obstacles_for.clear();
-        self.obstacles_for.extend(self.egos.iter().map(key));
+        self.obstacles_for.extend(self.egos.iter().zip(&self.off_road).map(key));
     }
 
     pub(crate) fn update_truth(&mut self) {
