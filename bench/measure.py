@@ -3,7 +3,8 @@ bench/results/latest.json.
 
   in-process   `junction bench` per stage, thread count, traffic mode and by vehicles
   ZeroMQ       bench/transport.py and clients/rust/examples/bench.rs, each beside an echo
-  peers        bench/peers/ in .venv-peers (installed here once)
+  peers        bench/peers/ in .venv-peers (installed here once): highway-env, EnvPool, SUMO,
+               MetaDrive
   memory       RSS of `junction serve` by envs made
   training     `junction-baselines train`
   profile      callgrind of the env step, summarised with callgrind_annotate
@@ -208,10 +209,16 @@ def peers(args: argparse.Namespace) -> Json:
                 res[impl] = {"error": (done.stderr.strip().splitlines() or ["?"])[-1][:300]}
                 break
             res[impl].append(last_json(done.stdout))
-    res["sumo"] = []
-    if not res["install"].get("libsumo", "").startswith("installed"):
-        res["sumo"] = {"error": res["install"].get("libsumo", "not installed")}
-        return res
+    res["sumo"] = sumo(args, env, res["install"])
+    res["metadrive"] = metadrive(args, env, res["install"])
+    return res
+
+
+def sumo(args: argparse.Namespace, env: dict[str, str], install: Json) -> Json | list[Json]:
+    """SUMO (libsumo) on the T-junction (bench/peers/sumo_tjunction.py), every density."""
+    if not install.get("libsumo", "").startswith("installed"):
+        return {"error": install.get("libsumo", "not installed")}
+    runs = []
     for r in range(args.repeats):
         log(f"peers: SUMO libsumo T-junction (repeat {r + 1})")
         done = run(
@@ -222,10 +229,30 @@ def peers(args: argparse.Namespace) -> Json:
             timeout=600,
         )
         if done.returncode != 0:
-            res["sumo"] = {"error": (done.stderr.strip().splitlines() or ["?"])[-1][:300]}
-            break
-        res["sumo"].append(last_json(done.stdout))
-    return res
+            return {"error": (done.stderr.strip().splitlines() or ["?"])[-1][:300]}
+        runs.append(last_json(done.stdout))
+    return runs
+
+
+def metadrive(args: argparse.Namespace, env: dict[str, str], install: Json) -> Json | list[Json]:
+    """MetaDrive's SafeMetaDriveEnv (bench/peers/metadrive_safe.py), each repeat in a process of
+    its own (its engine is a per-process singleton)."""
+    if not install.get("metadrive-simulator", "").startswith("installed"):
+        return {"error": install.get("metadrive-simulator", "not installed")}
+    runs = []
+    for r in range(args.repeats):
+        log(f"peers: MetaDrive SafeMetaDriveEnv (repeat {r + 1})")
+        done = run(
+            [PEERS_PY, BENCH / "peers" / "metadrive_safe.py", "--json"]
+            + ["--seconds", str(max(args.seconds, 2.0))],
+            env=env,
+            check=False,
+            timeout=600,
+        )
+        if done.returncode != 0:
+            return {"error": (done.stderr.strip().splitlines() or ["?"])[-1][:300]}
+        runs.append(last_json(done.stdout))
+    return runs
 
 
 def rss_kib(pid: int) -> dict[str, int]:

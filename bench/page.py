@@ -18,22 +18,28 @@ from harness import BATCHES, BENCH, DENSITIES, STAGES, Json
 
 def render(res: Json, args: argparse.Namespace) -> str:
     """docs/benchmarks.md from one run's results: each section fills its template variables."""
+    full = res
+    res, v = with_reruns(res)
     ip = res.get("inprocess", {})
     tr = res.get("transport")
     mem = res.get("memory")
     trn = res.get("train")
     nproc = res["machine"]["nproc"]
-    v = page_header(res, args)
+    v |= page_header(res, args)
     if ip:
         v |= page_inprocess(ip, nproc)
     if tr:
         v |= page_transport(tr)
     if mem:
         v |= page_memory(mem)
-    v |= page_peers(res.get("peers"), ip)
+    rerun = full.get("reruns", {}).get("peers")
+    if rerun and isinstance(rerun["result"], dict) and "error" in rerun["result"]:
+        rerun = None  # a failed rerun: the page shows the full run's peers (with_reruns says so)
+    v |= page_peers(res.get("peers"), ip, full["machine"]["date"], rerun)
     v |= page_train(trn)
     v |= page_profile(res.get("profile"))
-    sumo = (res.get("peers") or {}).get("sumo")
+    # The SUMO goal compares with the fresh-traffic figures of the same run: the full run's SUMO.
+    sumo = (full.get("peers") or {}).get("sumo")
     v["goals_table"] = page_goals(ip, tr, mem, trn, nproc, res.get("fresh"), sumo)
     v["sb3_section"] = sb3_bench.markdown(res.get("sb3"))
 
@@ -41,6 +47,38 @@ def render(res: Json, args: argparse.Namespace) -> str:
     for key in re.findall(r"\$([a-z_]+)", text):
         v.setdefault(key, "_Not measured in this run._")
     return string.Template(text).substitute(v)
+
+
+def with_reruns(res: Json) -> tuple[Json, dict[str, str]]:
+    """The results with each section rerun alone (`bench/suite.py --only`) in place of the full
+    run's, and the header's note of them: when, at what load, and that ratios between a rerun
+    section and the rest compare two runs."""
+    reruns = res.get("reruns", {})
+    out = dict(res)
+    notes = []
+    for name, r in reruns.items():
+        m, load = r["machine"], r["load"]
+        when = (
+            f"`{name}` rerun alone on {m['date']} (commit {m['git']}"
+            + (" with local changes" if m["git_dirty"] else "")
+            + f", `{r['command']}`), load average {' '.join(map(str, load['start']))} → "
+            f"{' '.join(map(str, load['end']))}, {100 * r['busy_at_start']:.0f} % of the cores "
+            "busy at its start"
+        )
+        result = r["result"]
+        if isinstance(result, dict) and "error" in result:
+            notes.append(f"{when}: it failed ({result['error'][:300]}), so the full run's is shown")
+            continue
+        out[name] = result
+        notes.append(when)
+    text = ""
+    if notes:
+        text = (
+            "Sections measured apart from the run above, shown in its place: "
+            + "; ".join(notes)
+            + ". Their figures and the run's come from different times and loads."
+        )
+    return out, {"reruns_note": text}
 
 
 def page_header(res: Json, args: argparse.Namespace) -> dict[str, str]:
@@ -296,11 +334,22 @@ def page_memory(mem: list[Json]) -> dict[str, str]:
     }
 
 
-def page_peers(pe: Json | None, ip: Json) -> dict[str, str]:
-    """The peers beside junction's in-process figures."""
+# Simulated seconds of one junction env step with `env.fast_forward = false`, as measured.
+JUNCTION_STEP_S = 0.2
+
+
+def page_peers(pe: Json | None, ip: Json, run_date: str, rerun: Json | None) -> dict[str, str]:
+    """The peers beside junction's in-process figures (of the full run, on `run_date`); `rerun`
+    is the peers section's entry in `reruns` when it was measured apart from the full run
+    (`bench/suite.py --only peers`)."""
     v: dict[str, str] = {}
     peer_rows = []
     env1 = statistics.median(row_values(ip["env-t1"], 0.1, "steps_per_second")) if ip else 0.0
+
+    def lead(med: float, sim: float) -> str:
+        per_sim = env1 * JUNCTION_STEP_S / (med * sim)
+        return f"**{env1 / med:,.0f}×** per step, {per_sim:,.0f}× per simulated second"
+
     if pe:
         for impl, title in (
             ("highway-env", "highway-env `intersection-v0` (Python)"),
@@ -313,18 +362,36 @@ def page_peers(pe: Json | None, ip: Json) -> dict[str, str]:
                 continue
             sps = [float(r["steps_per_second"]) for r in runs]
             sim = float(runs[0]["simulated_seconds_per_step"])
-            med = statistics.median(sps)
             subs = runs[0]["simulation_frequency"]
-            per_sim = env1 * 0.2 / (med * sim)
             peer_rows.append(
                 [
                     f"{title} {runs[0]['version']}",
                     spread(sps),
                     f"full env step ({sim:g} s simulated, {subs} sub-steps)",
                     f"{fmt_sig(env1)} (env, one core)",
-                    f"**{env1 / med:,.0f}×** per step, {per_sim:,.0f}× per simulated second",
+                    lead(statistics.median(sps), sim),
                 ]
             )
+        md = pe.get("metadrive")
+        title = "MetaDrive `SafeMetaDriveEnv` (Python + Bullet)"
+        if isinstance(md, list) and md:
+            sps = [float(r["steps_per_second"]) for r in md]
+            r0 = md[0]
+            sim = float(r0["simulated_seconds_per_step"])
+            peer_rows.append(
+                [
+                    f"{title} {r0['version']}",
+                    spread(sps),
+                    f"full env step ({sim:g} s simulated, {r0['decision_repeat']} physics "
+                    f"sub-steps of {r0['physics_world_step_size']:g} s), with a cost",
+                    f"{fmt_sig(env1)} (env, one core)",
+                    lead(statistics.median(sps), sim),
+                ]
+            )
+        elif md is not None:
+            err = md.get("error", "not run") if isinstance(md, dict) else "not run"
+            peer_rows.append([title, "–", "full env step", "–", f"not measured: {err}"])
+        v["metadrive_note"] = metadrive_note(md)
         su = pe.get("sumo")
         if isinstance(su, dict) or not su:
             err = su.get("error", "not run") if isinstance(su, dict) else "not run"
@@ -350,6 +417,24 @@ def page_peers(pe: Json | None, ip: Json) -> dict[str, str]:
                 )
         inst = pe.get("install", {})
         v["peers_install"] = ", ".join(f"{k}: {s}" for k, s in inst.items())
+    v["peers_run"] = (
+        "Measured in the run above: the peers and junction's figures come from the same run."
+        if rerun is None
+        else (
+            f"**These peers were measured apart from the rest of the page** (`{rerun['command']}` "
+            f"on {rerun['machine']['date']}, commit {rerun['machine']['git']}), all of them in "
+            f"that one run; junction's column is the full run's ({run_date}). The load average "
+            f"went from {' '.join(map(str, rerun['load']['start']))} to "
+            f"{' '.join(map(str, rerun['load']['end']))} during it, "
+            f"{100 * rerun['busy_at_start']:.0f} % of the cores busy at its start: "
+            + (
+                "the machine was shared with other work, so these figures are noisy (lower bounds)"
+                " and the ratios mix two loads."
+                if rerun["busy_at_start"] > 0.15 or rerun["load"]["start"][0] > 0.5
+                else "the machine was otherwise idle."
+            )
+        )
+    )
     v["peers_table"] = (
         md_table(
             [
@@ -366,7 +451,57 @@ def page_peers(pe: Json | None, ip: Json) -> dict[str, str]:
         else "_Not measured in this run (`--skip-peers`)._"
     )
     v.setdefault("peers_install", "not installed in this run")
+    v.setdefault("metadrive_note", metadrive_note(None))
     return v
+
+
+def metadrive_note(md: Json | list[Json] | None) -> str:
+    """What a MetaDrive step is and what its cost is, from the run's own record of its config."""
+    head = (
+        "- **MetaDrive** `SafeMetaDriveEnv` (`metadrive-simulator`, "
+        "`bench/peers/metadrive_safe.py`) is the nearest peer with a cost channel: "
+    )
+    if not isinstance(md, list) or not md:
+        err = md.get("error", "not run") if isinstance(md, dict) else "not run in this run"
+        return head + f"not measured ({err})."
+    r = md[0]
+    w = r["cost_weights"]
+    c = r["config"]
+    lid = r["lidar"]
+    excl = spread([float(x["steps_per_second_excluding_resets"]) for x in md])
+    cost = statistics.median([float(x["cost_per_step"]) for x in md])
+    assets = (
+        ""
+        if r["assets"] == "installed"
+        else " Its wheel carries no assets (textures, 3-D models): its engine downloads them "
+        "from the project's release page at its first start, from a host other than the package "
+        "index, which the bench machine cannot reach. Headless with the flat default terrain "
+        "nothing reads them, so the script skips that download (a model or texture that was "
+        "needed would fail to load, and the run with it)."
+    )
+    episodes = sum(int(x["episodes"]) for x in md)
+    steps = sum(int(x["steps"]) for x in md)
+    return (
+        head + f'every step\'s `info["cost"]` is {w["out_of_road_cost"]:g} when the ego is out of '
+        f"the road, else {w['crash_vehicle_cost']:g} when it touches a vehicle, else "
+        f"{w['crash_object_cost']:g} when it touches an object (one indicator per step, like "
+        "junction's default `cost.indicator = true`); a crash does not end its episode, leaving "
+        "the road does. Its default configuration, as here: headless "
+        f"(`use_render = {c['use_render']}`), {c['num_scenarios']} generated maps, traffic "
+        f"density {c['traffic_density']}, accident probability {c['accident_prob']}. One step "
+        f"is `decision_repeat` = {r['decision_repeat']} physics sub-steps of "
+        f"`physics_world_step_size` = {r['physics_world_step_size']:g} s, "
+        f"{r['simulated_seconds_per_step']:g} s simulated against junction's "
+        f"{JUNCTION_STEP_S:g} s (the last column gives both ratios): at each sub-step the "
+        "traffic's policies and one Bullet rigid-body step, then a lidar of "
+        f"{lid['num_lasers']} rays out to {lid['distance']} m for the ego's observation of "
+        f"{r['observation_shape'][0]} floats. Uniformly random actions (steering, throttle) "
+        "from its Box action space; resets (a map generated at a scenario's first use) are "
+        f"counted as time, as for the other peers: {episodes} episodes ended in the "
+        f"{fmt_int(steps)} timed steps of all repeats (it has no step limit by default), and "
+        f"steps only it made {excl} steps/s. The random policy's cost was {cost:.3f} per step. "
+        "It has no sensing noise, trackers or shield." + assets
+    )
 
 
 def page_train(trn: Json | None) -> dict[str, str]:

@@ -3,6 +3,7 @@
     .venv/bin/python bench/suite.py                 # the full run (~15 min on 2 cores)
     .venv/bin/python bench/suite.py --quick         # a smoke run (~2 min), 1,000-trial training
     .venv/bin/python bench/suite.py --skip-train --skip-peers --repeats 5
+    .venv/bin/python bench/suite.py --only peers    # one section again, beside the last full run
 
 Every measurement runs as a subprocess that prints one JSON object on its last line; the suite
 gathers them into bench/results/latest.json (raw, with every repeat) and renders
@@ -15,7 +16,7 @@ Measurements (see the rendered page for what each one times):
   ZeroMQ       clients/rust/examples/bench.rs, bench/transport.py, each beside `junction echo`
                (from Rust: clients/rust/examples/echo.rs; from Python: transport.py's own echo)
   peers        highway-env intersection-v0, EnvPool Intersection-v0, SUMO (libsumo) on a
-               T-junction, installed into .venv-peers (bench/peers/)
+               T-junction, MetaDrive SafeMetaDriveEnv, installed into .venv-peers (bench/peers/)
   memory       RSS of `junction serve` with 1, 1,000 and 10,000 envs made
   training     junction-baselines train --reward braking --episodes 20000
   profile      valgrind --tool=callgrind of the env step, summarised with callgrind_annotate
@@ -58,6 +59,77 @@ GENERATED_BY = (
 )
 
 
+# The sections in the order a full run measures them (the keys of bench/results/latest.json).
+SECTIONS = ["inprocess", "fresh", "transport", "memory", "peers", "profile", "sb3", "train"]
+
+
+def sections(args: argparse.Namespace, nproc: int) -> dict[str, Callable[[], Any]]:
+    """Each section's measurement, by name."""
+    return {
+        "inprocess": lambda: inprocess(args, nproc),
+        "fresh": lambda: fresh_goals.measure(args.seconds, args.repeats, JUNCTION),
+        "transport": lambda: transport(args, nproc),
+        "memory": memory,
+        "peers": lambda: peers(args),
+        "profile": lambda: profile(args),
+        "sb3": lambda: sb3_bench.measure(args.seconds),  # bench/sb3.py
+        "train": lambda: train(args),
+    }
+
+
+def section(name: str, f: Callable[[], Any]) -> tuple[Any, Json]:
+    """One section's result (or {"error": …}: a failed section is reported, the rest still
+    runs) and the load average at its start and end."""
+    t = time.perf_counter()
+    start = loadavg()
+    try:
+        out = f()
+    except Exception as e:
+        log(f"{name} FAILED: {e}")
+        out = {"error": str(e)[:2000]}
+    return out, {"start": start, "end": loadavg(), "seconds": time.perf_counter() - t}
+
+
+def rerun(args: argparse.Namespace) -> None:
+    """`--only`: measures the named sections and keeps each in --results under `reruns`, with
+    its own command, machine, date and load; the full run's sections stay as they were, and the
+    page (bench/page.py) shows a rerun in place of its section and says so."""
+    unknown = [n for n in args.only if n not in SECTIONS]
+    if unknown:
+        sys.exit(f"--only: unknown section {', '.join(unknown)} (known: {', '.join(SECTIONS)})")
+    if not args.results.exists():
+        sys.exit(f"--only needs a full run's results in {args.results}: run make bench first")
+    res = json.loads(args.results.read_text())
+    if any(n != "peers" for n in args.only) and not args.skip_build:  # the peers need no junction
+        build()
+    busy = busy_fraction()
+    m = machine()
+    measurers = sections(args, m["nproc"])
+    reruns = res.setdefault("reruns", {})
+    for name in args.only:
+        out, load = section(name, measurers[name])
+        reruns[name] = {
+            "command": "bench/suite.py " + " ".join(sys.argv[1:]),
+            "args": {k: (str(x) if isinstance(x, Path) else x) for k, x in vars(args).items()},
+            "machine": m,
+            "busy_at_start": busy,
+            "load": load,
+            "result": out,
+        }
+    args.results.write_text(json.dumps(res, indent=1))
+    log(f"wrote {args.results} (reruns: {', '.join(args.only)})")
+    args.doc.write_text(render(res, argparse.Namespace(**res["args"])))
+    log(f"wrote {args.doc}")
+    failed = [
+        n
+        for n in args.only
+        if isinstance(reruns[n]["result"], dict) and "error" in reruns[n]["result"]
+    ]
+    if failed:
+        log(f"sections that failed: {', '.join(failed)}")
+        sys.exit(1)
+
+
 # --------------------------------------------------------------------------------------------
 
 
@@ -89,6 +161,14 @@ def main() -> None:
     ap.add_argument(
         "--render-only", action="store_true", help="re-render --doc from --results, measure nothing"
     )
+    ap.add_argument(
+        "--only",
+        type=lambda s: s.split(","),
+        default=None,
+        metavar="SECTION[,SECTION]",
+        help=f"measure only these sections ({', '.join(SECTIONS)}) and keep them in --results "
+        "under `reruns`, beside the last full run, which the page uses for the rest",
+    )
     args = ap.parse_args()
     q = args.quick
     args.repeats = args.repeats or (1 if q else 3)
@@ -100,6 +180,9 @@ def main() -> None:
         res = json.loads(args.results.read_text())
         args.doc.write_text(render(res, argparse.Namespace(**res["args"])))
         log(f"wrote {args.doc}")
+        return
+    if args.only:
+        rerun(args)
         return
 
     res: Json = {
@@ -116,33 +199,16 @@ def main() -> None:
     nproc = res["machine"]["nproc"]
     log(f"machine: {res['machine']['cpu']}, {nproc} cores")
 
-    def section(name: str, f: Callable[[], Any]) -> None:
-        t = time.perf_counter()
-        start = loadavg()
-        try:
-            res[name] = f()
-        except Exception as e:  # a failed section is reported, the rest still runs
-            log(f"{name} FAILED: {e}")
-            res[name] = {"error": str(e)[:2000]}
-        res["load"][name] = {"start": start, "end": loadavg(), "seconds": time.perf_counter() - t}
-
-    section("inprocess", lambda: inprocess(args, nproc))
-    section("fresh", lambda: fresh_goals.measure(args.seconds, args.repeats, JUNCTION))
-    section("transport", lambda: transport(args, nproc))
-    section("memory", memory)
-    if args.skip_peers:
-        res["peers"] = None
-    else:
-        section("peers", lambda: peers(args))
-    if args.skip_profile:
-        res["profile"] = {"error": "--skip-profile"}
-    else:
-        section("profile", lambda: profile(args))
-    section("sb3", lambda: sb3_bench.measure(args.seconds))  # bench/sb3.py
-    if args.skip_train:
-        res["train"] = {"skipped": "--skip-train"}
-    else:
-        section("train", lambda: train(args))
+    measurers = sections(args, nproc)
+    for name in SECTIONS:
+        if name == "peers" and args.skip_peers:
+            res["peers"] = None
+        elif name == "profile" and args.skip_profile:
+            res["profile"] = {"error": "--skip-profile"}
+        elif name == "train" and args.skip_train:
+            res["train"] = {"skipped": "--skip-train"}
+        else:
+            res[name], res["load"][name] = section(name, measurers[name])
     res["load"]["end"] = loadavg()
     failed = [k for k, x in res.items() if isinstance(x, dict) and "error" in x and k != "profile"]
     res["errors"] = {k: res[k]["error"] for k in failed}
