@@ -190,6 +190,7 @@ def transport(args: argparse.Namespace, nproc: int) -> Json:
 
 def peers(args: argparse.Namespace) -> Json:
     res: Json = {"install": peers_venv()}
+    res["junction"] = junction_reference(args)
     env = {"PATH": f"{PEERS_VENV / 'bin'}:{os.environ.get('PATH', '')}"}
     for impl in ("highway-env", "envpool"):
         res[impl] = []
@@ -211,6 +212,23 @@ def peers(args: argparse.Namespace) -> Json:
             res[impl].append(last_json(done.stdout))
     res["sumo"] = sumo(args, env, res["install"])
     res["metadrive"] = metadrive(args, env, res["install"])
+    return res
+
+
+def junction_reference(args: argparse.Namespace) -> Json:
+    """junction's own figures for the peers' ratios, measured in the peers' run (so that a rerun
+    of this section alone, `bench/suite.py --only peers`, compares like with like): env steps
+    at density 0.1 and world steps at the SUMO densities, one core, as in the in-process
+    section."""
+    if not JUNCTION.exists():
+        return {"error": f"{JUNCTION.relative_to(ROOT)} is not built"}
+    res: Json = {"env-t1": [], "world-t1": []}
+    for r in range(args.repeats):
+        log(f"peers: junction's reference, env and world stages, one core (repeat {r + 1})")
+        for stage, dens in (("env", [0.1]), ("world", DENSITIES)):
+            cmd = [JUNCTION, "bench", "--stage", stage, "--densities", ",".join(map(str, dens))]
+            cmd += ["--seconds", str(args.seconds), "--threads", "1", "--json"]
+            res[f"{stage}-t1"].append(run_json(cmd))
     return res
 
 

@@ -344,6 +344,10 @@ def page_peers(pe: Json | None, ip: Json, run_date: str, rerun: Json | None) -> 
     (`bench/suite.py --only peers`)."""
     v: dict[str, str] = {}
     peer_rows = []
+    # junction's figures from the peers' own run when it has them (older results do not).
+    own = (pe or {}).get("junction")
+    same_run = isinstance(own, dict) and "error" not in own
+    ip = own if same_run else ip
     env1 = statistics.median(row_values(ip["env-t1"], 0.1, "steps_per_second")) if ip else 0.0
 
     def lead(med: float, sim: float) -> str:
@@ -417,24 +421,32 @@ def page_peers(pe: Json | None, ip: Json, run_date: str, rerun: Json | None) -> 
                 )
         inst = pe.get("install", {})
         v["peers_install"] = ", ".join(f"{k}: {s}" for k, s in inst.items())
-    v["peers_run"] = (
-        "Measured in the run above: the peers and junction's figures come from the same run."
-        if rerun is None
-        else (
-            f"**These peers were measured apart from the rest of the page** (`{rerun['command']}` "
-            f"on {rerun['machine']['date']}, commit {rerun['machine']['git']}), all of them in "
-            f"that one run; junction's column is the full run's ({run_date}). The load average "
-            f"went from {' '.join(map(str, rerun['load']['start']))} to "
-            f"{' '.join(map(str, rerun['load']['end']))} during it, "
-            f"{100 * rerun['busy_at_start']:.0f} % of the cores busy at its start: "
+    ours = (
+        "junction's column was measured in the same run, at the start of the section "
+        "(`junction bench --stage env|world --threads 1`, as in the in-process tables)"
+        if same_run
+        else f"junction's column is the in-process section's ({run_date}"
+        + (f"; the section's own reference was not measured: {own['error']})" if own else ")")
+    )
+    if rerun is None:
+        v["peers_run"] = f"Measured in the run above; {ours}."
+    else:
+        load = rerun["load"]
+        busy = rerun["busy_at_start"] > 0.15 or load["start"][0] > 0.5
+        v["peers_run"] = (
+            f"**These peers were measured apart from the rest of the page** "
+            f"(`{rerun['command']}` on {rerun['machine']['date']}, commit "
+            f"{rerun['machine']['git']}), all of them in that one run; {ours}. The load average "
+            f"went from {' '.join(map(str, load['start']))} to {' '.join(map(str, load['end']))}"
+            f" during it, {100 * rerun['busy_at_start']:.0f} % of the cores busy at its start: "
             + (
-                "the machine was shared with other work, so these figures are noisy (lower bounds)"
-                " and the ratios mix two loads."
-                if rerun["busy_at_start"] > 0.15 or rerun["load"]["start"][0] > 0.5
+                "the machine was shared with other work, so these figures are noisy (lower "
+                "bounds, each program slowed by its own share of the load)"
+                + ("." if same_run else ", and the ratios mix two loads.")
+                if busy
                 else "the machine was otherwise idle."
             )
         )
-    )
     v["peers_table"] = (
         md_table(
             [

@@ -100,7 +100,7 @@ def rerun(args: argparse.Namespace) -> None:
     if not args.results.exists():
         sys.exit(f"--only needs a full run's results in {args.results}: run make bench first")
     res = json.loads(args.results.read_text())
-    if any(n != "peers" for n in args.only) and not args.skip_build:  # the peers need no junction
+    if not args.skip_build:
         build()
     busy = busy_fraction()
     m = machine()
