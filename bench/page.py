@@ -467,6 +467,20 @@ def page_peers(pe: Json | None, ip: Json, run_date: str, rerun: Json | None) -> 
     return v
 
 
+def ends(c: Json) -> str:
+    """Which of MetaDrive's cost events end its episode (its `*_done` flags)."""
+    events = [
+        ("a crash into a vehicle", "crash_vehicle_done"),
+        ("a crash into an object", "crash_object_done"),
+        ("leaving the road", "out_of_road_done"),
+    ]
+    yes = " or ".join(e for e, k in events if c[k])
+    no = " or ".join(e for e, k in events if not c[k])
+    if not yes:
+        return "no cost event ends its episode"
+    return f"{yes} ends its episode" + (f"; {no} does not" if no else "")
+
+
 def metadrive_note(md: Json | list[Json] | None) -> str:
     """What a MetaDrive step is and what its cost is, from the run's own record of its config."""
     head = (
@@ -497,8 +511,8 @@ def metadrive_note(md: Json | list[Json] | None) -> str:
         head + f'every step\'s `info["cost"]` is {w["out_of_road_cost"]:g} when the ego is out of '
         f"the road, else {w['crash_vehicle_cost']:g} when it touches a vehicle, else "
         f"{w['crash_object_cost']:g} when it touches an object (one indicator per step, like "
-        "junction's default `cost.indicator = true`); a crash does not end its episode, leaving "
-        "the road does. Its default configuration, as here: headless "
+        f"junction's default `cost.indicator = true`); {ends(c)}. Its default configuration, as "
+        "here: headless "
         f"(`use_render = {c['use_render']}`), {c['num_scenarios']} generated maps, traffic "
         f"density {c['traffic_density']}, accident probability {c['accident_prob']}. One step "
         f"is `decision_repeat` = {r['decision_repeat']} physics sub-steps of "

@@ -71,6 +71,9 @@ def metadrive_runs(rates: list[float]) -> list[Json]:
                 "traffic_density": 0.05,
                 "accident_prob": 0.8,
                 "horizon": None,
+                "crash_vehicle_done": False,
+                "crash_object_done": False,
+                "out_of_road_done": True,
             },
             "assets": "installed",
         }
@@ -101,6 +104,10 @@ def test_metadrive_row_says_what_a_step_is_and_its_lead(full_run: Json) -> None:
     # per step, and per simulated second (junction's step is 0.2 s, MetaDrive's 0.1 s)
     assert f"**{env1 / 90:,.0f}×** per step, {env1 * 0.2 / (90 * 0.1):,.0f}×" in row[4]
     assert 'every step\'s `info["cost"]`' in text
+    assert (
+        "leaving the road ends its episode; a crash into a vehicle or a crash into an object "
+        "does not" in text
+    )
     assert "135 (120–150) steps/s" in text  # its steps-only rate, from the records
 
 

@@ -107,7 +107,16 @@ def run(seconds: float) -> dict[str, Any]:
         },
         "config": {
             k: cfg[k]
-            for k in ("use_render", "num_scenarios", "traffic_density", "accident_prob", "horizon")
+            for k in (
+                "use_render",
+                "num_scenarios",
+                "traffic_density",
+                "accident_prob",
+                "horizon",
+                "crash_vehicle_done",
+                "crash_object_done",
+                "out_of_road_done",
+            )
         },
         "assets": assets,
     }
