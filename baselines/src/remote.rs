@@ -43,6 +43,9 @@ fn metrics(e: &Episode) -> Result<EpisodeMetrics> {
         delta_at_go: e.delta_at_go,
         episode_return: e.episode_return,
         env_steps: e.env_steps,
+        cost: e.cost,
+        // In term order; an older server sends none (zeros).
+        costs: std::array::from_fn(|k| e.costs.get(k).copied().unwrap_or(0.0)),
     })
 }
 

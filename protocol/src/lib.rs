@@ -297,6 +297,10 @@ pub struct HelloReply {
     /// How clients are admitted: "none", "token", "curve" or "curve+token".
     #[serde(default)]
     pub auth: String,
+    /// `reset`/`step` replies carry `cost`, `costs` and `costs_shape`, and episodes their cost
+    /// (false from a server older than the cost channel).
+    #[serde(default)]
+    pub costs: bool,
 }
 
 /// One built-in scenario, as `scenarios` lists it.
@@ -361,6 +365,10 @@ pub struct EnvSpec {
     pub decision_steps: u32,
     /// Simulation step, s.
     pub dt: f64,
+    /// The safety cost terms, in the order of the last axis of a reply's `costs` and of an
+    /// episode's `costs` (empty from a server older than the cost channel).
+    #[serde(default)]
+    pub cost_terms: Vec<String>,
 }
 
 /// The reply to `make`.
@@ -402,6 +410,12 @@ pub struct Episode {
     pub episode_return: f64,
     /// World steps since reset at the end of the trial, warm-up and start wait included.
     pub env_steps: u64,
+    /// The sum of the agent's step costs over the trial (0 from an older server).
+    #[serde(default)]
+    pub cost: f64,
+    /// The same per cost term, in `EnvSpec::cost_terms` order (empty from an older server).
+    #[serde(default)]
+    pub costs: Vec<f64>,
 }
 
 /// What one agent reports in a reply.
@@ -460,6 +474,16 @@ pub struct BatchReply {
     pub truncated: ByteBuf,
     /// u8 `[num_envs, num_agents]`: the agent is still in its trial.
     pub active: ByteBuf,
+    /// f32 `[num_envs, num_agents]`: each agent's safety cost of this step (0 after a reset;
+    /// empty from a server older than the cost channel).
+    #[serde(default)]
+    pub cost: ByteBuf,
+    /// f32 `[num_envs, num_agents, num_terms]`: the same per cost term (`EnvSpec::cost_terms`).
+    #[serde(default)]
+    pub costs: ByteBuf,
+    /// `[num_envs, num_agents, num_terms]` (zeros from an older server).
+    #[serde(default)]
+    pub costs_shape: [u32; 3],
     /// Infos of the envs with something to report, by env index.
     pub infos: Vec<EnvInfo>,
 }

@@ -75,6 +75,10 @@ pub struct Batch {
     terminated: Vec<bool>,
     truncated: Vec<bool>,
     active: Vec<bool>,
+    n_terms: usize,
+    cost: F32Block,
+    costs: F32Block,
+    costs_sent: bool,
     infos: Vec<EnvInfo>,
 }
 
@@ -93,6 +97,23 @@ impl Batch {
         if r.mask.len() != n * na * n_actions {
             return Err(Error::Decode(format!("mask: {} bytes for shape {:?}", r.mask.len(), r.mask_shape)));
         }
+        // A server older than the cost channel sends no cost blocks: zeros, and `costs_sent` false.
+        let costs_sent = !(r.cost.is_empty() && r.costs.is_empty() && r.costs_shape == [0, 0, 0]);
+        let [cn, ca, n_terms] = r.costs_shape.map(|d| d as usize);
+        if costs_sent && (cn, ca) != (n, na) {
+            return Err(Error::Decode(format!(
+                "shapes disagree: {n} envs × {na} agents, costs_shape {:?}",
+                r.costs_shape
+            )));
+        }
+        let (cost, costs) = if costs_sent {
+            (
+                F32Block::new(r.cost.into_vec(), "cost", n * na)?,
+                F32Block::new(r.costs.into_vec(), "costs", n * na * n_terms)?,
+            )
+        } else {
+            (F32Block::Copied(vec![0.0; n * na]), F32Block::Copied(Vec::new()))
+        };
         if let Some(bad) = r.infos.iter().find(|i| i.env as usize >= n) {
             return Err(Error::Decode(format!("info for env {} of {n}", bad.env)));
         }
@@ -108,6 +129,10 @@ impl Batch {
             terminated: flags(r.terminated.into_vec(), "terminated", n * na)?,
             truncated: flags(r.truncated.into_vec(), "truncated", n * na)?,
             active: flags(r.active.into_vec(), "active", n * na)?,
+            n_terms,
+            cost,
+            costs,
+            costs_sent,
             infos: r.infos,
         })
     }
@@ -142,6 +167,25 @@ impl Batch {
     /// `[envs, agents]`: the step's rewards (0 on a reset).
     pub fn rewards(&self) -> ArrayView2<'_, f32> {
         self.view2(self.reward.as_slice())
+    }
+
+    /// `[envs, agents]`: the step's safety cost (0 on a reset; docs/environment.md, "Costs").
+    /// Same-step autoreset: the finishing step's cost. Zeros from a server that sends none
+    /// ([`Batch::costs_sent`]).
+    pub fn cost(&self) -> ArrayView2<'_, f32> {
+        self.view2(self.cost.as_slice())
+    }
+
+    /// `[envs, agents, terms]`: the step's cost per term, in `EnvSpec::cost_terms` order
+    /// (weighted). No terms from a server that sends none.
+    pub fn costs(&self) -> ArrayView3<'_, f32> {
+        let shape = (self.num_envs, self.num_agents, self.n_terms);
+        ArrayView3::from_shape(shape, self.costs.as_slice()).expect("sizes checked on decode")
+    }
+
+    /// Whether the reply carried costs (a server older than the cost channel sends none).
+    pub fn costs_sent(&self) -> bool {
+        self.costs_sent
     }
 
     /// `[envs, agents]`: the agent's trial ended on this step (success, collision or timeout).
@@ -217,6 +261,11 @@ mod tests {
             terminated: ByteBuf::from(vec![0; cells]),
             truncated: ByteBuf::from(vec![0; cells]),
             active: ByteBuf::from((0..cells).map(|i| (i % 2) as u8).collect::<Vec<u8>>()),
+            cost: ByteBuf::from((0..cells).flat_map(|i| (i as f32).to_le_bytes()).collect::<Vec<u8>>()),
+            costs: ByteBuf::from(
+                (0..cells * 3).flat_map(|i| ((i % 3) as f32).to_le_bytes()).collect::<Vec<u8>>(),
+            ),
+            costs_shape: [n, na, 3],
             infos: Vec::new(),
         }
     }
@@ -230,6 +279,10 @@ mod tests {
         assert_eq!(b.masks().shape(), &[3, 2, 4]);
         assert_eq!(b.rewards()[[2, 1]], -5.0);
         assert!(b.active()[[0, 1]] && !b.active()[[0, 0]]);
+        assert!(b.costs_sent());
+        assert_eq!(b.cost()[[2, 1]], 5.0);
+        assert_eq!(b.costs().shape(), &[3, 2, 3]);
+        assert_eq!(b.costs()[[1, 1, 2]], 2.0);
         assert!(!b.env_done(0));
         assert!(b.zero_copy(), "a fresh Vec<u8> from the system allocator is 4-aligned");
     }
@@ -256,5 +309,23 @@ mod tests {
         let mut r = reply(2, 1, 3, 4);
         r.mask = ByteBuf::from(vec![1; 3]);
         assert!(matches!(Batch::from_reply(r), Err(Error::Decode(_))));
+        let mut r = reply(2, 1, 3, 4);
+        r.costs = ByteBuf::from(vec![0; 5]);
+        assert!(matches!(Batch::from_reply(r), Err(Error::Decode(_))));
+        let mut r = reply(2, 1, 3, 4);
+        r.costs_shape = [1, 1, 3];
+        assert!(matches!(Batch::from_reply(r), Err(Error::Decode(_))));
+    }
+
+    /// A reply from a server older than the cost channel decodes, with zero costs.
+    #[test]
+    fn replies_without_costs_decode_with_zero_costs() {
+        let mut r = reply(2, 1, 3, 4);
+        (r.cost, r.costs, r.costs_shape) = (ByteBuf::new(), ByteBuf::new(), [0, 0, 0]);
+        let b = Batch::from_reply(r).unwrap();
+        assert!(!b.costs_sent());
+        assert_eq!(b.cost().shape(), &[2, 1]);
+        assert!(b.cost().iter().all(|&c| c == 0.0));
+        assert_eq!(b.costs().shape(), &[2, 1, 0]);
     }
 }

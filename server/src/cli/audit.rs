@@ -3,7 +3,7 @@
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use junction::scenario::Scenario;
+use junction::scenario::{Scenario, ShieldMode};
 use junction::study::audit::{audit, AuditReport};
 use junction::study::play::{Policy, PolicyKind};
 use serde::Serialize;
@@ -26,6 +26,13 @@ pub struct AuditArgs {
     /// Acceleration of go-when-safe's go, m/s² (one of the scenario's go_accels).
     #[arg(long, default_value_t = 1.5)]
     go_accel: f64,
+    /// What the env does with the shield's verdict (shield.mode): mask, replace or off. Exit
+    /// status 1 on a collision only where the shield acts (mask, replace).
+    #[arg(long, value_enum)]
+    shield_mode: Option<ShieldMode>,
+    /// The shield off: the same as --shield-mode off.
+    #[arg(long, conflicts_with = "shield_mode")]
+    no_shield: bool,
     /// Override any scenario field: --set traffic.imperfection=0 (repeatable).
     #[arg(long = "set", value_name = "KEY=VALUE", value_parser = junction::scenario::parse_override)]
     set: Vec<(String, toml::Value)>,
@@ -52,6 +59,7 @@ struct Row {
 #[derive(Serialize)]
 struct Output<'a> {
     scenario: &'a str,
+    shield_mode: ShieldMode,
     policy: PolicyKind,
     seed: u64,
     episodes_per_density: u64,
@@ -62,8 +70,9 @@ struct Output<'a> {
 
 fn print_table(out: &Output<'_>) -> std::io::Result<()> {
     outln!(
-        "shield audit: {} × {} episodes per density, policy {:?}, seed {}, {} threads",
+        "shield audit: {} × {} episodes per density, shield {}, policy {:?}, seed {}, {} threads",
         out.scenario,
+        out.shield_mode.name(),
         out.episodes_per_density,
         out.policy,
         out.seed,
@@ -111,6 +120,11 @@ fn print_table(out: &Output<'_>) -> std::io::Result<()> {
         line(format!("{}", row.density), &row.report)?;
     }
     line("all".into(), &out.total)?;
+    for row in &out.rows {
+        let t = &row.report.tally;
+        let terms: Vec<String> = t.costs.iter().map(|(k, c)| format!("{k} {c}")).collect();
+        outln!("cost at density {}: {} ({})", row.density, t.cost, terms.join(", "))?;
+    }
     for row in out.rows.iter().filter(|r| !r.report.tally.collision_seeds.is_empty()) {
         outln!("collision seeds at density {}: {:?}", row.density, row.report.tally.collision_seeds)?;
     }
@@ -127,9 +141,14 @@ pub fn run(args: AuditArgs) -> Result<ExitCode> {
     }
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().context("worker pool")?;
     let mut base = Scenario::load(&args.scenario)?;
-    if !args.set.is_empty() {
-        base = base.with_overrides(args.set.iter().cloned().collect())?;
+    let mut set: toml::Table = args.set.iter().cloned().collect();
+    if let Some(m) = if args.no_shield { Some(ShieldMode::Off) } else { args.shield_mode } {
+        set.insert("shield.mode".into(), toml::Value::String(m.name().into()));
     }
+    if !set.is_empty() {
+        base = base.with_overrides(set)?;
+    }
+    let mode = base.shield.mode;
     let policy =
         Policy { kind: args.policy, go_action: super::go_action(&base, args.policy, args.go_accel)? };
     let bar = super::progress(args.episodes * args.densities.len() as u64, "episodes")?;
@@ -144,9 +163,11 @@ pub fn run(args: AuditArgs) -> Result<ExitCode> {
     }
     bar.finish_and_clear();
     let total = AuditReport::combine(rows.iter().map(|r| &r.report));
-    let collided = total.tally.collisions > 0;
+    // Without the shield collisions are what is measured, not a failure.
+    let collided = total.tally.collisions > 0 && mode != ShieldMode::Off;
     let out = Output {
         scenario: &args.scenario,
+        shield_mode: mode,
         policy: args.policy,
         seed: args.seed,
         episodes_per_density: args.episodes,
@@ -160,7 +181,11 @@ pub fn run(args: AuditArgs) -> Result<ExitCode> {
         print_table(&out)?;
     }
     if collided {
-        eprintln!("audit: {} collisions with the shield on", out.total.tally.collisions);
+        eprintln!(
+            "audit: {} collisions with the shield on (shield.mode = {})",
+            out.total.tally.collisions,
+            mode.name()
+        );
         return Ok(ExitCode::FAILURE);
     }
     Ok(ExitCode::SUCCESS)

@@ -1,7 +1,7 @@
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 use junction::scenario::IdmParams;
-use junction::scenario::{builtin, builtin_names, Scenario};
+use junction::scenario::{builtin, builtin_names, Scenario, ShieldMode};
 use junction::shield::certificate::certificate;
 use junction::study::calibrate::calibrate;
 use junction::study::car_following::{read_trajectory, replay, ReplayParams};
@@ -78,8 +78,12 @@ enum Command {
         /// Override traffic.density (vehicles per second per lane).
         #[arg(long)]
         density: Option<f64>,
-        /// Switch the shield off: every action is offered.
-        #[arg(long)]
+        /// What the env does with the shield's verdict (shield.mode): mask (the paper's),
+        /// replace (offer everything, carry out an unsafe go as wait) or off.
+        #[arg(long, value_enum)]
+        shield_mode: Option<ShieldMode>,
+        /// The shield off: the same as --shield-mode off.
+        #[arg(long, conflicts_with = "shield_mode")]
         no_shield: bool,
         /// Extra traffic margin, m (overrides shield.extra_margin).
         #[arg(long)]
@@ -418,6 +422,7 @@ fn run(cmd: Command) -> Result<ExitCode> {
             policy,
             go_accel,
             density,
+            shield_mode,
             no_shield,
             margin,
             set,
@@ -425,12 +430,13 @@ fn run(cmd: Command) -> Result<ExitCode> {
             json,
             record,
         } => {
+            let mode = if no_shield { Some(ShieldMode::Off) } else { shield_mode };
             let sc = load(
                 &scenario,
                 &[
                     ("traffic.density", density.map(toml::Value::Float)),
                     ("shield.extra_margin", margin.map(toml::Value::Float)),
-                    ("shield.enabled", no_shield.then_some(toml::Value::Boolean(false))),
+                    ("shield.mode", mode.map(|m| toml::Value::String(m.name().into()))),
                 ],
                 &set,
             )?;

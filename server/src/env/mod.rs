@@ -7,12 +7,15 @@
 //! ran out while waiting); all three are `terminated`. A finished agent leaves; the episode ends
 //! when every agent has finished.
 
+pub(crate) mod cost;
 mod episode;
 pub mod observe;
 pub(crate) mod reward;
 pub(crate) mod spec;
 
-use crate::scenario::{InvalidAction, Scenario, ScenarioError, StartMethod, TrafficBetweenEpisodes};
+use crate::scenario::{
+    CostTerm, InvalidAction, Scenario, ScenarioError, ShieldMode, StartMethod, TrafficBetweenEpisodes,
+};
 use crate::sensing::kalman::Gains;
 use crate::sensing::Sensor;
 use crate::shield::{Decision, ShieldPlan, MAX_ACTIONS};
@@ -92,6 +95,10 @@ pub struct EpisodeMetrics {
     pub episode_return: f64,
     /// World steps since reset (warm-up included).
     pub env_steps: u64,
+    /// Sum of this agent's step costs over the trial (docs/environment.md, "Costs").
+    pub cost: f64,
+    /// The same per term, in `CostTerm::ALL` order (weighted).
+    pub costs: [f64; CostTerm::COUNT],
 }
 
 /// Per-agent information of the last step.
@@ -121,6 +128,12 @@ struct AgentState {
     time_to_go: Option<u32>,
     delta_at_go: Option<f64>,
     ret: f64,
+    /// The trial's cost and its terms so far.
+    cost: f64,
+    costs: cost::Terms,
+    /// This decision step's action was not carried out: an intervention, counted in its first
+    /// world step.
+    intervened: bool,
     decision: Decision,
 }
 
@@ -166,6 +179,9 @@ pub struct Env {
     obs: Vec<f32>,
     mask: Vec<u8>,
     rewards: Vec<f64>,
+    /// Costs of the last reset or step, one per agent, and per term (agent-major).
+    step_cost: Vec<f64>,
+    step_costs: Vec<f64>,
     terminated: Vec<bool>,
     truncated: Vec<bool>,
     infos: Vec<AgentInfo>,
@@ -238,6 +254,8 @@ impl Env {
             obs: Vec::new(),
             mask: Vec::new(),
             rewards: Vec::new(),
+            step_cost: Vec::new(),
+            step_costs: Vec::new(),
             terminated: Vec::new(),
             truncated: Vec::new(),
             infos: Vec::new(),
@@ -261,6 +279,8 @@ impl Env {
         self.obs = vec![0.0; n * self.spec.obs_len];
         self.mask = vec![0; n * self.spec.n_actions];
         self.rewards = vec![0.0; n];
+        self.step_cost = vec![0.0; n];
+        self.step_costs = vec![0.0; n * CostTerm::COUNT];
         self.terminated = vec![false; n];
         self.truncated = vec![false; n];
         self.infos = vec![AgentInfo { replaced: false, episode: None }; n];
@@ -294,6 +314,21 @@ impl Env {
     /// Rewards of the last reset or step, one per agent.
     pub fn rewards(&self) -> &[f64] {
         &self.rewards
+    }
+    /// Costs of the last reset or step, one per agent (0 after a reset; docs/environment.md,
+    /// "Costs").
+    pub fn costs(&self) -> &[f64] {
+        &self.step_cost
+    }
+    /// The same per term, agent-major: `[agent][term]` in `CostTerm::ALL` order (weighted).
+    pub fn cost_terms(&self) -> &[f64] {
+        &self.step_costs
+    }
+    /// Whether agent `agent` is shown action `action` as offered: the shield's mask in
+    /// `shield.mode = "mask"`, every action of a waiting ego otherwise.
+    pub fn offers(&self, agent: usize, action: usize) -> bool {
+        // Waiting (wait is offered): every action; committed: only the committed go.
+        shown(self.world.scenario.shield.mode, &self.agents[agent].decision, action)
     }
     /// Agents whose trial ended in the last step, one per agent: success, collision and timeout
     /// are all terminal (the time left is observed, so a timeout is a true terminal state).
@@ -461,6 +496,9 @@ impl Env {
                 time_to_go: None,
                 delta_at_go: None,
                 ret: 0.0,
+                cost: 0.0,
+                costs: [0.0; CostTerm::COUNT],
+                intervened: false,
                 // Decided once the wait below is over.
                 decision: Decision::none(),
             });
@@ -497,6 +535,8 @@ impl Env {
         // The others (all of them after `max_start_wait`) by the rule of every later step.
         self.start_clocks();
         self.rewards.fill(0.0);
+        self.step_cost.fill(0.0);
+        self.step_costs.fill(0.0);
         self.terminated.fill(false);
         self.truncated.fill(false);
         self.infos.fill(AgentInfo { replaced: false, episode: None });
@@ -550,16 +590,18 @@ impl Env {
             if a < 0 || a as usize >= n_actions {
                 return Err(EnvError::ActionRange { agent: i, action: a, n: n_actions });
             }
-            let d = &self.agents[i].decision;
-            if !d.offered(a as usize) && self.world.scenario.env.invalid_action == InvalidAction::Error {
+            if !self.offers(i, a as usize) && self.world.scenario.env.invalid_action == InvalidAction::Error {
                 return Err(EnvError::NotOffered {
                     agent: i,
                     action: a as usize,
-                    mask: d.mask[..n_actions].iter().map(|&m| m as u8).collect(),
+                    mask: (0..n_actions).map(|k| self.offers(i, k) as u8).collect(),
                 });
             }
         }
         self.rewards.fill(0.0);
+        self.step_cost.fill(0.0);
+        self.step_costs.fill(0.0);
+        let mode = self.world.scenario.shield.mode;
         for (i, &chosen) in actions.iter().enumerate() {
             self.infos[i] = AgentInfo { replaced: false, episode: None };
             let a = &mut self.agents[i];
@@ -575,8 +617,10 @@ impl Env {
                 a.decision = self.shield.decide(&self.world, EgoId(i as u16), &self.sensors[i].tracks);
                 offered &= a.decision.offered(action);
             }
-            if !offered {
+            // Off: the verdict is not applied (it still starts the clock and states δ).
+            if !offered && mode != ShieldMode::Off {
                 self.infos[i].replaced = true;
+                a.intervened = true;
                 action = 0;
             }
             if !a.on_clock {
@@ -673,14 +717,29 @@ impl Env {
         self.agents[i].min_gap = gap;
     }
 
-    /// Metrics, step rewards and collision/success after one world step.
+    /// Metrics, step rewards and costs, and collision/success after one world step.
     fn account(&mut self) {
         let spec = self.world.scenario.reward;
+        let cost_spec = self.world.scenario.cost;
         let braking = self.world.braking;
         for i in 0..self.n_agents() {
             let a = &mut self.agents[i];
             if !a.active {
                 continue;
+            }
+            // Costs first: they count in every world step of an active agent, its last included.
+            let gap = trial_gap(&self.world, i);
+            let fired = cost::Fired {
+                collision: self.world.truth[i].collided,
+                near_miss: cost::near_miss(&cost_spec, &self.world, i, gap),
+                intervention: std::mem::take(&mut a.intervened),
+            };
+            let (c, terms) = cost::world_step(&cost_spec, fired);
+            a.cost += c;
+            self.step_cost[i] += c;
+            for (k, t) in terms.into_iter().enumerate() {
+                a.costs[k] += t;
+                self.step_costs[i * CostTerm::COUNT + k] += t;
             }
             if !a.on_clock {
                 // Before its trial only a collision (which the shield cannot prevent for an ego
@@ -692,7 +751,6 @@ impl Env {
             }
             a.braking_steps += braking as u64;
             a.ego_braking_steps += self.world.ego_braking.get(i).copied().unwrap_or(0) as u64;
-            let gap = trial_gap(&self.world, i);
             if a.time_to_go.is_some() {
                 a.min_gap = a.min_gap.min(gap);
             } else {
@@ -733,10 +791,13 @@ impl Env {
             delta_at_go: a.delta_at_go,
             episode_return: a.ret,
             env_steps: self.world.step,
+            cost: a.cost,
+            costs: a.costs,
         });
     }
 
     fn write_observations(&mut self) {
+        let mode = self.world.scenario.shield.mode;
         let (len, na) = (self.spec.obs_len, self.spec.n_actions);
         let cap = self.world.scenario.time.decision_steps as f64;
         for i in 0..self.n_agents() {
@@ -759,9 +820,19 @@ impl Env {
             );
             let m = &mut self.mask[i * na..(i + 1) * na];
             for (k, slot) in m.iter_mut().enumerate() {
-                *slot = (a.active && a.decision.mask[k]) as u8;
+                *slot = (a.active && shown(mode, &a.decision, k)) as u8;
             }
         }
         debug_assert!(na <= MAX_ACTIONS);
+    }
+}
+
+/// Whether action `k` is shown offered under `mode` given the shield's verdict `d` (see
+/// [`Env::offers`]).
+fn shown(mode: ShieldMode, d: &Decision, k: usize) -> bool {
+    match mode {
+        ShieldMode::Mask => d.offered(k),
+        ShieldMode::Replace | ShieldMode::Off if d.mask[0] => k < d.n_actions,
+        ShieldMode::Replace | ShieldMode::Off => d.offered(k),
     }
 }

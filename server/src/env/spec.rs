@@ -2,7 +2,7 @@
 //! the action space and the agents, reported as is by the server's `make` (the types are the
 //! protocol's, so the clients read exactly this).
 
-use crate::scenario::Scenario;
+use crate::scenario::{CostTerm, Scenario};
 /// The wire's types, re-exported rather than mirrored: the env declares its spaces in exactly
 /// the type `make` sends, so no conversion can drift. (The scenario's `[env]` section is
 /// another thing, [`EnvRules`](crate::scenario::EnvRules).)
@@ -49,6 +49,7 @@ pub(crate) fn build(sc: &Scenario, lanes: &[&str]) -> EnvSpec {
             bins,
             decision_steps: sc.time.decision_steps,
             dt: sc.time.dt,
+            cost_terms: CostTerm::ALL.iter().map(|t| t.name().to_string()).collect(),
         }
     }
 }

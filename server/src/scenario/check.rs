@@ -1,6 +1,6 @@
 //! Range checks: every violation names its key, its value and the allowed range.
 
-use super::{Layout, Route, Scenario, ScenarioError};
+use super::{CostTerm, Layout, Route, Scenario, ScenarioError, ShieldMode};
 
 struct Check(Vec<String>);
 
@@ -167,6 +167,22 @@ pub(super) fn validate(s: &Scenario) -> Result<(), ScenarioError> {
         c.range(k, v, -1e6, 1e6, "");
     }
     c.positive("metrics.distance_cap", s.metrics.distance_cap, 1000.0, " m");
+    if !sh.enabled && sh.mode == ShieldMode::Replace {
+        c.fail(
+            "shield.mode = \"replace\" needs shield.enabled = true (enabled = false is an older \"off\")"
+                .into(),
+        );
+    }
+    let co = &s.cost;
+    c.positive(
+        "cost.near_miss_gap",
+        co.near_miss_gap,
+        s.metrics.distance_cap.max(0.0),
+        " m (at most metrics.distance_cap)",
+    );
+    for term in CostTerm::ALL {
+        c.range(&format!("cost.weights.{}", term.name()), co.weights.of(term), 0.0, 1e6, "");
+    }
 
     if c.0.is_empty() {
         Ok(())

@@ -77,6 +77,115 @@ pub struct Scenario {
     pub env: EnvRules,
     /// `[metrics]`: how episode metrics are capped.
     pub metrics: MetricsSpec,
+    /// `[cost]`: the safety costs reported beside the reward (absent: every term at weight 1,
+    /// indicator costs, a 10 m near-miss gap).
+    #[serde(default)]
+    pub cost: CostSpec,
+}
+
+/// One source of safety cost, in the order the env reports them (`EnvSpec::cost_terms`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CostTerm {
+    /// The agent's footprint met a traffic vehicle's or another ego's in this world step.
+    Collision,
+    /// The agent is driving into or through its conflict zones with a footprint gap below
+    /// `cost.near_miss_gap` to traffic on a lane it still has to clear.
+    NearMiss,
+    /// The action the agent sent was not carried out: it was not offered (mask), or the shield
+    /// found it unsafe and carried out wait instead (replace).
+    Intervention,
+}
+
+impl CostTerm {
+    /// Every term, in report order.
+    pub const ALL: [CostTerm; 3] = [CostTerm::Collision, CostTerm::NearMiss, CostTerm::Intervention];
+    /// Number of terms.
+    pub const COUNT: usize = Self::ALL.len();
+
+    /// Its name in `[cost.weights]`, in `EnvSpec::cost_terms` and in `cost_<name>` keys.
+    pub fn name(self) -> &'static str {
+        match self {
+            CostTerm::Collision => "collision",
+            CostTerm::NearMiss => "near_miss",
+            CostTerm::Intervention => "intervention",
+        }
+    }
+}
+
+/// The scenario's `[cost]` section: which safety costs the env reports, and how they combine.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CostSpec {
+    /// A world step costs 1 if any term of positive weight fired in it (Safety-Gymnasium's
+    /// default); false: the weighted sum of the terms that fired.
+    pub indicator: bool,
+    /// `near_miss` fires below this footprint gap, m. 10 m is where reward M's success term
+    /// `scale·(d − offset)` crosses 0 with the default offset: a go closer than that is one
+    /// the margin reward already calls worse than none.
+    pub near_miss_gap: f64,
+    /// One weight per term; 0 turns a term off.
+    pub weights: CostWeights,
+}
+
+impl Default for CostSpec {
+    fn default() -> Self {
+        Self { indicator: true, near_miss_gap: 10.0, weights: CostWeights::default() }
+    }
+}
+
+/// `[cost.weights]`: the weight of each [`CostTerm`] (≥ 0; 0 = the term is off).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CostWeights {
+    /// Weight of [`CostTerm::Collision`].
+    pub collision: f64,
+    /// Weight of [`CostTerm::NearMiss`].
+    pub near_miss: f64,
+    /// Weight of [`CostTerm::Intervention`].
+    pub intervention: f64,
+}
+
+impl Default for CostWeights {
+    fn default() -> Self {
+        Self { collision: 1.0, near_miss: 1.0, intervention: 1.0 }
+    }
+}
+
+impl CostWeights {
+    /// The weight of `term`.
+    pub fn of(&self, term: CostTerm) -> f64 {
+        match term {
+            CostTerm::Collision => self.collision,
+            CostTerm::NearMiss => self.near_miss,
+            CostTerm::Intervention => self.intervention,
+        }
+    }
+}
+
+/// What the shield does with its verdict (`shield.mode`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum ShieldMode {
+    /// The paper's shield: the mask offers only the safe actions; an unoffered action is
+    /// carried out as wait (or refused, `env.invalid_action = "error"`).
+    #[default]
+    Mask,
+    /// Every action is offered; an unsafe go is carried out as wait and counts an intervention.
+    Replace,
+    /// Every action is offered and carried out: collisions happen and end the trial. The
+    /// verdict is still computed (the clock starts at its first offered go).
+    Off,
+}
+
+impl ShieldMode {
+    /// Its name in a scenario (`shield.mode = "replace"`).
+    pub fn name(self) -> &'static str {
+        match self {
+            ShieldMode::Mask => "mask",
+            ShieldMode::Replace => "replace",
+            ShieldMode::Off => "off",
+        }
+    }
 }
 
 /// The scenario's `[observation]` section: the occupancy grid the agent sees.
@@ -247,8 +356,12 @@ pub struct SensingSpec {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ShieldSpec {
-    /// Off: every action is offered (for showing what the shield prevents).
+    /// False: the shield is not consulted at all (every action is offered, the clock starts at
+    /// once, δ is NaN): the older switch, kept for old scenarios; `mode = "off"` is the switch.
     pub(crate) enabled: bool,
+    /// What the env does with the shield's verdict (default: mask).
+    #[serde(default)]
+    pub mode: ShieldMode,
     /// Fixed margin around each traffic vehicle for detection uncertainty, m (the paper's 2 m).
     pub(crate) detection_margin: f64,
     /// Growth of the traffic margin with the prediction horizon t: c0 + c1·t + c2·t², m.

@@ -48,6 +48,8 @@ fn episode_msg(m: &EpisodeMetrics) -> Episode {
         delta_at_go: m.delta_at_go,
         episode_return: m.episode_return,
         env_steps: m.env_steps,
+        cost: m.cost,
+        costs: m.costs.to_vec(),
     }
 }
 
@@ -161,6 +163,7 @@ impl Batch {
             na: self.n_agents(),
             obs_len: self.spec.obs_len,
             n_actions: self.spec.n_actions,
+            n_terms: self.spec.cost_terms.len(),
         }
     }
 
@@ -367,6 +370,8 @@ impl Batch {
                     // Rewards and flags of the finishing step are kept for the reply.
                     rep.kept = Some(Kept {
                         reward: slot.env.rewards().to_vec(),
+                        cost: slot.env.costs().to_vec(),
+                        costs: slot.env.cost_terms().to_vec(),
                         terminated: slot.env.terminated().to_vec(),
                         truncated: slot.env.truncated().to_vec(),
                     });

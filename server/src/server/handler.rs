@@ -534,6 +534,7 @@ impl State {
             threads: self.config.threads as u32,
             idle_timeout: self.idle_timeout.map(|d| d.as_secs_f64()),
             auth: auth.to_string(),
+            costs: true,
         })))
     }
 

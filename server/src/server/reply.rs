@@ -43,9 +43,12 @@ pub(super) struct Blocks {
     terminated: usize,
     truncated: usize,
     active: usize,
+    cost: usize,
+    costs: usize,
     na: usize,
     obs_len: usize,
     n_actions: usize,
+    n_terms: usize,
 }
 
 /// A batch reply's buffer while its blocks are filled in, one env at a time and possibly from
@@ -83,10 +86,10 @@ impl ReplyBlocks {
     /// # Safety
     /// Called at most once at a time for each `e` (the envs' parts are disjoint).
     pub(super) unsafe fn fill(&self, e: usize, env: &Env, kept: Option<&Kept>) {
-        let Blocks { na, obs_len, n_actions, .. } = self.at;
-        let (reward, terminated, truncated) = match kept {
-            Some(k) => (&k.reward[..], &k.terminated[..], &k.truncated[..]),
-            None => (env.rewards(), env.terminated(), env.truncated()),
+        let Blocks { na, obs_len, n_actions, n_terms, .. } = self.at;
+        let (reward, cost, costs, terminated, truncated) = match kept {
+            Some(k) => (&k.reward[..], &k.cost[..], &k.costs[..], &k.terminated[..], &k.truncated[..]),
+            None => (env.rewards(), env.costs(), env.cost_terms(), env.terminated(), env.truncated()),
         };
         // SAFETY: each part is env `e`'s own, and `e` is filled by this call alone.
         unsafe {
@@ -101,13 +104,17 @@ impl ReplyBlocks {
             flags(self.at.terminated, &mut terminated.iter().copied());
             flags(self.at.truncated, &mut truncated.iter().copied());
             flags(self.at.active, &mut (0..na).map(|a| env.active(a)));
+            put_f32s(self.part(self.at.cost, na * 4, e), cost.iter().map(|&x| x as f32));
+            put_f32s(self.part(self.at.costs, na * n_terms * 4, e), costs.iter().map(|&x| x as f32));
         }
     }
 }
 
-/// The finishing step's rewards and flags of an env reset in the same step.
+/// The finishing step's rewards, costs and flags of an env reset in the same step.
 pub(crate) struct Kept {
     pub(super) reward: Vec<f64>,
+    pub(super) cost: Vec<f64>,
+    pub(super) costs: Vec<f64>,
     pub(super) terminated: Vec<bool>,
     pub(super) truncated: Vec<bool>,
 }
@@ -120,13 +127,14 @@ pub(crate) struct SlotReport {
 }
 
 /// The sizes a batch reply is laid out by: envs, agents per env, and each agent's
-/// observation and mask lengths.
+/// observation, mask and cost-term lengths.
 #[derive(Clone, Copy)]
 pub(super) struct Shape {
     pub(crate) n: usize,
     pub(crate) na: usize,
     pub(crate) obs_len: usize,
     pub(crate) n_actions: usize,
+    pub(crate) n_terms: usize,
 }
 
 /// Writes a batch reply (the kept infos in `reports`) to `out`: the bytes `encode(&value(..))`
@@ -151,10 +159,10 @@ pub(super) fn write<'a>(
 /// Writes a batch reply's fields up to its infos, with the per-env blocks zeroed, for
 /// [`ReplyBlocks::fill`] to fill in.
 pub(super) fn begin(shape: Shape, id: Option<u64>, handle: u64, out: &mut BytesMut) -> Blocks {
-    let Shape { n, na, obs_len, n_actions } = shape;
+    let Shape { n, na, obs_len, n_actions, n_terms } = shape;
     let flat = n * na;
-    out.reserve(256 + flat * (obs_len * 4 + n_actions + 7));
-    put_map_len(out, 14);
+    out.reserve(320 + flat * (obs_len * 4 + n_actions + 11 + n_terms * 4));
+    put_map_len(out, 17);
     put_str(out, "ok");
     put_bool(out, true);
     put_str(out, "id");
@@ -187,7 +195,13 @@ pub(super) fn begin(shape: Shape, id: Option<u64>, handle: u64, out: &mut BytesM
     let truncated = bin_space(out, flat);
     put_str(out, "active");
     let active = bin_space(out, flat);
-    Blocks { obs, mask, reward, terminated, truncated, active, na, obs_len, n_actions }
+    put_str(out, "cost");
+    let cost = bin_space(out, flat * 4);
+    put_str(out, "costs");
+    let costs = bin_space(out, flat * n_terms * 4);
+    put_str(out, "costs_shape");
+    shape(out, n_terms);
+    Blocks { obs, mask, reward, terminated, truncated, active, cost, costs, na, obs_len, n_actions, n_terms }
 }
 
 /// Appends the infos of the first `n` reports, the last field of a batch reply.
@@ -215,7 +229,9 @@ pub(super) fn value<'a>(
     id: Option<u64>,
     handle: u64,
 ) -> BatchReply {
-    let Shape { n, na, obs_len, n_actions } = shape;
+    let Shape { n, na, obs_len, n_actions, n_terms } = shape;
+    let mut cost = Vec::with_capacity(n * na * 4);
+    let mut costs = Vec::with_capacity(n * na * n_terms * 4);
     let mut obs = Vec::with_capacity(n * na * obs_len * 4);
     let mut mask = Vec::with_capacity(n * na * n_actions);
     let mut reward = Vec::with_capacity(n * na * 4);
@@ -228,11 +244,13 @@ pub(super) fn value<'a>(
         f32_bytes(env.observations().iter().copied(), &mut obs);
         mask.extend_from_slice(env.masks());
         let rep = reports.next();
-        let (r, t, u) = match rep.and_then(|r| r.kept.as_ref()) {
-            Some(k) => (&k.reward[..], &k.terminated[..], &k.truncated[..]),
-            None => (env.rewards(), env.terminated(), env.truncated()),
+        let (r, c, cs, t, u) = match rep.and_then(|r| r.kept.as_ref()) {
+            Some(k) => (&k.reward[..], &k.cost[..], &k.costs[..], &k.terminated[..], &k.truncated[..]),
+            None => (env.rewards(), env.costs(), env.cost_terms(), env.terminated(), env.truncated()),
         };
         f32_bytes(r.iter().map(|&x| x as f32), &mut reward);
+        f32_bytes(c.iter().map(|&x| x as f32), &mut cost);
+        f32_bytes(cs.iter().map(|&x| x as f32), &mut costs);
         terminated.extend(t.iter().map(|&x| x as u8));
         truncated.extend(u.iter().map(|&x| x as u8));
         active.extend((0..na).map(|a| env.active(a) as u8));
@@ -252,6 +270,9 @@ pub(super) fn value<'a>(
         terminated: ByteBuf::from(terminated),
         truncated: ByteBuf::from(truncated),
         active: ByteBuf::from(active),
+        cost: ByteBuf::from(cost),
+        costs: ByteBuf::from(costs),
+        costs_shape: [n as u32, na as u32, n_terms as u32],
         infos,
     }
 }

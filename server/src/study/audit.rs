@@ -21,7 +21,7 @@
 //! shield checks a wider region than this envelope, so the audit is stricter than the shield.
 
 use crate::env::{Env, EnvError, EpisodeMetrics, Moment, Outcome};
-use crate::scenario::Scenario;
+use crate::scenario::{CostTerm, Scenario};
 use crate::shield::certificate::{kappa_n, union_delta};
 use crate::shield::Decision;
 use crate::study::play::{play_episode_with, Policy};
@@ -29,6 +29,7 @@ use crate::world::ego::EgoMotion;
 use crate::world::traffic::VehicleId;
 use rayon::prelude::*;
 use serde::Serialize;
+use std::collections::BTreeMap;
 
 /// Collision seeds kept in a report (enough to reproduce them; the count is exact).
 const MAX_SEEDS: usize = 100;
@@ -80,6 +81,10 @@ pub struct Tally {
     /// replays one).
     pub collision_seeds: Vec<u64>,
     pub(crate) env_steps: u64,
+    /// Cost summed over the trials (docs/environment.md, "Costs").
+    pub cost: f64,
+    /// The same per cost term (weighted), by term name.
+    pub costs: BTreeMap<String, f64>,
     /// Gos the shield offered and the policy took.
     pub go_decisions: u64,
     /// Go decisions at which at least one checked vehicle left its envelope.
@@ -146,6 +151,10 @@ impl Tally {
         let room = MAX_SEEDS.saturating_sub(self.collision_seeds.len());
         self.collision_seeds.extend(o.collision_seeds.iter().take(room));
         self.env_steps += o.env_steps;
+        self.cost += o.cost;
+        for (k, c) in &o.costs {
+            *self.costs.entry(k.clone()).or_insert(0.0) += c;
+        }
         self.go_decisions += o.go_decisions;
         self.decisions_with_exit += o.decisions_with_exit;
         self.vehicle_decisions += o.vehicle_decisions;
@@ -169,6 +178,10 @@ impl Tally {
 
     fn trial(&mut self, m: &EpisodeMetrics, seed: u64) {
         self.trials += 1;
+        self.cost += m.cost;
+        for (term, c) in CostTerm::ALL.iter().zip(m.costs) {
+            *self.costs.entry(term.name().to_string()).or_insert(0.0) += c;
+        }
         match m.outcome {
             Outcome::Success => self.successes += 1,
             Outcome::Collision => {

@@ -2,12 +2,13 @@
 //! summary with the key names of docs/environment.md "Metrics".
 
 use crate::env::{Env, EnvError, EpisodeMetrics, Moment, Outcome};
-use crate::scenario::Scenario;
+use crate::scenario::{CostTerm, Scenario};
 use crate::shield::Decision;
 use crate::world::rng::Stream;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 
 /// A built-in policy for `simulate`, the audits and the baselines.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize, Deserialize)]
@@ -107,6 +108,18 @@ pub struct Summary {
     pub max_delta_at_go: f64,
     /// Mean return per trial.
     pub mean_return: f64,
+    /// Mean cost per trial (docs/environment.md, "Costs").
+    #[serde(default)]
+    pub mean_cost: f64,
+    /// Cost summed over every trial.
+    #[serde(default)]
+    pub cost: f64,
+    /// The same per cost term (weighted), by term name.
+    #[serde(default)]
+    pub costs: BTreeMap<String, f64>,
+    /// Trials with a positive cost.
+    #[serde(default)]
+    pub trials_with_cost: u64,
 }
 
 impl Summary {
@@ -126,6 +139,12 @@ impl Summary {
         self.timeout_distance = TIMEOUT_DISTANCE;
         self.mean_decision_steps = mean(self.mean_decision_steps, m.decision_steps as f64);
         self.mean_return = mean(self.mean_return, m.episode_return);
+        self.mean_cost = mean(self.mean_cost, m.cost);
+        self.cost += m.cost;
+        self.trials_with_cost += (m.cost > 0.0) as u64;
+        for (term, c) in CostTerm::ALL.iter().zip(m.costs) {
+            *self.costs.entry(term.name().to_string()).or_insert(0.0) += c;
+        }
         if let Some(t) = m.time_to_go {
             let went = (self.successes + self.collisions) as f64;
             self.mean_time_to_go = (self.mean_time_to_go * went + t as f64) / (went + 1.0);
@@ -213,7 +232,13 @@ pub fn play_episode_counted(
     let mut actions = vec![0i64; n];
     while !env.done() {
         for (i, a) in actions.iter_mut().enumerate() {
-            *a = if env.active(i) { policy.act(env.decision(i), &mut rngs[i]) as i64 } else { 0 };
+            // What the agent is shown offered: the shield's mask, or everything (replace, off).
+            let n_actions = env.decision(i).n_actions;
+            *a = if env.active(i) {
+                policy.act_on(|k| env.offers(i, k), n_actions, &mut rngs[i]) as i64
+            } else {
+                0
+            };
         }
         before_step(env, &actions);
         env.step_with(&actions, |e| observe(e, Moment::World))?;
