@@ -43,6 +43,8 @@ EPISODE_KEYS = {
     "delta_at_go",
     "episode_return",
     "env_steps",
+    "cost",
+    "costs",
 }
 INFO_KEYS = {"env", "agents", "reset", "seed", "final_obs", "final_mask"}
 BATCH_KEYS = {
@@ -59,6 +61,9 @@ BATCH_KEYS = {
     "terminated",
     "truncated",
     "active",
+    "cost",
+    "costs",
+    "costs_shape",
     "infos",
 }
 ERROR_CODES = {
@@ -383,7 +388,8 @@ def client(server: str, connect: Callable[..., Client]) -> Client:
 
 def test_hello_reports_protocol_and_limits(client: Client) -> None:
     r = client.ok({"cmd": "hello", "v": 1, "id": 7, "client": "pytest", "token": None})
-    assert set(r) == {"ok", "id", "protocol", "server", "limits", "threads", "idle_timeout", "auth"}
+    assert set(r) == {"ok", "id", "protocol", "server", "limits", "threads", "idle_timeout", "auth", "costs"}
+    assert r["costs"] is True
     assert r["id"] == 7 and r["protocol"] == 1 and r["threads"] == 2
     assert r["server"].startswith("junction ")
     assert r["limits"] == {

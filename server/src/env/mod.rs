@@ -138,13 +138,17 @@ struct AgentState {
 }
 
 /// Agent `i`'s distance to traffic now, for the trial's d: the lanes it still has to clear.
-/// The plan that starts the decision clock: the scenario's shield without `extra_margin`.
+/// The plan that starts the decision clock: the scenario's shield without `extra_margin`. With
+/// `shield.mode = "off"` none: the clock starts at once, as with `shield.enabled = false`, so
+/// that the moment a trial starts tells an unshielded agent nothing the shield knows.
 fn clock_plan(sc: &Scenario, road: &Road, shield: &Arc<ShieldPlan>) -> Arc<ShieldPlan> {
-    if sc.shield.extra_margin == 0.0 {
+    let off = sc.shield.mode == ShieldMode::Off;
+    if sc.shield.extra_margin == 0.0 && !off {
         return shield.clone();
     }
     let mut own = sc.clone();
     own.shield.extra_margin = 0.0;
+    own.shield.enabled &= !off;
     Arc::new(ShieldPlan::new(&own, road))
 }
 

@@ -281,7 +281,7 @@ impl Batch {
                         format!("env {e} agent {a}: action {v} is outside Discrete({n_actions})"),
                     ));
                 }
-                if strict && !slot.env.decision(a).offered(v as usize) {
+                if strict && !slot.env.offers(a, v as usize) {
                     return Err(Refusal::new(
                         BadAction,
                         format!(
@@ -513,6 +513,94 @@ mod tests {
             }
         }
         assert!(infos_seen > 0, "the cases exercise infos");
+    }
+
+    /// Over hundreds of autoresets in every mode, the costs a reply carries for each agent's
+    /// steps add up to the `cost` (and per term the `costs`) of the episode it reports: the
+    /// finishing step's costs come with the finishing step, even when same-step autoreset has
+    /// already started the next episode, and a reset reports 0.
+    #[test]
+    fn reply_costs_add_up_to_each_episode_cost_across_autoresets() {
+        let pool = Workers::new(2).unwrap();
+        let f32s = |b: &[u8]| {
+            b.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap()) as f64).collect::<Vec<_>>()
+        };
+        for (name, mode, shield) in [
+            ("t-junction-left", Autoreset::SameStep, "off"),
+            ("t-junction-left", Autoreset::NextStep, "replace"),
+            ("t-junction-two-egos", Autoreset::SameStep, "off"),
+            ("t-junction-two-egos", Autoreset::NextStep, "mask"),
+        ] {
+            let o = [
+                ("shield.mode", toml::Value::String(shield.into())),
+                ("traffic.density", toml::Value::Float(0.3)),
+                ("env.fast_forward", toml::Value::Boolean(false)),
+            ];
+            let n = 8;
+            let mut b = batch(name, n, mode, &o);
+            let na = b.n_agents();
+            let terms = b.spec.cost_terms.len();
+            let chosen = b.reset(&pool, None, None, None).unwrap();
+            b.set_reset_reports(&chosen);
+            let r = b.reply(None, 1);
+            assert!(f32s(&r.cost).iter().chain(&f32s(&r.costs)).all(|&c| c == 0.0), "zero after reset");
+            assert_eq!(r.costs_shape, [n as u32, na as u32, terms as u32]);
+            let mut sums = vec![(0.0f64, vec![0.0f64; terms]); n * na];
+            let (mut episodes, mut costly) = (0, 0);
+            let mut rng = 7u64;
+            for _ in 0..1500 {
+                let actions: Vec<i64> = (0..n * na)
+                    .map(|_| {
+                        rng = rng.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                        if (rng >> 33) % 5 == 0 {
+                            ((rng >> 40) % 3 + 1) as i64
+                        } else {
+                            0
+                        }
+                    })
+                    .collect();
+                b.check_actions(&actions).map_err(|r| r.message).unwrap();
+                let mut out = BytesMut::new();
+                b.step(&pool, &actions, None, 1, &mut out).unwrap();
+                let r = b.reply(None, 1);
+                let (cost, costs) = (f32s(&r.cost), f32s(&r.costs));
+                let reset_here: Vec<bool> = (0..n)
+                    .map(|e| {
+                        r.infos.iter().any(|i| i.env as usize == e && i.reset && mode == Autoreset::NextStep)
+                    })
+                    .collect();
+                for k in 0..n * na {
+                    if reset_here[k / na] {
+                        assert_eq!(cost[k], 0.0, "a next-step reset reports no cost");
+                        continue;
+                    }
+                    sums[k].0 += cost[k];
+                    for t in 0..terms {
+                        sums[k].1[t] += costs[k * terms + t];
+                    }
+                }
+                for info in &r.infos {
+                    for (a, ag) in info.agents.iter().enumerate() {
+                        let Some(ep) = &ag.episode else { continue };
+                        let k = info.env as usize * na + a;
+                        assert!(
+                            (ep.cost - sums[k].0).abs() < 1e-4,
+                            "{name} {mode:?}: {} vs {}",
+                            ep.cost,
+                            sums[k].0
+                        );
+                        for t in 0..terms {
+                            assert!((ep.costs[t] - sums[k].1[t]).abs() < 1e-4);
+                        }
+                        episodes += 1;
+                        costly += (ep.cost > 0.0) as u32;
+                        sums[k] = (0.0, vec![0.0; terms]);
+                    }
+                }
+            }
+            assert!(episodes >= 200, "{name} {mode:?}: {episodes} episodes");
+            assert!(costly > 0, "{name} {mode:?}: some episodes cost something");
+        }
     }
 
     /// A step whose same-step restarts do not fit its budget, finished by
