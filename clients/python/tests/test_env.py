@@ -42,17 +42,20 @@ def test_check_env_passes_without_warnings(server: Server) -> None:
 
 
 def test_registered_ids() -> None:
-    for env_id in (
-        "junction/TJunctionLeft-v0",
-        "junction/TJunctionRight-v0",
-        "junction/Junction-v0",
-    ):
+    from junction_gym.registration import NamedEntryPoint, PettingZooOnly
+
+    generic = gym.spec("junction/Junction-v0")
+    assert generic.entry_point == "junction_gym.env:JunctionEnv"
+    assert generic.vector_entry_point == "junction_gym.vector:JunctionVectorEnv"
+    for env_id, scenario in junction_gym.GYMNASIUM_IDS.items():
         spec = gym.spec(env_id)
-        assert spec.entry_point == "junction_gym.env:JunctionEnv"
-        assert spec.vector_entry_point == "junction_gym.vector:JunctionVectorEnv"
-    assert gym.spec("junction/TJunctionRight-v0").kwargs == {"scenario": "t-junction-right"}
-    # The multi-ego scenarios are PettingZoo's only.
-    assert "junction/TJunctionTwoEgos-v0" not in gym.registry
+        # A named id's entry points fix its scenario (test_new_user.py: scenario= is refused).
+        assert spec.entry_point == NamedEntryPoint(env_id, scenario, vector=False)
+        assert spec.vector_entry_point == NamedEntryPoint(env_id, scenario, vector=True)
+        assert spec.kwargs == {"scenario": scenario}
+    # The multi-ego scenarios are PettingZoo's only: registered to say so when made.
+    for env_id in ("junction/TJunctionTwoEgos-v0", "junction/FourWayTwoEgos-v0"):
+        assert isinstance(gym.spec(env_id).entry_point, PettingZooOnly)
 
 
 def test_make_with_short_overrides(server: Server) -> None:

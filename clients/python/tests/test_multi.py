@@ -1,6 +1,6 @@
-"""JunctionVectorEnv over several servers (endpoints=[...]): two real local servers give exactly
-one server's trajectories in every autoreset mode, render the same frames, refuse the same
-steps, and step concurrently (both servers hold a request at once)."""
+"""JunctionVectorEnv over several servers (endpoints=[...], a ServerSpan transport): two real
+local servers give exactly one server's trajectories in every autoreset mode, render the same
+frames, refuse the same steps, and step concurrently (both servers hold a request at once)."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import pytest
 from gymnasium.vector import AutoresetMode
 
 from junction_gym import JunctionError, JunctionVectorEnv, Server
-from junction_gym.multi import MultiServerVectorEnv, blocks
+from junction_gym.transport import OneServer, ServerSpan, blocks
 
 N = 5
 MODES = [AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP, AutoresetMode.DISABLED]
@@ -71,7 +71,8 @@ def test_two_servers_give_one_servers_trajectories(
     one = JunctionVectorEnv(N, server=a, autoreset_mode=mode, density=0.2)
     many = JunctionVectorEnv(N, endpoints=[a.endpoint, b], autoreset_mode=mode, density=0.2)
     try:
-        assert isinstance(many, MultiServerVectorEnv)
+        assert isinstance(many._transport, ServerSpan) and isinstance(one._transport, OneServer)
+        assert type(many) is JunctionVectorEnv and len(many.clients) == 2
         assert many.num_envs == N and many.action_space == one.action_space
         assert many.metadata["autoreset_mode"] is mode
         rng = np.random.default_rng(0)
@@ -131,22 +132,22 @@ def test_steps_are_in_flight_on_every_server_at_once(two_servers: tuple[Server, 
     try:
         many.reset(seed=0)
         sent: list[int] = []
-        for part in many.parts:
-            original = part.client.send
+        for client in many.clients:
+            for name in ("send", "wait"):
+                original = getattr(client, name)
 
-            def spy(cmd: str, *args: Any, _orig: Any = original, **kw: Any) -> int:
-                sent.append(cmd)
-                return _orig(cmd, *args, **kw)
+                def spy(*args: Any, _orig: Any = original, _name: str = name, **kw: Any) -> Any:
+                    sent.append(_name)
+                    return _orig(*args, **kw)
 
-            part.client.send = spy  # type: ignore[method-assign]
+                setattr(client, name, spy)
         many.step_async(np.zeros(4, dtype=np.int64))
         # Both requests are out before any reply is read.
-        assert sent == ["step", "step"]
-        assert all(p._pending is not None for p in many.parts)
+        assert sent == ["send", "send"]
         many.step_wait()
-        assert all(p._pending is None for p in many.parts)
-        for part in many.parts:
-            del part.client.send
+        assert sent == ["send", "send", "wait", "wait"]
+        for client in many.clients:
+            del client.send, client.wait
     finally:
         many.close()
 

@@ -52,7 +52,7 @@ def test_observations_are_views_on_the_reply(venv: JunctionVectorEnv) -> None:
     assert obs.base is not None
     assert info["action_mask"].dtype == np.int8 and info["action_mask"].shape == (N, 4)
     assert obs in venv.observation_space
-    copying = JunctionVectorEnv(2, server=venv._conn.server, copy=True)
+    copying = JunctionVectorEnv(2, server=venv._transport.conn.server, copy=True)
     try:
         obs, _ = copying.reset(seed=0)
         assert obs.flags.writeable and obs.flags.owndata

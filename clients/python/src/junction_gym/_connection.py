@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import contextlib
+import os
 import weakref
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from junction_gym.client import Client, plain_overrides
@@ -15,6 +17,45 @@ from junction_gym.server import Server, acquire_shared_server, release_shared_se
 
 DEFAULT_SCENARIO = "t-junction-left"
 _CLOSE_TIMEOUT = 5.0
+
+ScenarioArg = str | os.PathLike[str]
+"""A built-in scenario name, or the path of a scenario TOML file (as ``--scenario`` takes)."""
+
+CurveKeys = tuple[str | os.PathLike[str], str | os.PathLike[str]]
+"""CURVE key files (docs/security.md): the server's public key, this client's secret key."""
+
+_FILE_HINT = (
+    "a scenario file: scenario='path/to/mine.toml' (a path ending in .toml) or "
+    "toml=Path(path).read_text()"
+)
+
+
+def scenario_file(scenario: ScenarioArg) -> Path | None:
+    """The file ``scenario`` names, as the command line's ``--scenario`` reads it: a path object,
+    or a string ending in ``.toml`` or holding a path separator (no built-in name does)."""
+    if isinstance(scenario, os.PathLike):
+        return Path(scenario)
+    if scenario.endswith(".toml") or os.sep in scenario or "/" in scenario:
+        return Path(scenario)
+    return None
+
+
+def read_scenario(scenario: ScenarioArg | None, toml: str | None) -> tuple[str | None, str | None]:
+    """``(scenario, toml)`` as ``make`` sends them: a scenario file is read here into ``toml``."""
+    if scenario is None:
+        return (DEFAULT_SCENARIO, None) if toml is None else (None, toml)
+    path = scenario_file(scenario)
+    if path is None:
+        return str(scenario), toml
+    if toml is not None:
+        raise ValueError(f"give scenario={str(scenario)!r} (a file) or toml=, not both")
+    try:
+        return None, path.read_text(encoding="utf-8")
+    except OSError as err:
+        raise FileNotFoundError(
+            f"scenario={str(scenario)!r} names a scenario file (it ends in .toml or holds a "
+            f"path separator), which cannot be read: {err.strerror or err}"
+        ) from err
 
 
 @dataclass(frozen=True)
@@ -82,7 +123,7 @@ class Connection:
         server: Server | None,
         token: str | None,
         timeout: float | None,
-        curve: tuple[str, str] | None = None,
+        curve: CurveKeys | None = None,
     ) -> None:
         if endpoint is not None and server is not None:
             raise ValueError("give endpoint= or server=, not both")
@@ -108,16 +149,16 @@ class Connection:
 
     def make(
         self,
-        scenario: str | None,
+        scenario: ScenarioArg | None,
         *,
         toml: str | None,
         overrides: Mapping[str, OverrideValue],
         num_envs: int,
         autoreset: AutoresetName,
     ) -> MakeInfo:
-        if scenario is None and toml is None:
-            scenario = DEFAULT_SCENARIO
+        """Makes the handle of a built-in ``scenario``, a scenario file or a ``toml`` text."""
         try:
+            scenario, toml = read_scenario(scenario, toml)
             made = self.client.make(
                 scenario,
                 toml=toml,
@@ -126,6 +167,11 @@ class Connection:
                 seed=0,
                 autoreset=autoreset,
             )
+        except JunctionError as err:
+            self.close()
+            if err.code == "unknown_scenario":
+                raise JunctionError(err.code, f"{err.message}; for {_FILE_HINT}", err.cmd) from None
+            raise
         except BaseException:
             self.close()
             raise

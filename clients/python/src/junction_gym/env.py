@@ -12,11 +12,14 @@ from numpy.typing import NDArray
 
 from junction_gym._connection import (
     Connection,
+    CurveKeys,
+    ScenarioArg,
     ScenarioSource,
     reset_overrides,
     scenario_overrides,
 )
 from junction_gym.client import DEFAULT_TIMEOUT, Client
+from junction_gym.errors import JunctionError
 from junction_gym.protocol import Batch, EnvSpec, EpisodeDict, OverrideValue
 from junction_gym.server import Server
 
@@ -32,6 +35,7 @@ __all__ = [
     "offer_wait_when_finished",
     "random_seed",
     "render_fps",
+    "single_env_error",
 ]
 
 _SEED_BOUND = 2**63
@@ -148,7 +152,9 @@ class JunctionEnv(gym.Env[NDArray[np.float32], np.int64]):
     simulation step instead, for smooth videos).
 
     Args:
-        scenario: a built-in scenario name (default ``t-junction-left``).
+        scenario: a built-in scenario name (default ``t-junction-left``), or the path of a
+            scenario TOML file (a :class:`~pathlib.Path`, or a string ending in ``.toml`` or
+            holding a ``/``), read here and sent as ``toml``.
         toml: an inline scenario in TOML instead (it may ``extends`` a built-in).
         density, reward, z, margin: the short overrides (``traffic.density``, ``reward.kind``
             ``"braking"``/``"margin"``, ``reward.margin.timeout``, ``shield.extra_margin``).
@@ -156,6 +162,8 @@ class JunctionEnv(gym.Env[NDArray[np.float32], np.int64]):
         endpoint: a running server's endpoint; ``server``: a :class:`Server` to use; neither:
             the process's shared launched server.
         token: the server's shared secret, if it needs one.
+        curve: ``(server public key file, client secret key file)`` for a server run with
+            CURVE (``junction serve --curve-secret ...``, docs/security.md); needs ``endpoint``.
         timeout: seconds a request may wait for its reply.
         render_mode: ``None`` or ``"rgb_array"``: :meth:`render` returns the server's top-down
             frame of the env, ``[height, width, 3]`` uint8 (``gymnasium.wrappers.RecordVideo``
@@ -172,7 +180,7 @@ class JunctionEnv(gym.Env[NDArray[np.float32], np.int64]):
 
     def __init__(
         self,
-        scenario: str | None = None,
+        scenario: ScenarioArg | None = None,
         *,
         toml: str | None = None,
         density: float | None = None,
@@ -183,6 +191,7 @@ class JunctionEnv(gym.Env[NDArray[np.float32], np.int64]):
         endpoint: str | None = None,
         server: Server | None = None,
         token: str | None = None,
+        curve: CurveKeys | None = None,
         timeout: float | None = DEFAULT_TIMEOUT,
         render_mode: str | None = None,
         render_size: tuple[int, int] | None = None,
@@ -193,7 +202,9 @@ class JunctionEnv(gym.Env[NDArray[np.float32], np.int64]):
         made_overrides = scenario_overrides(
             density=density, reward=reward, z=z, margin=margin, overrides=overrides
         )
-        self._conn = Connection(endpoint=endpoint, server=server, token=token, timeout=timeout)
+        self._conn = Connection(
+            endpoint=endpoint, server=server, token=token, timeout=timeout, curve=curve
+        )
         made = self._conn.make(
             scenario, toml=toml, overrides=made_overrides, num_envs=1, autoreset="disabled"
         )
@@ -244,7 +255,10 @@ class JunctionEnv(gym.Env[NDArray[np.float32], np.int64]):
     ) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
         sent = int(action)
         offered = self._mask
-        batch = self._conn.client.step(self.handle, [[sent]])
+        try:
+            batch = self._conn.client.step(self.handle, [[sent]])
+        except JunctionError as err:
+            raise single_env_error(err, "JunctionEnv") from None
         info: dict[str, Any] = {"action_mask": self._take_mask(batch), "replaced": False}
         for entry in batch.infos:
             for agent in entry["agents"][:1]:
@@ -281,3 +295,19 @@ class JunctionEnv(gym.Env[NDArray[np.float32], np.int64]):
         if conn is not None:
             conn.close()
         super().close()
+
+
+def single_env_error(err: JunctionError, cls: str) -> JunctionError:
+    """A step's refusal in the words of a one-env class ``cls`` (the server speaks of a batch
+    handle's env 0 and its autoreset mode, which such a user never chose)."""
+    if err.code != "episode_over":
+        return err
+    if "has not been reset" in err.message:
+        message = "the env has not been reset: call env.reset() before the first step"
+    else:
+        message = (
+            "the episode is over (its last step ended it): call env.reset() to start the next "
+            f"one (a {cls} does not reset itself; JunctionVectorEnv and gymnasium.make_vec "
+            "autoreset)"
+        )
+    return JunctionError(err.code, message, err.cmd)

@@ -19,6 +19,7 @@ __all__ = [
     "RequestTimeout",
     "ServerGone",
     "ServerStartError",
+    "missing_extra",
 ]
 
 ERROR_CODES: frozenset[str] = frozenset(
@@ -72,3 +73,18 @@ class RequestTimeout(TimeoutError):
 
 class ServerStartError(RuntimeError):
     """A launched ``junction serve`` exited or did not answer ``hello`` in time."""
+
+
+def missing_extra(
+    err: ModuleNotFoundError, module: str, extra: str, packages: tuple[str, ...], more: str = ""
+) -> ModuleNotFoundError:
+    """``err`` (an optional dependency's import failing) as an error that names the package
+    extra installing it, when the missing module is one of ``packages`` (else ``err`` itself)."""
+    top = (err.name or "").split(".")[0]
+    if top not in packages:
+        return err
+    return ModuleNotFoundError(
+        f"{module} needs {top!r}, which is not installed: pip install "
+        f"'junction-gym[{extra}]'{more}",
+        name=top,
+    )

@@ -11,10 +11,21 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
-from pettingzoo import ParallelEnv
 
-from junction_gym._connection import Connection, reset_overrides, scenario_overrides
+from junction_gym._connection import (
+    Connection,
+    CurveKeys,
+    ScenarioArg,
+    reset_overrides,
+    scenario_overrides,
+)
 from junction_gym.client import DEFAULT_TIMEOUT, Client
+from junction_gym.errors import JunctionError, missing_extra
+
+try:
+    from pettingzoo import ParallelEnv
+except ModuleNotFoundError as err:
+    raise missing_extra(err, "junction_gym.parallel", "pettingzoo", ("pettingzoo",)) from err
 from junction_gym.env import (
     RENDER_MODES,
     check_render_mode,
@@ -25,16 +36,15 @@ from junction_gym.env import (
     offer_wait_when_finished,
     random_seed,
     render_fps,
+    single_env_error,
 )
 from junction_gym.protocol import Batch, EnvSpec, OverrideValue
+from junction_gym.registration import PETTINGZOO_ONLY_IDS
 from junction_gym.server import Server
 
 __all__ = ["PARALLEL_IDS", "AgentObs", "JunctionParallelEnv", "parallel_env"]
 
-PARALLEL_IDS: dict[str, str] = {
-    "junction/TJunctionTwoEgos-v0": "t-junction-two-egos",
-    "junction/FourWayTwoEgos-v0": "four-way-two-egos",
-}
+PARALLEL_IDS: dict[str, str] = dict(PETTINGZOO_ONLY_IDS)
 """PettingZoo ids of the multi-ego built-in scenarios (for :func:`parallel_env`)."""
 
 AgentObs = dict[str, NDArray[Any]]
@@ -66,7 +76,7 @@ class JunctionParallelEnv(ParallelEnv[str, AgentObs, int]):  # type: ignore[misc
 
     def __init__(
         self,
-        scenario: str | None = None,
+        scenario: ScenarioArg | None = None,
         *,
         toml: str | None = None,
         density: float | None = None,
@@ -77,6 +87,7 @@ class JunctionParallelEnv(ParallelEnv[str, AgentObs, int]):  # type: ignore[misc
         endpoint: str | None = None,
         server: Server | None = None,
         token: str | None = None,
+        curve: CurveKeys | None = None,
         timeout: float | None = DEFAULT_TIMEOUT,
         render_mode: str | None = None,
         render_size: tuple[int, int] | None = None,
@@ -88,7 +99,9 @@ class JunctionParallelEnv(ParallelEnv[str, AgentObs, int]):  # type: ignore[misc
         made_overrides = scenario_overrides(
             density=density, reward=reward, z=z, margin=margin, overrides=overrides
         )
-        self._conn = Connection(endpoint=endpoint, server=server, token=token, timeout=timeout)
+        self._conn = Connection(
+            endpoint=endpoint, server=server, token=token, timeout=timeout, curve=curve
+        )
         made = self._conn.make(
             scenario, toml=toml, overrides=made_overrides, num_envs=1, autoreset="disabled"
         )
@@ -156,7 +169,10 @@ class JunctionParallelEnv(ParallelEnv[str, AgentObs, int]):  # type: ignore[misc
                 raise KeyError(f"unknown agent {agent!r} (agents: {self.possible_agents})")
             acts[0, i] = int(action)
         offered = self._masks
-        batch = self._conn.client.step(self.handle, acts)
+        try:
+            batch = self._conn.client.step(self.handle, acts)
+        except JunctionError as err:
+            raise single_env_error(err, "JunctionParallelEnv") from None
         self._masks = offer_wait_when_finished(batch.mask[0].view(np.int8))
         agent_infos = {entry["env"]: entry["agents"] for entry in batch.infos}.get(0)
         observations: dict[str, AgentObs] = {}

@@ -7,14 +7,23 @@ Gymnasium's module prefix does it: ``gymnasium.make("junction_gym:junction/TJunc
 Every id takes the keyword arguments of :class:`~junction_gym.JunctionEnv` (``density``,
 ``reward``, ``z``, ``margin``, ``overrides``, ``endpoint``, ...) and has a vector entry point,
 :class:`~junction_gym.JunctionVectorEnv`, for ``gymnasium.make_vec`` (which also takes
-``autoreset_mode``).
+``autoreset_mode``). A named id fixes its scenario: ``scenario=`` or ``toml=`` given to it raise
+``ValueError`` (they go to :data:`GENERIC_ID`). The multi-ego ids are registered too, so that
+``gymnasium.make`` of one says where it lives (PettingZoo's :func:`~junction_gym.parallel_env`)
+instead of Gymnasium's "Did you mean ...?".
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Any
+
 import gymnasium
 
-__all__ = ["GENERIC_ID", "GYMNASIUM_IDS", "register_envs"]
+from junction_gym.env import JunctionEnv
+from junction_gym.vector import JunctionVectorEnv
+
+__all__ = ["GENERIC_ID", "GYMNASIUM_IDS", "PETTINGZOO_ONLY_IDS", "register_envs"]
 
 GYMNASIUM_IDS: dict[str, str] = {
     "junction/TJunctionLeft-v0": "t-junction-left",
@@ -22,11 +31,68 @@ GYMNASIUM_IDS: dict[str, str] = {
 }
 """Single-agent built-in scenarios by Gymnasium id (the multi-ego ones are PettingZoo's)."""
 
+PETTINGZOO_ONLY_IDS: dict[str, str] = {
+    "junction/TJunctionTwoEgos-v0": "t-junction-two-egos",
+    "junction/FourWayTwoEgos-v0": "four-way-two-egos",
+}
+"""The multi-ego built-in scenarios: registered only to point ``gymnasium.make`` at PettingZoo
+(``junction_gym.parallel_env(id)``, :data:`junction_gym.parallel.PARALLEL_IDS`)."""
+
 GENERIC_ID = "junction/Junction-v0"
 """Any single-agent scenario: ``gymnasium.make(GENERIC_ID, scenario=... or toml=...)``."""
 
-_ENTRY_POINT = "junction_gym.env:JunctionEnv"
-_VECTOR_ENTRY_POINT = "junction_gym.vector:JunctionVectorEnv"
+
+@dataclass(frozen=True)
+class NamedEntryPoint:
+    """The entry point of a named id: its scenario, fixed (``scenario=``/``toml=`` refused).
+
+    Gymnasium merges the caller's keyword arguments over the registered ones, so a plain
+    ``kwargs={"scenario": ...}`` would let ``scenario=`` silently run another scenario under
+    the id's name.
+    """
+
+    env_id: str
+    scenario: str
+    vector: bool
+
+    @property
+    def metadata(self) -> dict[str, Any]:
+        """The class's metadata (Gymnasium's ``make`` reads the render modes from it)."""
+        return (JunctionVectorEnv if self.vector else JunctionEnv).metadata
+
+    def __call__(self, **kwargs: Any) -> JunctionEnv | JunctionVectorEnv:
+        given = kwargs.pop("scenario", self.scenario)
+        if given != self.scenario or kwargs.get("toml") is not None:
+            what = "toml=" if kwargs.get("toml") is not None else f"scenario={given!r}"
+            raise ValueError(
+                f"{self.env_id} is the {self.scenario!r} scenario and takes no {what}: give "
+                f"it to {GENERIC_ID} (gymnasium.make({GENERIC_ID!r}, {what[:-1]}=...)) or to "
+                "the classes; a TOML may `extends` a built-in scenario"
+            )
+        if self.vector:
+            return JunctionVectorEnv(scenario=self.scenario, **kwargs)
+        return JunctionEnv(scenario=self.scenario, **kwargs)
+
+    def __repr__(self) -> str:
+        kind = "JunctionVectorEnv" if self.vector else "JunctionEnv"
+        return f"junction_gym.{kind}(scenario={self.scenario!r})"
+
+
+@dataclass(frozen=True)
+class PettingZooOnly:
+    """The entry point of a multi-ego id: a ``ValueError`` that names the PettingZoo env."""
+
+    env_id: str
+    scenario: str
+
+    def __call__(self, **kwargs: Any) -> Any:
+        raise ValueError(
+            f"{self.env_id} ({self.scenario!r}) has two egos, so it is a PettingZoo env only, "
+            f"not a Gymnasium one: junction_gym.parallel_env({self.env_id!r}) or "
+            f"junction_gym.JunctionParallelEnv({self.scenario!r}) (the pettingzoo extra: "
+            "pip install 'junction-gym[pettingzoo]'); the single-agent ids are "
+            f"{sorted(GYMNASIUM_IDS)} and {GENERIC_ID}"
+        )
 
 
 def register_envs() -> None:
@@ -35,15 +101,19 @@ def register_envs() -> None:
         if env_id not in gymnasium.registry:
             gymnasium.register(
                 id=env_id,
-                entry_point=_ENTRY_POINT,
-                vector_entry_point=_VECTOR_ENTRY_POINT,
+                entry_point=NamedEntryPoint(env_id, scenario, vector=False),
+                vector_entry_point=NamedEntryPoint(env_id, scenario, vector=True),
                 kwargs={"scenario": scenario},
                 nondeterministic=False,
             )
+    for env_id, scenario in PETTINGZOO_ONLY_IDS.items():
+        if env_id not in gymnasium.registry:
+            refuse = PettingZooOnly(env_id, scenario)
+            gymnasium.register(id=env_id, entry_point=refuse, vector_entry_point=refuse)
     if GENERIC_ID not in gymnasium.registry:
         gymnasium.register(
             id=GENERIC_ID,
-            entry_point=_ENTRY_POINT,
-            vector_entry_point=_VECTOR_ENTRY_POINT,
+            entry_point="junction_gym.env:JunctionEnv",
+            vector_entry_point="junction_gym.vector:JunctionVectorEnv",
             nondeterministic=False,
         )

@@ -19,14 +19,27 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from stable_baselines3.common.vec_env.base_vec_env import (
-    VecEnv,
-    VecEnvIndices,
-    VecEnvObs,
-    VecEnvStepReturn,
+
+from junction_gym.errors import missing_extra
+from junction_gym.vector import JunctionVectorEnv
+
+_CPU_TORCH = (
+    " (it pulls in PyTorch: without a GPU, install the CPU-only build first, "
+    "pip install torch --index-url https://download.pytorch.org/whl/cpu, about 200 MB instead "
+    'of the CUDA build\'s 5 GB; docs/python.md, "Training a Stable-Baselines3 agent")'
 )
 
-from junction_gym.vector import JunctionVectorEnv
+try:
+    from stable_baselines3.common.vec_env.base_vec_env import (
+        VecEnv,
+        VecEnvIndices,
+        VecEnvObs,
+        VecEnvStepReturn,
+    )
+except ModuleNotFoundError as err:
+    raise missing_extra(
+        err, "junction_gym.sb3", "sb3", ("stable_baselines3", "torch"), _CPU_TORCH
+    ) from err
 
 __all__ = ["JunctionVecEnv"]
 

@@ -1,4 +1,5 @@
-"""``JunctionVectorEnv``: a batch of single-agent junction envs on one server handle.
+"""``JunctionVectorEnv``: a batch of single-agent junction envs on one server handle, or spread
+over several servers (``endpoints=[...]``, :mod:`junction_gym.transport`).
 
 One ``step`` is one round trip, whatever the number of envs; the observations are numpy views on
 the reply's bytes (read-only; ``copy=True`` gives writable copies). The info dict follows
@@ -24,7 +25,13 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 from numpy.typing import ArrayLike, NDArray
 
-from junction_gym._connection import Connection, reset_overrides, scenario_overrides
+from junction_gym._connection import (
+    Connection,
+    CurveKeys,
+    ScenarioArg,
+    reset_overrides,
+    scenario_overrides,
+)
 from junction_gym.client import DEFAULT, DEFAULT_TIMEOUT, Client, Timeout
 from junction_gym.env import (
     NEVER_WENT,
@@ -46,6 +53,7 @@ from junction_gym.protocol import (
     OverrideValue,
 )
 from junction_gym.server import Server
+from junction_gym.transport import OneServer, ServerSpan, Transport
 
 __all__ = ["JunctionVectorEnv", "autoreset_mode"]
 
@@ -94,12 +102,14 @@ class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.int64], NDArra
 
     Args:
         num_envs: how many envs (one server handle holds them all).
-        scenario, toml, density, reward, z, margin, overrides, endpoint, server, token,
+        scenario, toml, density, reward, z, margin, overrides, endpoint, server, token, curve,
             timeout, render_mode, render_size: as for :class:`~junction_gym.JunctionEnv`
             (:meth:`render` returns a tuple of frames, one per env, as ``SyncVectorEnv``).
-        endpoints: several servers (endpoints or :class:`Server` objects) instead of one: the
-            envs are spread over them in contiguous blocks and stepped on all at once, with
-            one server's trajectories (:mod:`junction_gym.multi`).
+        endpoints: several servers (endpoint strings or :class:`Server` objects) instead of
+            ``endpoint``/``server``: the envs are spread over them in contiguous blocks and
+            stepped on all at once, with one server's trajectories
+            (:class:`~junction_gym.transport.ServerSpan`); ``token`` and ``curve`` apply to
+            each.
         autoreset_mode: Gymnasium's :class:`~gymnasium.vector.AutoresetMode` (or
             ``"next-step"``, ``"same-step"``, ``"disabled"``); it is the handle's mode on the
             server and ``metadata["autoreset_mode"]``.
@@ -116,18 +126,10 @@ class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.int64], NDArra
         "autoreset_mode": AutoresetMode.NEXT_STEP,
     }
 
-    def __new__(cls, *args: Any, endpoints: Sequence[Any] | None = None, **kwargs: Any) -> Any:
-        # endpoints=[...]: the envs spread over several servers (junction_gym.multi).
-        if endpoints is not None and cls is JunctionVectorEnv:
-            from junction_gym.multi import MultiServerVectorEnv
-
-            return super().__new__(MultiServerVectorEnv)
-        return super().__new__(cls)
-
     def __init__(
         self,
         num_envs: int = 1,
-        scenario: str | None = None,
+        scenario: ScenarioArg | None = None,
         *,
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
         toml: str | None = None,
@@ -138,7 +140,9 @@ class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.int64], NDArra
         overrides: Mapping[str, OverrideValue] | None = None,
         endpoint: str | None = None,
         server: Server | None = None,
+        endpoints: Sequence[str | Server] | None = None,
         token: str | None = None,
+        curve: CurveKeys | None = None,
         timeout: float | None = DEFAULT_TIMEOUT,
         render_mode: str | None = None,
         render_size: tuple[int, int] | None = None,
@@ -152,24 +156,44 @@ class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.int64], NDArra
         made_overrides = scenario_overrides(
             density=density, reward=reward, z=z, margin=margin, overrides=overrides
         )
-        self._conn = Connection(endpoint=endpoint, server=server, token=token, timeout=timeout)
-        made = self._conn.make(
-            scenario,
-            toml=toml,
-            overrides=made_overrides,
-            num_envs=int(num_envs),
-            autoreset=_WIRE[mode],
-        )
-        spec = made.spec
+        self._transport: Transport
+        if endpoints is not None:
+            if endpoint is not None or server is not None:
+                raise TypeError(
+                    "give endpoints= (several servers) or endpoint=/server= (one), not both"
+                )
+            self._transport = ServerSpan(
+                endpoints,
+                scenario,
+                toml=toml,
+                overrides=made_overrides,
+                num_envs=int(num_envs),
+                autoreset=_WIRE[mode],
+                token=token,
+                curve=curve,
+                timeout=timeout,
+            )
+        else:
+            conn = Connection(
+                endpoint=endpoint, server=server, token=token, timeout=timeout, curve=curve
+            )
+            self._transport = OneServer(
+                conn,
+                scenario,
+                toml=toml,
+                overrides=made_overrides,
+                num_envs=int(num_envs),
+                autoreset=_WIRE[mode],
+            )
+        spec = self._transport.spec
         if spec.num_agents != 1:
-            self._conn.close()
+            self._transport.close()
             raise ValueError(
                 f"scenario {spec.scenario!r} has {spec.num_agents} agents {list(spec.agents)}; "
                 "JunctionVectorEnv is single-agent: use junction_gym.JunctionParallelEnv"
             )
         self.junction_spec: EnvSpec = spec
-        self.handle: int = made.handle
-        self.num_envs = made.num_envs
+        self.num_envs = self._transport.num_envs
         self.render_mode = render_mode
         self.metadata = {
             **type(self).metadata,
@@ -188,7 +212,7 @@ class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.int64], NDArra
             np.zeros((self.num_envs, spec.n_actions), dtype=np.int8)
         )
         self._seeded = False
-        self._pending: int | None = None
+        self._stepping = False  # a step_async awaits its step_wait
         # The actions of the step in flight and the masks they were chosen under (for
         # info["action"]).
         self._sent = np.zeros(self.num_envs, dtype=np.int64)
@@ -196,7 +220,26 @@ class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.int64], NDArra
 
     @property
     def client(self) -> Client:
-        return self._conn.client
+        """The client of the one server (an env spread over several has :attr:`clients`)."""
+        transport = self._transport
+        if not isinstance(transport, OneServer):
+            raise AttributeError(
+                "a vector env over several servers has one client per server: see .clients"
+            )
+        return transport.client
+
+    @property
+    def clients(self) -> list[Client]:
+        """One client per server, in block order (one for one server)."""
+        return self._transport.clients
+
+    @property
+    def handle(self) -> int:
+        """The one server's handle of every env (a span has one handle per server)."""
+        transport = self._transport
+        if not isinstance(transport, OneServer):
+            raise AttributeError("a vector env over several servers has one handle per server")
+        return transport.handle
 
     # ------------------------------------------------------------------------------------------
 
@@ -206,7 +249,7 @@ class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.int64], NDArra
         seed: int | Sequence[int | None] | None = None,
         options: dict[str, Any] | None = None,
     ) -> tuple[NDArray[np.float32], dict[str, Any]]:
-        if self._pending is not None:
+        if self._stepping:
             raise AlreadyPendingCallError(
                 "reset was called while a step is pending: call step_wait first", "step"
             )
@@ -232,8 +275,8 @@ class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.int64], NDArra
                 seeds, base = [base + i for i in envs], None
             elif seeds is not None:
                 seeds = [seeds[i] for i in envs]
-        batch = self._conn.client.reset(
-            self.handle, seed=base, seeds=seeds, options=reset_overrides(options), envs=envs
+        batch = self._transport.reset(
+            seed=base, seeds=seeds, options=reset_overrides(options), envs=envs
         )
         if envs is None:
             self._seeded = True
@@ -259,23 +302,23 @@ class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.int64], NDArra
         As ``gymnasium.vector.AsyncVectorEnv``'s: a trainer with two vector envs (on one server)
         works on one's batch while the server steps the other's.
         """
-        if self._pending is not None:
+        if self._stepping:
             raise AlreadyPendingCallError(
                 "step_async was called while a step is pending: call step_wait first", "step"
             )
-        n = self.num_envs
-        acts = np.asarray(actions).reshape(n, 1)
-        self._pending = self._conn.client.step_async(self.handle, acts)
-        self._sent = acts.reshape(n).astype(np.int64)
+        acts = np.asarray(actions, dtype=np.int64).reshape(-1)
+        self._transport.step_async(acts)  # a wrong count is refused (bad_action) by the server
+        self._stepping = True
+        self._sent = acts
         self._sent_mask = self._mask
 
     def step_wait(self, timeout: Timeout = DEFAULT) -> StepResult:
         """The results of the step :meth:`step_async` sent (``timeout``: seconds; by default the
         client's)."""
-        pending, self._pending = self._pending, None
-        if pending is None:
+        if not self._stepping:
             raise NoAsyncCallError("step_wait was called without a step_async", "step")
-        batch = self._conn.client.step_wait(pending, timeout=timeout)
+        self._stepping = False
+        batch = self._transport.step_wait(timeout=timeout)
         n = self.num_envs
         obs = self._observations(batch)
         rewards = batch.reward.reshape(n).astype(np.float64)
@@ -368,15 +411,14 @@ class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.int64], NDArra
         if self.render_mode is None:
             return None
         width, height = self._render_size
-        client = self._conn.client
         return tuple(
-            client.render(self.handle, i, width=width, height=height) for i in range(self.num_envs)
+            self._transport.render(i, width=width, height=height) for i in range(self.num_envs)
         )
 
     def close_extras(self, **kwargs: Any) -> None:
-        conn = getattr(self, "_conn", None)
-        if conn is not None:
-            conn.close()
+        transport = getattr(self, "_transport", None)
+        if transport is not None:
+            transport.close()
 
 
 def _mode_of(mode: AutoresetMode | str) -> AutoresetMode:
