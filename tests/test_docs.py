@@ -8,15 +8,18 @@ import contextlib
 import importlib.util
 import os
 import re
+import shlex
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import gymnasium as gym
 import pytest
 
 import junction_gym
-from junction_gym import GENERIC_ID, GYMNASIUM_IDS, Server
+from junction_gym import GENERIC_ID, GYMNASIUM_IDS, Client, Server
+from junction_gym.server import free_tcp_port as free_port
 
 REPO = Path(__file__).resolve().parents[1]
 DOCS = ["README.md", "clients/python/README.md", "docs/python.md"]
@@ -35,7 +38,47 @@ NEEDS_TORCH = ("stable_baselines3", "sb3_contrib")
 
 REMOTE_ENDPOINTS = '["tcp://10.0.0.2:5555", "tcp://10.0.0.3:5555"]'
 """The multi-server snippet's hosts. The test never contacts them: it runs the snippet against
-two local servers on loopback instead (and at a small size)."""
+two local servers on loopback instead (and at a small size), started by docs/python.md's own
+bash block (keygen, then `junction serve` with CURVE) with the endpoint made a loopback one."""
+
+REMOTE_SERVE = "junction serve --endpoint tcp://0.0.0.0:5555"
+"""How that bash block starts each server host's server (it must still say so)."""
+
+
+def _bash_blocks(doc: str) -> list[str]:
+    text = (REPO / doc).read_text(encoding="utf-8")
+    return re.findall(r"^```bash\n(.*?)^```", text, re.S | re.M)
+
+
+@contextlib.contextmanager
+def documented_remote_servers(junction_bin: Path, cwd: Path) -> Iterator[list[str]]:
+    """Runs docs/python.md's bash block for the server hosts in ``cwd`` as written: its setup
+    lines (keygen, ...) once, then its `junction serve` command twice, each on a loopback port
+    instead of 0.0.0.0:5555 (every flag kept, --allow-remote and CURVE included, --threads 1).
+    Yields the two endpoints once both answer a CURVE client with the documented keys."""
+    (block,) = [b for b in _bash_blocks("docs/python.md") if REMOTE_SERVE in b]
+    joined = block.replace("\\\n", " ")
+    setup = [ln for ln in joined.splitlines() if not ln.lstrip().startswith("junction serve")]
+    (serve,) = [ln.split("#")[0] for ln in joined.splitlines() if REMOTE_SERVE in ln]
+    env = {**os.environ, "PATH": f"{junction_bin.parent}:{os.environ['PATH']}"}
+    subprocess.run(["bash", "-euc", "\n".join(setup)], cwd=cwd, env=env, check=True, timeout=60)
+    endpoints = [f"tcp://127.0.0.1:{free_port()}" for _ in range(2)]
+    procs: list[subprocess.Popen[bytes]] = []
+    try:
+        for endpoint in endpoints:
+            args = shlex.split(serve.replace("tcp://0.0.0.0:5555", endpoint))
+            assert args[0] == "junction" and "--curve-secret" in args and "--allow-remote" in args
+            args[args.index("--threads") + 1] = "1"
+            procs.append(subprocess.Popen([str(junction_bin), *args[1:]], cwd=cwd, env=env))
+        keys = (cwd / "server.key", cwd / "trainer.key_secret")
+        for endpoint in endpoints:
+            with Client(endpoint, timeout=30, curve=keys) as client:
+                assert client.request("hello", {})["auth"] == "curve"
+        yield endpoints
+    finally:
+        for proc in procs:
+            proc.terminate()
+            proc.wait(timeout=30)
 
 
 def _blocks(doc: str) -> list[tuple[int, str]]:
@@ -68,8 +111,8 @@ def test_python_block_runs(
     env = {**os.environ, "JUNCTION_BIN": str(junction_bin)}
     with contextlib.ExitStack() as stack:
         if REMOTE_ENDPOINTS in code:
-            local = [stack.enter_context(Server(binary=junction_bin)) for _ in range(2)]
-            code = code.replace(REMOTE_ENDPOINTS, repr([s.endpoint for s in local]))
+            local = stack.enter_context(documented_remote_servers(junction_bin, tmp_path))
+            code = code.replace(REMOTE_ENDPOINTS, repr(local))
             code = code.replace("JunctionVectorEnv(\n    1024,", "JunctionVectorEnv(\n    16,")
         assert "10.0.0." not in code, "a snippet would reach beyond loopback"
         result = _run(code, tmp_path, env)
