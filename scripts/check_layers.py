@@ -8,13 +8,22 @@ other. Inside a module, no two sibling files import each other either. Paths are
 `crate::` and `super::` references outside comments; the binary (`main.rs`, `cli/`) sits above
 every stage and is not checked.
 
-Usage: scripts/check_layers.py [--graph] [SRC_DIR]   (default: server/src next to this script)
-Exit status 0 when the flow holds, 1 with one line per offending reference otherwise. With
---graph it prints the module graph instead (each module and the modules it uses).
+The other two places with a structure of their own get the part of the check that applies to
+them: in the baselines crate (`baselines/src`), no two sibling module files import each other
+(as in the server); in the Python client (`clients/python/src/junction_gym`), no module imports
+another that imports it back, directly or around a longer cycle (imports inside functions and
+`TYPE_CHECKING` blocks count: a lazy import is still a cycle).
+
+Usage: scripts/check_layers.py [--graph] [SRC_DIR] [--crate DIR]... [--python DIR]...
+  With no SRC_DIR the server's `server/src` is checked, and then, unless --crate or --python
+  name others, `baselines/src` and the Python client. Exit status 0 when everything holds, 1
+  with one line per offending reference otherwise. With --graph it prints the server's module
+  graph instead (each module and the modules it uses).
 """
 
 from __future__ import annotations
 
+import ast
 import re
 import sys
 from dataclasses import dataclass
@@ -153,8 +162,8 @@ def check(src: Path) -> list[str]:
         if m not in declared:
             problems.append(f"{src / 'lib.rs'}: LAYERS names `{m}`, which lib.rs does not declare")
 
-    siblings: dict[tuple[str, ...], set[tuple[str, ...]]] = {}
     all_edges = [e for f in library_files(src) for e in edges(src, f)]
+    same_module = []
     for e in all_edges:
         mine, theirs = e.source[0], e.target[0]
         if theirs not in RANK or mine not in RANK:
@@ -166,19 +175,81 @@ def check(src: Path) -> list[str]:
             elif RANK[theirs] == RANK[mine]:
                 problems.append(f"{where}: `{mine}` uses `{theirs}`, of the same stage")
             continue
-        # Same top module: a file module naming a sibling (same parent, other name).
+        same_module.append(e)
+    problems.extend(mutual_siblings(same_module))
+    return list(dict.fromkeys(problems))
+
+
+def mutual_siblings(all_edges: list[Edge]) -> list[str]:
+    """Pairs of sibling file modules (same parent, other name) that import each other."""
+    siblings: dict[tuple[str, ...], set[tuple[str, ...]]] = {}
+    for e in all_edges:
         n = len(e.source)
         if (
-            len(e.target) >= n
+            n >= 1
+            and len(e.target) >= n
             and e.target[: n - 1] == e.source[:-1]
             and e.target[n - 1] != e.source[-1]
         ):
             siblings.setdefault(e.source, set()).add(e.target[:n])
+    problems = []
     for a, targets in sorted(siblings.items()):
         for b in sorted(targets):
             if a < b and a in siblings.get(b, set()):
                 problems.append(f"{'::'.join(a)} and {'::'.join(b)} import each other")
-    return list(dict.fromkeys(problems))
+    return problems
+
+
+def check_crate(src: Path) -> list[str]:
+    """A crate without stages (the baselines): no two sibling module files import each other."""
+    return mutual_siblings([e for f in library_files(src) for e in edges(src, f)])
+
+
+def python_imports(pkg: Path) -> dict[str, set[str]]:
+    """Each module of the package at ``pkg`` and the package's modules it imports (anywhere in
+    it, functions and ``TYPE_CHECKING`` blocks included); the package's ``__init__`` is left out
+    (importing a submodule runs it; it is the package's face, not a part)."""
+    name = pkg.name
+    modules = {f.stem for f in pkg.glob("*.py") if f.stem != "__init__"}
+    out: dict[str, set[str]] = {m: set() for m in modules}
+    for m in modules:
+        tree = ast.parse((pkg / f"{m}.py").read_text(encoding="utf-8"))
+        for node in ast.walk(tree):
+            named: list[str] = []
+            if isinstance(node, ast.Import):
+                named = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                named = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 1:
+                base = f"{name}.{node.module}" if node.module else name
+                named = [base] + [f"{base}.{a.name}" for a in node.names]
+            for full in named:
+                parts = full.split(".")
+                if len(parts) >= 2 and parts[0] == name and parts[1] in modules - {m}:
+                    out[m].add(parts[1])
+    return out
+
+
+def check_python(pkg: Path) -> list[str]:
+    """Import cycles among the package's modules, each named once (its modules in order)."""
+    graph_ = python_imports(pkg)
+    problems: list[str] = []
+    seen: set[frozenset[str]] = set()
+    for start in sorted(graph_):
+        # Depth-first paths from `start` back to it.
+        stack: list[tuple[str, list[str]]] = [(start, [start])]
+        while stack:
+            here, path = stack.pop()
+            for nxt in sorted(graph_[here]):
+                if nxt == start:
+                    key = frozenset(path)
+                    if key not in seen:
+                        seen.add(key)
+                        cycle = " -> ".join([*path, start])
+                        problems.append(f"{pkg}: import cycle {cycle}")
+                elif nxt not in path and nxt > start:
+                    stack.append((nxt, [*path, nxt]))
+    return problems
 
 
 def graph(src: Path) -> dict[str, set[str]]:
@@ -196,8 +267,20 @@ def main(argv: list[str]) -> int:
     args = argv[1:]
     show_graph = "--graph" in args
     args = [a for a in args if a != "--graph"]
-    default = Path(__file__).resolve().parents[1] / "server" / "src"
-    src = Path(args[0]) if args else default
+    crates: list[Path] = []
+    packages: list[Path] = []
+    rest: list[str] = []
+    while args:
+        a = args.pop(0)
+        if a in ("--crate", "--python") and args:
+            (crates if a == "--crate" else packages).append(Path(args.pop(0)))
+        else:
+            rest.append(a)
+    repo = Path(__file__).resolve().parents[1]
+    src = Path(rest[0]) if rest else repo / "server" / "src"
+    if not rest and not crates and not packages:
+        crates = [repo / "baselines" / "src"]
+        packages = [repo / "clients" / "python" / "src" / "junction_gym"]
     if not (src / "lib.rs").is_file():
         print(f"{src} has no lib.rs", file=sys.stderr)
         return 2
@@ -206,12 +289,18 @@ def main(argv: list[str]) -> int:
             print(f"{m:<10} uses {', '.join(sorted(uses, key=RANK.get)) or '-'}")
         return 0
     problems = check(src)
+    for crate in crates:
+        problems += check_crate(crate)
+    for pkg in packages:
+        problems += check_python(pkg)
     for p in problems:
         print(p)
     if problems:
         print(f"{len(problems)} reference(s) against the data flow", file=sys.stderr)
         return 1
     print(f"data flow holds: {' -> '.join('/'.join(s) for s in LAYERS)}")
+    for where in (*crates, *packages):
+        print(f"no import cycle in {where}")
     return 0
 
 

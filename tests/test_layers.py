@@ -115,3 +115,53 @@ def test_lib_rs_declares_the_stages_in_order(src_copy: Path) -> None:
     result = run_check(src_copy)
     assert result.returncode == 1
     assert "declares `scenario` after `study`, against the flow" in result.stdout
+
+
+def test_the_baselines_and_the_python_client_have_no_import_cycle() -> None:
+    """Run with no arguments, the check covers the baselines crate and the Python client too."""
+    result = subprocess.run(
+        [sys.executable, str(SCRIPT)], capture_output=True, text=True, timeout=60, check=False
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "no import cycle in" in result.stdout and "baselines" in result.stdout
+    assert "junction_gym" in result.stdout
+
+
+def test_two_baselines_modules_that_use_each_other_fail(tmp_path: Path) -> None:
+    crate = tmp_path / "baselines"
+    shutil.copytree(REPO / "baselines" / "src", crate)
+    append(crate / "sweep" / "plots.rs", "use super::report::Row;")
+    result = subprocess.run(
+        [sys.executable, str(SCRIPT), str(SRC), "--crate", str(crate)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    assert result.returncode == 1
+    assert "sweep::plots and sweep::report import each other" in result.stdout
+
+
+@pytest.mark.parametrize(
+    ("module", "line"),
+    [
+        # A lazy import back up, as vector.py once had of the module that imports it.
+        ("env.py", "def _later() -> None:\n    from junction_gym import vector  # noqa"),
+        # Around a longer cycle: transport -> _connection -> ... -> transport.
+        ("client.py", "import junction_gym.transport"),
+    ],
+)
+def test_a_python_import_cycle_fails(tmp_path: Path, module: str, line: str) -> None:
+    pkg = tmp_path / "junction_gym"
+    shutil.copytree(REPO / "clients" / "python" / "src" / "junction_gym", pkg)
+    append(pkg / module, line)
+    result = subprocess.run(
+        [sys.executable, str(SCRIPT), str(SRC), "--python", str(pkg)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    assert result.returncode == 1
+    assert "import cycle" in result.stdout
+    assert module.removesuffix(".py") in result.stdout

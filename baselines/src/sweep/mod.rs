@@ -12,6 +12,7 @@ pub mod driver;
 pub mod plots;
 pub mod report;
 pub mod serve;
+pub mod trials;
 
 use crate::config::DqnConfig;
 use anyhow::{bail, Context, Result};

@@ -2,7 +2,7 @@
 //! density, which the paper lacks.
 
 use super::cell::PolicyResult;
-use super::report::{Loaded, Trial};
+use super::trials::{Loaded, Trial};
 use super::{num, CellKind, SweepSpec};
 use anyhow::{anyhow, bail, Context, Result};
 use junction::env::Outcome;
