@@ -5,11 +5,11 @@
 use super::trials::{self, Loaded};
 use super::{num, plots, Layout, SweepSpec};
 use crate::checkpoint::write_atomic;
-use anyhow::{bail, Context, Result};
+use anyhow::Result;
 use junction::study::play::Summary;
 use serde::Serialize;
 use std::fmt::Write as _;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 /// One row of `summary.csv`.
 #[derive(Debug, Clone, Serialize)]
