@@ -48,13 +48,30 @@ def test_both_pyprojects_declare_the_same_package() -> None:
 
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """``maturin build --release`` as ``make wheel`` runs it (reusing target/release)."""
+    """``maturin build --release`` as ``make wheel`` runs it (reusing target/release), while a
+    ``junction serve`` runs from target/release/junction (as a test or a notebook may): the
+    build must neither fail on the busy file nor disturb the server, and leaves the
+    workspace's binary as it was."""
+    from junction_gym import Server
+
     out = tmp_path_factory.mktemp("dist")
     assert MATURIN.is_file(), f"{MATURIN} is missing: run `make setup` (maturin is a dev tool)"
-    # scripts/wheel.sh, as `make wheel` runs it: maturin with the patchelf beside it, and
-    # target/release/junction left as it was.
+    binary = REPO / "target" / "release" / "junction"
+    # The build wheel.sh starts with, first, so that the server below runs the very file
+    # (cargo's hard link of deps/junction-<hash>) that the script then finds up to date.
+    _run(
+        ["cargo", "build", "--release", "-p", "junction", "--bin", "junction"],
+        cwd=REPO,
+        timeout=900,
+    )
+    # scripts/wheel.sh, as `make wheel` runs it: maturin with the patchelf beside it.
     env = {**os.environ, "VENV": str(MATURIN.parent.parent)}
-    _run([REPO / "scripts" / "wheel.sh", out], cwd=REPO, timeout=900, env=env)
+    with Server(binary=binary, threads=1) as running:
+        _run([REPO / "scripts" / "wheel.sh", out], cwd=REPO, timeout=900, env=env)
+        with running.client() as client:
+            assert client.request("hello", {})["protocol"] >= 1, "the running server still answers"
+    # target/release/junction is left unpatched: it still finds the system's libraries.
+    _run([binary, "--version"])
     (found,) = out.glob("junction_gym-*.whl")
     return found
 
