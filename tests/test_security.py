@@ -539,6 +539,20 @@ def test_curve_encrypts_and_admits_only_listed_keys(junction_bin: Path, tmp_path
         made = alice.make("t-junction-left", num_envs=2)
         alice.reset(made.handle, seed=3)
         alice.close()
+        # The env classes take the same keys (curve=), as docs/python.md's multi-host example.
+        from junction_gym import JunctionEnv, JunctionVectorEnv
+
+        keys = (server_key, tmp_path / "alice.key_secret")
+        env = JunctionEnv(endpoint=endpoint, curve=keys, timeout=10)
+        env.reset(seed=1)
+        env.step(0)
+        env.close()
+        venv = JunctionVectorEnv(2, endpoints=[endpoint, endpoint], curve=keys, timeout=10)
+        venv.reset(seed=1)
+        venv.step([0, 0])
+        venv.close()
+        with pytest.raises(ValueError, match="curve= needs endpoint="):
+            JunctionEnv(curve=keys)
         with pytest.raises(RequestTimeout):
             Client(endpoint, timeout=1.5, curve=(server_key, tmp_path / "mallory.key_secret"))
         plain = Peer(endpoint)
