@@ -28,6 +28,8 @@ __all__ = [
     "RENDER_MODES",
     "JunctionEnv",
     "check_render_mode",
+    "cost_info",
+    "cost_keys",
     "episode_info",
     "executed_actions",
     "frame_size",
@@ -35,6 +37,7 @@ __all__ = [
     "offer_wait_when_finished",
     "random_seed",
     "render_fps",
+    "sends_costs",
     "single_env_error",
 ]
 
@@ -59,10 +62,30 @@ The wire says nil for both; the Python envs use -1 and NaN so that every env's m
 the same types, which Gymnasium's vector envs need to batch them."""
 
 
-def episode_info(info: dict[str, Any], episode: EpisodeDict | None) -> None:
+def cost_keys(terms: tuple[str, ...]) -> tuple[str, ...]:
+    """The info keys of a step's safety cost: ``cost``, then ``cost_<term>`` per term in order
+    (Safety-Gymnasium's naming; the terms are ``EnvSpec.cost_terms``)."""
+    return ("cost", *(f"cost_{t}" for t in terms))
+
+
+def cost_info(
+    info: dict[str, Any], terms: tuple[str, ...], cost: np.floating[Any], costs: NDArray[Any]
+) -> None:
+    """Adds a step's cost (``cost``, one agent's) and its terms (``costs``, per term) to
+    ``info`` as floats under :func:`cost_keys`."""
+    info["cost"] = float(cost)
+    for term, value in zip(terms, costs.tolist(), strict=True):
+        info[f"cost_{term}"] = value
+
+
+def episode_info(
+    info: dict[str, Any], episode: EpisodeDict | None, terms: tuple[str, ...] = ()
+) -> None:
     """Adds a finished trial's metrics to a step's ``info``, as ``episode_metrics``/``is_success``.
 
-    (``info["episode"]`` is left to ``RecordEpisodeStatistics`` and SB3's ``Monitor``.)
+    The trial's cost totals are ``cost`` and ``cost_<term>`` (the wire's ``costs`` list, one key
+    per term, so that vector infos batch them). (``info["episode"]`` is left to
+    ``RecordEpisodeStatistics`` and SB3's ``Monitor``.)
     """
     if episode is None:
         return
@@ -71,6 +94,11 @@ def episode_info(info: dict[str, Any], episode: EpisodeDict | None) -> None:
         metrics["time_to_go"] = NEVER_WENT
     if metrics["delta_at_go"] is None:
         metrics["delta_at_go"] = float("nan")
+    totals = metrics.pop("costs", None)
+    if "cost" in metrics:
+        metrics["cost"] = float(metrics["cost"])
+        for term, value in zip(terms, totals or [0.0] * len(terms), strict=True):
+            metrics[f"cost_{term}"] = float(value)
     info["episode_metrics"] = metrics
     info["is_success"] = episode["outcome"] == "success"
 
@@ -106,6 +134,11 @@ def executed_actions(
     committed = mask[..., 0] == 0
     carried = np.where(committed, np.argmax(mask, axis=-1), sent)
     return np.where(replaced, 0, carried).astype(np.int64)
+
+
+def sends_costs(client: Client) -> bool:
+    """Whether the server sends the cost channel (its ``hello``)."""
+    return client.info is not None and client.info.costs
 
 
 RENDER_MODES: tuple[str, ...] = ("rgb_array",)
@@ -222,6 +255,7 @@ class JunctionEnv(gym.Env[NDArray[np.float32], np.int64]):
         self.action_space = spaces.Discrete(spec.n_actions)
         self._mask = offer_wait_when_finished(np.zeros(spec.n_actions, dtype=np.int8))
         self._seeded = False
+        self._costs = sends_costs(self._conn.client)
 
     @property
     def client(self) -> Client:
@@ -260,10 +294,13 @@ class JunctionEnv(gym.Env[NDArray[np.float32], np.int64]):
         except JunctionError as err:
             raise single_env_error(err, "JunctionEnv") from None
         info: dict[str, Any] = {"action_mask": self._take_mask(batch), "replaced": False}
+        terms = self.junction_spec.cost_terms
+        if self._costs:
+            cost_info(info, terms, batch.cost[0, 0], batch.costs[0, 0])
         for entry in batch.infos:
             for agent in entry["agents"][:1]:
                 info["replaced"] = bool(agent["replaced"])
-                episode_info(info, agent["episode"])
+                episode_info(info, agent["episode"], terms)
         info["action"] = int(executed_actions(np.int64(sent), offered, np.bool_(info["replaced"])))
         return (
             batch.obs[0, 0].copy(),

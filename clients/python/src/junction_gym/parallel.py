@@ -20,15 +20,10 @@ from junction_gym._connection import (
     scenario_overrides,
 )
 from junction_gym.client import DEFAULT_TIMEOUT, Client
-from junction_gym.errors import JunctionError, missing_extra
-
-try:
-    from pettingzoo import ParallelEnv
-except ModuleNotFoundError as err:
-    raise missing_extra(err, "junction_gym.parallel", "pettingzoo", ("pettingzoo",)) from err
 from junction_gym.env import (
     RENDER_MODES,
     check_render_mode,
+    cost_info,
     episode_info,
     executed_actions,
     frame_size,
@@ -36,11 +31,18 @@ from junction_gym.env import (
     offer_wait_when_finished,
     random_seed,
     render_fps,
+    sends_costs,
     single_env_error,
 )
+from junction_gym.errors import JunctionError, missing_extra
 from junction_gym.protocol import Batch, EnvSpec, OverrideValue
 from junction_gym.registration import PETTINGZOO_ONLY_IDS
 from junction_gym.server import Server
+
+try:
+    from pettingzoo import ParallelEnv
+except ModuleNotFoundError as err:
+    raise missing_extra(err, "junction_gym.parallel", "pettingzoo", ("pettingzoo",)) from err
 
 __all__ = ["PARALLEL_IDS", "AgentObs", "JunctionParallelEnv", "parallel_env"]
 
@@ -127,6 +129,7 @@ class JunctionParallelEnv(ParallelEnv[str, AgentObs, int]):  # type: ignore[misc
             np.zeros((len(self.possible_agents), spec.n_actions), dtype=np.int8)
         )
         self._seeded = False
+        self._costs = sends_costs(self._conn.client)
 
     @property
     def client(self) -> Client:
@@ -180,6 +183,7 @@ class JunctionParallelEnv(ParallelEnv[str, AgentObs, int]):  # type: ignore[misc
         terminations: dict[str, bool] = {}
         truncations: dict[str, bool] = {}
         infos: dict[str, dict[str, Any]] = {}
+        terms = self.junction_spec.cost_terms
         for agent in live:
             i = self._index[agent]
             observations[agent] = self._observe(batch, i)
@@ -187,9 +191,11 @@ class JunctionParallelEnv(ParallelEnv[str, AgentObs, int]):  # type: ignore[misc
             terminations[agent] = bool(batch.terminated[0, i])
             truncations[agent] = bool(batch.truncated[0, i])
             info: dict[str, Any] = {"replaced": False}
+            if self._costs:
+                cost_info(info, terms, batch.cost[0, i], batch.costs[0, i])
             if agent_infos and i < len(agent_infos):
                 info["replaced"] = bool(agent_infos[i]["replaced"])
-                episode_info(info, agent_infos[i]["episode"])
+                episode_info(info, agent_infos[i]["episode"], terms)
             info["action"] = int(
                 executed_actions(acts[0, i], offered[i], np.bool_(info["replaced"]))
             )

@@ -92,6 +92,9 @@ class HelloInfo:
     server: str
     limits: Limits
     threads: int
+    costs: bool = False
+    """The server sends the cost channel (``cost``/``costs`` in batch replies, costs in
+    episodes, ``cost_terms`` in the spec); ``False`` from a server older than it."""
 
     @classmethod
     def from_reply(cls, reply: Mapping[str, Any]) -> HelloInfo:
@@ -106,6 +109,7 @@ class HelloInfo:
                 max_handles_per_client=int(limits["max_handles_per_client"]),
             ),
             threads=int(reply["threads"]),
+            costs=bool(reply.get("costs", False)),
         )
 
 
@@ -150,6 +154,9 @@ class EnvSpec:
     bins: int
     decision_steps: int
     dt: float
+    cost_terms: tuple[str, ...] = ()
+    """The safety cost terms, in the order of a batch's ``costs`` axis (docs/environment.md,
+    "Costs"); empty from a server older than the cost channel."""
 
     @classmethod
     def from_reply(cls, spec: Mapping[str, Any]) -> EnvSpec:
@@ -174,6 +181,7 @@ class EnvSpec:
             bins=int(spec["bins"]),
             decision_steps=int(spec["decision_steps"]),
             dt=float(spec["dt"]),
+            cost_terms=tuple(str(t) for t in spec.get("cost_terms", ())),
         )
 
     @property
@@ -233,9 +241,7 @@ class MakeInfo:
 # reset and step
 
 
-class EpisodeDict(TypedDict):
-    """A finished trial: ``outcome`` is ``"success"``, ``"collision"`` or ``"timeout"``."""
-
+class _EpisodeFields(TypedDict):
     outcome: str
     min_distance: float
     braking_steps: int
@@ -245,6 +251,16 @@ class EpisodeDict(TypedDict):
     delta_at_go: float | None
     episode_return: float
     env_steps: int
+
+
+class EpisodeDict(_EpisodeFields, total=False):
+    """A finished trial: ``outcome`` is ``"success"``, ``"collision"`` or ``"timeout"``.
+
+    ``cost`` and ``costs`` (per term, in ``EnvSpec.cost_terms`` order) come from a server with
+    the cost channel only."""
+
+    cost: float
+    costs: list[float]
 
 
 class AgentInfoDict(TypedDict):
@@ -270,8 +286,11 @@ class Batch:
     Shapes: ``obs`` ``[num_envs, num_agents, obs_len]`` float32; ``mask``
     ``[num_envs, num_agents, n_actions]`` uint8 (1 = offered by the shield); ``reward``
     ``[num_envs, num_agents]`` float32; ``terminated``, ``truncated``, ``active``
-    ``[num_envs, num_agents]`` bool. The arrays are read-only (they share the reply's memory).
-    ``infos`` are the reply's raw per-env entries (:class:`EnvInfoDict`).
+    ``[num_envs, num_agents]`` bool; ``cost`` ``[num_envs, num_agents]`` and ``costs``
+    ``[num_envs, num_agents, num_terms]`` float32 (the step's safety cost, in total and per
+    ``EnvSpec.cost_terms`` term; zeros, with no terms, from a server older than the cost
+    channel). The arrays are read-only (they share the reply's memory). ``infos`` are the
+    reply's raw per-env entries (:class:`EnvInfoDict`).
     """
 
     handle: int
@@ -283,6 +302,8 @@ class Batch:
     terminated: NDArray[np.bool_]
     truncated: NDArray[np.bool_]
     active: NDArray[np.bool_]
+    cost: NDArray[np.float32]
+    costs: NDArray[np.float32]
     infos: list[EnvInfoDict]
 
     @classmethod
@@ -313,6 +334,7 @@ class Batch:
             or min(obs_shape + mask_shape + (e, a)) < 0
         ):
             return cls._checked(reply, e, a, obs_shape, mask_shape)
+        cost, costs = _cost_arrays(reply, e, a)
         batch = _new(cls)
         # A frozen dataclass: its fields are set once, here, as its generated __init__ would.
         batch.__dict__.update(
@@ -325,6 +347,8 @@ class Batch:
             terminated=_ndarray((e, a), _BOOL, terminated),
             truncated=_ndarray((e, a), _BOOL, truncated),
             active=_ndarray((e, a), _BOOL, active),
+            cost=cost,
+            costs=costs,
             infos=reply["infos"],
         )
         return batch
@@ -339,6 +363,7 @@ class Batch:
         mask_shape: tuple[int, ...],
     ) -> Batch:
         """:meth:`from_reply` for anything unusual: each field checked, the first bad one named."""
+        cost, costs = _cost_arrays(reply, e, a)
         return cls(
             handle=int(reply["handle"]),
             num_envs=e,
@@ -349,6 +374,8 @@ class Batch:
             terminated=_view(reply["terminated"], _BOOL, (e, a), "terminated"),
             truncated=_view(reply["truncated"], _BOOL, (e, a), "truncated"),
             active=_view(reply["active"], _BOOL, (e, a), "active"),
+            cost=cost,
+            costs=costs,
             infos=reply["infos"],
         )
 
@@ -368,6 +395,22 @@ class Batch:
 
 
 _new = object.__new__
+
+
+def _cost_arrays(
+    reply: Mapping[str, Any], e: int, a: int
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """``cost`` ``[e, a]`` and ``costs`` ``[e, a, terms]`` of a batch reply, each length checked
+    (zeros and no terms when the server sends no cost channel)."""
+    raw = reply.get("cost")
+    if raw is None:
+        return np.zeros((e, a), dtype=_F32), np.zeros((e, a, 0), dtype=_F32)
+    shape = tuple(map(int, reply["costs_shape"]))
+    if len(shape) != 3 or shape[:2] != (e, a):
+        raise ValueError(f"reply field 'costs_shape' is {list(shape)}, not [{e}, {a}, terms]")
+    return _view(raw, _F32, (e, a), "cost"), _view(reply["costs"], _F32, shape, "costs")
+
+
 _ndarray = np.ndarray  # np.ndarray(shape, dtype, raw): np.frombuffer(raw, dtype).reshape(shape)
 
 

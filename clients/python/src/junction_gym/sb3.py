@@ -5,8 +5,10 @@ adapter steps all of them in one request, through a :class:`~junction_gym.Juncti
 in same-step autoreset mode, and follows SB3's conventions: a finished env's step returns the
 next episode's first observation, with the finished one in ``info["terminal_observation"]``;
 ``info["TimeLimit.truncated"]`` is false (the env never truncates); ``info["is_success"]`` and
-``info["episode_metrics"]`` come with the last step of a trial. :meth:`JunctionVecEnv.action_masks`
-(also through ``env_method("action_masks")``) is what sb3-contrib's MaskablePPO reads.
+``info["episode_metrics"]`` come with the last step of a trial; every step's info has its safety
+``cost`` and ``cost_<term>`` (a finished env's: its finishing step's).
+:meth:`JunctionVecEnv.action_masks` (also through ``env_method("action_masks")``) is what
+sb3-contrib's MaskablePPO reads.
 
 Needs stable-baselines3 (the ``sb3`` extra). Wrap it in ``VecMonitor`` for SB3's episode
 statistics (``ep_rew_mean``), as any ``VecEnv``.
@@ -20,6 +22,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from junction_gym.env import cost_keys
 from junction_gym.errors import missing_extra
 from junction_gym.vector import JunctionVectorEnv
 
@@ -72,6 +75,8 @@ class JunctionVecEnv(VecEnv):  # type: ignore[misc]
         )
         self.render_mode = self.venv.render_mode
         self.junction_spec = self.venv.junction_spec
+        # Per env and step: what it did, and its safety cost (cost, cost_<term>) if sent.
+        self._per_env_keys = (*_PER_ENV_KEYS, *cost_keys(self.junction_spec.cost_terms))
 
     # -- the VecEnv interface ------------------------------------------------------------------
 
@@ -100,7 +105,7 @@ class JunctionVecEnv(VecEnv):  # type: ignore[misc]
         masks = info["action_mask"]
         for i, env_info in enumerate(infos):
             env_info["action_mask"] = masks[i].copy()
-        for key in _PER_ENV_KEYS:
+        for key in self._per_env_keys:
             if key in info:
                 for i in np.flatnonzero(info[f"_{key}"]):
                     infos[i][key] = info[key][i].item()
@@ -111,8 +116,9 @@ class JunctionVecEnv(VecEnv):  # type: ignore[misc]
                 env_info = infos[i]
                 env_info["terminal_observation"] = info["final_obs"][i]
                 env_info["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
-                for key in _PER_ENV_KEYS:
-                    env_info[key] = final[key][i].item()
+                for key in self._per_env_keys:
+                    if key in final:
+                        env_info[key] = final[key][i].item()
                 env_info["episode_metrics"] = {
                     k: (v[i].item() if isinstance(v[i], np.generic) else v[i])
                     for k, v in metrics.items()

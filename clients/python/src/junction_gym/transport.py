@@ -364,6 +364,8 @@ def _unchanged(last: Batch | None, spec: EnvSpec, m: int) -> Batch:
         terminated=np.zeros(shape, dtype=bool),
         truncated=np.zeros(shape, dtype=bool),
         active=active,
+        cost=np.zeros(shape, dtype=np.float32),
+        costs=np.zeros((*shape, len(spec.cost_terms)), dtype=np.float32),
         infos=[],
     )
 
@@ -384,5 +386,7 @@ def _joined(replies: Sequence[Batch], at: Sequence[tuple[int, int]]) -> Batch:
         terminated=np.concatenate([r.terminated for r in replies]),
         truncated=np.concatenate([r.truncated for r in replies]),
         active=np.concatenate([r.active for r in replies]),
+        cost=np.concatenate([r.cost for r in replies]),
+        costs=np.concatenate([r.costs for r in replies]),
         infos=infos,
     )

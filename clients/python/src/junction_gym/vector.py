@@ -43,6 +43,7 @@ from junction_gym.env import (
     offer_wait_when_finished,
     random_seed,
     render_fps,
+    sends_costs,
 )
 from junction_gym.protocol import (
     AutoresetName,
@@ -217,6 +218,7 @@ class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.int64], NDArra
         # info["action"]).
         self._sent = np.zeros(self.num_envs, dtype=np.int64)
         self._sent_mask = self._mask
+        self._costs = all(sends_costs(c) for c in self._transport.clients)
 
     @property
     def client(self) -> Client:
@@ -364,14 +366,17 @@ class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.int64], NDArra
         # step, and under same-step autoreset a finished env's step info is its final_info.
         stepped = ~(reset | done) if same_step else ~reset
         executed = executed_actions(self._sent, self._sent_mask, replaced)
+        costs = self._cost_columns(batch) if self._costs else {}
         if stepped.any():
             info["replaced"], info["_replaced"] = replaced & stepped, stepped
             info["action"], info["_action"] = np.where(stepped, executed, 0), stepped.copy()
+            for key, column in costs.items():
+                info[key], info[f"_{key}"] = np.where(stepped, column, 0.0), stepped.copy()
         if reset.any():
             info["seed"], info["_seed"] = seeds, reset
         if not finished:
             return info
-        metrics, success = _episode_arrays(finished, n, done)
+        metrics, success = _episode_arrays(finished, n, done, self.junction_spec.cost_terms)
         if not same_step:
             info["episode_metrics"], info["_episode_metrics"] = metrics, done
             info["is_success"], info["_is_success"] = success, done.copy()
@@ -386,20 +391,32 @@ class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.int64], NDArra
             if mask_i is not None:
                 final_mask[i] = mask_i[0]
         info["final_obs"], info["_final_obs"] = final_obs, done
-        info["final_info"] = {
+        final: dict[str, Any] = {
             "action_mask": np.where(done[:, None], offer_wait_when_finished(final_mask), 0),
             "_action_mask": done.copy(),
             "replaced": replaced & done,
             "_replaced": done.copy(),
             "action": np.where(done, executed, 0),
             "_action": done.copy(),
-            "episode_metrics": metrics,
-            "_episode_metrics": done.copy(),
-            "is_success": success,
-            "_is_success": done.copy(),
         }
+        # The finishing step's costs stay with the finished trial (never moved to the next).
+        for key, column in costs.items():
+            final[key], final[f"_{key}"] = np.where(done, column, 0.0), done.copy()
+        final["episode_metrics"], final["_episode_metrics"] = metrics, done.copy()
+        final["is_success"], final["_is_success"] = success, done.copy()
+        info["final_info"] = final
         info["_final_info"] = done.copy()
         return info
+
+    def _cost_columns(self, batch: Batch) -> dict[str, NDArray[np.float64]]:
+        """The step's ``cost`` and ``cost_<term>`` per env (float64, as a ``SyncVectorEnv``
+        batches the single env's floats), by :func:`~junction_gym.env.cost_keys`."""
+        n = self.num_envs
+        out = {"cost": batch.cost.reshape(n).astype(np.float64)}
+        per_term = batch.costs.reshape(n, -1)
+        for k, term in enumerate(self.junction_spec.cost_terms):
+            out[f"cost_{term}"] = per_term[:, k].astype(np.float64)
+        return out
 
     def action_masks(self) -> NDArray[np.bool_]:
         """``[num_envs, n_actions]``: the actions the shield offers now (``True`` = offered)."""
@@ -438,7 +455,7 @@ def _reset_envs(reset_mask: Any, n: int) -> list[int]:
 
 
 def _episode_arrays(
-    finished: list[EnvInfoDict], n: int, done: NDArray[np.bool_]
+    finished: list[EnvInfoDict], n: int, done: NDArray[np.bool_], terms: tuple[str, ...]
 ) -> tuple[dict[str, Any], NDArray[np.bool_]]:
     """The finished trials' metrics as Gymnasium vector info (arrays with ``_key`` masks)."""
     where: list[int] = []
@@ -469,6 +486,15 @@ def _episode_arrays(
     ]
     metrics["time_to_go"], metrics["_time_to_go"] = time_to_go, done.copy()
     metrics["delta_at_go"], metrics["_delta_at_go"] = delta_at_go, done.copy()
+    if episodes and "cost" in episodes[0]:
+        # The trial's cost totals, one key per term (as the single env's episode_metrics).
+        total = np.zeros(n, dtype=np.float64)
+        total[where] = [ep.get("cost", 0.0) for ep in episodes]
+        metrics["cost"], metrics["_cost"] = total, done.copy()
+        for k, term in enumerate(terms):
+            per = np.zeros(n, dtype=np.float64)
+            per[where] = [ep.get("costs", [0.0] * len(terms))[k] for ep in episodes]
+            metrics[f"cost_{term}"], metrics[f"_cost_{term}"] = per, done.copy()
     success = np.zeros(n, dtype=bool)
     success[where] = [o == "success" for o in outcomes]
     return metrics, success
