@@ -30,6 +30,10 @@ SMALL: dict[str, list[tuple[str, str]]] = {
         ("range(1000)", "range(20)"),
         ("total_timesteps=100_000", "total_timesteps=64"),
         ("n_steps=256, batch_size=256", "n_steps=8, batch_size=32"),
+        # The PPO-Lagrangian sketch: two epochs of one small rollout.
+        ("range(20)", "range(2)"),
+        ("total_timesteps=8192", "total_timesteps=64"),
+        ("n_steps=128, batch_size=512", "n_steps=4, batch_size=32"),
     ],
 }
 """Per file: (as documented, as run). Each must occur in some block of its file."""

@@ -119,6 +119,10 @@ def test_an_episode(env: JunctionEnv) -> None:
         "delta_at_go",
         "episode_return",
         "env_steps",
+        "cost",
+        "cost_collision",
+        "cost_near_miss",
+        "cost_intervention",
     }
     assert env.action_masks().tolist() == [True] + [False] * (env.action_space.n - 1), (
         "once the trial is over only wait is offered (and ignored)"

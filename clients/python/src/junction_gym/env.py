@@ -176,10 +176,11 @@ class JunctionEnv(gym.Env[NDArray[np.float32], np.int64]):
     ``go_accels[k - 1]``. Every ``info`` holds ``action_mask`` (int8, 1 = offered by the safety
     shield; also :meth:`action_masks`, MaskablePPO's convention; once the trial is over it
     offers only wait, which is ignored); a step's ``info`` says whether the action was
-    ``replaced`` by wait and which ``action`` was carried out, and the final step's carries
+    ``replaced`` by wait and which ``action`` was carried out, and its safety ``cost`` and
+    ``cost_<term>`` (floats; docs/environment.md, "Costs"); the final step's carries
     ``episode_metrics`` (outcome, min_distance, braking_steps, decision_steps, time_to_go
-    (-1: never went), delta_at_go (NaN: never went), episode_return, env_steps) and
-    ``is_success``. Episodes end in ``terminated`` (success,
+    (-1: never went), delta_at_go (NaN: never went), episode_return, env_steps, cost and
+    cost_<term>: the trial's totals) and ``is_success``. Episodes end in ``terminated`` (success,
     collision or timeout); ``truncated`` is always false. A go is fast-forwarded: the step that
     takes it returns the outcome (``overrides={"env.fast_forward": False}`` makes every step one
     simulation step instead, for smooth videos).
