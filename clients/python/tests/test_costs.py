@@ -244,7 +244,7 @@ def test_safety_gymnasium_six_tuple_env(cost_server: Server) -> None:
 
 
 @pytest.mark.parametrize("mode", MODES, ids=lambda m: m.value)
-@pytest.mark.parametrize("vectorization", ["vector_entry_point", "sync"])
+@pytest.mark.parametrize("vectorization", ["vector_entry_point", "sync", "async"])
 def test_safety_gymnasium_six_tuple_vector_env(
     cost_server: Server, mode: AutoresetMode, vectorization: str
 ) -> None:
@@ -254,7 +254,12 @@ def test_safety_gymnasium_six_tuple_vector_env(
         else {"vector_kwargs": {"autoreset_mode": mode}}
     )
     envs = safety.make_vec(
-        ID, 4, vectorization_mode=vectorization, server=cost_server, overrides=OFF, **kwargs
+        ID,
+        4,
+        vectorization_mode=vectorization,
+        endpoint=cost_server.endpoint,
+        overrides=OFF,
+        **kwargs,
     )
     try:
         ledger = _vector_trials(envs.step, envs.reset, mode, n=4, returned_cost=True)

@@ -9,6 +9,9 @@
   (needs the ``pettingzoo`` extra).
 * :class:`RecordEpisode` — records an episode's actions for ``junction replay``
   (docs/recording.md).
+* :mod:`junction_gym.safety` — Safety-Gymnasium's ``(obs, reward, cost, terminated,
+  truncated, info)`` step over these envs (``safety.make``, ``safety.make_vec``); every env's
+  step ``info`` carries the safety ``cost`` and ``cost_<term>`` too.
 * :class:`Server` — launches ``junction serve``; :class:`Client` — the protocol, one request
   at a time.
 
