@@ -42,6 +42,8 @@ def test_check_env_passes_without_warnings(server: Server) -> None:
 
 
 def test_registered_ids() -> None:
+    from gymnasium.envs.registration import load_env_creator
+
     from junction_gym.registration import NamedEntryPoint, PettingZooOnly
 
     generic = gym.spec("junction/Junction-v0")
@@ -50,12 +52,17 @@ def test_registered_ids() -> None:
     for env_id, scenario in junction_gym.GYMNASIUM_IDS.items():
         spec = gym.spec(env_id)
         # A named id's entry points fix its scenario (test_new_user.py: scenario= is refused).
-        assert spec.entry_point == NamedEntryPoint(env_id, scenario, vector=False)
-        assert spec.vector_entry_point == NamedEntryPoint(env_id, scenario, vector=True)
+        # Strings ("module:attribute", so the spec survives to_json), naming NamedEntryPoints.
+        assert isinstance(spec.entry_point, str) and isinstance(spec.vector_entry_point, str)
+        assert load_env_creator(spec.entry_point) == NamedEntryPoint(env_id, scenario, False)
+        assert load_env_creator(spec.vector_entry_point) == NamedEntryPoint(
+            env_id, scenario, vector=True
+        )
         assert spec.kwargs == {"scenario": scenario}
     # The multi-ego scenarios are PettingZoo's only: registered to say so when made.
     for env_id in ("junction/TJunctionTwoEgos-v0", "junction/FourWayTwoEgos-v0"):
-        assert isinstance(gym.spec(env_id).entry_point, PettingZooOnly)
+        entry = gym.spec(env_id).entry_point
+        assert isinstance(entry, str) and isinstance(load_env_creator(entry), PettingZooOnly)
 
 
 def test_make_with_short_overrides(server: Server) -> None:

@@ -148,3 +148,23 @@ def test_a_missing_extra_is_named(module: str, blocked: str, needs: list[str]) -
     assert out.startswith(f"ModuleNotFoundError {blocked} |"), out + done.stderr
     for text in needs:
         assert text in out, out
+
+
+@pytest.mark.parametrize("env_id", [*junction_gym.GYMNASIUM_IDS, GENERIC_ID])
+def test_an_id_spec_survives_its_json(env_id: str, server: Server) -> None:
+    # Gymnasium's EnvSpec.to_json/from_json (what Minari stores with a dataset, to recover the
+    # env) keeps a string entry point only: the spec read back makes the same env, and a named
+    # id still refuses another scenario.
+    spec = gym.envs.registration.EnvSpec.from_json(gym.spec(env_id).to_json())
+    assert isinstance(spec.entry_point, str) and isinstance(spec.vector_entry_point, str)
+    kwargs = {} if env_id != GENERIC_ID else {"scenario": "t-junction-right"}
+    env = gym.make(spec, server=server, **kwargs)
+    try:
+        assert env.unwrapped.junction_spec.scenario == spec.kwargs.get(
+            "scenario", "t-junction-right"
+        )
+    finally:
+        env.close()
+    if env_id != GENERIC_ID:
+        with pytest.raises(ValueError, match=GENERIC_ID):
+            gym.make(spec, server=server, toml=TOML)

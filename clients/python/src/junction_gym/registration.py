@@ -95,20 +95,54 @@ class PettingZooOnly:
         )
 
 
+def _attr(env_id: str, vector: bool) -> str:
+    """The module attribute holding an id's entry point: ``junction/TJunctionLeft-v0`` ->
+    ``TJunctionLeft_v0`` (``..._vector`` for ``make_vec``)."""
+    name = env_id.split("/")[-1].replace("-", "_")
+    return f"{name}_vector" if vector else name
+
+
+_ENTRY_POINTS: dict[str, NamedEntryPoint | PettingZooOnly] = {
+    **{
+        _attr(env_id, vector): NamedEntryPoint(env_id, scenario, vector=vector)
+        for env_id, scenario in GYMNASIUM_IDS.items()
+        for vector in (False, True)
+    },
+    **{
+        _attr(env_id, False): PettingZooOnly(env_id, s) for env_id, s in PETTINGZOO_ONLY_IDS.items()
+    },
+}
+"""The named ids' entry points by attribute name. Registered as ``"module:attribute"`` strings,
+not as the objects, so that ``EnvSpec.to_json``/``from_json`` (Minari stores it with a dataset)
+gives back a spec that makes the same env."""
+
+
+def __getattr__(name: str) -> NamedEntryPoint | PettingZooOnly:
+    # Gymnasium's load_env_creator resolves "junction_gym.registration:<name>" with getattr.
+    try:
+        return _ENTRY_POINTS[name]
+    except KeyError:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
+
+
+def _entry(env_id: str, vector: bool) -> str:
+    return f"{__name__}:{_attr(env_id, vector)}"
+
+
 def register_envs() -> None:
     """Registers the ids with Gymnasium (idempotent)."""
     for env_id, scenario in GYMNASIUM_IDS.items():
         if env_id not in gymnasium.registry:
             gymnasium.register(
                 id=env_id,
-                entry_point=NamedEntryPoint(env_id, scenario, vector=False),
-                vector_entry_point=NamedEntryPoint(env_id, scenario, vector=True),
+                entry_point=_entry(env_id, False),
+                vector_entry_point=_entry(env_id, True),
                 kwargs={"scenario": scenario},
                 nondeterministic=False,
             )
-    for env_id, scenario in PETTINGZOO_ONLY_IDS.items():
+    for env_id in PETTINGZOO_ONLY_IDS:
         if env_id not in gymnasium.registry:
-            refuse = PettingZooOnly(env_id, scenario)
+            refuse = _entry(env_id, False)
             gymnasium.register(id=env_id, entry_point=refuse, vector_entry_point=refuse)
     if GENERIC_ID not in gymnasium.registry:
         gymnasium.register(
