@@ -4,6 +4,7 @@ do (two-ego ids, stepping a finished single env, the optional extras)."""
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -168,3 +169,18 @@ def test_an_id_spec_survives_its_json(env_id: str, server: Server) -> None:
     if env_id != GENERIC_ID:
         with pytest.raises(ValueError, match=GENERIC_ID):
             gym.make(spec, server=server, toml=TOML)
+
+
+def test_the_refusal_names_the_call_and_none_is_the_ids_own(server: Server) -> None:
+    # The message shows the call that runs the other scenario, as it would be typed.
+    call = f"gymnasium.make({GENERIC_ID!r}, scenario='t-junction-right')"
+    with pytest.raises(ValueError, match=re.escape(call)):
+        gym.make("junction/TJunctionLeft-v0", scenario="t-junction-right", server=server)
+    with pytest.raises(ValueError, match=re.escape(f"gymnasium.make({GENERIC_ID!r}, toml=...)")):
+        gym.make("junction/TJunctionLeft-v0", toml=TOML, server=server)
+    # scenario=None (a config's default, forwarded) means the id's own, as toml=None does.
+    env = gym.make("junction/TJunctionRight-v0", scenario=None, toml=None, server=server)
+    try:
+        assert env.unwrapped.junction_spec.scenario == "t-junction-right"
+    finally:
+        env.close()

@@ -61,13 +61,13 @@ class NamedEntryPoint:
         return (JunctionVectorEnv if self.vector else JunctionEnv).metadata
 
     def __call__(self, **kwargs: Any) -> JunctionEnv | JunctionVectorEnv:
-        given = kwargs.pop("scenario", self.scenario)
-        if given != self.scenario or kwargs.get("toml") is not None:
-            what = "toml=" if kwargs.get("toml") is not None else f"scenario={given!r}"
+        given = kwargs.pop("scenario", None)  # None (a forwarded default): the id's own
+        if kwargs.get("toml") is not None or given not in (None, self.scenario):
+            what = "toml=..." if kwargs.get("toml") is not None else f"scenario={given!r}"
             raise ValueError(
                 f"{self.env_id} is the {self.scenario!r} scenario and takes no {what}: give "
-                f"it to {GENERIC_ID} (gymnasium.make({GENERIC_ID!r}, {what[:-1]}=...)) or to "
-                "the classes; a TOML may `extends` a built-in scenario"
+                f"it to {GENERIC_ID} (gymnasium.make({GENERIC_ID!r}, {what})) or to the "
+                "classes; a TOML may `extends` a built-in scenario"
             )
         if self.vector:
             return JunctionVectorEnv(scenario=self.scenario, **kwargs)
