@@ -313,3 +313,18 @@ def test_bad_arguments(server: Server) -> None:
             venv.reset(seed=[1, 2, 3])
     finally:
         venv.close()
+
+
+def test_an_action_buffer_refilled_while_a_step_is_in_flight(server: Server) -> None:
+    # A trainer that works while the server steps (step_async) may refill its action array
+    # before step_wait: info["action"] is what was sent, not what the buffer holds now.
+    envs = JunctionVectorEnv(N, server=server, overrides={"shield.mode": "off"})
+    try:
+        envs.reset(seed=0)
+        actions = np.zeros(N, dtype=np.int64)  # wait, offered and carried out
+        envs.step_async(actions)
+        actions[:] = 3
+        _, _, _, _, info = envs.step_wait()
+        assert np.array_equal(info["action"], np.zeros(N)), info["action"]
+    finally:
+        envs.close()

@@ -308,7 +308,8 @@ class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.int64], NDArra
             raise AlreadyPendingCallError(
                 "step_async was called while a step is pending: call step_wait first", "step"
             )
-        acts = np.asarray(actions, dtype=np.int64).reshape(-1)
+        # A copy: the caller may refill its array before step_wait (info["action"] reads it).
+        acts = np.array(actions, dtype=np.int64).reshape(-1)
         self._transport.step_async(acts)  # a wrong count is refused (bad_action) by the server
         self._stepping = True
         self._sent = acts
