@@ -42,17 +42,27 @@ def test_check_env_passes_without_warnings(server: Server) -> None:
 
 
 def test_registered_ids() -> None:
-    for env_id in (
-        "junction/TJunctionLeft-v0",
-        "junction/TJunctionRight-v0",
-        "junction/Junction-v0",
-    ):
+    from gymnasium.envs.registration import load_env_creator
+
+    from junction_gym.registration import NamedEntryPoint, PettingZooOnly
+
+    generic = gym.spec("junction/Junction-v0")
+    assert generic.entry_point == "junction_gym.env:JunctionEnv"
+    assert generic.vector_entry_point == "junction_gym.vector:JunctionVectorEnv"
+    for env_id, scenario in junction_gym.GYMNASIUM_IDS.items():
         spec = gym.spec(env_id)
-        assert spec.entry_point == "junction_gym.env:JunctionEnv"
-        assert spec.vector_entry_point == "junction_gym.vector:JunctionVectorEnv"
-    assert gym.spec("junction/TJunctionRight-v0").kwargs == {"scenario": "t-junction-right"}
-    # The multi-ego scenarios are PettingZoo's only.
-    assert "junction/TJunctionTwoEgos-v0" not in gym.registry
+        # A named id's entry points fix its scenario (test_new_user.py: scenario= is refused).
+        # Strings ("module:attribute", so the spec survives to_json), naming NamedEntryPoints.
+        assert isinstance(spec.entry_point, str) and isinstance(spec.vector_entry_point, str)
+        assert load_env_creator(spec.entry_point) == NamedEntryPoint(env_id, scenario, False)
+        assert load_env_creator(spec.vector_entry_point) == NamedEntryPoint(
+            env_id, scenario, vector=True
+        )
+        assert spec.kwargs == {"scenario": scenario}
+    # The multi-ego scenarios are PettingZoo's only: registered to say so when made.
+    for env_id in ("junction/TJunctionTwoEgos-v0", "junction/FourWayTwoEgos-v0"):
+        entry = gym.spec(env_id).entry_point
+        assert isinstance(entry, str) and isinstance(load_env_creator(entry), PettingZooOnly)
 
 
 def test_make_with_short_overrides(server: Server) -> None:
@@ -116,6 +126,10 @@ def test_an_episode(env: JunctionEnv) -> None:
         "delta_at_go",
         "episode_return",
         "env_steps",
+        "cost",
+        "cost_collision",
+        "cost_near_miss",
+        "cost_intervention",
     }
     assert env.action_masks().tolist() == [True] + [False] * (env.action_space.n - 1), (
         "once the trial is over only wait is offered (and ignored)"

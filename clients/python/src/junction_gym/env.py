@@ -12,11 +12,14 @@ from numpy.typing import NDArray
 
 from junction_gym._connection import (
     Connection,
+    CurveKeys,
+    ScenarioArg,
     ScenarioSource,
     reset_overrides,
     scenario_overrides,
 )
 from junction_gym.client import DEFAULT_TIMEOUT, Client
+from junction_gym.errors import JunctionError
 from junction_gym.protocol import Batch, EnvSpec, EpisodeDict, OverrideValue
 from junction_gym.server import Server
 
@@ -25,6 +28,8 @@ __all__ = [
     "RENDER_MODES",
     "JunctionEnv",
     "check_render_mode",
+    "cost_info",
+    "cost_keys",
     "episode_info",
     "executed_actions",
     "frame_size",
@@ -32,6 +37,8 @@ __all__ = [
     "offer_wait_when_finished",
     "random_seed",
     "render_fps",
+    "sends_costs",
+    "single_env_error",
 ]
 
 _SEED_BOUND = 2**63
@@ -55,10 +62,30 @@ The wire says nil for both; the Python envs use -1 and NaN so that every env's m
 the same types, which Gymnasium's vector envs need to batch them."""
 
 
-def episode_info(info: dict[str, Any], episode: EpisodeDict | None) -> None:
+def cost_keys(terms: tuple[str, ...]) -> tuple[str, ...]:
+    """The info keys of a step's safety cost: ``cost``, then ``cost_<term>`` per term in order
+    (Safety-Gymnasium's naming; the terms are ``EnvSpec.cost_terms``)."""
+    return ("cost", *(f"cost_{t}" for t in terms))
+
+
+def cost_info(
+    info: dict[str, Any], terms: tuple[str, ...], cost: np.floating[Any], costs: NDArray[Any]
+) -> None:
+    """Adds a step's cost (``cost``, one agent's) and its terms (``costs``, per term) to
+    ``info`` as floats under :func:`cost_keys`."""
+    info["cost"] = float(cost)
+    for term, value in zip(terms, costs.tolist(), strict=True):
+        info[f"cost_{term}"] = value
+
+
+def episode_info(
+    info: dict[str, Any], episode: EpisodeDict | None, terms: tuple[str, ...] = ()
+) -> None:
     """Adds a finished trial's metrics to a step's ``info``, as ``episode_metrics``/``is_success``.
 
-    (``info["episode"]`` is left to ``RecordEpisodeStatistics`` and SB3's ``Monitor``.)
+    The trial's cost totals are ``cost`` and ``cost_<term>`` (the wire's ``costs`` list, one key
+    per term, so that vector infos batch them). (``info["episode"]`` is left to
+    ``RecordEpisodeStatistics`` and SB3's ``Monitor``.)
     """
     if episode is None:
         return
@@ -67,6 +94,11 @@ def episode_info(info: dict[str, Any], episode: EpisodeDict | None) -> None:
         metrics["time_to_go"] = NEVER_WENT
     if metrics["delta_at_go"] is None:
         metrics["delta_at_go"] = float("nan")
+    totals = metrics.pop("costs", None)
+    if "cost" in metrics:
+        metrics["cost"] = float(metrics["cost"])
+        for term, value in zip(terms, totals or [0.0] * len(terms), strict=True):
+            metrics[f"cost_{term}"] = float(value)
     info["episode_metrics"] = metrics
     info["is_success"] = episode["outcome"] == "success"
 
@@ -104,6 +136,11 @@ def executed_actions(
     return np.where(replaced, 0, carried).astype(np.int64)
 
 
+def sends_costs(client: Client) -> bool:
+    """Whether the server sends the cost channel (its ``hello``)."""
+    return client.info is not None and client.info.costs
+
+
 RENDER_MODES: tuple[str, ...] = ("rgb_array",)
 """The render modes the envs support: frames drawn by the server (``render`` command)."""
 
@@ -139,16 +176,19 @@ class JunctionEnv(gym.Env[NDArray[np.float32], np.int64]):
     ``go_accels[k - 1]``. Every ``info`` holds ``action_mask`` (int8, 1 = offered by the safety
     shield; also :meth:`action_masks`, MaskablePPO's convention; once the trial is over it
     offers only wait, which is ignored); a step's ``info`` says whether the action was
-    ``replaced`` by wait and which ``action`` was carried out, and the final step's carries
+    ``replaced`` by wait and which ``action`` was carried out, and its safety ``cost`` and
+    ``cost_<term>`` (floats; docs/environment.md, "Costs"); the final step's carries
     ``episode_metrics`` (outcome, min_distance, braking_steps, decision_steps, time_to_go
-    (-1: never went), delta_at_go (NaN: never went), episode_return, env_steps) and
-    ``is_success``. Episodes end in ``terminated`` (success,
+    (-1: never went), delta_at_go (NaN: never went), episode_return, env_steps, cost and
+    cost_<term>: the trial's totals) and ``is_success``. Episodes end in ``terminated`` (success,
     collision or timeout); ``truncated`` is always false. A go is fast-forwarded: the step that
     takes it returns the outcome (``overrides={"env.fast_forward": False}`` makes every step one
     simulation step instead, for smooth videos).
 
     Args:
-        scenario: a built-in scenario name (default ``t-junction-left``).
+        scenario: a built-in scenario name (default ``t-junction-left``), or the path of a
+            scenario TOML file (a :class:`~pathlib.Path`, or a string ending in ``.toml`` or
+            holding a ``/``), read here and sent as ``toml``.
         toml: an inline scenario in TOML instead (it may ``extends`` a built-in).
         density, reward, z, margin: the short overrides (``traffic.density``, ``reward.kind``
             ``"braking"``/``"margin"``, ``reward.margin.timeout``, ``shield.extra_margin``).
@@ -156,6 +196,8 @@ class JunctionEnv(gym.Env[NDArray[np.float32], np.int64]):
         endpoint: a running server's endpoint; ``server``: a :class:`Server` to use; neither:
             the process's shared launched server.
         token: the server's shared secret, if it needs one.
+        curve: ``(server public key file, client secret key file)`` for a server run with
+            CURVE (``junction serve --curve-secret ...``, docs/security.md); needs ``endpoint``.
         timeout: seconds a request may wait for its reply.
         render_mode: ``None`` or ``"rgb_array"``: :meth:`render` returns the server's top-down
             frame of the env, ``[height, width, 3]`` uint8 (``gymnasium.wrappers.RecordVideo``
@@ -172,7 +214,7 @@ class JunctionEnv(gym.Env[NDArray[np.float32], np.int64]):
 
     def __init__(
         self,
-        scenario: str | None = None,
+        scenario: ScenarioArg | None = None,
         *,
         toml: str | None = None,
         density: float | None = None,
@@ -183,6 +225,7 @@ class JunctionEnv(gym.Env[NDArray[np.float32], np.int64]):
         endpoint: str | None = None,
         server: Server | None = None,
         token: str | None = None,
+        curve: CurveKeys | None = None,
         timeout: float | None = DEFAULT_TIMEOUT,
         render_mode: str | None = None,
         render_size: tuple[int, int] | None = None,
@@ -193,7 +236,9 @@ class JunctionEnv(gym.Env[NDArray[np.float32], np.int64]):
         made_overrides = scenario_overrides(
             density=density, reward=reward, z=z, margin=margin, overrides=overrides
         )
-        self._conn = Connection(endpoint=endpoint, server=server, token=token, timeout=timeout)
+        self._conn = Connection(
+            endpoint=endpoint, server=server, token=token, timeout=timeout, curve=curve
+        )
         made = self._conn.make(
             scenario, toml=toml, overrides=made_overrides, num_envs=1, autoreset="disabled"
         )
@@ -211,6 +256,7 @@ class JunctionEnv(gym.Env[NDArray[np.float32], np.int64]):
         self.action_space = spaces.Discrete(spec.n_actions)
         self._mask = offer_wait_when_finished(np.zeros(spec.n_actions, dtype=np.int8))
         self._seeded = False
+        self._costs = sends_costs(self._conn.client)
 
     @property
     def client(self) -> Client:
@@ -244,12 +290,18 @@ class JunctionEnv(gym.Env[NDArray[np.float32], np.int64]):
     ) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
         sent = int(action)
         offered = self._mask
-        batch = self._conn.client.step(self.handle, [[sent]])
+        try:
+            batch = self._conn.client.step(self.handle, [[sent]])
+        except JunctionError as err:
+            raise single_env_error(err, "JunctionEnv") from None
         info: dict[str, Any] = {"action_mask": self._take_mask(batch), "replaced": False}
+        terms = self.junction_spec.cost_terms
+        if self._costs:
+            cost_info(info, terms, batch.cost[0, 0], batch.costs[0, 0])
         for entry in batch.infos:
             for agent in entry["agents"][:1]:
                 info["replaced"] = bool(agent["replaced"])
-                episode_info(info, agent["episode"])
+                episode_info(info, agent["episode"], terms)
         info["action"] = int(executed_actions(np.int64(sent), offered, np.bool_(info["replaced"])))
         return (
             batch.obs[0, 0].copy(),
@@ -281,3 +333,19 @@ class JunctionEnv(gym.Env[NDArray[np.float32], np.int64]):
         if conn is not None:
             conn.close()
         super().close()
+
+
+def single_env_error(err: JunctionError, cls: str) -> JunctionError:
+    """A step's refusal in the words of a one-env class ``cls`` (the server speaks of a batch
+    handle's env 0 and its autoreset mode, which such a user never chose)."""
+    if err.code != "episode_over":
+        return err
+    if "has not been reset" in err.message:
+        message = "the env has not been reset: call env.reset() before the first step"
+    else:
+        message = (
+            "the episode is over (its last step ended it): call env.reset() to start the next "
+            f"one (a {cls} does not reset itself; JunctionVectorEnv and gymnasium.make_vec "
+            "autoreset)"
+        )
+    return JunctionError(err.code, message, err.cmd)
