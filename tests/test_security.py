@@ -678,3 +678,48 @@ def test_a_make_that_builds_long_does_not_hold_the_server(
     assert big.call({"cmd": "close", "handle": made["handle"]})["ok"]
     big.close()
     other.close()
+
+
+def crawling_scenario(repo_root: Path) -> str:
+    """t-junction-left with the shield off and an ego target speed of 1e-9 m/s (finding 1 of
+    issue 30): a go never clears the junction."""
+    text = (repo_root / "scenarios" / "t-junction-left.toml").read_text()
+    text = text.replace("target_speed = 8.0", "target_speed = 1e-9", 1)
+    text = text.replace("enabled = true", "enabled = false", 1)
+    return text.replace('name = "t-junction-left"', 'name = "crawl"', 1)
+
+
+def test_a_go_that_never_clears_ends_within_its_bound(
+    junction_bin: Path, repo_root: Path, stop: list[subprocess.Popen[bytes]]
+) -> None:
+    """The fast-forwarded go of an ego that never reaches its target speed used to run on the
+    serving loop for ever: it ends as a timeout after `time.max_go_steps` world steps (10,000
+    by default; 2,000 here), within seconds, and another client is answered meanwhile."""
+    proc, endpoint = start(junction_bin, "--threads", "1")
+    stop.append(proc)
+    peer, other = Peer(endpoint), Peer(endpoint)
+    for bound in (None, 2000):
+        make: dict[str, Any] = {"cmd": "make", "toml": crawling_scenario(repo_root)}
+        if bound is not None:
+            make["overrides"] = {"time.max_go_steps": bound}
+        made = peer.call(make)
+        assert made["ok"], made
+        reset = peer.call({"cmd": "reset", "handle": made["handle"], "seed": 1})
+        assert reset["ok"], reset
+        go = {"cmd": "step", "id": 9, "handle": made["handle"], "actions": [1]}
+        peer.sock.send(msgpack.packb(go))
+
+        def hello() -> None:
+            assert other.call({"cmd": "hello"}, timeout_ms=2000)["ok"]
+
+        answered_meanwhile(peer, hello, limit_s=10)
+        r = msgpack.unpackb(peer.sock.recv())
+        assert r["ok"] and r["id"] == 9, r
+        episode = r["infos"][0]["agents"][0]["episode"]
+        assert episode["outcome"] == "timeout" and episode["time_to_go"] == 0, episode
+        # Warm-up and wait before the go, then exactly the bound after it.
+        before = episode["env_steps"] - (bound or 10_000)
+        assert 0 < before <= 150 + 3000, episode
+        assert peer.call({"cmd": "close", "handle": made["handle"]})["ok"]
+    peer.close()
+    other.close()

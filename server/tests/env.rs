@@ -1959,3 +1959,45 @@ fn braking_behind_another_car_is_not_the_egos() {
     }
     assert!(all > 0, "the follower brakes for the stopped car ahead");
 }
+
+/// A go whose ego never reaches its target speed (finding 1 of issue 30: 1e-9 m/s with the
+/// shield off) ends its trial as a timeout after `time.max_go_steps` world steps since the go:
+/// fast-forwarded, within the one step that made the go; step by step, after as many steps.
+/// The default bound (10,000) ends it too.
+#[test]
+fn a_go_that_never_clears_ends_at_max_go_steps() {
+    for (ff, bound) in [(true, Some(500i64)), (false, Some(40)), (true, None)] {
+        let mut o =
+            vec![("shield.enabled", v(false)), ("traffic.density", v(0.0)), ("env.fast_forward", v(ff))];
+        if let Some(b) = bound {
+            o.push(("time.max_go_steps", v(b)));
+        }
+        let mut sc = scenario(LEFT, &o);
+        sc.ego[0].target_speed = 1e-9;
+        let mut env = Env::new(sc).unwrap();
+        env.reset(3, None).unwrap();
+        let before = env.world.step;
+        let mut steps = 0u64;
+        while !env.done() {
+            env.step(&[1]).unwrap();
+            steps += 1;
+            assert!(steps <= 20_000, "the go never ended");
+        }
+        let m = metrics(&env, 0).expect("the trial ended");
+        assert_eq!(m.outcome, Outcome::Timeout, "ff {ff}");
+        let bound = bound.unwrap_or(10_000) as u64;
+        assert_eq!(env.world.step - before, bound, "ff {ff}: world steps since the go");
+        assert_eq!(steps, if ff { 1 } else { bound }, "ff {ff}: steps");
+        assert_eq!(m.time_to_go, Some(0));
+    }
+}
+
+/// `time.max_go_steps` is validated and named in the error.
+#[test]
+fn max_go_steps_out_of_range_is_refused_by_name() {
+    for bad in [0i64, 2_000_000] {
+        let e = Scenario::load(LEFT).unwrap().with_overrides(table(&[("time.max_go_steps", v(bad))]));
+        let msg = e.unwrap_err().to_string();
+        assert!(msg.contains("time.max_go_steps"), "{msg}");
+    }
+}

@@ -13,7 +13,8 @@ pub enum Outcome {
     Success,
     /// The ego's footprint met another vehicle's.
     Collision,
-    /// The agent's clock ran out while it waited.
+    /// The agent's clock ran out while it waited, or its go ran `time.max_go_steps` world
+    /// steps without clearing the junction.
     Timeout,
 }
 

@@ -120,6 +120,8 @@ struct AgentState {
     ego_braking_steps: u64,
     time_to_go: Option<u32>,
     delta_at_go: Option<f64>,
+    /// World steps since its go (`time.max_go_steps` bounds them).
+    go_steps: u64,
     ret: f64,
     decision: Decision,
 }
@@ -460,6 +462,7 @@ impl Env {
                 ego_braking_steps: 0,
                 time_to_go: None,
                 delta_at_go: None,
+                go_steps: 0,
                 ret: 0.0,
                 // Decided once the wait below is over.
                 decision: Decision::none(),
@@ -701,11 +704,18 @@ impl Env {
             let r = reward::per_step(&spec, braking);
             a.ret += r;
             self.rewards[i] += r;
+            let went = a.time_to_go.is_some();
+            a.go_steps += went as u64;
+            let overrun = went && a.go_steps >= self.world.scenario.time.max_go_steps;
             let e = &self.world.egos[i];
             if self.world.truth[i].collided {
                 self.finish(i, Outcome::Collision);
             } else if e.s >= self.world.road.paths[i].clear_s && e.speed >= e.target_speed {
                 self.finish(i, Outcome::Success);
+            } else if overrun {
+                // The go has run `time.max_go_steps` without clearing: the trial ends (this also
+                // ends a fast-forwarded step, which would otherwise never return).
+                self.finish(i, Outcome::Timeout);
             }
         }
     }

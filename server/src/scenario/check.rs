@@ -30,6 +30,9 @@ pub(super) fn validate(s: &Scenario) -> Result<(), ScenarioError> {
     c.range("time.warmup", t.warmup, 0.0, 3600.0, " s");
     c.range("time.max_start_wait", t.max_start_wait, 0.0, 36_000.0, " s");
     c.range("time.settle", t.settle, 0.0, t.warmup.max(0.0), " s (at most time.warmup)");
+    if !(1..=1_000_000).contains(&t.max_go_steps) {
+        c.fail(format!("time.max_go_steps = {}: must be in [1, 1000000] world steps", t.max_go_steps));
+    }
 
     let r = &s.road;
     c.positive("road.lane_width", r.lane_width, 10.0, " m");

@@ -295,10 +295,22 @@ pub struct TimeSpec {
     /// interactions resolve, s (the sensors run in its last `sensing.warmup` seconds).
     #[serde(default = "default_settle")]
     pub(crate) settle: f64,
+    /// Most world steps from an agent's go to the end of its trial: a go that has neither
+    /// cleared the junction nor collided by then ends the trial as a timeout. It bounds the
+    /// fast-forward of one `step` (a go whose ego never reaches its target speed would run on
+    /// for ever), and each decision step's world steps with it.
+    #[serde(default = "default_max_go_steps")]
+    pub max_go_steps: u64,
 }
 
 fn default_settle() -> f64 {
     30.0
+}
+
+/// Far above any go a built-in scenario makes (at most `shield.horizon_steps` ≤ 10,000 world
+/// steps under an enabled shield; 150 in the paper's scenario).
+fn default_max_go_steps() -> u64 {
+    10_000
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
