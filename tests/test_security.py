@@ -723,3 +723,41 @@ def test_a_go_that_never_clears_ends_within_its_bound(
         assert peer.call({"cmd": "close", "handle": made["handle"]})["ok"]
     peer.close()
     other.close()
+
+
+def test_an_options_reset_that_rebuilds_every_env_is_cut_within_its_budget(
+    junction_bin: Path, stop: list[subprocess.Popen[bytes]]
+) -> None:
+    """Finding 3 of issue 30: reset options of an hour of warm-up at dt 0.01 (counted as 100
+    world steps per env) rebuild every env's road and free-flow profile, about 0.5 s and 6 MB
+    each (67 s and 1.5 GB for 256 envs). The rebuild is metered against each env's share of
+    `max_request_work` before it is built: the reset is cut at once, names all 256 envs, the
+    server's RSS stays within 100 MB of where it was, and a plain reset makes the handle whole."""
+    proc, endpoint = start(junction_bin)
+    stop.append(proc)
+    peer = Peer(endpoint)
+    hello = peer.call({"cmd": "hello"})
+    assert hello["limits"]["max_request_work"] == 1_000_000_000
+    made = peer.call({"cmd": "make", "scenario": "t-junction-left", "num_envs": 256})
+    assert made["ok"], made
+    handle = made["handle"]
+    assert peer.call({"cmd": "reset", "handle": handle}, timeout_ms=30_000)["ok"]
+    before = rss_mb(proc.pid)
+    options = {
+        "time.warmup": 3600.0,
+        "time.dt": 0.01,
+        "time.settle": 0.0,
+        "time.max_start_wait": 0.0,
+        "sensing.warmup": 0.0,
+    }
+    r = peer.call({"cmd": "reset", "handle": handle, "options": options}, timeout_ms=20_000)
+    assert r["ok"] is False and r["error"]["code"] == "limit_exceeded", r
+    assert r["error"]["envs"] == list(range(256)), r
+    assert "max_request_work" in r["error"]["message"], r
+    assert rss_mb(proc.pid) - before < 100, f"RSS {before:.0f} -> {rss_mb(proc.pid):.0f} MB"
+    refused = peer.call({"cmd": "step", "handle": handle, "actions": bytes(4 * 256)})
+    assert refused["error"]["code"] == "episode_over", refused
+    assert "reset it" in refused["error"]["message"], refused
+    assert peer.call({"cmd": "reset", "handle": handle}, timeout_ms=30_000)["ok"]
+    assert peer.call({"cmd": "step", "handle": handle, "actions": bytes(4 * 256)})["ok"]
+    peer.close()

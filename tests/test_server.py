@@ -393,6 +393,7 @@ def test_hello_reports_protocol_and_limits(client: Client) -> None:
         "max_handles_per_client": 256,
         "max_envs_per_client": 16_384,
         "max_request_cost": 16_000_000,
+        "max_request_work": 1_000_000_000,
         "max_render_pixels": 2048 * 2048,
         "peer_queue": 16,
     }
@@ -411,6 +412,7 @@ def test_hello_reports_configured_limits(limited: str, connect: Callable[..., Cl
         "max_handles_per_client": 2,
         "max_envs_per_client": 16_384,
         "max_request_cost": 16_000_000,
+        "max_request_work": 1_000_000_000,
         "max_render_pixels": 2048 * 2048,
         "peer_queue": 16,
     }

@@ -254,12 +254,20 @@ pub struct Limits {
     /// Most world steps one request may cost: `num_envs ×` an episode start's steps (warm-up,
     /// the wait for the first go, one trial), checked at `make` and at `reset` with options.
     pub max_request_cost: u64,
+    /// Most work units one request may spend as it runs (a vehicle moved through one IDM
+    /// sub-step, a vehicle scanned or a track updated by a sensor, a track checked against a
+    /// go profile; docs/protocol.md §9), shared equally by the envs it works on: an env whose
+    /// share runs out stops there and needs a reset (`limit_exceeded`, `error.envs`).
+    pub max_request_work: u64,
     /// Largest `render` frame, `width × height` pixels.
     pub max_render_pixels: u64,
     /// Messages each peer may have queued each way (requests not yet read, replies not yet
     /// sent); a reply that does not fit is dropped.
     pub peer_queue: u32,
 }
+
+/// The default `max_request_work`: some seconds of one core's work (docs/protocol.md §9).
+pub const DEFAULT_MAX_REQUEST_WORK: u64 = 1_000_000_000;
 
 impl Default for Limits {
     fn default() -> Self {
@@ -270,6 +278,7 @@ impl Default for Limits {
             max_handles_per_client: 256,
             max_envs_per_client: 16_384,
             max_request_cost: 16_000_000,
+            max_request_work: DEFAULT_MAX_REQUEST_WORK,
             max_render_pixels: 2048 * 2048,
             peer_queue: 16,
         }
@@ -495,6 +504,10 @@ pub struct ErrorBody {
     pub code: ErrorCode,
     /// For people; at most [`MAX_ERROR_MESSAGE`] bytes.
     pub message: String,
+    /// With `limit_exceeded` for `max_request_work`: the envs whose work was cut (each needs a
+    /// reset); absent otherwise.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub envs: Option<Vec<u32>>,
 }
 
 /// The reply to any request that failed.
@@ -560,7 +573,13 @@ impl ErrorReply {
             message.truncate(cut);
             message.push('…');
         }
-        Self { ok: false, id, error: ErrorBody { code, message } }
+        Self { ok: false, id, error: ErrorBody { code, message, envs: None } }
+    }
+
+    /// The reply naming `envs` (the envs whose work was cut).
+    pub fn with_envs(mut self, envs: Vec<u32>) -> Self {
+        self.error.envs = Some(envs);
+        self
     }
 }
 

@@ -241,6 +241,11 @@ enum Command {
         /// requests are refused with limit_exceeded before any work.
         #[arg(long, default_value_t = 16_000_000)]
         max_request_cost: u64,
+        /// Most work units one request may spend as it runs (vehicle updates, sensor updates,
+        /// shield checks), shared equally by its envs; an env whose share runs out is stopped
+        /// and must be reset (limit_exceeded).
+        #[arg(long, default_value_t = junction_protocol::DEFAULT_MAX_REQUEST_WORK)]
+        max_request_work: u64,
         /// Largest render frame, width x height pixels.
         #[arg(long, default_value_t = 2048 * 2048)]
         max_render_pixels: u64,
@@ -571,6 +576,7 @@ fn run(cmd: Command) -> Result<ExitCode> {
             max_handles_per_client,
             max_envs_per_client,
             max_request_cost,
+            max_request_work,
             max_render_pixels,
             peer_queue,
             send_timeout,
@@ -625,6 +631,7 @@ fn run(cmd: Command) -> Result<ExitCode> {
                         max_handles_per_client,
                         max_envs_per_client,
                         max_request_cost,
+                        max_request_work,
                         max_render_pixels,
                         peer_queue,
                     },

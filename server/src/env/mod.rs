@@ -8,6 +8,7 @@
 //! when every agent has finished.
 
 mod episode;
+mod meter;
 pub mod observe;
 pub(crate) mod reward;
 pub(crate) mod spec;
@@ -20,6 +21,7 @@ use crate::world::ego::EgoMotion;
 use crate::world::road::{EgoId, Road};
 use crate::world::World;
 pub use episode::{Moment, Outcome};
+use meter::Meter;
 use observe::{encode, EgoFeatures, Grid};
 use serde::Serialize;
 pub use spec::EnvSpec;
@@ -62,6 +64,15 @@ pub enum EnvError {
     /// The scenario (or a reset's options) did not validate.
     #[error("{0}")]
     Scenario(String),
+    /// The reset or step would do more work than its budget ([`Env::set_work_budget`]): it
+    /// stopped where the budget ran out, and the env needs a reset.
+    #[error("work budget of {budget} units spent ({used} used): the env must be reset")]
+    WorkExceeded {
+        /// Units spent when it stopped.
+        used: u64,
+        /// The budget.
+        budget: u64,
+    },
 }
 
 impl From<ScenarioError> for EnvError {
@@ -173,6 +184,8 @@ pub struct Env {
     infos: Vec<AgentInfo>,
     nearest: Vec<f64>,
     needs_reset: bool,
+    /// The work of the current request, against its budget.
+    meter: Meter,
 }
 
 impl Env {
@@ -245,6 +258,7 @@ impl Env {
             infos: Vec::new(),
             nearest: Vec::new(),
             needs_reset: true,
+            meter: Meter::UNBOUNDED,
             base,
         };
         env.size_buffers();
@@ -339,6 +353,71 @@ impl Env {
         &self.agents[agent].decision
     }
 
+    /// Meters the work that follows against `budget` units (see [`meter::Meter`]; the server's
+    /// `max_request_work`): a reset or step that would spend more stops where the budget ran
+    /// out, with [`EnvError::WorkExceeded`], and leaves the env needing a reset. `u64::MAX`:
+    /// no budget (the default).
+    pub fn set_work_budget(&mut self, budget: u64) {
+        self.meter = Meter { used: 0, budget };
+    }
+
+    /// Work units spent since the last [`Env::set_work_budget`].
+    pub fn work_used(&self) -> u64 {
+        self.meter.used
+    }
+
+    /// The budget of the last [`Env::set_work_budget`] was spent: the work was cut.
+    pub fn work_cut(&self) -> bool {
+        self.meter.used > self.meter.budget
+    }
+
+    /// Charges `units`; past the budget the env is left needing a reset.
+    #[inline]
+    fn charge(&mut self, units: u64) -> Result<(), EnvError> {
+        if self.meter.add(units) {
+            return Ok(());
+        }
+        self.needs_reset = true;
+        Err(EnvError::WorkExceeded { used: self.meter.used, budget: self.meter.budget })
+    }
+
+    /// The work of one world step: every vehicle through every IDM sub-step, and the egos.
+    fn world_units(&self) -> u64 {
+        let vehicles = self.world.vehicle_count() as u64;
+        vehicles * (self.world.params.idm.sub_steps() as u64) + self.world.egos.len() as u64 + 1
+    }
+
+    /// The work of one update of every sensor: each scans every vehicle and updates its tracks.
+    fn sensor_units(&self) -> u64 {
+        let vehicles = self.world.vehicle_count() as u64;
+        self.sensors.iter().map(|s| vehicles + s.tracks.len() as u64 + 1).sum()
+    }
+
+    /// The work of one shield verdict for agent `i`: its tracks, the other egos and the lanes'
+    /// unseen traffic, each against every go profile.
+    fn shield_units(&self, i: usize) -> u64 {
+        let checks = self.sensors[i].tracks.len() + self.world.egos.len() + self.world.road.lanes.len();
+        (checks * self.spec.n_actions) as u64
+    }
+
+    /// [`Env::advance`], metered.
+    fn metered_advance(&mut self) -> Result<(), EnvError> {
+        self.advance();
+        self.charge(self.world_units() + self.sensor_units())
+    }
+
+    /// [`Env::advance_waiting`], metered.
+    fn metered_advance_waiting(&mut self) -> Result<(), EnvError> {
+        self.advance_waiting();
+        self.charge(self.world_units() + self.sensor_units())
+    }
+
+    /// One step of the world's waiting fast path without the sensors, metered.
+    fn metered_step_waiting(&mut self) -> Result<(), EnvError> {
+        self.world.step_waiting();
+        self.charge(self.world_units())
+    }
+
     /// One world step, then every ego's sensor.
     pub fn advance(&mut self) {
         self.world.step();
@@ -377,13 +456,25 @@ impl Env {
         if *wanted != *self.world.scenario {
             self.rebuild(wanted)?;
         }
-        if !self.warm_up(seed, true) {
+        if !self.warm_up(seed, true)? {
             // Saturated flow: no room for a main-road ego in `max_start_wait`. The same episode
             // again with the egos on the road from the first step (the traffic queues behind).
-            self.warm_up(seed, false);
+            self.warm_up(seed, false)?;
         }
-        self.begin_trial();
-        Ok(())
+        self.begin_trial()
+    }
+
+    /// What building an env of `sc` costs in work units beside its episodes: its road's
+    /// free-flow profile (64 lone vehicles over `time.warmup`, each through every IDM
+    /// sub-step) and its go profiles (every ego's, over the shield's horizon, on every lane).
+    pub fn build_work(sc: &Scenario) -> u64 {
+        let moves = (sc.time.warmup / sc.time.dt).round();
+        let moves = if moves.is_finite() && moves >= 0.0 { moves.min(1e15) as u64 } else { u64::MAX };
+        let sub_steps = ((sc.time.dt / sc.traffic.idm.stepping).round().clamp(1.0, 1e6)) as u64;
+        let lanes = if sc.road.layout == crate::scenario::Layout::FourWay { 4 } else { 2 };
+        let plans: u64 = sc.ego.iter().map(|e| e.go_accels.len() as u64).sum();
+        let go = plans.saturating_mul(sc.shield.horizon_steps as u64).saturating_mul(lanes + 1);
+        moves.saturating_mul(64).saturating_mul(sub_steps).saturating_add(go).saturating_add(25_000)
     }
 
     /// Fresh traffic for episode `seed`, up to the wait for the first go: a placed road that
@@ -391,7 +482,7 @@ impl Env {
     /// `sensing.warmup` seconds. With `arrive`, an ego that waits on a lane is off the road
     /// until its sensor starts, then pulls up at its stop line at the first step with room for
     /// it (`World::arrive`); false if there was none within `time.max_start_wait`.
-    fn warm_up(&mut self, seed: u64, arrive: bool) -> bool {
+    fn warm_up(&mut self, seed: u64, arrive: bool) -> Result<bool, EnvError> {
         self.world.reset(seed);
         if !arrive {
             self.world.off_road.fill(false);
@@ -401,6 +492,9 @@ impl Env {
         }
         let t = self.world.scenario.time.clone();
         if self.world.scenario.env.start == StartMethod::Placed {
+            // Placing walks each lane's emission over `time.warmup`.
+            let lanes = self.world.road.lanes.len() as u64;
+            self.charge(lanes.saturating_mul((t.warmup / t.dt).round() as u64) + 1)?;
             self.world.place_traffic();
         }
         let warmup = self.world.scenario.fresh_start_steps();
@@ -408,22 +502,22 @@ impl Env {
         // Every ego waits until the trial starts: the world's waiting fast path (exact).
         self.world.begin_waiting();
         for _ in 0..warmup - sensed {
-            self.world.step_waiting();
+            self.metered_step_waiting()?;
         }
         let max_wait = self.world.scenario.max_start_wait_steps();
         let mut waited = 0;
         while !self.world.arrive() {
             if waited >= max_wait {
-                return false;
+                return Ok(false);
             }
-            self.world.step_waiting();
+            self.metered_step_waiting()?;
             waited += 1;
         }
         self.world.begin_waiting();
         for _ in 0..sensed {
-            self.advance_waiting();
+            self.metered_advance_waiting()?;
         }
-        true
+        Ok(true)
     }
 
     /// The next episode of a finished one. With `env.traffic = "continue"` the traffic keeps
@@ -436,8 +530,7 @@ impl Env {
             && !self.needs_reset
             && self.done();
         if continuing && self.world.respawn_egos() {
-            self.begin_trial();
-            return Ok(());
+            return self.begin_trial();
         }
         self.reset(seed, None)
     }
@@ -445,7 +538,7 @@ impl Env {
     /// Waits for the first go offered by the scenario's own shield (without a policy's extra
     /// margin: one clock for every policy), starts the clock of every agent offered a go then
     /// and writes the first observations. A policy that widens the margin may then have to wait, on the clock.
-    fn begin_trial(&mut self) {
+    fn begin_trial(&mut self) -> Result<(), EnvError> {
         let max_wait = self.world.scenario.max_start_wait_steps();
         let n = self.n_agents();
         let cap = self.world.scenario.metrics.distance_cap;
@@ -472,6 +565,8 @@ impl Env {
         let waiting = self.world.begin_waiting();
         // The first agent offered a go; `start_clocks` asks the others below.
         let first = loop {
+            let checks = (0..n).map(|i| self.shield_units(i)).sum();
+            self.charge(checks)?;
             if let Some(j) = (0..n).find(|&i| self.clock_offers_go(EgoId(i as u16))) {
                 break j;
             }
@@ -479,9 +574,9 @@ impl Env {
                 break n;
             }
             if waiting {
-                self.advance_waiting();
+                self.metered_advance_waiting()?;
             } else {
-                self.advance();
+                self.metered_advance()?;
             }
             waited += 1;
         };
@@ -505,9 +600,12 @@ impl Env {
         self.infos.fill(AgentInfo { replaced: false, episode: None });
         self.needs_reset = false;
         self.write_observations();
+        Ok(())
     }
 
     fn rebuild(&mut self, scenario: Arc<Scenario>) -> Result<(), EnvError> {
+        // Charged before anything is built: a rebuild too dear for the budget builds nothing.
+        self.charge(Self::build_work(&scenario))?;
         let fresh = Env::new((*scenario).clone())?;
         if fresh.spec.obs_len != self.spec.obs_len
             || fresh.spec.n_actions != self.spec.n_actions
@@ -517,9 +615,10 @@ impl Env {
                 "per-episode options must not change the agents or the observation or action space".into(),
             ));
         }
-        let base = self.base.clone();
+        let (base, meter) = (self.base.clone(), self.meter);
         *self = fresh;
         self.base = base;
+        self.meter = meter;
         Ok(())
     }
 
@@ -603,7 +702,7 @@ impl Env {
         }
         let fast = self.world.scenario.env.fast_forward && n == 1;
         loop {
-            self.advance();
+            self.metered_advance()?;
             self.account();
             each_world_step(self);
             let any_waiting =
@@ -620,17 +719,18 @@ impl Env {
                 self.finish(i, Outcome::Timeout);
             }
         }
-        self.tick_clocks();
+        self.tick_clocks()?;
         // No agent left on its clock (the others have finished): as at the trial's start, the
         // wait for a go is not shown; the env runs on until some agent's clock starts.
         while !self.done() && !self.agents.iter().any(|a| a.active && a.on_clock) {
-            self.advance();
+            self.metered_advance()?;
             self.account();
             each_world_step(self);
-            self.tick_clocks();
+            self.tick_clocks()?;
         }
         for i in 0..n {
             if self.agents[i].active {
+                self.charge(self.shield_units(i))?;
                 self.agents[i].decision = self.decide(EgoId(i as u16));
             }
         }
@@ -644,11 +744,18 @@ impl Env {
 
     /// One world step more waited by every agent still waiting for its trial, then
     /// [`Env::start_clocks`].
-    fn tick_clocks(&mut self) {
+    fn tick_clocks(&mut self) -> Result<(), EnvError> {
         for a in self.agents.iter_mut().filter(|a| a.active && !a.on_clock) {
             a.start_wait += 1;
         }
+        // Each agent still waiting for its trial asks its own shield (`start_clocks`).
+        let checks = (0..self.agents.len())
+            .filter(|&i| self.agents[i].active && !self.agents[i].on_clock)
+            .map(|i| self.shield_units(i))
+            .sum();
+        self.charge(checks)?;
         self.start_clocks();
+        Ok(())
     }
 
     /// Starts the clock of every agent still waiting for its trial whose own shield (the

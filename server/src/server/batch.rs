@@ -28,6 +28,9 @@ pub(crate) struct Slot {
     /// The env has been reset at least once: until then `seed` and `episode` mean nothing, a
     /// `step` is refused, and the first reset starts episode 0 of its sequence.
     pub(crate) started: bool,
+    /// A request's work on this env was cut by its budget (`max_request_work`): only a reset
+    /// is accepted until it has been reset.
+    pub(crate) cut: bool,
 }
 
 use junction_protocol::episode_seed;
@@ -184,12 +187,14 @@ impl Batch {
 
     /// Resets the envs `which` (all when None). Seeds: explicit per env, `seed + i`, or each
     /// env's next episode in its own sequence.
+    /// `work` is the request's work budget, shared equally by the envs reset.
     pub(crate) fn reset(
         &mut self,
         workers: &Workers,
         which: Option<&[u32]>,
         seeds: Option<Vec<u64>>,
         options: Option<&toml::Table>,
+        work: u64,
     ) -> Result<Vec<usize>, EnvError> {
         let n = self.slots.len();
         let chosen: Vec<usize> = match which {
@@ -211,6 +216,7 @@ impl Batch {
                 None => (s.seed, 0),
             });
         }
+        self.share_work(work, chosen.len());
         let run = |_: usize, slot: &mut Slot, p: &mut Option<(u64, u64)>| -> Result<(), EnvError> {
             if let Some((seed, k)) = *p {
                 let continues = k > 0 && options.is_none_or(|o| o.is_empty());
@@ -223,11 +229,37 @@ impl Batch {
                 slot.episode = k;
                 slot.done = false;
                 slot.started = true;
+                slot.cut = false;
             }
             Ok(())
         };
         workers.for_each(&mut self.slots, &mut plan, &mut self.order, |_| false, run)?;
         Ok(chosen)
+    }
+
+    /// Gives every env an equal share of a request's `work` budget over the `envs` it works
+    /// on (whichever thread runs an env, and whatever the others do, its share is the same,
+    /// so whether it is cut does not depend on the thread count).
+    fn share_work(&mut self, work: u64, envs: usize) {
+        let share = if work == u64::MAX { work } else { work / envs.max(1) as u64 };
+        for slot in &mut self.slots {
+            slot.env.set_work_budget(share);
+        }
+    }
+
+    /// The envs whose share of the last request's work budget ran out (each now needs a
+    /// reset), marked as such.
+    pub(crate) fn take_cut(&mut self) -> Vec<u32> {
+        let mut cut = Vec::new();
+        for (e, slot) in self.slots.iter_mut().enumerate() {
+            if slot.env.work_cut() {
+                slot.cut = true;
+                slot.done = false;
+                cut.push(e as u32);
+            }
+        }
+        self.unfinished = None;
+        cut
     }
 
     /// Checks a step's actions against every env before any env moves.
@@ -251,6 +283,14 @@ impl Batch {
                 return Err(Refusal::new(
                     EpisodeOver,
                     format!("env {e} has not been reset: call reset first"),
+                ));
+            }
+            if slot.cut {
+                return Err(Refusal::new(
+                    EpisodeOver,
+                    format!(
+                        "env {e}'s work was cut by max_request_work in an earlier request: reset it (envs=[{e}])"
+                    ),
                 ));
             }
             if slot.done {
@@ -304,6 +344,7 @@ impl Batch {
     /// Steps every env (actions already checked), applies the autoreset mode and writes the
     /// batch reply to `out`: each env's part of the reply's blocks is written by the thread that
     /// stepped it, while its data is in that core's cache. On an error `out` holds no reply.
+    #[cfg(test)]
     pub(crate) fn step(
         &mut self,
         workers: &Workers,
@@ -312,7 +353,7 @@ impl Batch {
         handle: u64,
         out: &mut BytesMut,
     ) -> Result<(), StepError> {
-        let stepped = self.step_within(workers, actions, id, handle, u64::MAX, out)?;
+        let stepped = self.step_within(workers, actions, id, handle, u64::MAX, u64::MAX, out)?;
         debug_assert_eq!(stepped, Stepped::Complete, "an unbounded step restarts every env");
         Ok(())
     }
@@ -320,7 +361,10 @@ impl Batch {
     /// [`Batch::step`], running at most `budget` world steps of same-step restarts (by their
     /// bound, [`cost::restart_cost`]; `u64::MAX`: no bound): the others are left for
     /// [`Batch::finish_restarts`], so that a step whose episodes all end at once does not hold
-    /// the serving loop. Which restarts run here changes no byte of the reply.
+    /// the serving loop. Which restarts run here changes no byte of the reply. `work` is the
+    /// request's work budget, shared equally by the envs (their restarts in this request
+    /// included).
+    #[allow(clippy::too_many_arguments)]
     pub(crate) fn step_within(
         &mut self,
         workers: &Workers,
@@ -328,9 +372,11 @@ impl Batch {
         id: Option<u64>,
         handle: u64,
         budget: u64,
+        work: u64,
         out: &mut BytesMut,
     ) -> Result<Stepped, StepError> {
         let budget = Budget(AtomicU64::new(budget));
+        self.share_work(work, self.slots.len());
         let na = self.n_agents();
         let mode = self.autoreset;
         let obs_len = self.spec.obs_len;
@@ -450,6 +496,7 @@ mod tests {
                 episode: 0,
                 done: false,
                 started: false,
+                cut: false,
             })
             .collect();
         let spec = slots[0].env.spec().clone();
@@ -480,7 +527,7 @@ mod tests {
         let mut infos_seen = 0;
         for (name, n, mode, overrides) in cases {
             let mut b = batch(name, n, mode, overrides);
-            let chosen = b.reset(&pool, None, None, None).unwrap();
+            let chosen = b.reset(&pool, None, None, None, u64::MAX).unwrap();
             b.set_reset_reports(&chosen);
             assert_eq!(written(&b, Some(3), 1), encode(&b.reply(Some(3), 1)), "{name} reset");
             for step in 0..40u64 {
@@ -522,7 +569,7 @@ mod tests {
             let mut whole = batch("t-junction-left", n, Autoreset::SameStep, &short);
             let mut parts = batch("t-junction-left", n, Autoreset::SameStep, &short);
             for b in [&mut whole, &mut parts] {
-                let chosen = b.reset(&pool, None, None, None).unwrap();
+                let chosen = b.reset(&pool, None, None, None, u64::MAX).unwrap();
                 b.set_reset_reports(&chosen);
             }
             for step in 0..12u64 {
@@ -531,7 +578,7 @@ mod tests {
                 whole.step(&pool, &actions, Some(step), 7, &mut a).unwrap();
                 let mut b = BytesMut::new();
                 // Budget 0: every restart is left.
-                if parts.step_within(&pool, &actions, Some(step), 7, 0, &mut b).unwrap()
+                if parts.step_within(&pool, &actions, Some(step), 7, 0, u64::MAX, &mut b).unwrap()
                     == Stepped::RestartsPending
                 {
                     left += 1;

@@ -3,7 +3,7 @@
 //! connection a request came on (its authorisation, when it was last heard from) is its
 //! `Session` (`session.rs`); this module only reads and sets its authorisation.
 
-use super::batch::{Batch, Refusal, Slot, Stepped, Workers};
+use super::batch::{Batch, Refusal, Slot, StepError, Stepped, Workers};
 use super::cost::{build_cost, restart_cost};
 pub(crate) use super::cost::{episode_cost, OFFLOAD_COST};
 use super::session::Session;
@@ -125,6 +125,8 @@ pub(crate) struct Job {
     owner: Vec<u8>,
     task: Task,
     pool: std::sync::Arc<Workers>,
+    /// The request's work budget (`max_request_work`).
+    work: u64,
 }
 
 /// A finished [`Job`]: its handle (none when a `make` failed), the envs it accounts for, and
@@ -146,7 +148,7 @@ impl Done {
 
 impl Job {
     pub(crate) fn run(self) -> Done {
-        let Job { id, key, owner, task, pool } = self;
+        let Job { id, key, owner, task, pool, work: budget } = self;
         let (mut handle, work) = match task {
             Task::On(handle, work) => (handle, work),
             Task::Make(making) => {
@@ -161,25 +163,35 @@ impl Job {
         let envs = handle.batch.slots.len() as u64;
         let mut out = BytesMut::new();
         let result = match work {
-            Work::Reset { envs, seeds, options } => handle
-                .batch
-                .reset(&pool, envs.as_deref(), seeds, options.as_ref())
-                .map_err(|e| env_error(id, e, ErrorCode::BadOverride))
-                .and_then(|chosen| {
-                    handle.batch.set_reset_reports(&chosen);
-                    handle
-                        .batch
-                        .write_reply(id, key, &mut out)
-                        .map_err(|e| err(id, ErrorCode::Internal, format!("encoding the reply: {e}")))
-                }),
-            Work::Step { actions } => handle
-                .batch
-                .step(&pool, &actions, id, key, &mut out)
-                .map_err(|e| err(id, ErrorCode::Internal, e.to_string())),
+            Work::Reset { envs, seeds, options } => {
+                let count = envs.as_ref().map_or(handle.batch.slots.len(), |e| e.len());
+                handle
+                    .batch
+                    .reset(&pool, envs.as_deref(), seeds, options.as_ref(), budget)
+                    .map_err(|e| reset_error(id, e, &mut handle.batch, budget, count))
+                    .and_then(|chosen| {
+                        handle.batch.set_reset_reports(&chosen);
+                        handle
+                            .batch
+                            .write_reply(id, key, &mut out)
+                            .map_err(|e| err(id, ErrorCode::Internal, format!("encoding the reply: {e}")))
+                    })
+            }
+            Work::Step { actions } => {
+                let n = handle.batch.slots.len();
+                match handle.batch.step_within(&pool, &actions, id, key, u64::MAX, budget, &mut out) {
+                    Ok(stepped) => {
+                        debug_assert_eq!(stepped, Stepped::Complete, "an unbounded step restarts every env");
+                        Ok(())
+                    }
+                    Err(e) => Err(step_error(id, e, &mut handle.batch, budget, n)),
+                }
+            }
             Work::Restarts { out: mut so_far } => {
                 let done = handle.batch.finish_restarts(&pool, &mut so_far);
                 out = so_far;
-                done.map_err(|e| err(id, ErrorCode::Internal, e.to_string()))
+                let n = handle.batch.slots.len();
+                done.map_err(|e| step_error(id, e, &mut handle.batch, budget, n))
             }
             Work::Render { env, opts } => {
                 // The frame's reply as it is encoded, without a copy through `out`.
@@ -204,9 +216,10 @@ fn build(id: Option<u64>, key: u64, owner: &[u8], m: Making) -> Result<(Handle, 
     let spec = first.spec().clone();
     let replicas: Vec<Env> = (1..n).map(|_| first.replica()).collect();
     let mut slots = Vec::with_capacity(n as usize);
-    slots.push(Slot { env: first, seed, episode: 0, done: false, started: false });
+    slots.push(Slot { env: first, seed, episode: 0, done: false, started: false, cut: false });
     for (i, env) in (1u64..).zip(replicas) {
-        slots.push(Slot { env, seed: seed.wrapping_add(i), episode: 0, done: false, started: false });
+        let seed = seed.wrapping_add(i);
+        slots.push(Slot { env, seed, episode: 0, done: false, started: false, cut: false });
     }
     let reply =
         encode(&MakeReply { ok: true, id, handle: key, num_envs: n, autoreset, spec: (*spec).clone() });
@@ -270,6 +283,39 @@ fn check_cost(id: Option<u64>, sc: &Scenario, envs: u64, max: u64) -> Result<(),
         ));
     }
     Ok(())
+}
+
+/// The reply to a request whose work on some of its `envs` envs was cut by its budget
+/// (`max_request_work`): those envs are marked and named; each needs a reset.
+fn cut_reply(id: Option<u64>, batch: &mut Batch, work: u64, envs: usize) -> ErrorReply {
+    let cut = batch.take_cut();
+    let share = work / envs.max(1) as u64;
+    err(
+        id,
+        ErrorCode::LimitExceeded,
+        format!(
+            "{} of this request's {envs} envs spent their share of max_request_work ({share} of {work} \
+             work units) and were stopped: reset them (error.envs); the others completed the request",
+            cut.len()
+        ),
+    )
+    .with_envs(cut)
+}
+
+/// A failed reset's reply: cut by the work budget, or refused by the env.
+fn reset_error(id: Option<u64>, e: EnvError, batch: &mut Batch, work: u64, envs: usize) -> ErrorReply {
+    match e {
+        EnvError::WorkExceeded { .. } => cut_reply(id, batch, work, envs),
+        e => env_error(id, e, ErrorCode::BadOverride),
+    }
+}
+
+/// A failed step's reply: cut by the work budget, or a bug.
+fn step_error(id: Option<u64>, e: StepError, batch: &mut Batch, work: u64, envs: usize) -> ErrorReply {
+    match e {
+        StepError::Env(EnvError::WorkExceeded { .. }) => cut_reply(id, batch, work, envs),
+        e => err(id, ErrorCode::Internal, e.to_string()),
+    }
 }
 
 fn env_error(id: Option<u64>, e: EnvError, code_for_scenario: ErrorCode) -> ErrorReply {
@@ -644,7 +690,8 @@ impl State {
             self.envs_total += n as u64;
             self.busy.insert(key, peer.to_vec());
             let (owner, task, pool) = (peer.to_vec(), Task::Make(Box::new(making)), self.pool.clone());
-            return Ok(Answer::Deferred(Box::new(Job { id, key, owner, task, pool })));
+            let work = limits.max_request_work;
+            return Ok(Answer::Deferred(Box::new(Job { id, key, owner, task, pool, work })));
         }
         let (handle, reply) = build(id, key, peer, making)?;
         self.next_handle += 1;
@@ -657,7 +704,15 @@ impl State {
     fn defer(&mut self, id: Option<u64>, key: u64, work: Work) -> Reply {
         let handle = self.take_busy(key).ok_or_else(|| err(id, ErrorCode::Internal, "handle vanished"))?;
         let (owner, pool) = (handle.owner.clone(), self.pool.clone());
-        Ok(Answer::Deferred(Box::new(Job { id, key, owner, task: Task::On(handle, work), pool })))
+        let budget = self.config.limits.max_request_work;
+        Ok(Answer::Deferred(Box::new(Job {
+            id,
+            key,
+            owner,
+            task: Task::On(handle, work),
+            pool,
+            work: budget,
+        })))
     }
 
     fn reset(&mut self, peer: &[u8], payload: &[u8], id: Option<u64>) -> Reply {
@@ -723,10 +778,11 @@ impl State {
         if work > OFFLOAD_COST {
             return self.defer(id, r.handle, Work::Reset { envs: r.envs, seeds, options });
         }
+        let budget = self.config.limits.max_request_work;
         let chosen = h
             .batch
-            .reset(pool, r.envs.as_deref(), seeds, options.as_ref())
-            .map_err(|e| env_error(id, e, ErrorCode::BadOverride))?;
+            .reset(pool, r.envs.as_deref(), seeds, options.as_ref(), budget)
+            .map_err(|e| reset_error(id, e, &mut h.batch, budget, count))?;
         h.batch.set_reset_reports(&chosen);
         if let Err(e) = h.batch.write_reply(id, r.handle, &mut self.out) {
             self.out.clear();
@@ -790,10 +846,12 @@ impl State {
         // Episodes that end in this step restart in it (same-step autoreset): those beyond the
         // budget are left to a job, as it cannot be known before the step how many end.
         let budget = STEP_RESTART_BUDGET.saturating_sub(starting);
+        let work = self.config.limits.max_request_work;
+        let n = h.batch.slots.len();
         let stepped = h
             .batch
-            .step_within(pool, actions, id, handle, budget, &mut self.out)
-            .map_err(|e| err(id, ErrorCode::Internal, e.to_string()))?;
+            .step_within(pool, actions, id, handle, budget, work, &mut self.out)
+            .map_err(|e| step_error(id, e, &mut h.batch, work, n))?;
         match stepped {
             Stepped::Complete => Ok(Answer::Batch),
             Stepped::RestartsPending => {

@@ -33,6 +33,12 @@ impl Idm {
         Self { params, dt, iterations, two_sqrt_ab: 2.0 * (params.accel * params.decel).sqrt() }
     }
 
+    /// IDM sub-steps per simulation step (`dt / idm.stepping`, at least 1): what one vehicle's
+    /// update costs.
+    pub(crate) fn sub_steps(&self) -> u32 {
+        self.iterations
+    }
+
     fn free_term(&self, v: f64, v0: f64) -> f64 {
         let r = v / v0.max(NUMERICAL_EPS);
         if self.params.delta == 4.0 {
