@@ -761,3 +761,42 @@ def test_an_options_reset_that_rebuilds_every_env_is_cut_within_its_budget(
     assert peer.call({"cmd": "reset", "handle": handle}, timeout_ms=30_000)["ok"]
     assert peer.call({"cmd": "step", "handle": handle, "actions": bytes(4 * 256)})["ok"]
     peer.close()
+
+
+def test_oversized_scenarios_are_refused_before_anything_is_built(
+    junction_bin: Path, stop: list[subprocess.Popen[bytes]]
+) -> None:
+    """Findings 4 and 5 of issue 30: a 10 km road sensed over 5 km at density 1 with 100 IDM
+    sub-steps per step (a 4-env reset held the server 40 s) and 1000 observation bins (a
+    197 MB step reply) are refused by `make` at once with limit_exceeded naming the field and
+    the flag, and the server's RSS does not grow; a server started with a smaller
+    --max-reply-bytes refuses a handle whose step reply would exceed it."""
+    proc, endpoint = start(junction_bin, "--max-reply-bytes", "1000000")
+    stop.append(proc)
+    peer = Peer(endpoint)
+    before = rss_mb(proc.pid)
+    road = {
+        "road.arm_length": 5000.0,
+        "traffic.density": 1.0,
+        "time.dt": 1.0,
+        "traffic.idm.stepping": 0.01,
+        "sensing.range": 5000.0,
+    }
+    for overrides, named in (
+        (road, "--max-road-sensing"),
+        ({"observation.bins": 1000}, "--max-bins"),
+        ({"time.dt": 1.0, "traffic.idm.stepping": 0.01}, "--max-idm-sub-steps"),
+    ):
+        make = {"cmd": "make", "scenario": "t-junction-left", "num_envs": 4, "overrides": overrides}
+        t0 = time.monotonic()
+        r = peer.call(make, timeout_ms=3000)
+        assert r["ok"] is False and r["error"]["code"] == "limit_exceeded", r
+        assert named in r["error"]["message"], r
+        assert time.monotonic() - t0 < 1
+    # 2048 envs of 100 bins: a 5 MB step reply, above this server's 1 MB.
+    wide = {"cmd": "make", "scenario": "t-junction-left", "num_envs": 2048}
+    r = peer.call({**wide, "overrides": {"observation.bins": 100}})
+    assert "--max-reply-bytes" in r["error"]["message"], r
+    assert peer.call({**wide, "num_envs": 64})["ok"]
+    assert rss_mb(proc.pid) - before < 50
+    peer.close()

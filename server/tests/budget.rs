@@ -161,3 +161,112 @@ fn a_step_past_its_budget_is_cut_mid_step() {
     batch(&s.handle(b"me", &reset_msg(h, None, None)));
     batch(&s.handle(b"me", &step_msg(h, vec![0])));
 }
+
+/// The sizes admission computes from the scenario alone are those of the env once built.
+#[test]
+fn sizes_computed_before_building_match_the_built_env() {
+    use junction::env::size::EnvSize;
+    use junction::env::Env;
+    for name in junction::scenario::builtin_names() {
+        let sc = junction::scenario::Scenario::load(name).unwrap();
+        let size = EnvSize::of(&sc);
+        let env = Env::new(sc.clone()).unwrap();
+        assert_eq!(size.obs_len as usize, env.spec().obs_len, "{name}");
+        assert_eq!(size.n_actions as usize, env.spec().n_actions, "{name}");
+        assert_eq!(size.agents as usize, env.n_agents(), "{name}");
+        // A step reply of 64 envs is its blocks plus some hundred bytes of keys and infos.
+        let mut s = state(u64::MAX);
+        let h = {
+            let m = Make {
+                cmd: "make".into(),
+                v: Some(1),
+                id: Some(1),
+                scenario: Some(name.to_string()),
+                toml: None,
+                overrides: None,
+                num_envs: 64,
+                seed: 7,
+                autoreset: Autoreset::NextStep,
+            };
+            decode::<MakeReply>(&s.handle(b"p", &encode(&m))).unwrap().handle
+        };
+        batch(&s.handle(b"p", &reset_msg(h, None, None)));
+        let reply = s.handle(b"p", &step_msg(h, vec![0; 64 * size.agents as usize]));
+        let blocks = 64 * size.reply_bytes;
+        assert!(
+            reply.len() as u64 >= blocks && (reply.len() as u64) < blocks + 4096,
+            "{name}: {} vs {blocks}",
+            reply.len()
+        );
+    }
+}
+
+/// Every built-in is admitted with the largest handle; scenarios beyond a limit are refused at
+/// `make`, before anything is built, naming the field and the flag (findings 4, 5 and 10 of
+/// issue 30), and so are reset options that would exceed one.
+#[test]
+fn admission_refuses_oversized_scenarios_by_name_and_admits_every_builtin() {
+    use junction::server::admit::Admission;
+    let a = Admission::default();
+    for name in junction::scenario::builtin_names() {
+        let sc = junction::scenario::Scenario::load(name).unwrap();
+        a.admit(&sc, 4096).unwrap_or_else(|e| panic!("{name}: {e}"));
+    }
+    let cases: [(&[(&str, Value)], &str); 4] = [
+        (
+            &[
+                ("road.arm_length", Value::Float(5000.0)),
+                ("traffic.density", Value::Float(1.0)),
+                ("time.dt", Value::Float(1.0)),
+                ("traffic.idm.stepping", Value::Float(0.01)),
+                ("sensing.range", Value::Float(5000.0)),
+            ],
+            "--max-road-sensing",
+        ),
+        (
+            &[("time.dt", Value::Float(1.0)), ("traffic.idm.stepping", Value::Float(0.01))],
+            "--max-idm-sub-steps",
+        ),
+        (&[("observation.bins", Value::Int(1000))], "--max-bins"),
+        (&[("shield.horizon_steps", Value::Int(10_000))], "--max-plan-steps"),
+    ];
+    let mut s = state(u64::MAX);
+    for (overrides, flag) in cases {
+        let o: Overrides = overrides.iter().map(|(k, v)| (k.to_string(), v.clone())).collect();
+        let m = Make {
+            cmd: "make".into(),
+            v: Some(1),
+            id: Some(1),
+            scenario: Some("t-junction-left".into()),
+            toml: None,
+            overrides: Some(o.clone()),
+            num_envs: 2048,
+            seed: 7,
+            autoreset: Autoreset::NextStep,
+        };
+        let r = error(&s.handle(b"p", &encode(&m)));
+        assert_eq!(r.error.code, ErrorCode::LimitExceeded, "{flag}: {}", r.error.message);
+        assert!(r.error.message.contains(flag), "{flag}: {}", r.error.message);
+        if flag != "--max-bins" {
+            // The same through a reset's options (bins would change the observation space).
+            let h = make(&mut s, b"p", 2, Overrides::new());
+            let r = error(&s.handle(b"p", &reset_msg(h, None, Some(o))));
+            assert!(
+                r.error.code == ErrorCode::LimitExceeded && r.error.message.contains(flag),
+                "{}",
+                r.error.message
+            );
+        }
+    }
+    // The reply's size: 2048 envs of 100 bins are admitted by the default, not by a 1 MB limit.
+    let small = Admission { max_reply_bytes: 1 << 20, ..Admission::default() };
+    let sc = junction::scenario::Scenario::load("t-junction-left")
+        .unwrap()
+        .with_overrides([("observation.bins".to_string(), toml::Value::Integer(100))].into_iter().collect())
+        .unwrap();
+    a.admit(&sc, 2048).unwrap();
+    let e = small.admit(&sc, 2048).unwrap_err();
+    assert!(e.contains("--max-reply-bytes") && e.contains("2048 envs"), "{e}");
+    let big = Admission { max_env_bytes: 10_000, ..Admission::default() };
+    assert!(big.admit(&sc, 1).unwrap_err().contains("--max-env-bytes"));
+}

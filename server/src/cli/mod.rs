@@ -2,6 +2,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 use junction::scenario::IdmParams;
 use junction::scenario::{builtin, builtin_names, Scenario};
+use junction::server::admit::Admission;
 use junction::shield::certificate::certificate;
 use junction::study::calibrate::calibrate;
 use junction::study::car_following::{read_trajectory, replay, ReplayParams};
@@ -246,6 +247,34 @@ enum Command {
         /// and must be reset (limit_exceeded).
         #[arg(long, default_value_t = junction_protocol::DEFAULT_MAX_REQUEST_WORK)]
         max_request_work: u64,
+        /// Admission of scenarios (make, reset options), checked before anything is built:
+        /// most road.arm_length x sensing.range, m².
+        #[arg(long, default_value_t = Admission::default().max_road_sensing)]
+        max_road_sensing: f64,
+        /// Most observation.bins.
+        #[arg(long, default_value_t = Admission::default().max_bins)]
+        max_bins: u32,
+        /// Most egos of one scenario.
+        #[arg(long, default_value_t = Admission::default().max_egos)]
+        max_egos: u32,
+        /// Most go-profile steps: egos x go profiles x shield.horizon_steps.
+        #[arg(long, default_value_t = Admission::default().max_plan_steps)]
+        max_plan_steps: u64,
+        /// Least time.dt, s.
+        #[arg(long, default_value_t = Admission::default().min_dt)]
+        min_dt: f64,
+        /// Most IDM sub-steps per world step (time.dt / traffic.idm.stepping).
+        #[arg(long, default_value_t = Admission::default().max_idm_sub_steps)]
+        max_idm_sub_steps: u64,
+        /// Most world steps of time.warmup.
+        #[arg(long, default_value_t = Admission::default().max_warmup_steps)]
+        max_warmup_steps: u64,
+        /// Most bytes one env (and what a handle's envs share) may take, computed before it is built.
+        #[arg(long, default_value_t = Admission::default().max_env_bytes)]
+        max_env_bytes: u64,
+        /// Most bytes of one step reply's blocks, computed at make.
+        #[arg(long, default_value_t = Admission::default().max_reply_bytes)]
+        max_reply_bytes: u64,
         /// Largest render frame, width x height pixels.
         #[arg(long, default_value_t = 2048 * 2048)]
         max_render_pixels: u64,
@@ -577,6 +606,15 @@ fn run(cmd: Command) -> Result<ExitCode> {
             max_envs_per_client,
             max_request_cost,
             max_request_work,
+            max_road_sensing,
+            max_bins,
+            max_egos,
+            max_plan_steps,
+            min_dt,
+            max_idm_sub_steps,
+            max_warmup_steps,
+            max_env_bytes,
+            max_reply_bytes,
             max_render_pixels,
             peer_queue,
             send_timeout,
@@ -642,6 +680,17 @@ fn run(cmd: Command) -> Result<ExitCode> {
                 curve,
                 token,
                 idle_timeout: (idle_timeout > 0.0).then(|| std::time::Duration::from_secs_f64(idle_timeout)),
+                admission: Admission {
+                    max_road_sensing,
+                    max_bins,
+                    max_egos,
+                    max_plan_steps,
+                    min_dt,
+                    max_idm_sub_steps,
+                    max_warmup_steps,
+                    max_env_bytes,
+                    max_reply_bytes,
+                },
             })?;
         }
     }

@@ -11,6 +11,7 @@ mod episode;
 mod meter;
 pub mod observe;
 pub(crate) mod reward;
+pub mod size;
 pub(crate) mod spec;
 
 use crate::scenario::{InvalidAction, Scenario, ScenarioError, StartMethod, TrafficBetweenEpisodes};

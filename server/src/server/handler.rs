@@ -3,6 +3,7 @@
 //! connection a request came on (its authorisation, when it was last heard from) is its
 //! `Session` (`session.rs`); this module only reads and sets its authorisation.
 
+use super::admit::Admission;
 use super::batch::{Batch, Refusal, Slot, StepError, Stepped, Workers};
 use super::cost::{build_cost, restart_cost};
 pub(crate) use super::cost::{episode_cost, OFFLOAD_COST};
@@ -42,6 +43,8 @@ pub struct State {
     idle_timeout: Option<Duration>,
     /// Reported by `hello` (libzmq enforces it).
     curve: bool,
+    /// Sizes of scenarios admitted at `make` and `reset` with options.
+    admission: Admission,
     /// The sessions of [`State::handle`]'s callers (one long-lived connection per peer).
     local: HashMap<Vec<u8>, Session>,
     pool: std::sync::Arc<Workers>,
@@ -359,6 +362,7 @@ impl State {
             token: None,
             idle_timeout: None,
             curve: false,
+            admission: Admission::default(),
             local: HashMap::new(),
             pool,
             handles: HashMap::new(),
@@ -385,6 +389,12 @@ impl State {
     /// Connections are CURVE-authenticated (reported by `hello`).
     pub(crate) fn with_curve(mut self, curve: bool) -> Self {
         self.curve = curve;
+        self
+    }
+
+    /// Admits scenarios by `admission` instead of the defaults.
+    pub fn with_admission(mut self, admission: Admission) -> Self {
+        self.admission = admission;
         self
     }
 
@@ -680,6 +690,7 @@ impl State {
                 .with_overrides(overrides_table(o))
                 .map_err(|e| err(id, ErrorCode::BadOverride, e.to_string()))?;
         }
+        self.admission.admit(&scenario, n as u64).map_err(|m| err(id, ErrorCode::LimitExceeded, m))?;
         check_cost(id, &scenario, n as u64, limits.max_request_cost)?;
         let long = build_cost(&scenario) > OFFLOAD_COST;
         let making = Making { scenario, n, seed: m.seed, autoreset: m.autoreset };
@@ -770,6 +781,7 @@ impl State {
             // Options may make an episode dearer (a longer warm-up, a smaller dt): its cost is
             // checked before any env moves (invalid options are refused by the reset below).
             if let Ok(sc) = h.batch.slots[0].env.base_scenario().with_overrides(o.clone()) {
+                self.admission.admit(&sc, n as u64).map_err(|m| err(id, ErrorCode::LimitExceeded, m))?;
                 check_cost(id, &sc, count as u64, self.config.limits.max_request_cost)?;
                 // Each env is rebuilt for the options, beside its world steps.
                 work = episode_cost(&sc).saturating_add(build_cost(&sc)).saturating_mul(count as u64);

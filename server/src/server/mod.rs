@@ -11,6 +11,7 @@
 //! authorisation and handles to the connection a request came on, and free them once that
 //! connection is gone, checked from the connection itself rather than from an event queue.
 
+pub mod admit;
 pub(crate) mod batch;
 pub(crate) mod cost;
 pub mod curve;
@@ -50,6 +51,8 @@ pub struct ServeOptions {
     pub send_timeout: Duration,
     /// CURVE encryption and client authentication (docs/security.md).
     pub curve: Option<curve::ServerKeys>,
+    /// Sizes of scenarios this server admits (docs/protocol.md §9).
+    pub admission: admit::Admission,
 }
 
 /// Whether a tcp endpoint binds only to the loopback interface (ipc is local by nature).
@@ -247,7 +250,10 @@ pub fn serve(opts: ServeOptions) -> Result<()> {
     if let Some(t) = opts.token.clone() {
         state = state.require_token(t);
     }
-    state = state.with_idle_timeout(opts.idle_timeout).with_curve(opts.curve.is_some());
+    state = state
+        .with_idle_timeout(opts.idle_timeout)
+        .with_curve(opts.curve.is_some())
+        .with_admission(opts.admission);
     let sessions = Sessions::new(opts.idle_timeout);
     let mut srv = Serving {
         sock: &sock,
