@@ -541,6 +541,15 @@ impl State {
         gone.len()
     }
 
+    /// The keys of `peer`'s handles (those out with a job included).
+    pub(crate) fn handles_of(&self, peer: &[u8]) -> Vec<u64> {
+        let idle = self.handles.iter().filter(|(_, h)| h.owner == peer).map(|(k, _)| *k);
+        let busy = self.busy.iter().filter(|(_, o)| o.as_slice() == peer).map(|(k, _)| *k);
+        let mut keys: Vec<u64> = idle.chain(busy).collect();
+        keys.sort_unstable();
+        keys
+    }
+
     /// Handles alive, idle or with a job running.
     pub fn handle_count(&self) -> usize {
         self.handles.len() + self.busy.len()

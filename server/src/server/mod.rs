@@ -305,7 +305,17 @@ pub fn serve(opts: ServeOptions) -> Result<()> {
         let now = Instant::now();
         if now >= next_sweep {
             next_sweep = now + sweep_every;
-            let (gone, idle) = srv.sessions.sweep(now);
+            let waiting = &srv.waiting;
+            let (gone, idle) = srv.sessions.sweep(now, |p| waiting.contains_key(p));
+            for p in &idle {
+                let handles = srv.state.handles_of(p);
+                if !handles.is_empty() {
+                    tracing::warn!(
+                        ?handles,
+                        "a client silent for longer than --idle-timeout: its handles are freed"
+                    );
+                }
+            }
             tracing::trace!(sessions = srv.sessions.len(), gone = gone.len(), "sweep");
             for p in gone.iter().chain(&idle) {
                 srv.waiting.remove(p);
@@ -396,6 +406,10 @@ impl Serving<'_> {
     /// A job ended: its reply goes out, then the requests its peer sent meanwhile are answered.
     fn finished(&mut self, done: Done) {
         let peer = done.owner().to_vec();
+        // The idle clock of a peer whose request ran long starts again at its reply.
+        if let Some(s) = self.sessions.get_mut(&peer) {
+            s.last_seen = Instant::now();
+        }
         let reply = self.state.finish(done);
         let Some(w) = self.waiting.remove(&peer) else { return };
         self.reply(&peer, w.delimited, &reply);

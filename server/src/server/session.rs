@@ -115,8 +115,13 @@ impl Sessions {
     }
 
     /// Ends the sessions whose connection is gone and those silent for longer than the idle
-    /// timeout; returns their peers (disconnected, idle) for their handles to be freed.
-    pub(crate) fn sweep(&mut self, now: Instant) -> (Vec<Vec<u8>>, Vec<Vec<u8>>) {
+    /// timeout, except those with a request in flight (`running`: its reply is not sent yet);
+    /// returns their peers (disconnected, idle) for their handles to be freed.
+    pub(crate) fn sweep(
+        &mut self,
+        now: Instant,
+        running: impl Fn(&[u8]) -> bool,
+    ) -> (Vec<Vec<u8>>, Vec<Vec<u8>>) {
         let (mut gone, mut idle) = (Vec::new(), Vec::new());
         let limit = self.idle_timeout;
         self.peers.retain(|peer, s| {
@@ -124,7 +129,7 @@ impl Sessions {
                 gone.push(peer.clone());
                 return false;
             }
-            if limit.is_some_and(|l| now.saturating_duration_since(s.last_seen) > l) {
+            if limit.is_some_and(|l| now.saturating_duration_since(s.last_seen) > l) && !running(peer) {
                 idle.push(peer.clone());
                 return false;
             }
