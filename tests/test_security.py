@@ -692,3 +692,125 @@ def test_a_make_that_builds_long_does_not_hold_the_server(
     assert big.call({"cmd": "close", "handle": made["handle"]})["ok"]
     big.close()
     other.close()
+
+
+def crawling_scenario(repo_root: Path) -> str:
+    """t-junction-left with the shield off and an ego target speed of 1e-9 m/s (finding 1 of
+    issue 30): a go never clears the junction."""
+    text = (repo_root / "scenarios" / "t-junction-left.toml").read_text()
+    text = text.replace("target_speed = 8.0", "target_speed = 1e-9", 1)
+    text = text.replace("enabled = true", "enabled = false", 1)
+    return text.replace('name = "t-junction-left"', 'name = "crawl"', 1)
+
+
+def test_a_go_that_never_clears_ends_within_its_bound(
+    junction_bin: Path, repo_root: Path, stop: list[subprocess.Popen[bytes]]
+) -> None:
+    """The fast-forwarded go of an ego that never reaches its target speed used to run on the
+    serving loop for ever: it ends as a timeout after `time.max_go_steps` world steps (10,000
+    by default; 2,000 here), within seconds, and another client is answered meanwhile."""
+    proc, endpoint = start(junction_bin, "--threads", "1")
+    stop.append(proc)
+    peer, other = Peer(endpoint), Peer(endpoint)
+    for bound in (None, 2000):
+        make: dict[str, Any] = {"cmd": "make", "toml": crawling_scenario(repo_root)}
+        if bound is not None:
+            make["overrides"] = {"time.max_go_steps": bound}
+        made = peer.call(make)
+        assert made["ok"], made
+        reset = peer.call({"cmd": "reset", "handle": made["handle"], "seed": 1})
+        assert reset["ok"], reset
+        go = {"cmd": "step", "id": 9, "handle": made["handle"], "actions": [1]}
+        peer.sock.send(msgpack.packb(go))
+
+        def hello() -> None:
+            assert other.call({"cmd": "hello"}, timeout_ms=2000)["ok"]
+
+        answered_meanwhile(peer, hello, limit_s=10)
+        r = msgpack.unpackb(peer.sock.recv())
+        assert r["ok"] and r["id"] == 9, r
+        episode = r["infos"][0]["agents"][0]["episode"]
+        assert episode["outcome"] == "timeout" and episode["time_to_go"] == 0, episode
+        # Warm-up and wait before the go, then exactly the bound after it.
+        before = episode["env_steps"] - (bound or 10_000)
+        assert 0 < before <= 150 + 3000, episode
+        assert peer.call({"cmd": "close", "handle": made["handle"]})["ok"]
+    peer.close()
+    other.close()
+
+
+def test_an_options_reset_that_rebuilds_every_env_is_cut_within_its_budget(
+    junction_bin: Path, stop: list[subprocess.Popen[bytes]]
+) -> None:
+    """Finding 3 of issue 30: reset options of an hour of warm-up at dt 0.01 (counted as 100
+    world steps per env) rebuild every env's road and free-flow profile, about 0.5 s and 6 MB
+    each (67 s and 1.5 GB for 256 envs). The rebuild is metered against each env's share of
+    `max_request_work` before it is built: the reset is cut at once, names all 256 envs, the
+    server's RSS stays within 100 MB of where it was, and a plain reset makes the handle whole."""
+    proc, endpoint = start(junction_bin)
+    stop.append(proc)
+    peer = Peer(endpoint)
+    hello = peer.call({"cmd": "hello"})
+    assert hello["limits"]["max_request_work"] == 1_000_000_000
+    made = peer.call({"cmd": "make", "scenario": "t-junction-left", "num_envs": 256})
+    assert made["ok"], made
+    handle = made["handle"]
+    assert peer.call({"cmd": "reset", "handle": handle}, timeout_ms=30_000)["ok"]
+    before = rss_mb(proc.pid)
+    options = {
+        "time.warmup": 3600.0,
+        "time.dt": 0.01,
+        "time.settle": 0.0,
+        "time.max_start_wait": 0.0,
+        "sensing.warmup": 0.0,
+    }
+    r = peer.call({"cmd": "reset", "handle": handle, "options": options}, timeout_ms=20_000)
+    assert r["ok"] is False and r["error"]["code"] == "limit_exceeded", r
+    assert r["error"]["envs"] == list(range(256)), r
+    assert "max_request_work" in r["error"]["message"], r
+    assert rss_mb(proc.pid) - before < 100, f"RSS {before:.0f} -> {rss_mb(proc.pid):.0f} MB"
+    refused = peer.call({"cmd": "step", "handle": handle, "actions": bytes(4 * 256)})
+    assert refused["error"]["code"] == "episode_over", refused
+    assert "reset it" in refused["error"]["message"], refused
+    assert peer.call({"cmd": "reset", "handle": handle}, timeout_ms=30_000)["ok"]
+    assert peer.call({"cmd": "step", "handle": handle, "actions": bytes(4 * 256)})["ok"]
+    peer.close()
+
+
+def test_oversized_scenarios_are_refused_before_anything_is_built(
+    junction_bin: Path, stop: list[subprocess.Popen[bytes]]
+) -> None:
+    """Findings 4 and 5 of issue 30: a 10 km road sensed over 5 km at density 1 with 100 IDM
+    sub-steps per step (a 4-env reset held the server 40 s) and 1000 observation bins (a
+    197 MB step reply) are refused by `make` at once with limit_exceeded naming the field and
+    the flag, and the server's RSS does not grow; a server started with a smaller
+    --max-reply-bytes refuses a handle whose step reply would exceed it."""
+    proc, endpoint = start(junction_bin, "--max-reply-bytes", "1000000")
+    stop.append(proc)
+    peer = Peer(endpoint)
+    before = rss_mb(proc.pid)
+    road = {
+        "road.arm_length": 5000.0,
+        "traffic.density": 1.0,
+        "time.dt": 1.0,
+        "traffic.idm.stepping": 0.01,
+        "sensing.range": 5000.0,
+    }
+    for overrides, named in (
+        (road, "--max-road-sensing"),
+        ({"observation.bins": 1000}, "--max-bins"),
+        ({"time.dt": 1.0, "traffic.idm.stepping": 0.01}, "--max-idm-sub-steps"),
+    ):
+        make = {"cmd": "make", "scenario": "t-junction-left", "num_envs": 4, "overrides": overrides}
+        t0 = time.monotonic()
+        r = peer.call(make, timeout_ms=3000)
+        assert r["ok"] is False and r["error"]["code"] == "limit_exceeded", r
+        assert named in r["error"]["message"], r
+        assert time.monotonic() - t0 < 1
+    # 2048 envs of 100 bins: a 5 MB step reply, above this server's 1 MB.
+    wide = {"cmd": "make", "scenario": "t-junction-left", "num_envs": 2048}
+    r = peer.call({**wide, "overrides": {"observation.bins": 100}})
+    assert "--max-reply-bytes" in r["error"]["message"], r
+    assert peer.call({**wide, "num_envs": 64})["ok"]
+    assert rss_mb(proc.pid) - before < 50
+    peer.close()

@@ -3,7 +3,8 @@
 //! connection a request came on (its authorisation, when it was last heard from) is its
 //! `Session` (`session.rs`); this module only reads and sets its authorisation.
 
-use super::batch::{Batch, Refusal, Slot, Stepped, Workers};
+use super::admit::Admission;
+use super::batch::{Batch, Refusal, Slot, StepError, Stepped, Workers};
 use super::cost::{build_cost, restart_cost};
 pub(crate) use super::cost::{episode_cost, OFFLOAD_COST};
 use super::session::Session;
@@ -42,6 +43,8 @@ pub struct State {
     idle_timeout: Option<Duration>,
     /// Reported by `hello` (libzmq enforces it).
     curve: bool,
+    /// Sizes of scenarios admitted at `make` and `reset` with options.
+    admission: Admission,
     /// The sessions of [`State::handle`]'s callers (one long-lived connection per peer).
     local: HashMap<Vec<u8>, Session>,
     pool: std::sync::Arc<Workers>,
@@ -125,6 +128,8 @@ pub(crate) struct Job {
     owner: Vec<u8>,
     task: Task,
     pool: std::sync::Arc<Workers>,
+    /// The request's work budget (`max_request_work`).
+    work: u64,
 }
 
 /// A finished [`Job`]: its handle (none when a `make` failed), the envs it accounts for, and
@@ -146,7 +151,7 @@ impl Done {
 
 impl Job {
     pub(crate) fn run(self) -> Done {
-        let Job { id, key, owner, task, pool } = self;
+        let Job { id, key, owner, task, pool, work: budget } = self;
         let (mut handle, work) = match task {
             Task::On(handle, work) => (handle, work),
             Task::Make(making) => {
@@ -161,25 +166,35 @@ impl Job {
         let envs = handle.batch.slots.len() as u64;
         let mut out = BytesMut::new();
         let result = match work {
-            Work::Reset { envs, seeds, options } => handle
-                .batch
-                .reset(&pool, envs.as_deref(), seeds, options.as_ref())
-                .map_err(|e| env_error(id, e, ErrorCode::BadOverride))
-                .and_then(|chosen| {
-                    handle.batch.set_reset_reports(&chosen);
-                    handle
-                        .batch
-                        .write_reply(id, key, &mut out)
-                        .map_err(|e| err(id, ErrorCode::Internal, format!("encoding the reply: {e}")))
-                }),
-            Work::Step { actions } => handle
-                .batch
-                .step(&pool, &actions, id, key, &mut out)
-                .map_err(|e| err(id, ErrorCode::Internal, e.to_string())),
+            Work::Reset { envs, seeds, options } => {
+                let count = envs.as_ref().map_or(handle.batch.slots.len(), |e| e.len());
+                handle
+                    .batch
+                    .reset(&pool, envs.as_deref(), seeds, options.as_ref(), budget)
+                    .map_err(|e| reset_error(id, e, &mut handle.batch, budget, count))
+                    .and_then(|chosen| {
+                        handle.batch.set_reset_reports(&chosen);
+                        handle
+                            .batch
+                            .write_reply(id, key, &mut out)
+                            .map_err(|e| err(id, ErrorCode::Internal, format!("encoding the reply: {e}")))
+                    })
+            }
+            Work::Step { actions } => {
+                let n = handle.batch.slots.len();
+                match handle.batch.step_within(&pool, &actions, id, key, u64::MAX, budget, &mut out) {
+                    Ok(stepped) => {
+                        debug_assert_eq!(stepped, Stepped::Complete, "an unbounded step restarts every env");
+                        Ok(())
+                    }
+                    Err(e) => Err(step_error(id, e, &mut handle.batch, budget, n)),
+                }
+            }
             Work::Restarts { out: mut so_far } => {
                 let done = handle.batch.finish_restarts(&pool, &mut so_far);
                 out = so_far;
-                done.map_err(|e| err(id, ErrorCode::Internal, e.to_string()))
+                let n = handle.batch.slots.len();
+                done.map_err(|e| step_error(id, e, &mut handle.batch, budget, n))
             }
             Work::Render { env, opts } => {
                 // The frame's reply as it is encoded, without a copy through `out`.
@@ -204,9 +219,10 @@ fn build(id: Option<u64>, key: u64, owner: &[u8], m: Making) -> Result<(Handle, 
     let spec = first.spec().clone();
     let replicas: Vec<Env> = (1..n).map(|_| first.replica()).collect();
     let mut slots = Vec::with_capacity(n as usize);
-    slots.push(Slot { env: first, seed, episode: 0, done: false, started: false });
+    slots.push(Slot { env: first, seed, episode: 0, done: false, started: false, cut: false });
     for (i, env) in (1u64..).zip(replicas) {
-        slots.push(Slot { env, seed: seed.wrapping_add(i), episode: 0, done: false, started: false });
+        let seed = seed.wrapping_add(i);
+        slots.push(Slot { env, seed, episode: 0, done: false, started: false, cut: false });
     }
     let reply =
         encode(&MakeReply { ok: true, id, handle: key, num_envs: n, autoreset, spec: (*spec).clone() });
@@ -272,6 +288,39 @@ fn check_cost(id: Option<u64>, sc: &Scenario, envs: u64, max: u64) -> Result<(),
     Ok(())
 }
 
+/// The reply to a request whose work on some of its `envs` envs was cut by its budget
+/// (`max_request_work`): those envs are marked and named; each needs a reset.
+fn cut_reply(id: Option<u64>, batch: &mut Batch, work: u64, envs: usize) -> ErrorReply {
+    let cut = batch.take_cut();
+    let share = work / envs.max(1) as u64;
+    err(
+        id,
+        ErrorCode::LimitExceeded,
+        format!(
+            "{} of this request's {envs} envs spent their share of max_request_work ({share} of {work} \
+             work units) and were stopped: reset them (error.envs); the others completed the request",
+            cut.len()
+        ),
+    )
+    .with_envs(cut)
+}
+
+/// A failed reset's reply: cut by the work budget, or refused by the env.
+fn reset_error(id: Option<u64>, e: EnvError, batch: &mut Batch, work: u64, envs: usize) -> ErrorReply {
+    match e {
+        EnvError::WorkExceeded { .. } => cut_reply(id, batch, work, envs),
+        e => env_error(id, e, ErrorCode::BadOverride),
+    }
+}
+
+/// A failed step's reply: cut by the work budget, or a bug.
+fn step_error(id: Option<u64>, e: StepError, batch: &mut Batch, work: u64, envs: usize) -> ErrorReply {
+    match e {
+        StepError::Env(EnvError::WorkExceeded { .. }) => cut_reply(id, batch, work, envs),
+        e => err(id, ErrorCode::Internal, e.to_string()),
+    }
+}
+
 fn env_error(id: Option<u64>, e: EnvError, code_for_scenario: ErrorCode) -> ErrorReply {
     match e {
         EnvError::Scenario(m) => err(id, code_for_scenario, m),
@@ -313,6 +362,7 @@ impl State {
             token: None,
             idle_timeout: None,
             curve: false,
+            admission: Admission::default(),
             local: HashMap::new(),
             pool,
             handles: HashMap::new(),
@@ -339,6 +389,12 @@ impl State {
     /// Connections are CURVE-authenticated (reported by `hello`).
     pub(crate) fn with_curve(mut self, curve: bool) -> Self {
         self.curve = curve;
+        self
+    }
+
+    /// Admits scenarios by `admission` instead of the defaults.
+    pub fn with_admission(mut self, admission: Admission) -> Self {
+        self.admission = admission;
         self
     }
 
@@ -483,6 +539,15 @@ impl State {
             }
         }
         gone.len()
+    }
+
+    /// The keys of `peer`'s handles (those out with a job included).
+    pub(crate) fn handles_of(&self, peer: &[u8]) -> Vec<u64> {
+        let idle = self.handles.iter().filter(|(_, h)| h.owner == peer).map(|(k, _)| *k);
+        let busy = self.busy.iter().filter(|(_, o)| o.as_slice() == peer).map(|(k, _)| *k);
+        let mut keys: Vec<u64> = idle.chain(busy).collect();
+        keys.sort_unstable();
+        keys
     }
 
     /// Handles alive, idle or with a job running.
@@ -635,6 +700,7 @@ impl State {
                 .with_overrides(overrides_table(o))
                 .map_err(|e| err(id, ErrorCode::BadOverride, e.to_string()))?;
         }
+        self.admission.admit(&scenario, n as u64).map_err(|m| err(id, ErrorCode::LimitExceeded, m))?;
         check_cost(id, &scenario, n as u64, limits.max_request_cost)?;
         let long = build_cost(&scenario) > OFFLOAD_COST;
         let making = Making { scenario, n, seed: m.seed, autoreset: m.autoreset };
@@ -645,7 +711,8 @@ impl State {
             self.envs_total += n as u64;
             self.busy.insert(key, peer.to_vec());
             let (owner, task, pool) = (peer.to_vec(), Task::Make(Box::new(making)), self.pool.clone());
-            return Ok(Answer::Deferred(Box::new(Job { id, key, owner, task, pool })));
+            let work = limits.max_request_work;
+            return Ok(Answer::Deferred(Box::new(Job { id, key, owner, task, pool, work })));
         }
         let (handle, reply) = build(id, key, peer, making)?;
         self.next_handle += 1;
@@ -658,7 +725,15 @@ impl State {
     fn defer(&mut self, id: Option<u64>, key: u64, work: Work) -> Reply {
         let handle = self.take_busy(key).ok_or_else(|| err(id, ErrorCode::Internal, "handle vanished"))?;
         let (owner, pool) = (handle.owner.clone(), self.pool.clone());
-        Ok(Answer::Deferred(Box::new(Job { id, key, owner, task: Task::On(handle, work), pool })))
+        let budget = self.config.limits.max_request_work;
+        Ok(Answer::Deferred(Box::new(Job {
+            id,
+            key,
+            owner,
+            task: Task::On(handle, work),
+            pool,
+            work: budget,
+        })))
     }
 
     fn reset(&mut self, peer: &[u8], payload: &[u8], id: Option<u64>) -> Reply {
@@ -716,6 +791,7 @@ impl State {
             // Options may make an episode dearer (a longer warm-up, a smaller dt): its cost is
             // checked before any env moves (invalid options are refused by the reset below).
             if let Ok(sc) = h.batch.slots[0].env.base_scenario().with_overrides(o.clone()) {
+                self.admission.admit(&sc, n as u64).map_err(|m| err(id, ErrorCode::LimitExceeded, m))?;
                 check_cost(id, &sc, count as u64, self.config.limits.max_request_cost)?;
                 // Each env is rebuilt for the options, beside its world steps.
                 work = episode_cost(&sc).saturating_add(build_cost(&sc)).saturating_mul(count as u64);
@@ -724,10 +800,11 @@ impl State {
         if work > OFFLOAD_COST {
             return self.defer(id, r.handle, Work::Reset { envs: r.envs, seeds, options });
         }
+        let budget = self.config.limits.max_request_work;
         let chosen = h
             .batch
-            .reset(pool, r.envs.as_deref(), seeds, options.as_ref())
-            .map_err(|e| env_error(id, e, ErrorCode::BadOverride))?;
+            .reset(pool, r.envs.as_deref(), seeds, options.as_ref(), budget)
+            .map_err(|e| reset_error(id, e, &mut h.batch, budget, count))?;
         h.batch.set_reset_reports(&chosen);
         if let Err(e) = h.batch.write_reply(id, r.handle, &mut self.out) {
             self.out.clear();
@@ -791,10 +868,12 @@ impl State {
         // Episodes that end in this step restart in it (same-step autoreset): those beyond the
         // budget are left to a job, as it cannot be known before the step how many end.
         let budget = STEP_RESTART_BUDGET.saturating_sub(starting);
+        let work = self.config.limits.max_request_work;
+        let n = h.batch.slots.len();
         let stepped = h
             .batch
-            .step_within(pool, actions, id, handle, budget, &mut self.out)
-            .map_err(|e| err(id, ErrorCode::Internal, e.to_string()))?;
+            .step_within(pool, actions, id, handle, budget, work, &mut self.out)
+            .map_err(|e| step_error(id, e, &mut h.batch, work, n))?;
         match stepped {
             Stepped::Complete => Ok(Answer::Batch),
             Stepped::RestartsPending => {

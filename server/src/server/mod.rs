@@ -11,6 +11,7 @@
 //! authorisation and handles to the connection a request came on, and free them once that
 //! connection is gone, checked from the connection itself rather than from an event queue.
 
+pub mod admit;
 pub(crate) mod batch;
 pub(crate) mod cost;
 pub mod curve;
@@ -50,6 +51,8 @@ pub struct ServeOptions {
     pub send_timeout: Duration,
     /// CURVE encryption and client authentication (docs/security.md).
     pub curve: Option<curve::ServerKeys>,
+    /// Sizes of scenarios this server admits (docs/protocol.md §9).
+    pub admission: admit::Admission,
 }
 
 /// Whether a tcp endpoint binds only to the loopback interface (ipc is local by nature).
@@ -247,7 +250,10 @@ pub fn serve(opts: ServeOptions) -> Result<()> {
     if let Some(t) = opts.token.clone() {
         state = state.require_token(t);
     }
-    state = state.with_idle_timeout(opts.idle_timeout).with_curve(opts.curve.is_some());
+    state = state
+        .with_idle_timeout(opts.idle_timeout)
+        .with_curve(opts.curve.is_some())
+        .with_admission(opts.admission);
     let sessions = Sessions::new(opts.idle_timeout);
     let mut srv = Serving {
         sock: &sock,
@@ -299,7 +305,17 @@ pub fn serve(opts: ServeOptions) -> Result<()> {
         let now = Instant::now();
         if now >= next_sweep {
             next_sweep = now + sweep_every;
-            let (gone, idle) = srv.sessions.sweep(now);
+            let waiting = &srv.waiting;
+            let (gone, idle) = srv.sessions.sweep(now, |p| waiting.contains_key(p));
+            for p in &idle {
+                let handles = srv.state.handles_of(p);
+                if !handles.is_empty() {
+                    tracing::warn!(
+                        ?handles,
+                        "a client silent for longer than --idle-timeout: its handles are freed"
+                    );
+                }
+            }
             tracing::trace!(sessions = srv.sessions.len(), gone = gone.len(), "sweep");
             for p in gone.iter().chain(&idle) {
                 srv.waiting.remove(p);
@@ -390,6 +406,10 @@ impl Serving<'_> {
     /// A job ended: its reply goes out, then the requests its peer sent meanwhile are answered.
     fn finished(&mut self, done: Done) {
         let peer = done.owner().to_vec();
+        // The idle clock of a peer whose request ran long starts again at its reply.
+        if let Some(s) = self.sessions.get_mut(&peer) {
+            s.last_seen = Instant::now();
+        }
         let reply = self.state.finish(done);
         let Some(w) = self.waiting.remove(&peer) else { return };
         self.reply(&peer, w.delimited, &reply);
