@@ -34,19 +34,30 @@ pub fn epsilon_greedy(
     epsilon: f64,
     rng: &mut ChaCha8Rng,
 ) -> usize {
+    match explore_or_greedy(mask, epsilon, rng) {
+        Some(a) => a,
+        None => masked_argmax(&q(), mask),
+    }
+}
+
+/// The rng half of [`epsilon_greedy`]: `Some(action)` when the choice is made without Q (an
+/// exploring step, or nothing offered), `None` when the masked argmax of Q decides. A
+/// population draws every net's half first and then computes all nets' Q in one forward.
+pub fn explore_or_greedy(mask: &[u8], epsilon: f64, rng: &mut ChaCha8Rng) -> Option<usize> {
     let explore = rng.random::<f64>() < epsilon;
     let offered = mask.iter().filter(|&&m| m != 0).count();
     if offered == 0 {
-        return 0;
+        return Some(0);
     }
     if explore {
         let pick = rng.random_range(0..offered);
-        return mask.iter().enumerate().filter(|(_, &m)| m != 0).nth(pick).map_or(0, |(a, _)| a);
+        return Some(mask.iter().enumerate().filter(|(_, &m)| m != 0).nth(pick).map_or(0, |(a, _)| a));
     }
-    masked_argmax(&q(), mask)
+    None
 }
 
-/// The bootstrap target r + γ·max_{a' offered} Q(s', a') for a batch.
+/// The bootstrap target r + γ·max_{a' offered} Q(s', a') for a batch ([B, A], or a population's
+/// [P, B, A]: actions are always the last dimension).
 ///
 /// Masked actions get −∞ before the maximum. With `next_online` (Double DQN) the online Q picks
 /// a' and `next_target` values it; without, the target's own masked maximum is taken. A terminal
@@ -62,10 +73,10 @@ pub fn td_target(
     let blocked = next_mask.logical_not();
     let chooser = next_online.unwrap_or(next_target).masked_fill(&blocked, f64::NEG_INFINITY);
     let value = match next_online {
-        Some(_) => next_target.gather(1, &chooser.argmax(1, true), false).squeeze_dim(1),
-        None => chooser.max_dim(1, false).0,
+        Some(_) => next_target.gather(-1, &chooser.argmax(-1, true), false).squeeze_dim(-1),
+        None => chooser.max_dim(-1, false).0,
     };
-    let nothing = next_mask.any_dim(1, false).logical_not().logical_or(terminal);
+    let nothing = next_mask.any_dim(-1, false).logical_not().logical_or(terminal);
     reward + value.masked_fill(&nothing, 0.0) * gamma
 }
 
@@ -86,17 +97,24 @@ pub const ONLINE_FILE: &str = "online.ot";
 pub const TARGET_FILE: &str = "target.ot";
 pub const OPTIM_FILE: &str = "optim.ot";
 
+/// A fresh net initialised from torch's global rng seeded with `seed`, under the process-wide
+/// lock that keeps two threads from drawing from each other's sequence (see [`Agent::new`]).
+pub fn init_net(config: &DqnConfig, layout: ObsLayout, seed: u64) -> Result<(nn::VarStore, QNet)> {
+    static TORCH_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _held = TORCH_RNG.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+    tch::manual_seed(seed as i64);
+    let vs = nn::VarStore::new(Device::Cpu);
+    let q = QNet::new(&vs.root(), &config.net, layout)?;
+    Ok((vs, q))
+}
+
 impl Agent {
     /// Fresh nets, initialised from torch's global rng seeded with `seed`, with the target
     /// equal to the online net. Seeding and initialising hold one process-wide lock: torch's
     /// rng is global, and two agents made at once on two threads (tests, embedding trainers)
     /// would otherwise draw from each other's sequence.
     pub fn new(config: DqnConfig, layout: ObsLayout, seed: u64) -> Result<Self> {
-        static TORCH_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
-        let _held = TORCH_RNG.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
-        tch::manual_seed(seed as i64);
-        let vs = nn::VarStore::new(Device::Cpu);
-        let q = QNet::new(&vs.root(), &config.net, layout)?;
+        let (vs, q) = init_net(&config, layout, seed)?;
         let mut target_vs = nn::VarStore::new(Device::Cpu);
         let target = QNet::new(&target_vs.root(), &config.net, layout)?;
         target_vs.copy(&vs)?;

@@ -110,6 +110,11 @@ pub fn exists(dir: &Path) -> bool {
 pub fn save(dir: &Path, agent: &Agent, state: &RunState) -> Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     agent.save_weights(dir)?;
+    save_state(dir, state)
+}
+
+/// Writes the run's state, config and scenario beside weights already written into `dir`.
+pub fn save_state(dir: &Path, state: &RunState) -> Result<()> {
     write_atomic(&dir.join(STATE_FILE), &serde_json::to_string_pretty(state)?)?;
     write_atomic(&dir.join("config.toml"), &state.config.to_toml())?;
     write_atomic(&dir.join("scenario.toml"), &state.scenario_toml)?;

@@ -14,6 +14,8 @@ pub mod layout;
 pub mod log;
 pub mod net;
 pub mod optim;
+pub mod poptrain;
+pub mod population;
 pub mod progress;
 pub mod remote;
 pub mod replay;

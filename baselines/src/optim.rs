@@ -9,7 +9,7 @@ use std::path::Path;
 use tch::{nn::VarStore, Kind, Tensor};
 
 /// A state tensor's name in the saved file (libtorch's archive rewrites '.' in names).
-fn key(what: &str, param: &str) -> String {
+pub(crate) fn key(what: &str, param: &str) -> String {
     format!("{what}__{}", param.replace(['.', '|'], "_"))
 }
 

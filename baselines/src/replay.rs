@@ -24,7 +24,7 @@ pub struct Transition<'a> {
     pub terminal: bool,
 }
 
-/// A sampled minibatch as tensors.
+/// A sampled minibatch as tensors ([B, …], or [k, B, …] for k nets of a population).
 #[derive(Debug)]
 pub struct Batch {
     /// [B, obs_len] f32
@@ -100,31 +100,90 @@ impl Replay {
 
     /// `n` transitions drawn uniformly with replacement.
     pub fn sample(&self, n: usize, rng: &mut ChaCha8Rng) -> Batch {
+        let mut buf = BatchBuf::default();
+        self.sample_into(n, rng, &mut buf);
+        buf.tensors(1, n, self.obs_len, self.n_actions).squeeze_population()
+    }
+
+    /// Appends `n` transitions drawn uniformly with replacement to `buf` (the same draws as
+    /// [`Replay::sample`]): a population appends every learning net's batch, then makes one
+    /// set of tensors.
+    pub fn sample_into(&self, n: usize, rng: &mut ChaCha8Rng, buf: &mut BatchBuf) {
         assert!(self.len > 0, "sampling an empty replay");
         let (l, a) = (self.obs_len, self.n_actions);
-        let mut obs = Vec::with_capacity(n * l);
-        let mut next_obs = Vec::with_capacity(n * l);
-        let mut action = Vec::with_capacity(n);
-        let mut reward = Vec::with_capacity(n);
-        let mut next_mask = Vec::with_capacity(n * a);
-        let mut terminal = Vec::with_capacity(n);
         for _ in 0..n {
             let i = rng.random_range(0..self.len);
-            obs.extend_from_slice(&self.obs[i * l..(i + 1) * l]);
-            next_obs.extend_from_slice(&self.next_obs[i * l..(i + 1) * l]);
-            action.push(self.action[i]);
-            reward.push(self.reward[i]);
-            next_mask.extend_from_slice(&self.next_mask[i * a..(i + 1) * a]);
-            terminal.push(self.terminal[i]);
+            buf.obs.extend_from_slice(&self.obs[i * l..(i + 1) * l]);
+            buf.next_obs.extend_from_slice(&self.next_obs[i * l..(i + 1) * l]);
+            buf.action.push(self.action[i]);
+            buf.reward.push(self.reward[i]);
+            buf.next_mask.extend_from_slice(&self.next_mask[i * a..(i + 1) * a]);
+            buf.terminal.push(self.terminal[i]);
         }
-        let (n, l, a) = (n as i64, l as i64, a as i64);
+    }
+
+    /// Bytes held by the buffer's arrays (its capacity, not its fill).
+    pub fn bytes(&self) -> usize {
+        let (c, l, a) = (self.capacity, self.obs_len, self.n_actions);
+        c * (2 * l * 4 + 8 + 4 + a + 1)
+    }
+}
+
+/// Sampled transitions gathered on the host, several nets' batches one after another.
+#[derive(Debug, Default)]
+pub struct BatchBuf {
+    obs: Vec<f32>,
+    next_obs: Vec<f32>,
+    action: Vec<i64>,
+    reward: Vec<f32>,
+    next_mask: Vec<bool>,
+    terminal: Vec<bool>,
+}
+
+impl BatchBuf {
+    pub fn clear(&mut self) {
+        self.obs.clear();
+        self.next_obs.clear();
+        self.action.clear();
+        self.reward.clear();
+        self.next_mask.clear();
+        self.terminal.clear();
+    }
+
+    /// Appends another buffer's rows.
+    pub fn extend(&mut self, other: &BatchBuf) {
+        self.obs.extend_from_slice(&other.obs);
+        self.next_obs.extend_from_slice(&other.next_obs);
+        self.action.extend_from_slice(&other.action);
+        self.reward.extend_from_slice(&other.reward);
+        self.next_mask.extend_from_slice(&other.next_mask);
+        self.terminal.extend_from_slice(&other.terminal);
+    }
+
+    /// The gathered rows as [k, n, …] tensors (k nets' batches of n).
+    pub fn tensors(&self, k: usize, n: usize, obs_len: usize, n_actions: usize) -> Batch {
+        let (k, n, l, a) = (k as i64, n as i64, obs_len as i64, n_actions as i64);
         Batch {
-            obs: Tensor::from_slice(&obs).view([n, l]),
-            action: Tensor::from_slice(&action),
-            reward: Tensor::from_slice(&reward),
-            next_obs: Tensor::from_slice(&next_obs).view([n, l]),
-            next_mask: Tensor::from_slice(&next_mask).view([n, a]),
-            terminal: Tensor::from_slice(&terminal),
+            obs: Tensor::from_slice(&self.obs).view([k, n, l]),
+            action: Tensor::from_slice(&self.action).view([k, n]),
+            reward: Tensor::from_slice(&self.reward).view([k, n]),
+            next_obs: Tensor::from_slice(&self.next_obs).view([k, n, l]),
+            next_mask: Tensor::from_slice(&self.next_mask).view([k, n, a]),
+            terminal: Tensor::from_slice(&self.terminal).view([k, n]),
+        }
+    }
+}
+
+impl Batch {
+    /// A one-net [1, n, …] batch as [n, …].
+    fn squeeze_population(self) -> Batch {
+        Batch {
+            obs: self.obs.squeeze_dim(0),
+            action: self.action.squeeze_dim(0),
+            reward: self.reward.squeeze_dim(0),
+            next_obs: self.next_obs.squeeze_dim(0),
+            next_mask: self.next_mask.squeeze_dim(0),
+            terminal: self.terminal.squeeze_dim(0),
         }
     }
 }

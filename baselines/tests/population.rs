@@ -1,0 +1,130 @@
+//! The population trainer's science: a net trained alone and the same net trained in a
+//! population of 4 (three other specs: other seeds, rewards and z, a density) give the same
+//! train.csv and bit-identical weights, target and optimiser state; a population stopped and
+//! resumed gives what an uninterrupted one gives.
+
+use junction::scenario::RewardKind;
+use junction_baselines::agent::{ONLINE_FILE, OPTIM_FILE, TARGET_FILE};
+use junction_baselines::checkpoint::{self, LOG_FILE};
+use junction_baselines::config::DqnConfig;
+use junction_baselines::poptrain::{train_population, NetSpec, PopulationOptions};
+use junction_baselines::scenario::Overrides;
+use junction_baselines::source::{InProcess, Source};
+use std::path::{Path, PathBuf};
+use tch::{Device, Tensor};
+
+/// The reference net with a schedule short enough that learning and target copies start early.
+fn short_config() -> DqnConfig {
+    let mut c = DqnConfig::reference();
+    c.dqn.learning_starts = 64;
+    c.dqn.target_update = 50;
+    c.replay.capacity = 5_000;
+    c.explore.decay_episodes = 100;
+    c.train.checkpoint_every = 40;
+    c
+}
+
+fn out_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("junction-population-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    dir
+}
+
+fn spec(reward: RewardKind, z: Option<f64>, density: Option<f64>, seed: u64, out: PathBuf) -> NetSpec {
+    let o = Overrides { reward: Some(reward), z, density, margin: None };
+    let scenario = junction_baselines::scenario::load("t-junction-left", &o).unwrap();
+    NetSpec { scenario, source: ("t-junction-left".into(), o), seed, out }
+}
+
+fn run(nets: Vec<NetSpec>, episodes: u64, resume: bool) {
+    tch::set_num_threads(1);
+    let sources: Vec<Box<dyn Source>> = nets
+        .iter()
+        .map(|n| Box::new(InProcess::new(n.scenario.clone()).unwrap()) as Box<dyn Source>)
+        .collect();
+    let opts = PopulationOptions {
+        nets,
+        config: short_config(),
+        episodes,
+        resume,
+        quiet: true,
+        device: Device::Cpu,
+        on_episode: None,
+    };
+    train_population(sources, &opts).unwrap();
+}
+
+fn tensors(path: &Path) -> Vec<(String, Vec<f32>)> {
+    let mut v: Vec<(String, Vec<f32>)> = Tensor::load_multi(path)
+        .unwrap()
+        .into_iter()
+        .map(|(n, t)| (n, Vec::<f32>::try_from(t.flatten(0, -1)).unwrap()))
+        .collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v
+}
+
+/// Everything a net's run leaves that its science is: the log, the weights and the state.
+fn assert_same_run(a: &Path, b: &Path) {
+    let log = |d: &Path| std::fs::read_to_string(d.join(LOG_FILE)).unwrap();
+    assert_eq!(log(a), log(b), "train.csv of {} and {}", a.display(), b.display());
+    for f in [ONLINE_FILE, TARGET_FILE, OPTIM_FILE] {
+        let (x, y) = (tensors(&a.join(f)), tensors(&b.join(f)));
+        assert!(!x.is_empty());
+        for ((n, u), (_, v)) in x.iter().zip(&y) {
+            let bits = |w: &[f32]| w.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(u), bits(v), "{f} '{n}' of {} and {}", a.display(), b.display());
+        }
+    }
+    let (sa, sb) = (checkpoint::read_state(a).unwrap(), checkpoint::read_state(b).unwrap());
+    assert_eq!(
+        (sa.transitions, sa.gradient_steps, &sa.rng_word_pos, sa.totals),
+        (sb.transitions, sb.gradient_steps, &sb.rng_word_pos, sb.totals)
+    );
+}
+
+#[test]
+fn a_net_alone_and_in_a_population_of_four_trains_bit_identically() {
+    let (alone, together) = (out_dir("alone"), out_dir("four"));
+    let episodes = 160;
+    run(vec![spec(RewardKind::Margin, Some(-5.0), None, 3, alone.join("net"))], episodes, false);
+    // The net sits third, among nets of other seeds, rewards, z and density.
+    run(
+        vec![
+            spec(RewardKind::Braking, None, None, 1, together.join("b1")),
+            spec(RewardKind::Margin, Some(-1.0), Some(0.2), 2, together.join("m1")),
+            spec(RewardKind::Margin, Some(-5.0), None, 3, together.join("net")),
+            spec(RewardKind::Margin, Some(-10.0), None, 4, together.join("m10")),
+        ],
+        episodes,
+        false,
+    );
+    let state = checkpoint::read_state(&alone.join("net")).unwrap();
+    assert!(state.gradient_steps > 100, "the run learns: {} gradient steps", state.gradient_steps);
+    assert!(state.gradient_steps > 2 * short_config().dqn.target_update, "targets are copied");
+    assert_same_run(&alone.join("net"), &together.join("net"));
+    // The other nets are runs of their own (another seed's log differs).
+    let log = |d: PathBuf| std::fs::read_to_string(d.join(LOG_FILE)).unwrap();
+    assert_ne!(log(together.join("b1")), log(together.join("net")));
+    let _ = std::fs::remove_dir_all(&alone);
+    let _ = std::fs::remove_dir_all(&together);
+}
+
+#[test]
+fn a_population_resumed_from_its_checkpoints_equals_an_uninterrupted_one() {
+    let (whole, parts) = (out_dir("whole"), out_dir("parts"));
+    let nets = |d: &Path| {
+        vec![
+            spec(RewardKind::Braking, None, None, 5, d.join("b")),
+            spec(RewardKind::Margin, Some(-10.0), None, 6, d.join("m")),
+        ]
+    };
+    run(nets(&whole), 120, false);
+    run(nets(&parts), 80, false); // a checkpoint boundary (checkpoint_every = 40)
+    run(nets(&parts), 120, true);
+    for n in ["b", "m"] {
+        assert_same_run(&whole.join(n), &parts.join(n));
+    }
+    let _ = std::fs::remove_dir_all(&whole);
+    let _ = std::fs::remove_dir_all(&parts);
+}
