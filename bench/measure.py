@@ -6,6 +6,8 @@ bench/results/latest.json.
   peers        bench/peers/ in .venv-peers (installed here once)
   memory       RSS of `junction serve` by envs made
   training     `junction-baselines train`
+  learner      per-net cost of a gradient step: today's per-net trainer beside populations of
+               P = 1, 12, 48 (baselines/examples/learner_bench.rs), in one run
   profile      callgrind of the env step, summarised with callgrind_annotate
 """
 
@@ -329,6 +331,33 @@ def train(args: argparse.Namespace) -> Json:
     }
 
 
+LEARNER_BENCH = ROOT / "target" / "release" / "examples" / "learner_bench"
+
+
+def learner(args: argparse.Namespace) -> Json:
+    """Per-net amortised cost of a Double-DQN gradient step: today's `Agent` beside a population
+    of P nets (one batched step), one core, thread CPU time with wall time beside it. Each
+    measurement is repeated and the lowest kept (other builds share the machine)."""
+    steps = 100 if args.quick else 400
+    log("learner: building baselines/examples/learner_bench (libtorch)")
+    run(
+        ["cargo", "build", "--release", "-p", "junction-baselines", "--example", "learner_bench"],
+        env={"LIBTORCH": os.environ.get("LIBTORCH", str(LIBTORCH))},
+        timeout=3600,
+    )
+    env = {"LD_LIBRARY_PATH": str(Path(os.environ.get("LIBTORCH", str(LIBTORCH))) / "lib")}
+    runs = []
+    for _ in range(1 if args.quick else 3):
+        before = loadavg()
+        r = run_json(
+            [LEARNER_BENCH, "--steps", str(steps), "--sizes", "1,12,48"], env=env, timeout=1800
+        )
+        r["load_before"], r["load_after"] = before, loadavg()
+        runs.append(r)
+    best = min(runs, key=lambda r: r["populations"][1]["per_net_step_ms"])
+    return {"runs": runs, "best": best}
+
+
 def callgrind_top(path: Path, limit: int) -> tuple[int, list[tuple[str, int]]]:
     """Total Ir and the functions with the most exclusive Ir (inlined lines merged by function)."""
     out = run(["callgrind_annotate", "--auto=no", "--threshold=100", path]).stdout
@@ -408,3 +437,11 @@ def profile(args: argparse.Namespace) -> Json:
                 ["junction::env::Env::step", "junction::env::Env::next_episode"],
             )
     return res
+
+
+if __name__ == "__main__":
+    # One section alone: `python bench/measure.py learner [--quick]` prints its JSON.
+    ap = argparse.ArgumentParser()
+    ap.add_argument("section", choices=["learner"])
+    ap.add_argument("--quick", action="store_true")
+    print(json.dumps(learner(ap.parse_args()), indent=1))

@@ -32,6 +32,7 @@ def render(res: Json, args: argparse.Namespace) -> str:
         v |= page_memory(mem)
     v |= page_peers(res.get("peers"), ip)
     v |= page_train(trn)
+    v |= page_learner(res.get("learner"))
     v |= page_profile(res.get("profile"))
     sumo = (res.get("peers") or {}).get("sumo")
     v["goals_table"] = page_goals(ip, tr, mem, trn, nproc, res.get("fresh"), sumo)
@@ -392,6 +393,38 @@ def page_train(trn: Json | None) -> dict[str, str]:
     else:
         table = "_Not run in this run_ (" + (trn or {}).get("skipped", "skipped") + ")."
     return {"train_table": table}
+
+
+def page_learner(lr: Json | None) -> dict[str, str]:
+    """Per-net gradient-step cost: today's per-net trainer beside populations, one run."""
+    if not lr or "best" not in lr:
+        why = (lr or {}).get("skipped", "skipped")
+        return {"learner_table": f"_Not run in this run_ ({why})."}
+    b = lr["best"]
+    rows = [
+        [
+            "today's per-net trainer (`Agent::learn`)",
+            "1",
+            f"{b['agent_step_ms']:.2f} ms",
+            f"{b['agent_step_wall_ms']:.2f} ms",
+            "1.0×",
+        ]
+    ]
+    for p in b["populations"]:
+        rows.append(
+            [
+                f"population, P = {p['population']}",
+                str(p["population"]),
+                f"**{p['per_net_step_ms']:.2f} ms**",
+                f"{p['population_step_wall_ms'] / p['population']:.2f} ms",
+                f"{p['speedup_vs_agent']:.1f}×",
+            ]
+        )
+    table = md_table(
+        ["learner", "nets", "CPU per net-step", "wall per net-step", "vs today"], rows, "lrrrr"
+    )
+    load = " ".join(map(str, b["load_before"])) + " → " + " ".join(map(str, b["load_after"]))
+    return {"learner_table": table + f"\n\nLoad average before → after: {load}."}
 
 
 def page_profile(pr: Json | None) -> dict[str, str]:

@@ -48,7 +48,7 @@ from harness import (  # noqa: E402
     log,
     machine,
 )
-from measure import inprocess, memory, peers, profile, train, transport  # noqa: E402
+from measure import inprocess, learner, memory, peers, profile, train, transport  # noqa: E402
 from page import render  # noqa: E402
 
 # First key of bench/results/latest.json: where the file comes from.
@@ -141,8 +141,10 @@ def main() -> None:
     section("sb3", lambda: sb3_bench.measure(args.seconds))  # bench/sb3.py
     if args.skip_train:
         res["train"] = {"skipped": "--skip-train"}
+        res["learner"] = {"skipped": "--skip-train"}
     else:
         section("train", lambda: train(args))
+        section("learner", lambda: learner(args))
     res["load"]["end"] = loadavg()
     failed = [k for k, x in res.items() if isinstance(x, dict) and "error" in x and k != "profile"]
     res["errors"] = {k: res[k]["error"] for k in failed}

@@ -4,7 +4,7 @@
 //!
 //! `cargo run --release -p junction-baselines --example learner_bench -- [--steps N] [--sizes 1,12,48] [--device cpu|cuda]`
 
-use anyhow::{bail, Result};
+use anyhow::Result;
 use junction::env::Env;
 use junction::scenario::Scenario;
 use junction_baselines::agent::Agent;
@@ -69,17 +69,15 @@ fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().collect();
     let flag = |name: &str| args.iter().position(|a| a == name).and_then(|i| args.get(i + 1)).cloned();
     let steps: usize = flag("--steps").map_or(Ok(400), |s| s.parse())?;
+    // 0 leaves today's trainer out (to profile a population alone).
+    let agent_steps: usize = flag("--agent-steps").map_or(Ok(steps), |s| s.parse())?;
     let sizes: Vec<usize> = flag("--sizes")
         .unwrap_or_else(|| "1,12,48".into())
         .split(',')
         .map(|s| s.parse())
         .collect::<Result<_, _>>()?;
-    let device = match flag("--device").as_deref() {
-        None | Some("cpu") => tch::Device::Cpu,
-        Some("cuda") if tch::Cuda::is_available() => tch::Device::Cuda(0),
-        Some("cuda") => bail!("--device cuda: this libtorch build sees no CUDA device"),
-        Some(other) => bail!("--device must be cpu or cuda, not '{other}'"),
-    };
+    let device =
+        junction_baselines::population::parse_device(&flag("--device").unwrap_or_else(|| "cpu".into()))?;
     tch::set_num_threads(1);
     tch::set_num_interop_threads(1);
     let env = Env::new(Scenario::load("t-junction-left")?)?;
@@ -91,10 +89,10 @@ fn main() -> Result<()> {
 
     // Today's per-net trainer: Agent::learn on a sampled batch (sampling included, as in train).
     let mut agent = Agent::new(config.clone(), layout, 1)?;
-    for _ in 0..20 {
+    for _ in 0..20.min(agent_steps) {
         agent.learn(&replay.sample(bs, &mut rng));
     }
-    let (agent_wall, agent_ms) = time(steps, || {
+    let (agent_wall, agent_ms) = time(agent_steps.max(1), || {
         agent.learn(&replay.sample(bs, &mut rng));
         Ok(())
     })?;
@@ -133,7 +131,7 @@ fn main() -> Result<()> {
     println!(
         "{}",
         serde_json::json!({
-            "device": format!("{device:?}"), "batch_size": bs, "agent_step_ms": agent_ms, "agent_step_wall_ms": agent_wall, "timing": "thread CPU time (wall beside it)", "agent_steps": steps,
+            "device": format!("{device:?}"), "batch_size": bs, "agent_step_ms": agent_ms, "agent_step_wall_ms": agent_wall, "timing": "thread CPU time (wall beside it)", "agent_steps": agent_steps,
             "params_per_net": Population::new(config, layout, &[1], tch::Device::Cpu)?.params_per_net(),
             "populations": rows,
         })

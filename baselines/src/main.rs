@@ -5,6 +5,7 @@ use clap::{Parser, Subcommand, ValueEnum};
 use junction::scenario::RewardKind;
 use junction_baselines::config::DqnConfig;
 use junction_baselines::eval::{eval, EvalOptions, PolicySpec};
+use junction_baselines::poptrain::{train_population, NetSpec, PopulationOptions};
 use junction_baselines::scenario::{self, Overrides};
 use junction_baselines::source::{InProcess, Source};
 use junction_baselines::sweep::driver::{self, RunOptions};
@@ -55,6 +56,13 @@ enum Command {
         out: PathBuf,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Train one net per seed as one population (one batched learner) into OUT/seed-N/;
+        /// each net's run is the one `--seed N` alone gives.
+        #[arg(long, value_delimiter = ',', conflicts_with = "seed")]
+        seeds: Option<Vec<u64>>,
+        /// Where a population's nets learn: cpu, or cuda (needs libtorch's CUDA build and a GPU).
+        #[arg(long, default_value = "cpu")]
+        device: String,
         /// Train through a running `junction serve` at this endpoint instead of in-process.
         #[arg(long, value_name = "ENDPOINT")]
         via: Option<String>,
@@ -215,12 +223,15 @@ fn run(cmd: Command) -> Result<()> {
             episodes,
             out,
             seed,
+            seeds,
+            device,
             via,
             config,
             resume,
             quiet,
             json,
         } => {
+            let device = junction_baselines::population::parse_device(&device)?;
             if z.is_some() && reward != Reward::Margin {
                 bail!("--z is the timeout reward of --reward margin");
             }
@@ -236,10 +247,32 @@ fn run(cmd: Command) -> Result<()> {
             };
             tch::set_num_threads(config.train.threads);
             tch::set_num_interop_threads(1);
-            let mut source: Box<dyn Source> = match &via {
-                None => Box::new(InProcess::new(sc.clone())?),
-                Some(endpoint) => junction_baselines::remote::connect(endpoint, &sc)?,
+            let open = |sc: &junction::scenario::Scenario| -> Result<Box<dyn Source>> {
+                Ok(match &via {
+                    None => Box::new(InProcess::new(sc.clone())?),
+                    Some(endpoint) => junction_baselines::remote::connect(endpoint, sc)?,
+                })
             };
+            if let Some(seeds) = seeds {
+                let nets: Vec<NetSpec> = seeds
+                    .iter()
+                    .map(|&seed| NetSpec {
+                        scenario: sc.clone(),
+                        source: (scenario.clone(), o),
+                        seed,
+                        out: out.join(format!("seed-{seed}")),
+                    })
+                    .collect();
+                let sources = nets.iter().map(|n| open(&n.scenario)).collect::<Result<Vec<_>>>()?;
+                let opts =
+                    PopulationOptions { nets, config, episodes, resume, quiet, device, on_episode: None };
+                let reports = train_population(sources, &opts)?;
+                return print(&reports, json);
+            }
+            if device != tch::Device::Cpu {
+                bail!("--device: only a population (--seeds) learns on a GPU");
+            }
+            let mut source = open(&sc)?;
             let opts = TrainOptions {
                 scenario: sc,
                 source: (scenario, o),

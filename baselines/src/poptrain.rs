@@ -261,14 +261,12 @@ pub fn train_population(sources: Vec<Box<dyn Source>>, opts: &PopulationOptions)
             }
         }
         // Learning: round r takes the r-th due step of every net that has one.
-        for round in 0.. {
+        let rounds = members.iter().map(|m| m.due).max().unwrap_or(0);
+        for round in 0..rounds {
             let nets: Vec<usize> = (0..p).filter(|&k| members[k].due > round).collect();
-            if nets.is_empty() {
-                break;
-            }
             buf.clear();
-            for &k in &nets {
-                buf.extend(&batches[k][round]);
+            for b in nets.iter().filter_map(|&k| batches[k].get(round)) {
+                buf.extend(b);
             }
             let losses = pop.learn(&nets, &buf.tensors(nets.len(), cfg.dqn.batch_size, len, na))?;
             for (&k, loss) in nets.iter().zip(losses) {

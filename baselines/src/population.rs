@@ -22,6 +22,20 @@ use anyhow::{bail, Context, Result};
 use std::path::Path;
 use tch::{Device, Kind, Reduction, Tensor};
 
+/// `--device`: `cpu`, or `cuda` when this libtorch build sees a CUDA device (a clear error
+/// otherwise: nothing depends on a GPU).
+pub fn parse_device(name: &str) -> Result<Device> {
+    match name {
+        "cpu" => Ok(Device::Cpu),
+        "cuda" if tch::Cuda::is_available() => Ok(Device::Cuda(0)),
+        "cuda" => bail!(
+            "--device cuda: no CUDA device is visible to this libtorch build (a CPU build, or no GPU); \
+             use --device cpu"
+        ),
+        other => bail!("--device must be cpu or cuda, not '{other}'"),
+    }
+}
+
 /// One parameter's place in a net's row.
 #[derive(Debug, Clone)]
 struct Param {
