@@ -97,11 +97,21 @@ pub const ONLINE_FILE: &str = "online.ot";
 pub const TARGET_FILE: &str = "target.ot";
 pub const OPTIM_FILE: &str = "optim.ot";
 
-/// A fresh net initialised from torch's global rng seeded with `seed`, under the process-wide
-/// lock that keeps two threads from drawing from each other's sequence (see [`Agent::new`]).
-pub fn init_net(config: &DqnConfig, layout: ObsLayout, seed: u64) -> Result<(nn::VarStore, QNet)> {
+/// Torch's rng is global: seeding it and drawing from it happen under this process-wide lock, so
+/// that two threads making nets at once never draw from each other's sequence.
+fn torch_rng_lock() -> std::sync::MutexGuard<'static, ()> {
     static TORCH_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
-    let _held = TORCH_RNG.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+    TORCH_RNG.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
+/// A fresh net initialised from torch's global rng seeded with `seed`, as [`Agent::new`]
+/// initialises its online net (under the same lock).
+pub fn init_net(config: &DqnConfig, layout: ObsLayout, seed: u64) -> Result<(nn::VarStore, QNet)> {
+    let _held = torch_rng_lock();
+    seeded_net(config, layout, seed)
+}
+
+fn seeded_net(config: &DqnConfig, layout: ObsLayout, seed: u64) -> Result<(nn::VarStore, QNet)> {
     tch::manual_seed(seed as i64);
     let vs = nn::VarStore::new(Device::Cpu);
     let q = QNet::new(&vs.root(), &config.net, layout)?;
@@ -114,7 +124,9 @@ impl Agent {
     /// rng is global, and two agents made at once on two threads (tests, embedding trainers)
     /// would otherwise draw from each other's sequence.
     pub fn new(config: DqnConfig, layout: ObsLayout, seed: u64) -> Result<Self> {
-        let (vs, q) = init_net(&config, layout, seed)?;
+        // The target's initialisation draws from torch's rng too: all of it under the lock.
+        let _held = torch_rng_lock();
+        let (vs, q) = seeded_net(&config, layout, seed)?;
         let mut target_vs = nn::VarStore::new(Device::Cpu);
         let target = QNet::new(&target_vs.root(), &config.net, layout)?;
         target_vs.copy(&vs)?;

@@ -6,6 +6,7 @@ use junction::scenario::RewardKind;
 use junction_baselines::config::DqnConfig;
 use junction_baselines::eval::{eval, EvalOptions, PolicySpec};
 use junction_baselines::poptrain::{train_population, NetSpec, PopulationOptions};
+use junction_baselines::remote::RemotePopulation;
 use junction_baselines::scenario::{self, Overrides};
 use junction_baselines::source::{InProcess, Source};
 use junction_baselines::sweep::driver::{self, RunOptions};
@@ -263,10 +264,24 @@ fn run(cmd: Command) -> Result<()> {
                         out: out.join(format!("seed-{seed}")),
                     })
                     .collect();
-                let sources = nets.iter().map(|n| open(&n.scenario)).collect::<Result<Vec<_>>>()?;
                 let opts =
                     PopulationOptions { nets, config, episodes, resume, quiet, device, on_episode: None };
-                let reports = train_population(sources, &opts)?;
+                let reports = match &via {
+                    None => {
+                        let mut envs = opts
+                            .nets
+                            .iter()
+                            .map(|n| Ok(Box::new(InProcess::new(n.scenario.clone())?) as Box<dyn Source>))
+                            .collect::<Result<Vec<_>>>()?;
+                        train_population(&mut envs, &opts)?
+                    }
+                    Some(endpoint) => {
+                        // One handle of P envs: one step request per population step.
+                        let base = scenario::load(&scenario, &Overrides::default())?;
+                        let mut envs = RemotePopulation::connect(endpoint, &base, &vec![o; opts.nets.len()])?;
+                        train_population(&mut envs, &opts)?
+                    }
+                };
                 return print(&reports, json);
             }
             if device != tch::Device::Cpu {

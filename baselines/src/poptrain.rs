@@ -19,7 +19,7 @@ use crate::population::Population;
 use crate::progress::{Bar, Rates};
 use crate::replay::{BatchBuf, Replay, Transition};
 use crate::scenario::Overrides;
-use crate::source::Source;
+use crate::source::PopEnvs;
 use crate::train::{training_seed, TrainReport};
 use anyhow::{bail, Context, Result};
 use junction::env::Outcome;
@@ -64,7 +64,6 @@ struct Pending {
 
 /// A net's side of the run: everything [`crate::train::train`] keeps in its locals.
 struct Member {
-    source: Box<dyn Source>,
     state: RunState,
     rng: ChaCha8Rng,
     replay: Replay,
@@ -83,18 +82,20 @@ struct Member {
     out: PathBuf,
 }
 
-/// Trains (or resumes) every net of `opts`; `sources[i]` is net i's env. Returns each net's report.
-pub fn train_population(sources: Vec<Box<dyn Source>>, opts: &PopulationOptions) -> Result<Vec<TrainReport>> {
+/// Trains (or resumes) every net of `opts`; net i plays in `envs`' env i, all stepped at once.
+/// Returns each net's report.
+pub fn train_population(envs: &mut dyn PopEnvs, opts: &PopulationOptions) -> Result<Vec<TrainReport>> {
     let p = opts.nets.len();
-    if sources.len() != p || p == 0 {
-        bail!("a population of {p} nets needs {p} envs, got {}", sources.len());
+    if envs.nets() != p || p == 0 {
+        bail!("a population of {p} nets needs {p} envs, got {}", envs.nets());
     }
-    let layout = ObsLayout::from_spec(sources[0].spec())?;
+    let layout = ObsLayout::from_spec(envs.net(0).spec())?;
     let cfg = opts.config.clone();
     let seeds: Vec<u64> = opts.nets.iter().map(|n| n.seed).collect();
     let mut pop = Population::new(cfg.clone(), layout, &seeds, opts.device)?;
     let mut members = Vec::with_capacity(p);
-    for (i, (source, net)) in sources.into_iter().zip(&opts.nets).enumerate() {
+    for (i, net) in opts.nets.iter().enumerate() {
+        let source = envs.net(i);
         if ObsLayout::from_spec(source.spec())? != layout {
             bail!("net {i} ({}): its env's observation layout differs from net 0's", net.out.display());
         }
@@ -130,7 +131,6 @@ pub fn train_population(sources: Vec<Box<dyn Source>>, opts: &PopulationOptions)
         let log = TrialLog::open(&net.out.join(LOG_FILE), opts.resume.then_some(state.episodes_done))?;
         let n = source.n_agents();
         members.push(Member {
-            source,
             first: state.episodes_done,
             state,
             rng,
@@ -146,7 +146,7 @@ pub fn train_population(sources: Vec<Box<dyn Source>>, opts: &PopulationOptions)
             out: net.out.clone(),
         });
     }
-    let agents = members.iter().map(|m| m.source.n_agents()).max().unwrap_or(1);
+    let agents = (0..p).map(|k| envs.net(k).n_agents()).max().unwrap_or(1);
     let (len, na) = (layout.obs_len, layout.n_actions);
     let total = opts.episodes * p as u64;
     let done_sum = |ms: &[Member]| ms.iter().map(|m| m.state.episodes_done).sum::<u64>();
@@ -161,11 +161,11 @@ pub fn train_population(sources: Vec<Box<dyn Source>>, opts: &PopulationOptions)
 
     loop {
         // Start the next trial of every net between trials.
-        for m in members.iter_mut() {
+        for (k, m) in members.iter_mut().enumerate() {
             if m.trial.is_none() && m.state.episodes_done < opts.episodes {
                 let episode = m.state.episodes_done;
                 let seed = training_seed(m.state.seed, episode);
-                m.source.reset(seed)?;
+                envs.reset(k, seed)?;
                 m.pending.iter_mut().for_each(|x| *x = None);
                 m.trial = Some((episode, seed, cfg.explore.epsilon(episode), 0.0, 0));
             }
@@ -175,13 +175,12 @@ pub fn train_population(sources: Vec<Box<dyn Source>>, opts: &PopulationOptions)
         }
         // Acting: every net's rng half first; then, if any net is greedy, one forward of all.
         let mut need_q = false;
-        for m in members.iter_mut() {
+        for (k, m) in members.iter_mut().enumerate() {
             let Some((_, _, epsilon, _, _)) = m.trial else { continue };
-            for i in 0..m.source.n_agents() {
-                let (obs, mask) = (
-                    &m.source.observations()[i * len..(i + 1) * len],
-                    &m.source.masks()[i * na..(i + 1) * na],
-                );
+            let src = envs.net(k);
+            for i in 0..src.n_agents() {
+                let (obs, mask) =
+                    (&src.observations()[i * len..(i + 1) * len], &src.masks()[i * na..(i + 1) * na]);
                 m.chosen[i] = None;
                 m.actions[i] = if !mask.iter().any(|&x| x != 0) {
                     0
@@ -196,8 +195,8 @@ pub fn train_population(sources: Vec<Box<dyn Source>>, opts: &PopulationOptions)
             }
         }
         let q = if need_q {
-            for (k, m) in members.iter().enumerate() {
-                let o = m.source.observations();
+            for k in 0..p {
+                let o = envs.net(k).observations();
                 let dst = &mut obs_host[k * agents * len..][..o.len().min(agents * len)];
                 dst.copy_from_slice(&o[..dst.len()]);
             }
@@ -210,23 +209,27 @@ pub fn train_population(sources: Vec<Box<dyn Source>>, opts: &PopulationOptions)
             if m.trial.is_none() {
                 continue;
             }
-            for i in 0..m.source.n_agents() {
+            let src = envs.net(k);
+            for i in 0..src.n_agents() {
                 let Some(c) = m.chosen[i] else { continue };
-                let mask = &m.source.masks()[i * na..(i + 1) * na];
+                let mask = &src.masks()[i * na..(i + 1) * na];
                 let a =
                     if c == usize::MAX { masked_argmax(&q[(k * agents + i) * na..][..na], mask) } else { c };
-                let obs = m.source.observations()[i * len..(i + 1) * len].to_vec();
+                let obs = src.observations()[i * len..(i + 1) * len].to_vec();
                 m.pending[i] = Some(Pending { obs, action: a, reward: 0.0 });
                 m.actions[i] = a as i64;
             }
         }
-        // Stepping and storing; a due gradient step samples its batch now, in the net's order.
+        // One step of every net's env (one request through a server).
+        let active: Vec<bool> = members.iter().map(|m| m.trial.is_some()).collect();
+        let actions: Vec<&[i64]> = members.iter().map(|m| &m.actions[..]).collect();
+        envs.step(&actions, &active)?;
+        // Storing; a due gradient step samples its batch now, in the net's order.
         for (k, m) in members.iter_mut().enumerate() {
             if m.trial.is_none() {
                 continue;
             }
-            m.source.step(&m.actions)?;
-            let src = &m.source;
+            let src = envs.net(k);
             for (i, slot) in m.pending.iter_mut().enumerate() {
                 let Some(pd) = slot.as_mut() else { continue };
                 pd.reward += src.rewards()[i];
@@ -280,7 +283,7 @@ pub fn train_population(sources: Vec<Box<dyn Source>>, opts: &PopulationOptions)
         for (k, m) in members.iter_mut().enumerate() {
             m.due = 0;
             let Some((episode, seed, epsilon, loss_sum, loss_n)) = m.trial else { continue };
-            for &(i, ref met) in m.source.finished() {
+            for &(i, ref met) in envs.net(k).finished() {
                 m.summary.add(met);
                 rates.push(met.outcome);
                 m.state.totals.trials += 1;
@@ -292,11 +295,11 @@ pub fn train_population(sources: Vec<Box<dyn Source>>, opts: &PopulationOptions)
                 let loss = (loss_n > 0).then(|| loss_sum / loss_n as f64);
                 m.log.write(&Row { episode, agent: i, seed, metrics: met, epsilon, loss })?;
             }
-            if !m.source.done() {
+            if !envs.net(k).done() {
                 continue;
             }
             m.trial = None;
-            m.env_steps += m.source.env_steps();
+            m.env_steps += envs.net(k).env_steps();
             m.state.episodes_done = episode + 1;
             m.state.gradient_steps = pop.gradient_steps[k];
             m.state.epsilon = cfg.explore.epsilon(episode + 1);

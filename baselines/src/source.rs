@@ -31,6 +31,40 @@ pub trait Source {
     }
 }
 
+/// A population's envs, one per net, stepped together: in-process a list of [`Source`]s, through
+/// a server one handle of P envs ([`crate::remote::RemotePopulation`]), one request per step.
+pub trait PopEnvs {
+    /// Nets (envs).
+    fn nets(&self) -> usize;
+    /// Net `k`'s env as it stands (observations, masks, rewards, finished trials).
+    fn net(&self, k: usize) -> &dyn Source;
+    /// Starts net `k`'s next trial with this seed.
+    fn reset(&mut self, k: usize, seed: u64) -> Result<()>;
+    /// One step of every env with `active[k]`, with `actions[k]` (one per agent).
+    fn step(&mut self, actions: &[&[i64]], active: &[bool]) -> Result<()>;
+}
+
+/// Separate envs, each stepped by its own call (in-process, or one connection each).
+impl PopEnvs for Vec<Box<dyn Source>> {
+    fn nets(&self) -> usize {
+        self.len()
+    }
+    fn net(&self, k: usize) -> &dyn Source {
+        &*self[k]
+    }
+    fn reset(&mut self, k: usize, seed: u64) -> Result<()> {
+        self[k].reset(seed)
+    }
+    fn step(&mut self, actions: &[&[i64]], active: &[bool]) -> Result<()> {
+        for ((s, a), &on) in self.iter_mut().zip(actions).zip(active) {
+            if on {
+                s.step(a)?;
+            }
+        }
+        Ok(())
+    }
+}
+
 /// The simulator in this process.
 pub struct InProcess {
     env: Env,

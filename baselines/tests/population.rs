@@ -8,9 +8,12 @@ use junction_baselines::agent::{ONLINE_FILE, OPTIM_FILE, TARGET_FILE};
 use junction_baselines::checkpoint::{self, LOG_FILE};
 use junction_baselines::config::DqnConfig;
 use junction_baselines::poptrain::{train_population, NetSpec, PopulationOptions};
+use junction_baselines::remote::RemotePopulation;
 use junction_baselines::scenario::Overrides;
-use junction_baselines::source::{InProcess, Source};
+use junction_baselines::source::{InProcess, PopEnvs, Source};
+use junction_client::local::{find_binary, LocalServer};
 use std::path::{Path, PathBuf};
+use std::time::Duration;
 use tch::{Device, Tensor};
 
 /// The reference net with a schedule short enough that learning and target copies start early.
@@ -37,11 +40,15 @@ fn spec(reward: RewardKind, z: Option<f64>, density: Option<f64>, seed: u64, out
 }
 
 fn run(nets: Vec<NetSpec>, episodes: u64, resume: bool) {
-    tch::set_num_threads(1);
-    let sources: Vec<Box<dyn Source>> = nets
+    let mut sources: Vec<Box<dyn Source>> = nets
         .iter()
         .map(|n| Box::new(InProcess::new(n.scenario.clone()).unwrap()) as Box<dyn Source>)
         .collect();
+    run_in(&mut sources, nets, episodes, resume);
+}
+
+fn run_in(envs: &mut dyn PopEnvs, nets: Vec<NetSpec>, episodes: u64, resume: bool) {
+    tch::set_num_threads(1);
     let opts = PopulationOptions {
         nets,
         config: short_config(),
@@ -51,7 +58,7 @@ fn run(nets: Vec<NetSpec>, episodes: u64, resume: bool) {
         device: Device::Cpu,
         on_episode: None,
     };
-    train_population(sources, &opts).unwrap();
+    train_population(envs, &opts).unwrap();
 }
 
 fn tensors(path: &Path) -> Vec<(String, Vec<f32>)> {
@@ -127,4 +134,29 @@ fn a_population_resumed_from_its_checkpoints_equals_an_uninterrupted_one() {
     }
     let _ = std::fs::remove_dir_all(&whole);
     let _ = std::fs::remove_dir_all(&parts);
+}
+
+#[test]
+fn a_population_through_one_server_handle_trains_as_in_process() {
+    let (local, remote) = (out_dir("local"), out_dir("remote"));
+    let nets = |d: &Path| {
+        vec![
+            spec(RewardKind::Braking, None, None, 7, d.join("b")),
+            spec(RewardKind::Margin, Some(-5.0), Some(0.2), 8, d.join("m")),
+        ]
+    };
+    run(nets(&local), 80, false);
+    let bin = find_binary()
+        .expect("no junction server binary: run `cargo build --release -p junction` or set JUNCTION_BIN");
+    let server = LocalServer::start(&bin, 1, Duration::from_secs(30)).expect("start junction serve");
+    let specs = nets(&remote);
+    let base = junction_baselines::scenario::load("t-junction-left", &Overrides::default()).unwrap();
+    let overrides: Vec<Overrides> = specs.iter().map(|n| n.source.1).collect();
+    let mut envs = RemotePopulation::connect(server.endpoint(), &base, &overrides).unwrap();
+    run_in(&mut envs, specs, 80, false);
+    for n in ["b", "m"] {
+        assert_same_run(&local.join(n), &remote.join(n));
+    }
+    let _ = std::fs::remove_dir_all(&local);
+    let _ = std::fs::remove_dir_all(&remote);
 }
