@@ -123,8 +123,12 @@ pub fn train_population(envs: &mut dyn PopEnvs, opts: &PopulationOptions) -> Res
         let mut rng = ChaCha8Rng::seed_from_u64(net.seed);
         rng.set_word_pos(state.rng_word_pos()?);
         let replay_path = net.out.join(REPLAY_FILE);
+        // One agent's transitions follow each other: each observation stored once.
+        let shared = source.n_agents() == 1;
         let replay = if opts.resume && replay_path.exists() {
             Replay::load(&replay_path, cfg.replay.capacity, layout.obs_len, layout.n_actions)?
+        } else if shared {
+            Replay::new_shared(cfg.replay.capacity, layout.obs_len, layout.n_actions)
         } else {
             Replay::new(cfg.replay.capacity, layout.obs_len, layout.n_actions)
         };

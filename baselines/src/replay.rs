@@ -9,6 +9,8 @@ use tch::Tensor;
 
 const MAGIC: &[u8; 8] = b"JBREPLAY";
 const VERSION: u64 = 1;
+/// The format of a buffer that shares next observations ([`Replay::new_shared`]).
+const VERSION_SHARED: u64 = 2;
 
 /// One decision's transition: the next-state mask is kept so the bootstrap target can take
 /// its maximum over the offered actions only.
@@ -53,11 +55,15 @@ pub struct Replay {
     reward: Vec<f32>,
     next_mask: Vec<bool>,
     terminal: Vec<bool>,
+    /// Next observations are not stored per transition: a non-terminal transition's is the
+    /// observation of the transition pushed after it (held in `next_obs`, one frame, until then).
+    shared_next: bool,
 }
 
 impl Replay {
     pub fn new(capacity: usize, obs_len: usize, n_actions: usize) -> Self {
         Self {
+            shared_next: false,
             capacity,
             obs_len,
             n_actions,
@@ -72,8 +78,32 @@ impl Replay {
         }
     }
 
+    /// A buffer for one agent's consecutive transitions (a single-agent env), half the size of
+    /// [`Replay::new`]'s: each observation is stored once, a non-terminal transition's next
+    /// observation being the next transition's observation (checked on every push). A terminal
+    /// transition's next observation is not kept and samples as zeros: the DQN target never
+    /// reads it (nothing is offered after a terminal, so it bootstraps 0), and a net's rows do
+    /// not touch each other, so learning is the same.
+    pub fn new_shared(capacity: usize, obs_len: usize, n_actions: usize) -> Self {
+        let mut r = Self::new(0, obs_len, n_actions);
+        r.capacity = capacity;
+        r.obs = vec![0.0; capacity * obs_len];
+        r.next_obs = vec![0.0; obs_len];
+        r.action = vec![0; capacity];
+        r.reward = vec![0.0; capacity];
+        r.next_mask = vec![false; capacity * n_actions];
+        r.terminal = vec![false; capacity];
+        r.shared_next = true;
+        r
+    }
+
     pub fn len(&self) -> usize {
         self.len
+    }
+
+    /// The newest transition's slot.
+    fn newest(&self) -> usize {
+        (self.next + self.capacity - 1) % self.capacity
     }
 
     pub fn is_empty(&self) -> bool {
@@ -86,8 +116,21 @@ impl Replay {
         assert_eq!(t.obs.len(), l, "observation length");
         assert_eq!(t.next_obs.len(), l, "next observation length");
         assert_eq!(t.next_mask.len(), a, "mask length");
-        self.obs[i * l..(i + 1) * l].copy_from_slice(t.obs);
-        self.next_obs[i * l..(i + 1) * l].copy_from_slice(t.next_obs);
+        if self.shared_next {
+            let open = self.len > 0 && !self.terminal[self.newest()];
+            assert!(
+                !open || self.next_obs == t.obs,
+                "a shared-next replay takes one agent's consecutive transitions: this observation is \
+                 not the last transition's next one"
+            );
+            self.obs[i * l..(i + 1) * l].copy_from_slice(t.obs);
+            if !t.terminal {
+                self.next_obs.copy_from_slice(t.next_obs);
+            }
+        } else {
+            self.obs[i * l..(i + 1) * l].copy_from_slice(t.obs);
+            self.next_obs[i * l..(i + 1) * l].copy_from_slice(t.next_obs);
+        }
         self.action[i] = t.action as i64;
         self.reward[i] = t.reward;
         for (dst, &m) in self.next_mask[i * a..(i + 1) * a].iter_mut().zip(t.next_mask) {
@@ -114,7 +157,16 @@ impl Replay {
         for _ in 0..n {
             let i = rng.random_range(0..self.len);
             buf.obs.extend_from_slice(&self.obs[i * l..(i + 1) * l]);
-            buf.next_obs.extend_from_slice(&self.next_obs[i * l..(i + 1) * l]);
+            if !self.shared_next {
+                buf.next_obs.extend_from_slice(&self.next_obs[i * l..(i + 1) * l]);
+            } else if self.terminal[i] {
+                buf.next_obs.extend(std::iter::repeat_n(0.0, l));
+            } else if i == self.newest() {
+                buf.next_obs.extend_from_slice(&self.next_obs);
+            } else {
+                let j = (i + 1) % self.capacity;
+                buf.next_obs.extend_from_slice(&self.obs[j * l..(j + 1) * l]);
+            }
             buf.action.push(self.action[i]);
             buf.reward.push(self.reward[i]);
             buf.next_mask.extend_from_slice(&self.next_mask[i * a..(i + 1) * a]);
@@ -124,8 +176,14 @@ impl Replay {
 
     /// Bytes held by the buffer's arrays (its capacity, not its fill).
     pub fn bytes(&self) -> usize {
-        let (c, l, a) = (self.capacity, self.obs_len, self.n_actions);
-        c * (2 * l * 4 + 8 + 4 + a + 1)
+        Self::footprint(self.capacity, self.obs_len, self.n_actions, self.shared_next)
+    }
+
+    /// Bytes a buffer of these sizes holds ([`Replay::new_shared`]'s when `shared`).
+    pub fn footprint(capacity: usize, obs_len: usize, n_actions: usize, shared: bool) -> usize {
+        let (c, l, a) = (capacity, obs_len, n_actions);
+        let frames = if shared { c * l + l } else { 2 * c * l };
+        frames * 4 + c * (8 + 4 + a + 1)
     }
 }
 
@@ -197,7 +255,7 @@ impl Replay {
         );
         w.write_all(MAGIC)?;
         for v in [
-            VERSION,
+            if self.shared_next { VERSION_SHARED } else { VERSION },
             self.capacity as u64,
             self.obs_len as u64,
             self.n_actions as u64,
@@ -208,7 +266,8 @@ impl Replay {
         }
         let n = self.len;
         let (l, a) = (self.obs_len, self.n_actions);
-        for x in self.obs[..n * l].iter().chain(&self.next_obs[..n * l]).chain(&self.reward[..n]) {
+        let next = if self.shared_next { &self.next_obs[..] } else { &self.next_obs[..n * l] };
+        for x in self.obs[..n * l].iter().chain(next).chain(&self.reward[..n]) {
             w.write_all(&x.to_le_bytes())?;
         }
         for x in &self.action[..n] {
@@ -234,20 +293,25 @@ impl Replay {
             Ok(u64::from_le_bytes(b))
         };
         let head = [word()?, word()?, word()?, word()?, word()?, word()?];
-        if &magic != MAGIC || head[0] != VERSION {
+        if &magic != MAGIC || (head[0] != VERSION && head[0] != VERSION_SHARED) {
             bail!("{} is not a replay file of this version", path.display());
         }
         if head[1..4] != [capacity as u64, obs_len as u64, n_actions as u64] {
             bail!("{}: replay sizes {:?} differ from the config's", path.display(), &head[1..4]);
         }
-        let mut me = Self::new(capacity, obs_len, n_actions);
+        let mut me = if head[0] == VERSION_SHARED {
+            Self::new_shared(capacity, obs_len, n_actions)
+        } else {
+            Self::new(capacity, obs_len, n_actions)
+        };
         let (n, next) = (head[4] as usize, head[5] as usize);
         if n > capacity || next >= capacity.max(1) {
             bail!("{}: corrupt replay header", path.display());
         }
         let (l, a) = (obs_len, n_actions);
         let mut buf4 = [0u8; 4];
-        for x in me.obs[..n * l].iter_mut().chain(&mut me.next_obs[..n * l]).chain(&mut me.reward[..n]) {
+        let nn = if me.shared_next { l } else { n * l };
+        for x in me.obs[..n * l].iter_mut().chain(&mut me.next_obs[..nn]).chain(&mut me.reward[..n]) {
             r.read_exact(&mut buf4)?;
             *x = f32::from_le_bytes(buf4);
         }
@@ -270,6 +334,72 @@ impl Replay {
 mod tests {
     use super::*;
     use rand::SeedableRng;
+
+    #[test]
+    fn a_shared_next_replay_samples_what_a_full_one_does_in_half_the_memory() {
+        let (l, a) = (3, 2);
+        let mut full = Replay::new(5, l, a);
+        let mut shared = Replay::new_shared(5, l, a);
+        // Trials of 1–3 transitions, each observation the last one's next, through two wraps.
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let mut obs = vec![0.0f32; l];
+        for k in 0..23 {
+            let next: Vec<f32> = (0..l).map(|j| (k * 10 + j) as f32).collect();
+            let terminal = rng.random_bool(0.4);
+            let t = Transition {
+                obs: &obs,
+                action: k % 2,
+                reward: k as f32,
+                next_obs: &next,
+                next_mask: &[1, 1],
+                terminal,
+            };
+            full.push(&t);
+            shared.push(&t);
+            obs = if terminal { vec![-(k as f32); l] } else { next };
+            let (f, s) = (full.sample(16, &mut rng.clone()), shared.sample(16, &mut rng.clone()));
+            let v = |t: &Tensor| Vec::<f32>::try_from(t.flatten(0, -1)).unwrap();
+            let terms = Vec::<bool>::try_from(&f.terminal).unwrap();
+            assert_eq!((v(&f.obs), v(&f.reward)), (v(&s.obs), v(&s.reward)));
+            for (row, &t) in terms.iter().enumerate() {
+                let (fr, sr) = (&v(&f.next_obs)[row * l..][..l], &v(&s.next_obs)[row * l..][..l]);
+                if t {
+                    assert_eq!(sr, &[0.0; 3][..], "a terminal's next observation samples as zeros");
+                } else {
+                    assert_eq!(fr, sr, "push {k}, row {row}");
+                }
+            }
+        }
+        let path = std::env::temp_dir().join(format!("replay-shared-{}.bin", std::process::id()));
+        shared.save(&path).unwrap();
+        let back = Replay::load(&path, 5, l, a).unwrap();
+        std::fs::remove_file(&path).unwrap();
+        assert!(back.shared_next);
+        assert_eq!(
+            (&back.obs, &back.next_obs, back.len, back.next),
+            (&shared.obs, &shared.next_obs, shared.len, shared.next)
+        );
+        assert_eq!(back.bytes(), Replay::footprint(5, l, a, true));
+        assert_eq!(back.bytes(), 5 * l * 4 + l * 4 + 5 * (8 + 4 + a + 1));
+    }
+
+    /// A population of 48 nets at the reference capacity fits 2 GB with shared next
+    /// observations, and would not without.
+    #[test]
+    fn forty_eight_reference_buffers_fit_two_gigabytes_when_shared() {
+        let env =
+            junction::env::Env::new(junction::scenario::Scenario::load("t-junction-left").unwrap()).unwrap();
+        let (l, a) = (env.spec().obs_len, env.spec().n_actions);
+        let cap = crate::config::DqnConfig::reference().replay.capacity;
+        let (shared, full) =
+            (48 * Replay::footprint(cap, l, a, true), 48 * Replay::footprint(cap, l, a, false));
+        assert!(shared <= 2_000_000_000, "{shared} bytes");
+        assert!(full > 2_000_000_000, "{full} bytes");
+        assert_eq!(
+            Replay::new_shared(1_000, l, a).bytes() * 50,
+            Replay::footprint(50_000, l, a, true) + 49 * l * 4
+        );
+    }
 
     #[test]
     fn ring_overwrites_the_oldest_and_samples_stored_ones() {
