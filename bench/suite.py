@@ -49,7 +49,7 @@ from harness import (  # noqa: E402
     log,
     machine,
 )
-from measure import inprocess, memory, peers, profile, train, transport  # noqa: E402
+from measure import inprocess, learner, memory, peers, profile, train, transport  # noqa: E402
 from page import render  # noqa: E402
 
 # First key of bench/results/latest.json: where the file comes from.
@@ -60,7 +60,7 @@ GENERATED_BY = (
 
 
 # The sections in the order a full run measures them (the keys of bench/results/latest.json).
-SECTIONS = ["inprocess", "fresh", "transport", "memory", "peers", "profile", "sb3", "train"]
+SECTIONS = ["inprocess", "fresh", "transport", "memory", "peers", "profile", "sb3", "train", "learner"]
 
 
 def sections(args: argparse.Namespace, nproc: int) -> dict[str, Callable[[], Any]]:
@@ -74,6 +74,7 @@ def sections(args: argparse.Namespace, nproc: int) -> dict[str, Callable[[], Any
         "profile": lambda: profile(args),
         "sb3": lambda: sb3_bench.measure(args.seconds),  # bench/sb3.py
         "train": lambda: train(args),
+        "learner": lambda: learner(args),
     }
 
 
@@ -205,8 +206,8 @@ def main() -> None:
             res["peers"] = None
         elif name == "profile" and args.skip_profile:
             res["profile"] = {"error": "--skip-profile"}
-        elif name == "train" and args.skip_train:
-            res["train"] = {"skipped": "--skip-train"}
+        elif name in ("train", "learner") and args.skip_train:
+            res[name] = {"skipped": "--skip-train"}
         else:
             res[name], res["load"][name] = section(name, measurers[name])
     res["load"]["end"] = loadavg()
