@@ -120,6 +120,8 @@ main: setup
 
 test: setup
 	cargo fmt --all -- --check
+	# Every build below resolves the features setup's build did, so none compiles the tree again.
+	$(PYTHON) scripts/check_features.py
 	cargo clippy --workspace --all-targets --release -- -D warnings
 	cargo test --workspace --release
 	# Each criterion benchmark once, in test mode (built with the release artifacts above, where
@@ -128,7 +130,9 @@ test: setup
 	cargo test --release -p junction --bench hot_paths
 	$(VENV)/bin/ruff check clients/python tests bench
 	$(VENV)/bin/ruff format --check clients/python tests bench
-	$(VENV)/bin/pytest -q tests clients/python/tests
+	# Two workers (pytest-xdist): most tests wait on a server's replies; each file stays on one
+	# worker (--dist loadfile), as its module-scoped servers and fixtures expect.
+	$(VENV)/bin/pytest -q -n 2 --dist loadfile tests clients/python/tests
 
 # The wheel (root pyproject.toml, maturin `bindings = "bin"`): the Python client and the release
 # `junction`, built in the workspace's target/ (after `make build` nothing is compiled again).
