@@ -191,7 +191,7 @@ fn sums_hold(name: &str, overrides: &[(&str, toml::Value)], episodes: u64) -> (u
                 }
             }
             env.step(&actions).unwrap();
-            for i in 0..n {
+            for (i, sum) in sum.iter_mut().enumerate() {
                 let c = env.costs()[i];
                 let t = &env.cost_terms()[i * 3..(i + 1) * 3];
                 if sc.indicator {
@@ -201,22 +201,22 @@ fn sums_hold(name: &str, overrides: &[(&str, toml::Value)], episodes: u64) -> (u
                 } else {
                     assert!((c - t.iter().sum::<f64>()).abs() < 1e-9);
                 }
-                for k in 0..3 {
+                for ((total, &tk), &wk) in sum.1.iter_mut().zip(t).zip(&w) {
                     // Each term is its weight times the world steps it fired in.
-                    assert!(w[k] == 0.0 && t[k] == 0.0 || (t[k] / w[k]).fract() == 0.0);
-                    sum[i].1[k] += t[k];
+                    assert!(wk == 0.0 && tk == 0.0 || (tk / wk).fract() == 0.0);
+                    *total += tk;
                 }
-                sum[i].0 += c;
+                sum.0 += c;
                 if !env.active(i) && env.infos()[i].episode.is_none() {
                     assert_eq!(c, 0.0, "a finished agent costs nothing");
                 }
                 if let Some(m) = env.infos()[i].episode {
                     trials += 1;
                     collisions += (m.outcome == Outcome::Collision) as u64;
-                    assert!((m.cost - sum[i].0).abs() < 1e-9, "{name} seed {seed}: {m:?} vs {:?}", sum[i]);
-                    for k in 0..3 {
-                        assert!((m.costs[k] - sum[i].1[k]).abs() < 1e-9, "{name} seed {seed} term {k}");
-                        terms_total[k] += m.costs[k];
+                    assert!((m.cost - sum.0).abs() < 1e-9, "{name} seed {seed}: {m:?} vs {sum:?}");
+                    for (k, (total, &mk)) in terms_total.iter_mut().zip(&m.costs).enumerate() {
+                        assert!((mk - sum.1[k]).abs() < 1e-9, "{name} seed {seed} term {k}");
+                        *total += mk;
                     }
                     if m.outcome == Outcome::Collision {
                         assert!(m.costs[COLLISION] == w[COLLISION], "one collision per trial");

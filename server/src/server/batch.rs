@@ -587,7 +587,7 @@ mod tests {
             let mut b = batch(name, n, mode, &o);
             let na = b.n_agents();
             let terms = b.spec.cost_terms.len();
-            let chosen = b.reset(&pool, None, None, None).unwrap();
+            let chosen = b.reset(&pool, None, None, None, u64::MAX).unwrap();
             b.set_reset_reports(&chosen);
             let r = b.reply(None, 1);
             assert!(f32s(&r.cost).iter().chain(&f32s(&r.costs)).all(|&c| c == 0.0), "zero after reset");
@@ -599,7 +599,7 @@ mod tests {
                 let actions: Vec<i64> = (0..n * na)
                     .map(|_| {
                         rng = rng.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-                        if (rng >> 33) % 5 == 0 {
+                        if (rng >> 33).is_multiple_of(5) {
                             ((rng >> 40) % 3 + 1) as i64
                         } else {
                             0
