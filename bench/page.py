@@ -6,6 +6,7 @@ bench/sb3.py).
 from __future__ import annotations
 
 import argparse
+import json
 import re
 import statistics
 import string
@@ -43,6 +44,7 @@ def render(res: Json, args: argparse.Namespace) -> str:
     sumo = (full.get("peers") or {}).get("sumo")
     v["goals_table"] = page_goals(ip, tr, mem, trn, nproc, res.get("fresh"), sumo)
     v["sb3_section"] = sb3_bench.markdown(res.get("sb3"))
+    v["ci_table"] = page_ci(load_ci_records())
 
     text = (BENCH / "benchmarks.template.md").read_text()
     for key in re.findall(r"\$([a-z_]+)", text):
@@ -586,6 +588,39 @@ def page_learner(lr: Json | None) -> dict[str, str]:
     )
     load = " ".join(map(str, b["load_before"])) + " → " + " ".join(map(str, b["load_after"]))
     return {"learner_table": table + f"\n\nLoad average before → after: {load}."}
+
+
+def load_ci_records() -> list[Json]:
+    """scripts/ci_time.py's records of CI from nothing (bench/results/ci.json), oldest first."""
+    path = BENCH / "results" / "ci.json"
+    return json.loads(path.read_text()) if path.exists() else []
+
+
+def page_ci(records: list[Json]) -> str:
+    """One row per timed CI run (a clean clone, then `bash .ci/run`), wall and CPU time."""
+    if not records:
+        return "_Not measured yet_ (`python3 scripts/ci_time.py --label NAME`)."
+
+    def load(r: Json) -> str:
+        return " ".join(map(str, r["load"]["start"])) + " → " + " ".join(map(str, r["load"]["end"]))
+
+    rows = [
+        [
+            r["label"],
+            f"`{r['commit']}`",
+            r["date"],
+            "passed" if r["exit"] == 0 else f"**failed** (exit {r['exit']})",
+            f"**{r['wall_s'] / 60:.1f} min**",
+            f"{r['cpu_s'] / 60:.1f} min",
+            load(r),
+        ]
+        for r in records
+    ]
+    return md_table(
+        ["run", "commit", "date", "result", "wall", "CPU (all processes)", "load before → after"],
+        rows,
+        "llllrrl",
+    )
 
 
 def page_profile(pr: Json | None) -> dict[str, str]:

@@ -595,7 +595,11 @@ mod tests {
             let mut sums = vec![(0.0f64, vec![0.0f64; terms]); n * na];
             let (mut episodes, mut costly) = (0, 0);
             let mut rng = 7u64;
-            for _ in 0..1500 {
+            // At least 1,500 steps and 200 finished episodes (a scene's trials may run long).
+            for step in 0..6000 {
+                if step >= 1500 && episodes >= 200 {
+                    break;
+                }
                 let actions: Vec<i64> = (0..n * na)
                     .map(|_| {
                         rng = rng.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
