@@ -111,6 +111,28 @@ fn a_scenario_loads_from_a_path() {
     assert_eq!(sc.road, paper().road);
 }
 
+/// Issue 30, finding 11: `extends = "four-way-two-egos"` failed with "missing field
+/// `invalid_action`", as a built-in that itself extends another was read without its base.
+#[test]
+fn every_built_in_can_be_extended() {
+    use junction::scenario::builtin_names;
+    let mut extending_ones = 0;
+    for name in builtin_names() {
+        let text = junction::scenario::builtin(name).unwrap();
+        extending_ones += usize::from(text.contains("\nextends = "));
+        let plain = Scenario::from_toml(&format!("extends = \"{name}\"\n"))
+            .unwrap_or_else(|e| panic!("extends = \"{name}\": {e}"));
+        assert_eq!(plain, Scenario::load(name).unwrap(), "extends = \"{name}\" is {name} itself");
+        let denser = Scenario::from_toml(&format!(
+            "extends = \"{name}\"\nname = \"mine\"\n[traffic]\ndensity = 0.3\n"
+        ))
+        .unwrap();
+        assert_eq!((denser.name.as_str(), denser.traffic.density), ("mine", 0.3), "{name}");
+        assert_eq!(denser.ego, plain.ego, "{name}: the rest comes from the base chain");
+    }
+    assert!(extending_ones >= 2, "the built-ins that extend others are among those checked");
+}
+
 #[test]
 fn an_unknown_name_is_named_with_the_built_ins() {
     let msg = Scenario::load("t-junction-rigth").unwrap_err().to_string();

@@ -582,25 +582,8 @@ impl Scenario {
     }
 
     /// Builds a scenario from a parsed table, resolving `extends`, and validates it.
-    pub(crate) fn from_table(mut table: toml::Table) -> Result<Self, ScenarioError> {
-        if let Some(base) = table.remove("extends") {
-            let base_name = base.as_str().ok_or_else(|| ScenarioError::Field {
-                key: "extends".into(),
-                message: "must be the name of a built-in scenario (a string)".into(),
-            })?;
-            let text = builtin(base_name).ok_or_else(|| ScenarioError::Field {
-                key: "extends".into(),
-                message: format!(
-                    "unknown built-in scenario '{base_name}' (built-in: {})",
-                    builtin_names().collect::<Vec<_>>().join(", ")
-                ),
-            })?;
-            let mut merged: toml::Table =
-                text.parse().map_err(|e: toml::de::Error| ScenarioError::Syntax(e.to_string()))?;
-            merged.remove("extends");
-            merge(&mut merged, table);
-            table = merged;
-        }
+    pub(crate) fn from_table(table: toml::Table) -> Result<Self, ScenarioError> {
+        let table = resolve_extends(table)?;
         let scenario: Scenario =
             serde_path_to_error::deserialize(toml::Value::Table(table)).map_err(|e| {
                 ScenarioError::Field { key: e.path().to_string(), message: e.inner().to_string() }
@@ -646,6 +629,41 @@ impl Scenario {
     pub fn validate(&self) -> Result<(), ScenarioError> {
         check::validate(self)
     }
+}
+
+/// The table with its `extends` chain resolved: the named built-in (itself resolved, since a
+/// built-in may extend another) with `table` merged over it. The chain is at most as long as
+/// there are built-ins; a cycle is refused by name.
+fn resolve_extends(mut table: toml::Table) -> Result<toml::Table, ScenarioError> {
+    let mut chain: Vec<(String, toml::Table)> = Vec::new();
+    while let Some(base) = table.remove("extends") {
+        let base_name = base.as_str().ok_or_else(|| ScenarioError::Field {
+            key: "extends".into(),
+            message: "must be the name of a built-in scenario (a string)".into(),
+        })?;
+        if chain.iter().any(|(n, _)| n == base_name) {
+            let names: Vec<&str> = chain.iter().map(|(n, _)| n.as_str()).collect();
+            return Err(ScenarioError::Field {
+                key: "extends".into(),
+                message: format!("'{base_name}' extends itself through {}", names.join(" -> ")),
+            });
+        }
+        let text = builtin(base_name).ok_or_else(|| ScenarioError::Field {
+            key: "extends".into(),
+            message: format!(
+                "unknown built-in scenario '{base_name}' (built-in: {})",
+                builtin_names().collect::<Vec<_>>().join(", ")
+            ),
+        })?;
+        let parsed: toml::Table =
+            text.parse().map_err(|e: toml::de::Error| ScenarioError::Syntax(e.to_string()))?;
+        chain.push((base_name.to_string(), std::mem::replace(&mut table, parsed)));
+    }
+    // `table` is now the root built-in; each extension is merged over what it extends.
+    while let Some((_, over)) = chain.pop() {
+        merge(&mut table, over);
+    }
+    Ok(table)
 }
 
 /// Deep-merges `over` into `base`: tables merge key by key, everything else replaces.
