@@ -587,7 +587,7 @@ mod tests {
             let mut b = batch(name, n, mode, &o);
             let na = b.n_agents();
             let terms = b.spec.cost_terms.len();
-            let chosen = b.reset(&pool, None, None, None).unwrap();
+            let chosen = b.reset(&pool, None, None, None, u64::MAX).unwrap();
             b.set_reset_reports(&chosen);
             let r = b.reply(None, 1);
             assert!(f32s(&r.cost).iter().chain(&f32s(&r.costs)).all(|&c| c == 0.0), "zero after reset");
