@@ -599,7 +599,7 @@ mod tests {
                 let actions: Vec<i64> = (0..n * na)
                     .map(|_| {
                         rng = rng.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-                        if (rng >> 33) % 5 == 0 {
+                        if (rng >> 33).is_multiple_of(5) {
                             ((rng >> 40) % 3 + 1) as i64
                         } else {
                             0
