@@ -1,5 +1,6 @@
 """Security defaults of `junction serve`: loopback only unless asked, an optional shared-secret
-token required before any other command, and idle clients' handles freed."""
+token checked in the handshake before any request is read, limits on connections, and idle
+clients' handles freed."""
 
 from __future__ import annotations
 
@@ -19,9 +20,12 @@ from junction_gym.server import free_tcp_port as free_port
 
 
 class Peer:
-    def __init__(self, endpoint: str) -> None:
+    def __init__(self, endpoint: str, token: str | None = None) -> None:
         self.sock = zmq.Context.instance().socket(zmq.DEALER)
         self.sock.setsockopt(zmq.LINGER, 0)
+        if token is not None:  # the PLAIN mechanism, the token as its password
+            self.sock.plain_username = b"pytest"
+            self.sock.plain_password = token.encode()
         self.sock.connect(endpoint)
 
     def call(self, msg: dict[str, Any], timeout_ms: int = 5000) -> dict[str, Any]:
@@ -34,13 +38,19 @@ class Peer:
         self.sock.close(0)
 
 
-def start(binary: Path, *args: str) -> tuple[subprocess.Popen[bytes], str]:
+def start(
+    binary: Path, *args: str, token: str | None = None, **popen: Any
+) -> tuple[subprocess.Popen[bytes], str]:
+    """A server on a free loopback port, answering; `token` is what the probe gives."""
     endpoint = f"tcp://127.0.0.1:{free_port()}"
+    if token is None and "--token" in args:
+        token = args[args.index("--token") + 1]
     proc = subprocess.Popen(
         [str(binary), "serve", "--endpoint", endpoint, "--log-level", "warn", *args],
         stderr=subprocess.PIPE,
+        **popen,
     )
-    probe = Peer(endpoint)
+    probe = Peer(endpoint, token)
     deadline = time.monotonic() + 10
     while time.monotonic() < deadline:
         probe.sock.send(msgpack.packb({"cmd": "scenarios"}, use_bin_type=True))
@@ -97,24 +107,29 @@ def test_allow_remote_binds_every_interface(
 def test_a_client_without_the_token_is_refused(
     junction_bin: Path, stop: list[subprocess.Popen[bytes]]
 ) -> None:
+    """The token is the PLAIN password, checked in the handshake: a connection without it, or
+    with another one, gets no request read at all, and the Python client says why at once."""
+    from junction_gym import JunctionError
+    from junction_gym.client import Client
+
     proc, endpoint = start(junction_bin, "--token", "s3cret")
     stop.append(proc)
-    stranger = Peer(endpoint)
-    refused = stranger.call({"cmd": "make", "scenario": "t-junction-left"})
-    assert refused["ok"] is False and refused["error"]["code"] == "unauthorized"
-    wrong = stranger.call({"cmd": "hello", "token": "guess"})
-    assert wrong["error"]["code"] == "unauthorized"
-    still = stranger.call({"cmd": "make", "scenario": "t-junction-left"})
-    assert still["error"]["code"] == "unauthorized"
+    for token in (None, "guess"):
+        stranger = Peer(endpoint, token)
+        stranger.sock.send(msgpack.packb({"cmd": "hello", "token": "s3cret"}))
+        assert not stranger.sock.poll(1500), f"token={token!r}: no request is read"
+        stranger.close()
+    with pytest.raises(JunctionError, match="the token is wrong") as wrong:
+        Client(endpoint, token="guess", timeout=10)
+    assert wrong.value.code == "unauthorized"
+    with pytest.raises(JunctionError, match="another security mechanism") as none:
+        Client(endpoint, timeout=10)
+    assert none.value.code == "unauthorized"
 
-    friend = Peer(endpoint)
-    assert friend.call({"cmd": "hello", "token": "s3cret"})["ok"]
-    made = friend.call({"cmd": "make", "scenario": "t-junction-left"})
-    assert made["ok"], made
-    assert friend.call({"cmd": "reset", "handle": made["handle"]})["ok"]
-    # Being authorised is per connection: the stranger is still refused.
-    assert stranger.call({"cmd": "scenarios"})["error"]["code"] == "unauthorized"
-    stranger.close()
+    friend = Client(endpoint, token="s3cret", timeout=10)
+    assert friend.request("hello", {})["auth"] == "token"
+    made = friend.make("t-junction-left")
+    friend.reset(made.handle, seed=1)
     friend.close()
 
 
@@ -122,13 +137,14 @@ def test_token_from_the_environment(
     junction_bin: Path, stop: list[subprocess.Popen[bytes]], monkeypatch: pytest.MonkeyPatch
 ) -> None:
     monkeypatch.setenv("JUNCTION_TOKEN", "from-env")
-    proc, endpoint = start(junction_bin)
+    proc, endpoint = start(junction_bin, token="from-env")
     stop.append(proc)
-    peer = Peer(endpoint)
-    assert peer.call({"cmd": "make", "scenario": "t-junction-left"})["error"]["code"] == (
-        "unauthorized"
-    )
-    assert peer.call({"cmd": "hello", "token": "from-env"})["ok"]
+    stranger = Peer(endpoint)
+    stranger.sock.send(msgpack.packb({"cmd": "hello"}))
+    assert not stranger.sock.poll(1000)
+    stranger.close()
+    peer = Peer(endpoint, "from-env")
+    assert peer.call({"cmd": "hello"})["auth"] == "token"
     assert peer.call({"cmd": "make", "scenario": "t-junction-left"})["ok"]
     peer.close()
 
@@ -280,7 +296,9 @@ def test_handles_of_peers_that_vanish_while_the_server_is_busy_are_freed(
     """2,000 clients each hold an env and vanish at once while the server runs a long reset:
     every env is freed (none is left to an event queue that overflowed)."""
     n = 2000
-    proc, endpoint = start(junction_bin, "--max-envs", str(n + 64), "--threads", "1")
+    proc, endpoint = start(
+        junction_bin, "--max-envs", str(n + 64), "--threads", "1", "--max-connections", str(n + 64)
+    )
     stop.append(proc)
     ctx = zmq.Context()
     ctx.setsockopt(zmq.LINGER, 0)
@@ -467,19 +485,21 @@ def test_a_live_ipc_socket_is_never_taken_over(
     alive_and_answering(first, endpoint)
 
 
-def test_authorisation_belongs_to_the_connection(
+def test_a_routing_id_gives_a_tokenless_peer_nothing(
     junction_bin: Path, stop: list[subprocess.Popen[bytes]]
 ) -> None:
     """A tokenless connection that claims the routing id of an authorised client gets nothing
-    done, while that client is connected and after it left."""
+    done, while that client is connected and after it left (its handshake fails first)."""
     proc, endpoint = start(junction_bin, "--token", "s3cret")
     stop.append(proc)
     ctx = zmq.Context.instance()
 
-    def peer(identity: bytes) -> zmq.Socket[bytes]:
+    def peer(identity: bytes, token: str | None) -> zmq.Socket[bytes]:
         s = ctx.socket(zmq.DEALER)
         s.setsockopt(zmq.LINGER, 0)
         s.setsockopt(zmq.ROUTING_ID, identity)
+        if token is not None:
+            s.plain_username, s.plain_password = b"u", token.encode()
         s.connect(endpoint)
         return s
 
@@ -487,26 +507,25 @@ def test_authorisation_belongs_to_the_connection(
         s.send(msgpack.packb(msg))
         return msgpack.unpackb(s.recv()) if s.poll(timeout_ms) else None
 
-    victim = peer(b"victim-id")
-    assert call(victim, {"cmd": "hello", "token": "s3cret"}, 5000)["ok"]
-    assert call(victim, {"cmd": "make", "scenario": "t-junction-left"})["ok"]
-    mallory = peer(b"victim-id")
-    time.sleep(0.2)
-    r = call(mallory, {"cmd": "make", "scenario": "t-junction-left"})
-    assert r is None or r["error"]["code"] == "unauthorized", r
+    victim = peer(b"victim-id", "s3cret")
+    assert call(victim, {"cmd": "hello"}, 5000)["ok"]
+    made = call(victim, {"cmd": "make", "scenario": "t-junction-left"})
+    assert made["ok"]
+    mallory = peer(b"victim-id", None)
+    assert call(mallory, {"cmd": "close", "handle": made["handle"]}) is None
     mallory.close(0)
+    assert call(victim, {"cmd": "reset", "handle": made["handle"]})["ok"], "the handle is intact"
     victim.close(0)
     time.sleep(0.2)
-    mallory = peer(b"victim-id")
-    r = call(mallory, {"cmd": "make", "scenario": "t-junction-left"}, 5000)
-    assert r is not None and r["error"]["code"] == "unauthorized", r
+    mallory = peer(b"victim-id", "wrong")
+    assert call(mallory, {"cmd": "make", "scenario": "t-junction-left"}) is None
     mallory.close(0)
 
 
 def test_curve_encrypts_and_admits_only_listed_keys(junction_bin: Path, tmp_path: Path) -> None:
     """End to end: `junction keygen`, `serve --curve-secret --curve-authorized`, the Python
     client with `curve=`; an unlisted key and a plain connection get nothing."""
-    from junction_gym import RequestTimeout
+    from junction_gym import JunctionError
     from junction_gym.client import Client
 
     for name in ("server", "alice", "mallory"):
@@ -553,8 +572,9 @@ def test_curve_encrypts_and_admits_only_listed_keys(junction_bin: Path, tmp_path
         venv.close()
         with pytest.raises(ValueError, match="curve= needs endpoint="):
             JunctionEnv(curve=keys)
-        with pytest.raises(RequestTimeout):
-            Client(endpoint, timeout=1.5, curve=(server_key, tmp_path / "mallory.key_secret"))
+        with pytest.raises(JunctionError, match="CURVE key is not authorised") as refused:
+            Client(endpoint, timeout=10, curve=(server_key, tmp_path / "mallory.key_secret"))
+        assert refused.value.code == "unauthorized"
         plain = Peer(endpoint)
         plain.sock.send(msgpack.packb({"cmd": "hello"}))
         assert not plain.sock.poll(1500), "a connection without CURVE gets no reply"
@@ -814,3 +834,168 @@ def test_oversized_scenarios_are_refused_before_anything_is_built(
     assert peer.call({**wide, "num_envs": 64})["ok"]
     assert rss_mb(proc.pid) - before < 50
     peer.close()
+
+
+# ------------------------------------------------------------------------------------------------
+# Authentication before the first frame and limits on connections (issue 30, point 5).
+
+
+def flood_of_more_frames(endpoint: str, megabytes: int) -> int:
+    """What finding 2's attacker did: a ZMTP handshake with the NULL mechanism, then one message
+    of 1 MiB frames that all carry MORE, so libzmq holds them until a last frame that never
+    comes. Returns the bytes sent before the server closed the connection."""
+    frame = b"\\x03" + (1 << 20).to_bytes(8, "big") + b"\\x00" * (1 << 20)  # MORE | LONG
+    sent = 0
+    s = raw_connect(endpoint)
+    try:
+        s.sendall(zmtp_greeting() + zmtp_ready())
+        for _ in range(megabytes):
+            s.sendall(frame)
+            sent += len(frame)
+    except OSError:
+        pass  # closed by the server
+    finally:
+        s.close()
+    return sent
+
+
+def test_a_tokenless_multipart_flood_costs_no_memory(
+    junction_bin: Path, stop: list[subprocess.Popen[bytes]]
+) -> None:
+    """Finding 2 of issue 30: with --token, a peer without it sent 104 MB of MORE frames and the
+    server grew to 3.2 GB. Now its handshake fails before any frame is read: 100 MiB of them
+    leave the server's RSS within a few MB of its steady state, and honest clients are
+    answered."""
+    proc, endpoint = start(junction_bin, "--token", "s3cret")
+    stop.append(proc)
+    honest = Peer(endpoint, "s3cret")
+    made = honest.call({"cmd": "make", "scenario": "t-junction-left", "num_envs": 4})
+    assert made["ok"]
+    assert honest.call({"cmd": "reset", "handle": made["handle"]})["ok"]
+    before = rss_mb(proc.pid)
+    sent = [flood_of_more_frames(endpoint, 100) for _ in range(3)]
+    after = rss_mb(proc.pid)
+    assert after < before + 5, f"RSS {before:.1f} -> {after:.1f} MB after {sent} bytes sent"
+    assert max(sent) < 100 << 20, f"the connection is closed at the handshake ({sent} bytes sent)"
+    assert honest.call({"cmd": "step", "handle": made["handle"], "actions": [0] * 4})["ok"]
+    honest.close()
+    alive = Peer(endpoint, "s3cret")
+    assert alive.call({"cmd": "hello"})["ok"]
+    alive.close()
+
+
+def low_fd_limit(n: int) -> Callable[[], None]:
+    def limit() -> None:
+        import resource
+
+        resource.setrlimit(resource.RLIMIT_NOFILE, (n, n))
+
+    return limit
+
+
+def test_tokenless_connections_do_not_lock_out_clients(
+    junction_bin: Path, stop: list[subprocess.Popen[bytes]]
+) -> None:
+    """Finding 8 of issue 30: at a 1024-descriptor limit, 1,100 tokenless PINGing connections
+    locked new clients out, and nothing was logged. Here the server may open 512 descriptors
+    and 700 connections come at once, half of them handshaken with the NULL mechanism and
+    PINGing, half silent: the first fail their handshake, the silent ones beyond --max-pending
+    are closed oldest first, a client with the token is served meanwhile, and the refusals are
+    logged as one warning per burst, not one per connection."""
+    from junction_gym.client import Client
+
+    proc, endpoint = start(
+        junction_bin,
+        "--token",
+        "s3cret",
+        "--max-connections",
+        "64",
+        "--max-pending",
+        "32",
+        preexec_fn=low_fd_limit(512),
+    )
+    ping = b"\\x04\\x07\\x04PING\\x00\\x00"  # PING command, TTL 0, no context
+    crowd: list[socket.socket] = []
+    try:
+        for i in range(700):
+            s = raw_connect(endpoint)
+            if i % 2 == 0:
+                with contextlib.suppress(OSError):
+                    s.sendall(zmtp_greeting() + zmtp_ready() + ping)
+            crowd.append(s)
+        client = Client(endpoint, token="s3cret", timeout=10)
+        made = client.make("t-junction-left", num_envs=2)
+        client.reset(made.handle, seed=1)
+        client.close()
+        still_open = sum(1 for s in crowd if not closed_by_peer(s, within=0.01))
+    finally:
+        for s in crowd:
+            s.close()
+        proc.terminate()
+        _, err = proc.communicate(timeout=10)
+    log = err.decode()
+    assert still_open <= 64, f"{still_open} of the crowd's connections are still open"
+    warnings = log.count("refusing connections")
+    assert 1 <= warnings <= 3, log[-3000:]
+    assert "security mechanism" in log or "--max-pending" in log, log[-3000:]
+
+
+def test_max_connections_refuses_the_newcomer_clearly(
+    junction_bin: Path, stop: list[subprocess.Popen[bytes]]
+) -> None:
+    """At --max-connections connections, a new one's first request is answered limit_exceeded
+    (naming the flag) and it is closed; once a served client leaves, a newcomer is served."""
+    from junction_gym import JunctionError
+    from junction_gym.client import Client
+
+    proc, endpoint = start(junction_bin, "--max-connections", "2")
+    stop.append(proc)
+    # The probe that `start` used has gone: two clients are served.
+    served = [Client(endpoint, timeout=10) for _ in range(2)]
+    with pytest.raises(JunctionError, match="--max-connections") as refused:
+        Client(endpoint, timeout=10)
+    assert refused.value.code == "limit_exceeded"
+    served.pop().close()
+    deadline = time.monotonic() + 10
+    while True:
+        try:
+            served.append(Client(endpoint, timeout=10))
+            break
+        except JunctionError as e:
+            assert e.code == "limit_exceeded" and time.monotonic() < deadline, e
+            time.sleep(0.1)
+    for c in served:
+        c.make("t-junction-left")
+        c.close()
+    proc.terminate()
+    _, err = proc.communicate(timeout=10)
+    assert err.decode().count("refusing connections") >= 1
+
+
+def test_an_abstract_ipc_endpoint_needs_a_token_or_curve(
+    junction_bin: Path, stop: list[subprocess.Popen[bytes]]
+) -> None:
+    """Finding 11 of issue 30: `ipc://@name` (a Linux abstract socket, no file and so no file
+    permissions) started with nothing guarding it. It is refused without --token or CURVE, and
+    served with a token."""
+    from junction_gym.client import Client
+
+    endpoint = f"ipc://@junction-test-{free_port()}"
+    refused = subprocess.run(
+        [str(junction_bin), "serve", "--endpoint", endpoint],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert refused.returncode == 1
+    assert "abstract" in refused.stderr and "--token" in refused.stderr, refused.stderr
+    proc = subprocess.Popen(
+        [str(junction_bin), "serve", "--endpoint", endpoint, "--token", "s3cret"],
+        stderr=subprocess.DEVNULL,
+    )
+    stop.append(proc)
+    client = Client(endpoint, token="s3cret", timeout=10)
+    assert client.request("hello", {})["auth"] == "token"
+    client.make("t-junction-left")
+    client.close()
+    assert not Path("@" + endpoint.removeprefix("ipc://@")).exists(), "no file is made"

@@ -65,7 +65,9 @@ type Bytes = Vec<u8>;
 /// How to reach a server beyond its endpoint (docs/security.md).
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct ConnectOptions {
-    /// The server's shared secret, sent in every [`Client::hello`].
+    /// The server's shared secret: the password of ZeroMQ's PLAIN mechanism, checked by the
+    /// server in the handshake before any request (with `curve`, sent in [`Client::hello`]
+    /// instead: CURVE's handshake carries no password).
     pub token: Option<String>,
     /// CURVE: encrypt the connection and authenticate with these keys.
     pub curve: Option<CurveKeys>,
@@ -259,9 +261,14 @@ pub struct PendingStep {
 pub struct Client {
     /// Declared before `_ctx`, so it is closed before its context ends.
     socket: zmq::Socket,
+    /// The socket monitor's handshake events, until a reply shows the handshake succeeded.
+    monitor: Option<zmq::Socket>,
     _ctx: zmq::Context,
     timeout: Duration,
+    /// The token for `hello` (over CURVE only).
     token: Option<String>,
+    /// The mechanism this client offers ("NULL", "PLAIN" or "CURVE"), for refusals' messages.
+    mechanism: &'static str,
     next_id: u64,
     /// Ids of the steps in flight, and replies to them that came while another was awaited.
     pending: HashSet<u64>,
@@ -289,15 +296,39 @@ impl Client {
             socket.set_curve_serverkey(keys.server_public.as_bytes())?;
             socket.set_curve_publickey(keys.public.as_bytes())?;
             socket.set_curve_secretkey(keys.secret.as_bytes())?;
+        } else if let Some(token) = &opts.token {
+            if token.len() > 255 {
+                return Err(Error::Config("a token is at most 255 bytes (the PLAIN password)".into()));
+            }
+            socket.set_plain_username(Some("junction-client"))?;
+            socket.set_plain_password(Some(token))?;
         }
+        // Until a handshake succeeds its refusal is reported at once, not as a timeout.
+        use zmq::SocketEvent as E;
+        let events = [E::HANDSHAKE_SUCCEEDED, E::HANDSHAKE_FAILED_AUTH, E::HANDSHAKE_FAILED_PROTOCOL]
+            .iter()
+            .fold(0i32, |all, e| all | i32::from(e.to_raw()));
+        socket.monitor("inproc://junction-client.monitor", events)?;
+        let monitor = ctx.socket(zmq::PAIR)?;
+        monitor.set_linger(0)?;
+        // Unbounded: libzmq's I/O thread would block on a full monitor pipe.
+        monitor.set_rcvhwm(0)?;
+        monitor.connect("inproc://junction-client.monitor")?;
         // libzmq connects in the background (and reconnects); the requests' deadlines bound
         // the wait for a server that is not there.
         socket.connect(endpoint)?;
+        let mechanism = match (&opts.curve, &opts.token) {
+            (Some(_), _) => "CURVE",
+            (None, Some(_)) => "PLAIN",
+            (None, None) => "NULL",
+        };
         Ok(Self {
             socket,
             _ctx: ctx,
             timeout,
-            token: opts.token.clone(),
+            token: opts.curve.as_ref().and(opts.token.clone()),
+            monitor: Some(monitor),
+            mechanism,
             next_id: 1,
             pending: HashSet::new(),
             early: HashMap::new(),
@@ -489,7 +520,23 @@ impl Client {
         loop {
             let left = deadline.saturating_duration_since(Instant::now());
             let ms = i64::try_from(left.as_millis()).unwrap_or(i64::MAX);
-            if left.is_zero() || self.socket.poll(zmq::POLLIN, ms)? == 0 {
+            if left.is_zero() {
+                return Err(Error::Timeout { after: timeout });
+            }
+            if let Some(monitor) = &self.monitor {
+                let mut items = [self.socket.as_poll_item(zmq::POLLIN), monitor.as_poll_item(zmq::POLLIN)];
+                if zmq::poll(&mut items, ms)? == 0 {
+                    return Err(Error::Timeout { after: timeout });
+                }
+                let (reply, event) = (items[0].is_readable(), items[1].is_readable());
+                if event {
+                    self.handshake()?;
+                }
+                if !reply {
+                    continue;
+                }
+                self.stop_monitor(); // a reply came: the handshake succeeded
+            } else if self.socket.poll(zmq::POLLIN, ms)? == 0 {
                 return Err(Error::Timeout { after: timeout });
             }
             let mut msg = self.socket.recv_multipart(zmq::DONTWAIT)?;
@@ -507,6 +554,52 @@ impl Client {
                 self.early.insert(other, (head.ok, frame));
             }
         }
+    }
+
+    /// Reads the monitor's handshake events: a refusal is [`ErrorCode::Unauthorized`]; a
+    /// success ends the watch.
+    fn handshake(&mut self) -> Result<()> {
+        use zmq::SocketEvent as E;
+        let Some(monitor) = &self.monitor else { return Ok(()) };
+        while let Ok(frames) = monitor.recv_multipart(zmq::DONTWAIT) {
+            // v1 events: [u16 event, u32 value] (native byte order), then the endpoint.
+            let Some(head) = frames.first().filter(|f| f.len() == 6) else { continue };
+            let event = u16::from_ne_bytes([head[0], head[1]]);
+            let value = u32::from_ne_bytes([head[2], head[3], head[4], head[5]]);
+            let message = if event == E::HANDSHAKE_SUCCEEDED.to_raw() {
+                self.stop_monitor();
+                return Ok(());
+            } else if event == E::HANDSHAKE_FAILED_AUTH.to_raw() {
+                let what = match self.mechanism {
+                    "PLAIN" => "the token is wrong",
+                    "CURVE" => "this client's CURVE key is not authorised there",
+                    _ => "this client gave no credentials",
+                };
+                format!("the server refused this client in the handshake (ZAP status {value}): {what}")
+            } else if event == E::HANDSHAKE_FAILED_PROTOCOL.to_raw() && value == 0x1100_0002 {
+                // ZMQ_PROTOCOL_ERROR_ZMTP_MECHANISM_MISMATCH
+                let given = match self.mechanism {
+                    "PLAIN" => "a token",
+                    "CURVE" => "CURVE keys",
+                    _ => "neither a token nor CURVE keys",
+                };
+                format!(
+                    "the server uses another security mechanism than this client, which gives {given}: \
+                     give the token or the keys the server requires, or neither if it requires none"
+                )
+            } else {
+                continue;
+            };
+            return Err(Error::Server { code: ErrorCode::Unauthorized, message });
+        }
+        Ok(())
+    }
+
+    /// Ends the watch: the socket reports no more events (to a fresh monitor endpoint nobody
+    /// reads; a monitor whose reader left would block libzmq's I/O thread on its next event).
+    fn stop_monitor(&mut self) {
+        let _ = self.socket.monitor("inproc://junction-client.monitor.off", 0);
+        self.monitor = None;
     }
 
     /// The frame of an `ok` reply, or the error reply as [`Error::Server`].

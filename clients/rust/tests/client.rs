@@ -433,11 +433,45 @@ fn curve_connections_are_encrypted_and_authenticated() {
     alice.reset(&envs, &ResetOptions::seed(1)).unwrap();
     alice.step(&envs, &[0, 0]).unwrap();
     let opts = ConnectOptions { token: None, curve: Some(keys("mallory").unwrap()) };
-    let mut mallory = Client::connect_with(&endpoint, Duration::from_millis(1500), &opts).unwrap();
-    assert!(matches!(mallory.hello(), Err(Error::Timeout { .. })));
+    let mut mallory = Client::connect_with(&endpoint, Duration::from_secs(10), &opts).unwrap();
+    // The server's refusal in the handshake is reported at once, not as a timeout.
+    let refused = mallory.hello().unwrap_err();
+    assert_eq!(refused.code(), Some(ErrorCode::Unauthorized), "{refused}");
+    assert!(refused.to_string().contains("CURVE key is not authorised"), "{refused}");
     let mut plain = Client::connect(&endpoint, Duration::from_millis(1500)).unwrap();
-    assert!(matches!(plain.hello(), Err(Error::Timeout { .. })));
+    match plain.hello() {
+        // Which end sees the mechanisms differ first is a race; either way nothing is read.
+        Err(Error::Timeout { .. }) => {}
+        Err(e) => assert_eq!(e.code(), Some(ErrorCode::Unauthorized), "{e}"),
+        Ok(h) => panic!("a plain client was answered: {h:?}"),
+    }
     srv.kill().unwrap();
     srv.wait().unwrap();
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The token is the PLAIN password (docs/security.md): the right one is served, and `hello`
+/// says how; a wrong one is refused in the handshake with a clear error, not a timeout.
+#[test]
+fn a_token_is_checked_in_the_handshake() {
+    use junction_client::ConnectOptions;
+    let bin = junction_client::local::find_binary().expect("junction binary");
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let endpoint = format!("tcp://127.0.0.1:{port}");
+    let mut srv = std::process::Command::new(&bin)
+        .args(["serve", "--endpoint", &endpoint, "--log-level", "error", "--token", "s3cret"])
+        .spawn()
+        .unwrap();
+    let with = |token: &str| ConnectOptions { token: Some(token.into()), curve: None };
+    let mut friend = Client::connect_with(&endpoint, Duration::from_secs(20), &with("s3cret")).unwrap();
+    assert_eq!(friend.hello().unwrap().auth, "token");
+    let envs = friend.make(&MakeOptions::builtin("t-junction-left").num_envs(2)).unwrap();
+    friend.reset(&envs, &ResetOptions::seed(1)).unwrap();
+    let mut stranger = Client::connect_with(&endpoint, Duration::from_secs(10), &with("guess")).unwrap();
+    let refused = stranger.hello().unwrap_err();
+    assert_eq!(refused.code(), Some(ErrorCode::Unauthorized), "{refused}");
+    assert!(refused.to_string().contains("the token is wrong"), "{refused}");
+    friend.step(&envs, &[0, 0]).unwrap();
+    srv.kill().unwrap();
+    srv.wait().unwrap();
 }

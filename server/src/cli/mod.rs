@@ -299,9 +299,18 @@ enum Command {
         /// docs/security.md first: traffic is not encrypted.
         #[arg(long)]
         allow_remote: bool,
-        /// Require this shared secret in every client's `hello` (also JUNCTION_TOKEN).
+        /// Require this shared secret of every client (also JUNCTION_TOKEN): its PLAIN password,
+        /// checked in the handshake before any request is read (in `hello` with CURVE).
         #[arg(long, env = "JUNCTION_TOKEN", hide_env_values = true)]
         token: Option<String>,
+        /// Most connections served at once; a new one's first request beyond is refused with
+        /// limit_exceeded and the connection closed.
+        #[arg(long, default_value_t = junction::server::gate::ConnectionLimits::default().max_connections)]
+        max_connections: u32,
+        /// Most connections accepted that have sent no request yet (unfinished handshakes
+        /// included); beyond, the oldest is closed.
+        #[arg(long, default_value_t = junction::server::gate::ConnectionLimits::default().max_pending)]
+        max_pending: u32,
         /// Free the handles of clients that send nothing for this many seconds (0 = never).
         #[arg(long, default_value_t = 3600.0)]
         idle_timeout: f64,
@@ -628,6 +637,8 @@ fn run(cmd: Command) -> Result<ExitCode> {
             log_level,
             allow_remote,
             token,
+            max_connections,
+            max_pending,
             idle_timeout,
             curve_secret,
             curve_authorized,
@@ -647,6 +658,9 @@ fn run(cmd: Command) -> Result<ExitCode> {
             }
             if token.as_deref() == Some("") {
                 bail!("--token must not be empty");
+            }
+            if max_connections == 0 || max_pending == 0 {
+                bail!("--max-connections and --max-pending must be at least 1");
             }
             let filter = tracing_subscriber::EnvFilter::try_new(&log_level)
                 .with_context(|| format!("--log-level '{log_level}' is not a level or filter"))?;
@@ -697,6 +711,7 @@ fn run(cmd: Command) -> Result<ExitCode> {
                     max_env_bytes,
                     max_reply_bytes,
                 },
+                connections: junction::server::gate::ConnectionLimits { max_connections, max_pending },
             })?;
         }
     }

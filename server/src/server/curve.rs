@@ -2,7 +2,7 @@
 //!
 //! Keys are kept in the certificate files pyzmq's `zmq.auth` reads and writes: `NAME.key` holds
 //! a public key, `NAME.key_secret` the pair. The server is given its own secret file and a
-//! directory of the public keys it accepts; libzmq asks the ZAP handler here about each
+//! directory of the public keys it accepts; libzmq asks the ZAP handler (`zap.rs`) about each
 //! connection during its handshake, and a key that is not in the directory is refused before
 //! any request is read. The connection's key then comes with every message it sends.
 
@@ -10,9 +10,6 @@ use anyhow::{bail, Context, Result};
 use std::collections::HashSet;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-
-/// The ZAP domain the server's socket asks in.
-pub(crate) const ZAP_DOMAIN: &str = "junction";
 
 /// A certificate file's keys, Z85-encoded (40 characters each).
 #[derive(Debug, Clone)]
@@ -123,54 +120,4 @@ impl ServerKeys {
         let secret = zmq::z85_decode(&secret).context("decoding the secret key")?;
         Ok(Self { public: cert.public, secret, authorized: Arc::new(authorized) })
     }
-}
-
-/// The ZAP handler: answers libzmq's authentication requests (RFC 27) on its own thread.
-pub(crate) struct Zap {
-    _thread: std::thread::JoinHandle<()>,
-}
-
-impl Zap {
-    pub(crate) fn start(ctx: &zmq::Context, authorized: Arc<HashSet<[u8; 32]>>) -> Result<Self> {
-        let sock = ctx.socket(zmq::REP).context("creating the ZAP socket")?;
-        sock.set_linger(0)?;
-        sock.bind("inproc://zeromq.zap.01").context("binding the ZAP handler")?;
-        let thread = std::thread::Builder::new().name("zap".into()).spawn(move || loop {
-            let frames = match sock.recv_multipart(0) {
-                Ok(f) => f,
-                Err(zmq::Error::ETERM) => return,
-                Err(_) => continue,
-            };
-            let reply = answer(&frames, &authorized);
-            if sock.send_multipart(reply, 0).is_err() {
-                return;
-            }
-        })?;
-        Ok(Self { _thread: thread })
-    }
-}
-
-/// One ZAP reply: version, request id, status code and text, user id (the client's Z85 public
-/// key) and metadata.
-fn answer(frames: &[Vec<u8>], authorized: &HashSet<[u8; 32]>) -> Vec<Vec<u8>> {
-    let request_id = frames.get(1).cloned().unwrap_or_default();
-    let refuse = |code: &str, text: &str| {
-        vec![b"1.0".to_vec(), request_id.clone(), code.into(), text.into(), Vec::new(), Vec::new()]
-    };
-    // version, request id, domain, address, routing id, mechanism, credentials...
-    if frames.len() < 7 || frames[0] != b"1.0" {
-        return refuse("500", "malformed ZAP request");
-    }
-    if frames[5] != b"CURVE" {
-        return refuse("400", "CURVE is required");
-    }
-    let Ok(key) = <[u8; 32]>::try_from(frames[6].as_slice()) else {
-        return refuse("400", "malformed CURVE key");
-    };
-    if !authorized.contains(&key) {
-        tracing::warn!(address = %String::from_utf8_lossy(&frames[3]), "a CURVE key that is not authorised was refused");
-        return refuse("400", "key not authorised");
-    }
-    let user = zmq::z85_encode(&key).unwrap_or_default();
-    vec![b"1.0".to_vec(), request_id, b"200".to_vec(), b"OK".to_vec(), user.into_bytes(), Vec::new()]
 }

@@ -37,8 +37,11 @@ struct Handle {
 /// Everything the server holds between requests: the config, the handles and their envs; it answers each decoded request.
 pub struct State {
     config: Config,
-    /// When set, a peer must give this token in `hello` before any other command.
+    /// When set, a peer must give this token in `hello` before any other command (over
+    /// CURVE; without CURVE the token is checked in the handshake, `zap.rs`).
     token: Option<String>,
+    /// Every connection gave the token in its handshake (reported by `hello`).
+    token_at_handshake: bool,
     /// Reported by `hello` (the sessions enforce it).
     idle_timeout: Option<Duration>,
     /// Reported by `hello` (libzmq enforces it).
@@ -360,6 +363,7 @@ impl State {
         Ok(Self {
             config,
             token: None,
+            token_at_handshake: false,
             idle_timeout: None,
             curve: false,
             admission: Admission::default(),
@@ -383,6 +387,13 @@ impl State {
     /// The idle timeout `hello` reports (the sessions free idle peers' handles).
     pub(crate) fn with_idle_timeout(mut self, after: Option<Duration>) -> Self {
         self.idle_timeout = after;
+        self
+    }
+
+    /// Every connection gave the token as its PLAIN password, checked before any of its
+    /// messages was queued (reported by `hello`; its `token` field is then not needed).
+    pub(crate) fn with_token_at_handshake(mut self) -> Self {
+        self.token_at_handshake = true;
         self
     }
 
@@ -584,7 +595,7 @@ impl State {
             }
             session.authorized = true;
         }
-        let auth = match (self.curve, self.token.is_some()) {
+        let auth = match (self.curve, self.token.is_some() || self.token_at_handshake) {
             (false, false) => "none",
             (false, true) => "token",
             (true, false) => "curve",

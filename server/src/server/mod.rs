@@ -10,18 +10,23 @@
 //! heartbeats close connections whose peer went silent. Sessions (`session.rs`) tie
 //! authorisation and handles to the connection a request came on, and free them once that
 //! connection is gone, checked from the connection itself rather than from an event queue.
+//! Before that, a connection's credentials (the token as its PLAIN password, or its CURVE key)
+//! are checked in its handshake by the ZAP handler (`zap.rs`), and the gate (`gate.rs`) bounds
+//! the connections themselves.
 
 pub mod admit;
 pub(crate) mod batch;
 pub(crate) mod cost;
 pub mod curve;
 pub mod echo;
+pub mod gate;
 pub mod handler;
 mod reply;
 pub(crate) mod session;
 pub(crate) mod signals;
 pub(crate) mod wire;
 pub(crate) mod workers;
+pub(crate) mod zap;
 
 /// Seed of episode `k` of a sequence started from `seed` (defined by the protocol, docs/protocol.md
 /// §6): what a client needs to replay a handle's episodes in process.
@@ -40,7 +45,8 @@ pub struct ServeOptions {
     pub endpoint: String,
     /// Limits and threads, as `hello` reports them.
     pub config: Config,
-    /// A shared secret every client must give in `hello` (docs/security.md).
+    /// A shared secret every client must give: as its PLAIN password in the handshake, or in
+    /// `hello` over CURVE (docs/security.md).
     pub token: Option<String>,
     /// Free the handles of clients silent for this long.
     pub idle_timeout: Option<Duration>,
@@ -53,6 +59,8 @@ pub struct ServeOptions {
     pub curve: Option<curve::ServerKeys>,
     /// Sizes of scenarios this server admits (docs/protocol.md §9).
     pub admission: admit::Admission,
+    /// How many connections it holds (docs/security.md).
+    pub connections: gate::ConnectionLimits,
 }
 
 /// Whether a tcp endpoint binds only to the loopback interface (ipc is local by nature).
@@ -65,10 +73,21 @@ pub fn is_local_endpoint(endpoint: &str) -> bool {
     host == "localhost" || host.parse::<std::net::IpAddr>().is_ok_and(|ip| ip.is_loopback())
 }
 
+/// Whether an endpoint is a Linux abstract Unix socket (`ipc://@name`): no file, so no file
+/// permissions guard it.
+fn abstract_ipc(endpoint: &str) -> bool {
+    endpoint.starts_with("ipc://@")
+}
+
+/// The socket file of an `ipc://` endpoint (none for an abstract socket).
+fn ipc_file(endpoint: &str) -> Option<&str> {
+    endpoint.strip_prefix("ipc://").filter(|p| !p.starts_with('@'))
+}
+
 /// Makes an ipc path free to bind: a socket file nobody listens on (left by a killed server) is
 /// removed; a socket another process answers on is never touched, and nor is any other file.
 pub(crate) fn prepare_ipc(endpoint: &str) -> Result<()> {
-    let Some(path) = endpoint.strip_prefix("ipc://") else { return Ok(()) };
+    let Some(path) = ipc_file(endpoint) else { return Ok(()) };
     let p = std::path::Path::new(path);
     let Ok(meta) = std::fs::symlink_metadata(p) else { return Ok(()) };
     use std::os::unix::fs::FileTypeExt;
@@ -167,9 +186,13 @@ fn configure(sock: &zmq::Socket, opts: &ServeOptions) -> Result<()> {
     sock.set_handshake_ivl(5_000)?;
     sock.set_linger(200)?;
     if let Some(keys) = &opts.curve {
-        sock.set_zap_domain(curve::ZAP_DOMAIN)?;
+        sock.set_zap_domain(zap::ZAP_DOMAIN)?;
         sock.set_curve_server(true)?;
         sock.set_curve_secretkey(&keys.secret)?;
+    } else if opts.token.is_some() {
+        // The token is the PLAIN password, checked by the ZAP handler during the handshake.
+        sock.set_zap_domain(zap::ZAP_DOMAIN)?;
+        sock.set_plain_server(true)?;
     }
     Ok(())
 }
@@ -215,6 +238,7 @@ struct Serving<'a> {
     sock: &'a zmq::Socket,
     state: State,
     sessions: Sessions,
+    gate: gate::Gate,
     jobs: Jobs,
     /// Peers whose replies must wait (a job runs, or a reply is held): their requests, in order.
     waiting: HashMap<Vec<u8>, Waiting>,
@@ -226,29 +250,46 @@ struct Serving<'a> {
 pub fn serve(opts: ServeOptions) -> Result<()> {
     // Before any thread starts (libzmq's, the worker pool's), so that the signal thread alone
     // takes SIGINT and SIGTERM.
-    let stop = signals::Stop::install(opts.endpoint.strip_prefix("ipc://").map(str::to_string))?;
+    let stop = signals::Stop::install(ipc_file(&opts.endpoint).map(str::to_string))?;
+    if abstract_ipc(&opts.endpoint) && opts.token.is_none() && opts.curve.is_none() {
+        bail!(
+            "{} is an abstract Unix socket: any local user can connect to it (no file permissions \
+             guard it), so it needs --token or --curve-secret; or use an ipc:// path in a directory \
+             only you can read (docs/security.md)",
+            opts.endpoint
+        );
+    }
+    if opts.token.as_ref().is_some_and(|t| t.len() > zap::MAX_TOKEN_BYTES) {
+        bail!("--token is at most {} bytes (it is the PLAIN mechanism's password)", zap::MAX_TOKEN_BYTES);
+    }
+    gate::reserve_descriptors(&opts.connections)?;
     let ctx = zmq::Context::new();
-    let _zap = match &opts.curve {
-        Some(keys) => {
+    let _zap = match (&opts.curve, &opts.token) {
+        (Some(keys), _) => {
             if !zmq::has("curve").unwrap_or(false) {
                 bail!(
                     "this build's libzmq has no CURVE support: link a libzmq built with libsodium \
                      (Debian: apt-get install libzmq3-dev libsodium-dev; see docs/security.md)"
                 );
             }
-            Some(curve::Zap::start(&ctx, keys.authorized.clone())?)
+            Some(zap::Zap::start(&ctx, zap::Credential::Curve(keys.authorized.clone()))?)
         }
-        None => None,
+        (None, Some(token)) => Some(zap::Zap::start(&ctx, zap::Credential::Token(token.clone()))?),
+        (None, None) => None,
     };
     let sock = ctx.socket(zmq::ROUTER).context("creating the ROUTER socket")?;
     configure(&sock, &opts).context("configuring the socket")?;
+    let gate = gate::Gate::start(&ctx, &sock, opts.connections)?;
     prepare_ipc(&opts.endpoint)?;
     sock.bind(&opts.endpoint).with_context(|| format!("binding {}", opts.endpoint))?;
-    let ours = opts.endpoint.strip_prefix("ipc://").and_then(file_id);
+    let ours = ipc_file(&opts.endpoint).and_then(file_id);
     let bound = sock.get_last_endpoint().ok().and_then(Result::ok).unwrap_or_else(|| opts.endpoint.clone());
     let mut state = State::new(opts.config).context("starting the worker pool")?;
-    if let Some(t) = opts.token.clone() {
-        state = state.require_token(t);
+    match (&opts.curve, opts.token.clone()) {
+        // CURVE's handshake carries no password: the token comes in `hello`.
+        (Some(_), Some(t)) => state = state.require_token(t),
+        (None, Some(_)) => state = state.with_token_at_handshake(),
+        _ => {}
     }
     state = state
         .with_idle_timeout(opts.idle_timeout)
@@ -259,6 +300,7 @@ pub fn serve(opts: ServeOptions) -> Result<()> {
         sock: &sock,
         state,
         sessions,
+        gate,
         jobs: Jobs::start()?,
         waiting: HashMap::new(),
         held: HashMap::new(),
@@ -331,7 +373,7 @@ pub fn serve(opts: ServeOptions) -> Result<()> {
     drop(srv);
     drop(sock);
     drop(ctx);
-    if let Some(path) = opts.endpoint.strip_prefix("ipc://") {
+    if let Some(path) = ipc_file(&opts.endpoint) {
         // Only the file this server made: never one a later server bound in its place.
         if ours.is_some() && file_id(path) == ours {
             let _ = std::fs::remove_file(path);
@@ -345,7 +387,23 @@ pub fn serve(opts: ServeOptions) -> Result<()> {
 impl Serving<'_> {
     /// Answers one request and queues its reply (or starts it as a job).
     fn answer(&mut self, msg: Incoming) {
-        match self.sessions.arrive(&msg.peer, msg.conn, msg.user.clone()) {
+        let arrival = self.sessions.arrive(&msg.peer, msg.conn, msg.user.clone());
+        if arrival != Arrival::Known {
+            if let Err(why) = self.gate.admit(msg.conn) {
+                // Past --max-connections: refused, and the connection is closed shortly.
+                self.sessions.remove(&msg.peer);
+                self.waiting.remove(&msg.peer);
+                self.state.forget_peer(&msg.peer);
+                let refusal = junction_protocol::encode(&junction_protocol::ErrorReply::new(
+                    None,
+                    junction_protocol::ErrorCode::LimitExceeded,
+                    why,
+                ));
+                self.reply(&msg.peer, msg.delimited, &refusal);
+                return;
+            }
+        }
+        match arrival {
             Arrival::Known | Arrival::New => {}
             Arrival::Replaced => {
                 // The routing id came back on another connection: the old one is gone, and with

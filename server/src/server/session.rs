@@ -38,6 +38,11 @@ impl Conn {
         Some(Conn { fd, dev: st.st_dev, ino: st.st_ino })
     }
 
+    /// The descriptor libzmq holds the connection's socket by.
+    pub(crate) fn fd(&self) -> i32 {
+        self.fd
+    }
+
     /// Whether this connection's socket still exists (its descriptor names the same inode).
     pub(crate) fn alive(&self) -> bool {
         Conn::of_fd(self.fd) == Some(*self)

@@ -24,6 +24,7 @@ import msgpack
 import numpy as np
 import zmq
 from numpy.typing import ArrayLike, NDArray
+from zmq.utils.monitor import recv_monitor_message
 
 from junction_gym.errors import JunctionError, RequestTimeout
 from junction_gym.protocol import (
@@ -45,6 +46,17 @@ DEFAULT_TIMEOUT = 60.0
 
 _POLL_SLICE_MS = 200
 _I32 = np.dtype("<i4")
+
+# What the socket monitor reports about the handshake until one succeeds: a refusal becomes a
+# clear error at once instead of a timeout (docs/security.md).
+# (zmq.h's values: pyzmq names them only when built against libzmq 4.3 or later.)
+_SUCCEEDED = int(getattr(zmq, "EVENT_HANDSHAKE_SUCCEEDED", 0x1000))
+_FAILED_AUTH = int(getattr(zmq, "EVENT_HANDSHAKE_FAILED_AUTH", 0x4000))
+_FAILED_PROTOCOL = int(getattr(zmq, "EVENT_HANDSHAKE_FAILED_PROTOCOL", 0x2000))
+_FAILED_NO_DETAIL = int(getattr(zmq, "EVENT_HANDSHAKE_FAILED_NO_DETAIL", 0x0800))
+_HANDSHAKE_EVENTS = _SUCCEEDED | _FAILED_AUTH | _FAILED_PROTOCOL | _FAILED_NO_DETAIL
+_MECHANISM_MISMATCH = 0x11000002  # ZMQ_PROTOCOL_ERROR_ZMTP_MECHANISM_MISMATCH
+_MONITORS = itertools.count()
 
 
 class _Default(enum.Enum):
@@ -92,7 +104,10 @@ class Client:
         endpoint: the server's ZeroMQ endpoint.
         timeout: seconds each request waits for its reply (``None``: no limit, which still
             notices a watched server's death).
-        token: the shared secret for servers that require one (sent in ``hello``).
+        token: the shared secret for servers that require one: sent as the password of ZeroMQ's
+            PLAIN mechanism, so the server checks it in the handshake, before any request
+            (in ``hello`` instead when ``curve`` is given: CURVE's handshake has no password).
+            A server that refuses it raises :class:`JunctionError` ``unauthorized`` at once.
         watch: a launched server to check while waiting, so that its death raises
             :class:`ServerGone` at once instead of a timeout.
         hello: send ``hello`` now (checks the protocol version and the token); the answer is
@@ -121,7 +136,11 @@ class Client:
         self.endpoint = endpoint
         self.timeout = timeout
         self.info = None
-        self._token = token
+        # Over CURVE the token goes in hello; otherwise it is the PLAIN password.
+        self._token = token if curve is not None else None
+        self._mechanism = "CURVE" if curve is not None else "PLAIN" if token is not None else "NULL"
+        self._handshake_failures = 0
+        self._monitor: zmq.Socket[Any] | None = None
         self._watch = watch
         self._ids = itertools.count(1)
         # Requests sent and not yet waited for (id -> command), and replies to them that
@@ -138,18 +157,30 @@ class Client:
         # into libzmq per reply, not a poll and then a recv).
         sock.setsockopt(zmq.RCVTIMEO, _POLL_SLICE_MS)
         self._rcvtimeo = _POLL_SLICE_MS
-        if curve is not None:
-            try:
+        try:
+            if curve is not None:
                 _set_curve_keys(sock, curve[0], curve[1])
-            except BaseException:
-                sock.close(linger=0)
-                raise
+            elif token is not None:
+                sock.plain_username = b"junction-gym"
+                sock.plain_password = token.encode()
+            # As get_monitor_socket does, but with the monitor's pipe unbounded: libzmq's I/O
+            # thread (shared by the process's clients) would block on a full one.
+            where = f"inproc://junction-gym.monitor.{os.getpid()}.{next(_MONITORS)}"
+            sock.monitor(where, _HANDSHAKE_EVENTS)
+            mon = ctx.socket(zmq.PAIR)
+            mon.setsockopt(zmq.LINGER, 0)
+            mon.setsockopt(zmq.RCVHWM, 0)
+            mon.connect(where)
+            self._monitor = mon
+        except BaseException:
+            sock.close(linger=0)
+            raise
+        self._socket = sock
         try:
             sock.connect(endpoint)
         except zmq.ZMQError as err:
-            sock.close(linger=0)
+            self.close()
             raise ValueError(f"cannot connect to {endpoint!r}: {err}") from err
-        self._socket = sock
         if hello:
             try:
                 self.hello()
@@ -232,6 +263,8 @@ class Client:
         deadline = None if wait is None else time.monotonic() + wait
         while True:
             frame = self._receive(sock, cmd, deadline, wait)
+            if self._monitor is not None:
+                self._stop_monitor()  # a reply came: the handshake succeeded
             try:
                 reply = unpack(frame)
             except ValueError as err:
@@ -253,6 +286,7 @@ class Client:
             except zmq.Again:
                 # The outgoing queue is full (no server has ever connected): wait a little.
                 self._check_watch()
+                self._check_handshake(cmd)
                 if deadline is not None and time.monotonic() >= deadline:
                     raise RequestTimeout(
                         f"could not send {cmd!r} to {self.endpoint}: nothing is accepting there"
@@ -269,9 +303,16 @@ class Client:
                 left = deadline - time.monotonic()
                 if left <= 0:
                     self._check_watch()
+                    self._check_handshake(cmd)
+                    hint = "is it running, and reachable there?"
+                    if self._handshake_failures:
+                        hint = (
+                            f"it closed {self._handshake_failures} handshakes: it may need a "
+                            "token or CURVE keys this client does not give"
+                        )
                     raise RequestTimeout(
                         f"no reply to {cmd!r} from the junction server at {self.endpoint} "
-                        f"within {wait:g} s (is it running, and reachable there?)"
+                        f"within {wait:g} s ({hint})"
                     )
                 slice_ms = min(_POLL_SLICE_MS, max(1, int(left * 1000) + 1))
             if slice_ms != self._rcvtimeo:
@@ -281,13 +322,63 @@ class Client:
                 return cast(bytes, sock.recv(copy=True))
             except zmq.Again:
                 self._check_watch()
+                self._check_handshake(cmd)
 
     def _check_watch(self) -> None:
         if self._watch is not None:
             self._watch.check_alive()
 
+    def _check_handshake(self, cmd: str) -> None:
+        """Raises ``unauthorized`` if the server refused this client's handshake; stops
+        watching once a handshake succeeded."""
+        mon = self._monitor
+        if mon is None:
+            return
+        while True:
+            try:
+                event = recv_monitor_message(mon, flags=zmq.NOBLOCK)
+            except zmq.Again:
+                return
+            kind, value = int(event["event"]), int(event["value"])
+            if kind == _SUCCEEDED:
+                self._stop_monitor()
+                return
+            if kind == _FAILED_AUTH:
+                what = {
+                    "PLAIN": "the token is wrong",
+                    "CURVE": "this client's CURVE key is not authorised there",
+                }.get(self._mechanism, "this client gave no credentials")
+                raise JunctionError(
+                    "unauthorized",
+                    f"the server at {self.endpoint} refused this client in the handshake "
+                    f"(ZAP status {value}): {what}",
+                    cmd,
+                )
+            if kind == _FAILED_PROTOCOL and value == _MECHANISM_MISMATCH:
+                given = {
+                    "PLAIN": "a token",
+                    "CURVE": "CURVE keys",
+                }.get(self._mechanism, "neither a token nor CURVE keys")
+                raise JunctionError(
+                    "unauthorized",
+                    f"the server at {self.endpoint} uses another security mechanism than this "
+                    f"client, which gives {given}: give the token (token=) or the keys (curve=) "
+                    "the server requires, or neither if it requires none",
+                    cmd,
+                )
+            self._handshake_failures += 1
+
+    def _stop_monitor(self) -> None:
+        mon, self._monitor = self._monitor, None
+        if mon is not None:
+            sock = self._socket
+            if sock is not None:
+                sock.disable_monitor()
+            mon.close(linger=0)
+
     def close(self) -> None:
         """Closes the socket (the server drops nothing by itself: close handles first)."""
+        self._stop_monitor()
         sock, self._socket = self._socket, None
         self._pending.clear()
         self._early.clear()
@@ -308,7 +399,9 @@ class Client:
     # commands
 
     def hello(self, *, timeout: Timeout = DEFAULT) -> HelloInfo:
-        """Checks the protocol version (and the token); returns and keeps the server's answer."""
+        """Checks the protocol version (and the token); returns and keeps the server's answer.
+
+        The token travels in ``hello`` only over CURVE; otherwise the handshake carried it."""
         fields: dict[str, Any] = {"client": "junction-gym"}
         if self._token is not None:
             fields["token"] = self._token
