@@ -170,8 +170,12 @@ pub struct Reset {
 pub enum Actions {
     /// A MessagePack array of integers.
     List(Vec<i64>),
-    /// Little-endian int32, `num_envs · num_agents` of them (`bin`).
+    /// `num_envs · num_agents` of them as a `bin`: little-endian int32 (discrete), or
+    /// little-endian float32 for a handle of the continuous variant (`spec.action`).
     Bytes(ByteBuf),
+    /// A MessagePack array of numbers, some of them floats (the continuous variant; a
+    /// discrete handle refuses it).
+    Numbers(Vec<f64>),
 }
 
 /// `step`: one decision step of every env of a handle.
@@ -378,6 +382,31 @@ pub struct EnvSpec {
     /// episode's `costs` (empty from a server older than the cost channel).
     #[serde(default)]
     pub cost_terms: Vec<String>,
+    /// The action space: `"discrete"` (Discrete(`n_actions`), the default and the paper's) or
+    /// `"continuous"` (Box(-1, 1, (1,), float32) per agent, sent as float32: a ≤ 0 waits, a > 0
+    /// asks for a go at a × `max_accel`). A server older than the continuous variant sends
+    /// none: read its absence as `"discrete"`.
+    #[serde(default = "discrete")]
+    pub action: String,
+    /// The continuous variant's largest acceleration, m/s² (`None` in the discrete variant).
+    #[serde(default)]
+    pub max_accel: Option<f64>,
+    /// The continuous variant: the accelerations, m/s², on which the observation's
+    /// `safe_accels` block (and the mask's go entries, `go_accels` being the same list) gives
+    /// the shield's verdict. Empty in the discrete variant.
+    #[serde(default)]
+    pub safe_accels: Vec<f64>,
+}
+
+fn discrete() -> String {
+    "discrete".into()
+}
+
+impl EnvSpec {
+    /// The action space is the continuous variant's Box(-1, 1, (1,), float32).
+    pub fn is_continuous(&self) -> bool {
+        self.action == "continuous"
+    }
 }
 
 /// The reply to `make`.

@@ -20,7 +20,8 @@ pub struct AuditArgs {
     /// traffic.density values to sweep, comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "0.05,0.1,0.2,0.3")]
     densities: Vec<f64>,
-    /// The policy played inside the shield.
+    /// The policy played inside the shield (random-continuous plays the continuous variant,
+    /// env.action = "continuous").
     #[arg(long, value_enum, default_value = "random")]
     policy: PolicyKind,
     /// Acceleration of go-when-safe's go, m/s² (one of the scenario's go_accels).
@@ -142,6 +143,10 @@ pub fn run(args: AuditArgs) -> Result<ExitCode> {
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().context("worker pool")?;
     let mut base = Scenario::load(&args.scenario)?;
     let mut set: toml::Table = args.set.iter().cloned().collect();
+    if args.policy == PolicyKind::RandomContinuous {
+        // The random continuous policy plays the continuous variant.
+        set.entry("env.action").or_insert_with(|| toml::Value::String("continuous".into()));
+    }
     if let Some(m) = if args.no_shield { Some(ShieldMode::Off) } else { args.shield_mode } {
         set.insert("shield.mode".into(), toml::Value::String(m.name().into()));
     }

@@ -471,6 +471,12 @@ fn run(cmd: Command) -> Result<ExitCode> {
                     ("traffic.density", density.map(toml::Value::Float)),
                     ("shield.extra_margin", margin.map(toml::Value::Float)),
                     ("shield.mode", mode.map(|m| toml::Value::String(m.name().into()))),
+                    // The random continuous policy plays the continuous variant.
+                    (
+                        "env.action",
+                        (policy == PolicyKind::RandomContinuous)
+                            .then(|| toml::Value::String("continuous".into())),
+                    ),
                 ],
                 &set,
             )?;
@@ -710,7 +716,8 @@ pub(crate) fn go_action(
     policy: PolicyKind,
     go_accel: f64,
 ) -> Result<usize> {
-    let accels = &sc.ego[0].go_accels;
+    // The continuous variant's discrete policies pick from its grid.
+    let accels = &sc.ego[0].planned_accels(sc.env.action);
     match accels.iter().position(|a| (a - go_accel).abs() < 1e-9) {
         Some(j) => Ok(j + 1),
         None if policy == PolicyKind::GoWhenSafe => {

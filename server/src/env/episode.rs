@@ -27,7 +27,11 @@ pub enum Moment<'a> {
     World,
     /// A decision step has ended, after these actions (one per agent).
     Decision {
-        /// One per agent, as chosen (the env replaces an unoffered one itself).
+        /// One per agent, as chosen (the env replaces an unoffered one itself); empty in the
+        /// continuous variant.
         actions: &'a [i64],
+        /// The continuous variant's actions, one per agent, as chosen; empty in the discrete
+        /// variant.
+        accels: &'a [f32],
     },
 }

@@ -16,11 +16,12 @@ pub mod size;
 pub(crate) mod spec;
 
 use crate::scenario::{
-    CostTerm, InvalidAction, Scenario, ScenarioError, ShieldMode, StartMethod, TrafficBetweenEpisodes,
+    ActionKind, CostTerm, InvalidAction, Scenario, ScenarioError, ShieldMode, StartMethod,
+    TrafficBetweenEpisodes,
 };
 use crate::sensing::kalman::Gains;
 use crate::sensing::Sensor;
-use crate::shield::{Decision, ShieldPlan, MAX_ACTIONS};
+use crate::shield::{Decision, GoPlan, ShieldPlan, MAX_ACTIONS};
 use crate::world::ego::EgoMotion;
 use crate::world::road::{EgoId, Road};
 use crate::world::World;
@@ -52,6 +53,25 @@ pub enum EnvError {
         /// Size of the agent's action space.
         n: usize,
     },
+    /// A continuous action that is not a finite float32 in [-1, 1] (or is subnormal).
+    #[error("agent {agent}: action {action:e} {why}")]
+    ContinuousRange {
+        /// The agent (index).
+        agent: usize,
+        /// The action sent.
+        action: f32,
+        /// What is wrong with it ([`continuous_action_fault`]).
+        why: &'static str,
+    },
+    /// Actions of the other variant: integer actions to a continuous env, or continuous ones to
+    /// a discrete env.
+    #[error("this env takes {expected} actions (env.action = \"{kind}\")")]
+    ActionKind {
+        /// What it takes.
+        expected: &'static str,
+        /// Its `env.action`.
+        kind: &'static str,
+    },
     /// The action is masked off and `env.invalid_action = "error"`.
     #[error("agent {agent}: action {action} is not offered by the shield (mask {mask:?})")]
     NotOffered {
@@ -77,6 +97,54 @@ pub enum EnvError {
         /// The budget.
         budget: u64,
     },
+}
+
+/// What is wrong with continuous action `a`, or `None` if it is one: a finite float32 in
+/// [-1, 1] that is not subnormal. (A subnormal float32 is what an int32 action of 1 … 2²³ − 1
+/// reads as: a client that sent the discrete variant's actions to a continuous env is refused,
+/// not carried out as a go of 10⁻⁴⁰ m/s².)
+pub fn continuous_action_fault(a: f32) -> Option<&'static str> {
+    if !a.is_finite() || !(-1.0..=1.0).contains(&a) {
+        Some("is outside Box(-1, 1, (1,), float32): a continuous action must be a finite number in [-1, 1]")
+    } else if a.is_subnormal() {
+        Some(
+            "is a subnormal float32 (|a| < 1.2e-38), which is what an int32 action reads as: a continuous \
+             env takes float32 actions in [-1, 1]",
+        )
+    } else {
+        None
+    }
+}
+
+/// One step's actions, one per agent (env-major over a batch): the discrete variant's action
+/// indices, or the continuous variant's values in [-1, 1].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum StepActions<'a> {
+    /// Discrete(`n_actions`): 0 = wait, k ≥ 1 = go with `go_accels[k − 1]`.
+    Discrete(&'a [i64]),
+    /// Box(-1, 1): a ≤ 0 waits, a > 0 asks for a go at a × `ego.max_accel`.
+    Continuous(&'a [f32]),
+}
+
+impl<'a> StepActions<'a> {
+    /// Actions given.
+    pub fn len(&self) -> usize {
+        match self {
+            StepActions::Discrete(a) => a.len(),
+            StepActions::Continuous(a) => a.len(),
+        }
+    }
+    /// No actions given.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    /// The actions `range` (one env's of a batch).
+    pub fn part(&self, range: std::ops::Range<usize>) -> StepActions<'a> {
+        match self {
+            StepActions::Discrete(a) => StepActions::Discrete(&a[range]),
+            StepActions::Continuous(a) => StepActions::Continuous(&a[range]),
+        }
+    }
 }
 
 impl From<ScenarioError> for EnvError {
@@ -204,6 +272,11 @@ pub struct Env {
     truncated: Vec<bool>,
     infos: Vec<AgentInfo>,
     nearest: Vec<f64>,
+    /// The continuous variant's plan of the go an agent asks for, rebuilt in place at each
+    /// request (room for the shield's horizon on every lane: no allocation per step).
+    scratch: GoPlan,
+    /// Where an observation's `safe_accels` block starts (continuous variant).
+    grid_and_ego: usize,
     needs_reset: bool,
     /// The work of the current request, against its budget.
     meter: Meter,
@@ -260,8 +333,11 @@ impl Env {
         spec: Arc<EnvSpec>,
         gains: Arc<Gains>,
     ) -> Self {
+        let scratch = shield.scratch_plan(&road);
         let world = World::new(base.clone(), road, 0);
         let mut env = Self {
+            scratch,
+            grid_and_ego: 0,
             sensors: (0..base.ego.len())
                 .map(|i| Sensor::with_gains(&world, i as u16, gains.clone()))
                 .collect(),
@@ -306,6 +382,8 @@ impl Env {
         self.truncated = vec![false; n];
         self.infos = vec![AgentInfo { replaced: false, episode: None }; n];
         self.nearest = vec![0.0; self.grid.lanes * self.grid.bins];
+        self.grid_and_ego =
+            self.grid.lanes * self.grid.bins * spec::GRID_CHANNELS.len() + spec::EGO_FEATURES.len();
     }
 
     /// The spaces this env declares (what `make` sends).
@@ -512,7 +590,7 @@ impl Env {
         let moves = if moves.is_finite() && moves >= 0.0 { moves.min(1e15) as u64 } else { u64::MAX };
         let sub_steps = ((sc.time.dt / sc.traffic.idm.stepping).round().clamp(1.0, 1e6)) as u64;
         let lanes = if sc.road.layout == crate::scenario::Layout::FourWay { 4 } else { 2 };
-        let plans: u64 = sc.ego.iter().map(|e| e.go_accels.len() as u64).sum();
+        let plans: u64 = sc.ego.iter().map(|e| e.planned_accels(sc.env.action).len() as u64).sum();
         let go = plans.saturating_mul(sc.shield.horizon_steps as u64).saturating_mul(lanes + 1);
         moves.saturating_mul(64).saturating_mul(sub_steps).saturating_add(go).saturating_add(25_000)
     }
@@ -654,6 +732,7 @@ impl Env {
         let fresh = Env::new((*scenario).clone())?;
         if fresh.spec.obs_len != self.spec.obs_len
             || fresh.spec.n_actions != self.spec.n_actions
+            || fresh.spec.action != self.spec.action
             || fresh.spec.agents != self.spec.agents
         {
             return Err(EnvError::Scenario(
@@ -669,7 +748,15 @@ impl Env {
 
     /// One decision step: one action per agent (finished agents' actions are ignored).
     pub fn step(&mut self, actions: &[i64]) -> Result<(), EnvError> {
-        self.step_with(actions, |_| {})
+        self.step_actions_with(StepActions::Discrete(actions), |_| {})
+    }
+
+    /// One decision step of the continuous variant (`env.action = "continuous"`): one action
+    /// in [-1, 1] per agent; a ≤ 0 waits, a > 0 asks for a go at a × `ego.max_accel`, which the
+    /// shield checks with that acceleration's own plan (docs/environment.md, "The continuous
+    /// variant").
+    pub fn step_continuous(&mut self, actions: &[f32]) -> Result<(), EnvError> {
+        self.step_actions_with(StepActions::Continuous(actions), |_| {})
     }
 
     /// [`Env::step`], calling `each_world_step` after every world step inside it (a go that is
@@ -679,72 +766,145 @@ impl Env {
     pub(crate) fn step_with(
         &mut self,
         actions: &[i64],
+        each_world_step: impl FnMut(&Env),
+    ) -> Result<(), EnvError> {
+        self.step_actions_with(StepActions::Discrete(actions), each_world_step)
+    }
+
+    /// Checks a step's actions against the env's variant before anything changes.
+    fn check_actions(&self, actions: StepActions<'_>) -> Result<(), EnvError> {
+        let n = self.n_agents();
+        if actions.len() != n {
+            return Err(EnvError::ActionCount { expected: n, got: actions.len() });
+        }
+        let n_actions = self.spec.n_actions;
+        match (actions, self.world.scenario.env.action) {
+            (StepActions::Discrete(actions), ActionKind::Discrete) => {
+                for (i, &a) in actions.iter().enumerate() {
+                    if !self.agents[i].active {
+                        continue;
+                    }
+                    if a < 0 || a as usize >= n_actions {
+                        return Err(EnvError::ActionRange { agent: i, action: a, n: n_actions });
+                    }
+                    if !self.offers(i, a as usize)
+                        && self.world.scenario.env.invalid_action == InvalidAction::Error
+                    {
+                        return Err(EnvError::NotOffered {
+                            agent: i,
+                            action: a as usize,
+                            mask: (0..n_actions).map(|k| self.offers(i, k) as u8).collect(),
+                        });
+                    }
+                }
+                Ok(())
+            }
+            (StepActions::Continuous(actions), ActionKind::Continuous) => {
+                for (i, &a) in actions.iter().enumerate() {
+                    if let Some(why) = continuous_action_fault(a).filter(|_| self.agents[i].active) {
+                        return Err(EnvError::ContinuousRange { agent: i, action: a, why });
+                    }
+                }
+                Ok(())
+            }
+            (StepActions::Discrete(_), kind @ ActionKind::Continuous) => {
+                Err(EnvError::ActionKind { expected: "continuous (float32 in [-1, 1])", kind: kind.name() })
+            }
+            (StepActions::Continuous(_), kind @ ActionKind::Discrete) => {
+                Err(EnvError::ActionKind { expected: "discrete (integer)", kind: kind.name() })
+            }
+        }
+    }
+
+    /// [`Env::step_with`] for either variant's actions.
+    pub(crate) fn step_actions_with(
+        &mut self,
+        actions: StepActions<'_>,
         mut each_world_step: impl FnMut(&Env),
     ) -> Result<(), EnvError> {
         if self.needs_reset || self.done() {
             return Err(EnvError::EpisodeOver);
         }
         let n = self.n_agents();
-        if actions.len() != n {
-            return Err(EnvError::ActionCount { expected: n, got: actions.len() });
-        }
-        let n_actions = self.spec.n_actions;
         // Validate everything before changing anything, so a refused step loses nothing.
-        for (i, &a) in actions.iter().enumerate() {
-            if !self.agents[i].active {
-                continue;
-            }
-            if a < 0 || a as usize >= n_actions {
-                return Err(EnvError::ActionRange { agent: i, action: a, n: n_actions });
-            }
-            if !self.offers(i, a as usize) && self.world.scenario.env.invalid_action == InvalidAction::Error {
-                return Err(EnvError::NotOffered {
-                    agent: i,
-                    action: a as usize,
-                    mask: (0..n_actions).map(|k| self.offers(i, k) as u8).collect(),
-                });
-            }
-        }
+        self.check_actions(actions)?;
         self.rewards.fill(0.0);
         self.step_cost.fill(0.0);
         self.step_costs.fill(0.0);
         let mode = self.world.scenario.shield.mode;
-        for (i, &chosen) in actions.iter().enumerate() {
+        for i in 0..n {
             self.infos[i] = AgentInfo { replaced: false, episode: None };
             let a = &mut self.agents[i];
             if !a.active || self.world.egos[i].motion != EgoMotion::Waiting {
                 continue;
             }
-            let mut action = chosen as usize;
-            let mut offered = a.decision.offered(action);
-            if action > 0 && i > 0 {
-                // Egos commit in agent order: a go must still be safe given the goes committed
-                // by earlier agents in this same step (they were waiting when it was offered);
-                // it must have been offered too (the new verdict never widens the mask seen).
-                a.decision = self.shield.decide(&self.world, EgoId(i as u16), &self.sensors[i].tracks);
-                offered &= a.decision.offered(action);
-            }
-            // Off: the verdict is not applied (it still starts the clock and states δ).
-            if !offered && mode != ShieldMode::Off {
-                self.infos[i].replaced = true;
-                a.intervened = true;
-                action = 0;
-            }
+            // The go carried out, if any: its acceleration and δ.
+            let go = match actions {
+                StepActions::Discrete(actions) => {
+                    let mut action = actions[i] as usize;
+                    let mut offered = a.decision.offered(action);
+                    if action > 0 && i > 0 {
+                        // Egos commit in agent order: a go must still be safe given the goes
+                        // committed by earlier agents in this same step (they were waiting when
+                        // it was offered); it must have been offered too (the new verdict never
+                        // widens the mask seen).
+                        a.decision =
+                            self.shield.decide(&self.world, EgoId(i as u16), &self.sensors[i].tracks);
+                        offered &= a.decision.offered(action);
+                    }
+                    // Off: the verdict is not applied (it still starts the clock and states δ).
+                    if !offered && mode != ShieldMode::Off {
+                        self.infos[i].replaced = true;
+                        a.intervened = true;
+                        action = 0;
+                    }
+                    (action > 0).then(|| {
+                        (self.world.scenario.ego[i].go_accels[action - 1], a.decision.delta[action - 1])
+                    })
+                }
+                StepActions::Continuous(actions) if actions[i] > 0.0 => {
+                    let sc = &self.world.scenario;
+                    let accel = actions[i] as f64 * sc.ego[i].max_accel;
+                    // Its own plan, checked against the world as it is now (with the goes that
+                    // earlier agents committed in this step).
+                    let tracks = &self.sensors[i].tracks;
+                    let safe = self.shield.accel_safe(
+                        &self.world,
+                        EgoId(i as u16),
+                        tracks,
+                        accel,
+                        &mut self.scratch,
+                    );
+                    if safe || mode == ShieldMode::Off {
+                        let delta = if sc.shield.enabled {
+                            self.shield.delta_of(&self.scratch, a.decision.agents_checked)
+                        } else {
+                            f64::NAN
+                        };
+                        Some((accel, delta))
+                    } else {
+                        self.infos[i].replaced = true;
+                        a.intervened = true;
+                        None
+                    }
+                }
+                StepActions::Continuous(_) => None,
+            };
             if !a.on_clock {
-                if action == 0 {
+                if go.is_none() {
                     // Waiting for its trial (its shield offers no go): not a decision step.
                     continue;
                 }
                 // A go offered under a policy's margin is offered by the scenario's own shield
-                // too, so this does not happen; if it did, the go would start the clock.
+                // too, so this does not happen in the discrete variant; if it did (a continuous
+                // request between the grid's safe accelerations), the go starts the clock.
                 a.on_clock = true;
                 a.wait_gap = trial_gap(&self.world, i);
             }
             a.decision_steps += 1;
-            if action > 0 {
+            if let Some((accel, delta)) = go {
                 a.time_to_go = Some(a.decision_steps.saturating_sub(1));
-                a.delta_at_go = Some(a.decision.delta[action - 1]);
-                let accel = self.world.scenario.ego[i].go_accels[action - 1];
+                a.delta_at_go = Some(delta);
                 self.world.egos[i].commit(accel);
                 self.start_gap(i);
             }
@@ -940,6 +1100,15 @@ impl Env {
                 &self.grid,
                 &features,
             );
+            if self.spec.is_continuous() {
+                // The shield's verdict on the grid of accelerations (not what the mode shows):
+                // 1 where a go at that acceleration is safe now, 0 once the agent has gone.
+                let waiting = a.active && ego.motion == EgoMotion::Waiting;
+                let verdict = &mut self.obs[i * len + self.grid_and_ego..(i + 1) * len];
+                for (k, v) in verdict.iter_mut().enumerate() {
+                    *v = (waiting && a.decision.mask[k + 1]) as u8 as f32;
+                }
+            }
             let m = &mut self.mask[i * na..(i + 1) * na];
             for (k, slot) in m.iter_mut().enumerate() {
                 *slot = (a.active && shown(mode, &a.decision, k)) as u8;

@@ -2,7 +2,7 @@
 //! built: the server admits a scenario by it (docs/protocol.md §9, "Admission").
 
 use super::spec::{EGO_FEATURES, GRID_CHANNELS};
-use crate::scenario::Scenario;
+use crate::scenario::{ActionKind, Scenario, ACCEL_GRID};
 use crate::sensing::Track;
 use crate::shield::MAX_ACTIONS;
 use crate::world::traffic::Vehicle;
@@ -47,9 +47,15 @@ impl EnvSize {
     /// The sizes of an env of `sc` (validated).
     pub fn of(sc: &Scenario) -> Self {
         let agents = sc.ego.len() as u64;
-        let n_actions = sc.ego.first().map_or(1, |e| e.go_accels.len() as u64 + 1);
+        let continuous = sc.env.action == ActionKind::Continuous;
+        // Go profiles per ego: its go_accels, or the continuous variant's grid.
+        let profiles =
+            |e: &crate::scenario::EgoSpec| if continuous { ACCEL_GRID } else { e.go_accels.len() } as u64;
+        let n_actions = sc.ego.first().map_or(1, |e| profiles(e) + 1);
         let bins = sc.observation.bins as u64;
-        let obs_len = LANES * bins * GRID_CHANNELS.len() as u64 + EGO_FEATURES.len() as u64;
+        // The continuous variant's observation ends with the verdict on its grid.
+        let verdict = if continuous { ACCEL_GRID as u64 } else { 0 };
+        let obs_len = LANES * bins * GRID_CHANNELS.len() as u64 + EGO_FEATURES.len() as u64 + verdict;
         let lane = 2.0 * sc.road.arm_length / (sc.traffic.length + sc.traffic.idm.min_gap).max(0.1);
         let per_lane = if lane.is_finite() { lane.ceil().min(1e12) as u64 + 1 } else { u64::MAX };
         let vehicles = per_lane.saturating_mul(LANES);
@@ -59,7 +65,9 @@ impl EnvSize {
         let env_bytes =
             vehicle_bytes.saturating_add(track_bytes).saturating_add(outputs).saturating_add(16_384);
         let warmup_steps = steps(sc.time.warmup, sc.time.dt);
-        let plans: u64 = sc.ego.iter().map(|e| e.go_accels.len() as u64).sum();
+        // The continuous variant also plans each request, in one plan per env (counted here as
+        // one more profile, shared or not).
+        let plans: u64 = sc.ego.iter().map(profiles).sum::<u64>() + continuous as u64;
         let plan_steps = plans.saturating_mul(sc.shield.horizon_steps as u64);
         // Per plan step: a footprint (about 48 bytes) and a lane step on each lane (32 bytes).
         let shared_bytes =

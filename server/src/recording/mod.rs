@@ -119,6 +119,11 @@ impl Recording {
     /// An empty recording of an episode of `scenario` (stored whole, as TOML, so it replays
     /// even if the built-in it came from changes).
     pub(crate) fn new(scenario: &Scenario, seed: u64) -> Result<Self, RecordingError> {
+        if scenario.env.action == crate::scenario::ActionKind::Continuous {
+            return Err(RecordingError::Scenario(
+                "env.action = \"continuous\": a recording holds discrete actions; continuous episodes are not recorded".into(),
+            ));
+        }
         let toml = toml::to_string(scenario).map_err(|e| RecordingError::Scenario(e.to_string()))?;
         Ok(Self {
             format: FORMAT.into(),
@@ -210,7 +215,7 @@ impl Recorder {
                 self.rec.outcomes = vec![None; env.n_agents()];
             }
             Moment::World => {}
-            Moment::Decision { actions } => {
+            Moment::Decision { actions, .. } => {
                 self.rec.steps.push(RecordedStep { actions: actions.to_vec(), hash: state_hash(env) });
                 note_outcomes(env, &mut self.rec.outcomes);
             }
@@ -268,7 +273,7 @@ pub fn replay(
             return Err(RecordingError::Ended { done: k, recorded: rec.steps.len() });
         }
         env.step_with(&step.actions, |e| observe(e, Moment::World))?;
-        observe(&env, Moment::Decision { actions: &step.actions });
+        observe(&env, Moment::Decision { actions: &step.actions, accels: &[] });
         check(k + 1, step.hash, state_hash(&env))?;
         note_outcomes(&env, &mut outcomes);
     }

@@ -1,6 +1,6 @@
 //! Range checks: every violation names its key, its value and the allowed range.
 
-use super::{CostTerm, Layout, Route, Scenario, ScenarioError, ShieldMode};
+use super::{ActionKind, CostTerm, InvalidAction, Layout, Route, Scenario, ScenarioError, ShieldMode};
 
 struct Check(Vec<String>);
 
@@ -123,6 +123,23 @@ pub(super) fn validate(s: &Scenario) -> Result<(), ScenarioError> {
         for (j, a) in e.go_accels.iter().enumerate() {
             c.positive(&format!("{}[{j}]", k("go_accels")), *a, 10.0, " m/s²");
         }
+        c.positive(&k("max_accel"), e.max_accel, 10.0, " m/s²");
+        if s.env.action == ActionKind::Continuous && n > 0 && e.max_accel != s.ego[0].max_accel {
+            c.fail(format!(
+                "{} = {}: with env.action = \"continuous\" every ego must have ego[0]'s max_accel ({}): \
+                 the agents share one action space",
+                k("max_accel"),
+                e.max_accel,
+                s.ego[0].max_accel
+            ));
+        }
+    }
+    if s.env.action == ActionKind::Continuous && s.env.invalid_action == InvalidAction::Error {
+        c.fail(
+            "env.action = \"continuous\" needs env.invalid_action = \"wait\": a continuous request has no \
+             mask to respect, so an unsafe one is carried out as wait (and counts an intervention)"
+                .into(),
+        );
     }
     let se = &s.sensing;
     c.range("sensing.range", se.range, 1.0, r.arm_length.max(1.0), " m (at most road.arm_length)");

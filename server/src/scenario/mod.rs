@@ -286,6 +286,38 @@ pub(crate) enum StartMethod {
     WarmUp,
 }
 
+/// The action space of every agent (`env.action`; docs/environment.md, "Actions and the mask").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ActionKind {
+    /// Discrete(1 + `go_accels`): wait, or go with one of the scenario's go profiles (the
+    /// paper's).
+    #[default]
+    Discrete,
+    /// Box(-1, 1, (1,), float32): a ≤ 0 waits, a > 0 asks for a go at a × `ego.max_accel`,
+    /// which the shield checks with its own plan; the observation gains the shield's verdict on
+    /// [`ACCEL_GRID`] accelerations.
+    Continuous,
+}
+
+impl ActionKind {
+    fn is_discrete(&self) -> bool {
+        *self == ActionKind::Discrete
+    }
+
+    /// Its name in a scenario and in `EnvSpec::action`.
+    pub fn name(self) -> &'static str {
+        match self {
+            ActionKind::Discrete => "discrete",
+            ActionKind::Continuous => "continuous",
+        }
+    }
+}
+
+/// Accelerations on which the continuous variant shows the shield's verdict: `ego.max_accel` ×
+/// k / `ACCEL_GRID` for k = 1 … `ACCEL_GRID` (0.1, 0.2, …, 1.5 m/s² at the default 1.5).
+pub const ACCEL_GRID: usize = 15;
+
 /// The scenario's `[env]` section: the rules the env follows when an agent acts and between
 /// episodes. Not the spaces the env declares, which are [`junction_protocol::EnvSpec`] (built by
 /// `env::spec::build`, sent as is by `make`).
@@ -298,6 +330,10 @@ pub struct EnvRules {
     pub(crate) traffic: TrafficBetweenEpisodes,
     #[serde(default)]
     pub(crate) start: StartMethod,
+    /// The agents' action space: `"discrete"` (the default, the paper's) or `"continuous"`.
+    /// Written out only when continuous, so a discrete scenario's TOML is what it was.
+    #[serde(default, skip_serializing_if = "ActionKind::is_discrete")]
+    pub action: ActionKind,
 }
 
 /// Car-following parameters of one vehicle type (SUMO's names and defaults).
@@ -545,6 +581,36 @@ pub struct EgoSpec {
     pub target_speed: f64,
     /// Accelerations of the go actions, m/s² (action 0 is wait).
     pub go_accels: Vec<f64>,
+    /// The continuous variant's largest acceleration, m/s²: action a > 0 asks for a go at
+    /// a × `max_accel` (absent: 1.5, the paper's fastest go).
+    #[serde(default = "default_max_accel", skip_serializing_if = "is_default_max_accel")]
+    pub max_accel: f64,
+}
+
+fn default_max_accel() -> f64 {
+    1.5
+}
+
+// Written out only when set otherwise, so a scenario's TOML (and a recording of it) is what it
+// was before the field existed.
+fn is_default_max_accel(v: &f64) -> bool {
+    v.to_bits() == default_max_accel().to_bits()
+}
+
+impl EgoSpec {
+    /// The accelerations the continuous variant shows the shield's verdict on, m/s²:
+    /// `max_accel` × k / [`ACCEL_GRID`], k = 1 … [`ACCEL_GRID`].
+    pub fn accel_grid(&self) -> impl Iterator<Item = f64> + '_ {
+        (1..=ACCEL_GRID).map(|k| self.max_accel * k as f64 / ACCEL_GRID as f64)
+    }
+
+    /// The go accelerations the shield plans for: `go_accels` (discrete), the grid (continuous).
+    pub fn planned_accels(&self, action: ActionKind) -> Vec<f64> {
+        match action {
+            ActionKind::Discrete => self.go_accels.clone(),
+            ActionKind::Continuous => self.accel_grid().collect(),
+        }
+    }
 }
 
 /// The scenario's `[metrics]` section.

@@ -6,7 +6,9 @@ use super::reply::{self, f32_bytes, Blocks, ReplyBlocks, Shape};
 pub(crate) use super::reply::{Kept, SlotReport};
 pub(crate) use super::workers::Workers;
 use crate::env::Outcome;
-use crate::env::{AgentInfo as EnvAgentInfo, Env, EnvError, EpisodeMetrics};
+use crate::env::{
+    continuous_action_fault, AgentInfo as EnvAgentInfo, Env, EnvError, EpisodeMetrics, StepActions,
+};
 use crate::scenario::InvalidAction;
 use bytes::BytesMut;
 #[cfg(test)]
@@ -266,7 +268,7 @@ impl Batch {
     }
 
     /// Checks a step's actions against every env before any env moves.
-    pub(crate) fn check_actions(&self, actions: &[i64]) -> Result<(), Refusal> {
+    pub(crate) fn check_actions(&self, actions: StepActions<'_>) -> Result<(), Refusal> {
         use junction_protocol::ErrorCode::{BadAction, EpisodeOver};
         let na = self.n_agents();
         let want = self.slots.len() * na;
@@ -279,6 +281,24 @@ impl Batch {
                     actions.len()
                 ),
             ));
+        }
+        match (actions, self.spec.is_continuous()) {
+            (StepActions::Discrete(_), true) => {
+                return Err(Refusal::new(
+                    BadAction,
+                    "actions: this handle's env is continuous (spec.action): send float32 actions in [-1, 1]",
+                ))
+            }
+            (StepActions::Continuous(_), false) => {
+                return Err(Refusal::new(
+                    BadAction,
+                    format!(
+                    "actions: this handle's env is discrete (spec.action): send integer actions in 0 … {}",
+                    self.spec.n_actions - 1
+                ),
+                ))
+            }
+            _ => {}
         }
         let n_actions = self.spec.n_actions;
         for (e, slot) in self.slots.iter().enumerate() {
@@ -311,10 +331,22 @@ impl Batch {
             }
             let strict = slot.env.scenario().env.invalid_action == InvalidAction::Error;
             for a in 0..na {
-                let v = actions[e * na + a];
                 if !slot.env.active(a) {
                     continue;
                 }
+                let v = match actions {
+                    StepActions::Continuous(actions) => {
+                        let v = actions[e * na + a];
+                        if let Some(why) = continuous_action_fault(v) {
+                            return Err(Refusal::new(
+                                BadAction,
+                                format!("actions: env {e} agent {a}: action {v:e} {why}"),
+                            ));
+                        }
+                        continue;
+                    }
+                    StepActions::Discrete(actions) => actions[e * na + a],
+                };
                 if v < 0 || v as usize >= n_actions {
                     return Err(Refusal::new(
                         BadAction,
@@ -356,7 +388,8 @@ impl Batch {
         handle: u64,
         out: &mut BytesMut,
     ) -> Result<(), StepError> {
-        let stepped = self.step_within(workers, actions, id, handle, u64::MAX, u64::MAX, out)?;
+        let stepped =
+            self.step_within(workers, StepActions::Discrete(actions), id, handle, u64::MAX, u64::MAX, out)?;
         debug_assert_eq!(stepped, Stepped::Complete, "an unbounded step restarts every env");
         Ok(())
     }
@@ -371,7 +404,7 @@ impl Batch {
     pub(crate) fn step_within(
         &mut self,
         workers: &Workers,
-        actions: &[i64],
+        actions: StepActions<'_>,
         id: Option<u64>,
         handle: u64,
         budget: u64,
@@ -398,7 +431,7 @@ impl Batch {
                 rep.info = Some(env_info(e, agent_infos(slot.env.infos()), Some(seed)));
                 return Ok(());
             }
-            slot.env.step(&actions[e * na..(e + 1) * na])?;
+            slot.env.step_actions_with(actions.part(e * na..(e + 1) * na), |_| {})?;
             let infos = slot.env.infos();
             let notable = infos.iter().any(|i| i.replaced || i.episode.is_some());
             if notable {
@@ -546,7 +579,7 @@ mod tests {
                 let na = b.n_agents();
                 let actions: Vec<i64> =
                     (0..n * na).map(|k| ((k as u64 + step) % b.spec.n_actions as u64) as i64).collect();
-                b.check_actions(&actions).map_err(|r| r.message).unwrap();
+                b.check_actions(StepActions::Discrete(&actions)).map_err(|r| r.message).unwrap();
                 let id = (step % 2 == 0).then_some(step * 1000);
                 // Filled in by the threads that stepped the envs, into a buffer still holding
                 // the previous reply's bytes.
@@ -587,7 +620,7 @@ mod tests {
             let mut b = batch(name, n, mode, &o);
             let na = b.n_agents();
             let terms = b.spec.cost_terms.len();
-            let chosen = b.reset(&pool, None, None, None).unwrap();
+            let chosen = b.reset(&pool, None, None, None, u64::MAX).unwrap();
             b.set_reset_reports(&chosen);
             let r = b.reply(None, 1);
             assert!(f32s(&r.cost).iter().chain(&f32s(&r.costs)).all(|&c| c == 0.0), "zero after reset");
@@ -599,14 +632,14 @@ mod tests {
                 let actions: Vec<i64> = (0..n * na)
                     .map(|_| {
                         rng = rng.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-                        if (rng >> 33) % 5 == 0 {
+                        if (rng >> 33).is_multiple_of(5) {
                             ((rng >> 40) % 3 + 1) as i64
                         } else {
                             0
                         }
                     })
                     .collect();
-                b.check_actions(&actions).map_err(|r| r.message).unwrap();
+                b.check_actions(StepActions::Discrete(&actions)).map_err(|r| r.message).unwrap();
                 let mut out = BytesMut::new();
                 b.step(&pool, &actions, None, 1, &mut out).unwrap();
                 let r = b.reply(None, 1);
@@ -671,7 +704,9 @@ mod tests {
                 whole.step(&pool, &actions, Some(step), 7, &mut a).unwrap();
                 let mut b = BytesMut::new();
                 // Budget 0: every restart is left.
-                if parts.step_within(&pool, &actions, Some(step), 7, 0, u64::MAX, &mut b).unwrap()
+                if parts
+                    .step_within(&pool, StepActions::Discrete(&actions), Some(step), 7, 0, u64::MAX, &mut b)
+                    .unwrap()
                     == Stepped::RestartsPending
                 {
                     left += 1;

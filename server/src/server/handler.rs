@@ -9,7 +9,7 @@ use super::cost::{build_cost, restart_cost};
 pub(crate) use super::cost::{episode_cost, OFFLOAD_COST};
 use super::session::Session;
 use super::wire;
-use crate::env::{Env, EnvError};
+use crate::env::{Env, EnvError, StepActions};
 use crate::scenario::{builtin, builtin_names, overrides_table, Scenario, ScenarioError};
 use bytes::{Bytes, BytesMut};
 use junction_protocol::{
@@ -57,6 +57,8 @@ pub struct State {
     out: BytesMut,
     /// The current step's actions, decoded (reused from request to request).
     actions: Vec<i64>,
+    /// The current step's continuous actions, decoded (reused from request to request).
+    accels: Vec<f32>,
 }
 
 /// A reply: encoded by itself, a batch reply waiting in `State::out`, or work for another
@@ -84,6 +86,27 @@ pub(crate) const STEP_RESTART_BUDGET: u64 = OFFLOAD_COST / 4;
 /// thread; the default 600 × 400 frame is drawn on it.
 pub(crate) const OFFLOAD_PIXELS: u64 = 1 << 19;
 
+/// A deferred step's actions, owned.
+enum OwnedActions {
+    Discrete(Vec<i64>),
+    Continuous(Vec<f32>),
+}
+
+impl OwnedActions {
+    fn of(actions: StepActions<'_>) -> Self {
+        match actions {
+            StepActions::Discrete(a) => OwnedActions::Discrete(a.to_vec()),
+            StepActions::Continuous(a) => OwnedActions::Continuous(a.to_vec()),
+        }
+    }
+    fn view(&self) -> StepActions<'_> {
+        match self {
+            OwnedActions::Discrete(a) => StepActions::Discrete(a),
+            OwnedActions::Continuous(a) => StepActions::Continuous(a),
+        }
+    }
+}
+
 enum Work {
     Reset {
         envs: Option<Vec<u32>>,
@@ -91,7 +114,7 @@ enum Work {
         options: Option<toml::Table>,
     },
     Step {
-        actions: Vec<i64>,
+        actions: OwnedActions,
     },
     /// The restarts a step left ([`Stepped::RestartsPending`]), and its reply so far.
     Restarts {
@@ -182,7 +205,7 @@ impl Job {
             }
             Work::Step { actions } => {
                 let n = handle.batch.slots.len();
-                match handle.batch.step_within(&pool, &actions, id, key, u64::MAX, budget, &mut out) {
+                match handle.batch.step_within(&pool, actions.view(), id, key, u64::MAX, budget, &mut out) {
                     Ok(stepped) => {
                         debug_assert_eq!(stepped, Stepped::Complete, "an unbounded step restarts every env");
                         Ok(())
@@ -371,6 +394,7 @@ impl State {
             envs_total: 0,
             out: BytesMut::new(),
             actions: Vec::new(),
+            accels: Vec::new(),
         })
     }
 
@@ -815,37 +839,74 @@ impl State {
 
     fn step(&mut self, peer: &[u8], payload: &[u8], id: Option<u64>) -> Reply {
         let s: Step = Self::parse(payload, id, "step")?;
+        let continuous = self.continuous(s.handle);
         match &s.actions {
-            Actions::List(l) => {
+            Actions::Bytes(b) => self.step_bin(peer, s.id, s.handle, b),
+            // A list of integers: the discrete variant's indices, or (continuous) values
+            // -1, 0 or 1.
+            Actions::List(l) if !continuous => {
                 let mut actions = std::mem::take(&mut self.actions);
                 actions.clear();
                 actions.extend_from_slice(l);
-                let result = self.step_actions(peer, s.id, s.handle, &actions);
+                let result = self.step_actions(peer, s.id, s.handle, StepActions::Discrete(&actions));
                 self.actions = actions;
                 result
             }
-            Actions::Bytes(b) => self.step_bin(peer, s.id, s.handle, b),
+            Actions::List(l) => {
+                let mut accels = std::mem::take(&mut self.accels);
+                accels.clear();
+                accels.extend(l.iter().map(|&v| v as f32));
+                let result = self.step_actions(peer, s.id, s.handle, StepActions::Continuous(&accels));
+                self.accels = accels;
+                result
+            }
+            Actions::Numbers(l) => {
+                let mut accels = std::mem::take(&mut self.accels);
+                accels.clear();
+                // As float32 (a value beyond its range becomes ±inf and is refused).
+                accels.extend(l.iter().map(|&v| v as f32));
+                let result = self.step_actions(peer, s.id, s.handle, StepActions::Continuous(&accels));
+                self.accels = accels;
+                result
+            }
         }
     }
 
-    /// `step` with the actions as int32 LE bytes.
+    /// Whether `handle` is a handle of the continuous variant (false for an unknown handle,
+    /// which the step then refuses as such).
+    fn continuous(&self, handle: u64) -> bool {
+        self.handles.get(&handle).is_some_and(|h| h.batch.spec.is_continuous())
+    }
+
+    /// `step` with the actions as a `bin`: int32 LE, or float32 LE for a continuous handle.
     fn step_bin(&mut self, peer: &[u8], id: Option<u64>, handle: u64, bytes: &[u8]) -> Reply {
+        let continuous = self.continuous(handle);
         if !bytes.len().is_multiple_of(4) {
+            let kind = if continuous { "float32" } else { "int32" };
             return Err(err(
                 id,
                 ErrorCode::BadAction,
-                format!("actions: {} bytes is not a whole number of int32", bytes.len()),
+                format!("actions: {} bytes is not a whole number of {kind}", bytes.len()),
             ));
+        }
+        let words = bytes.chunks_exact(4).map(|c| [c[0], c[1], c[2], c[3]]);
+        if continuous {
+            let mut accels = std::mem::take(&mut self.accels);
+            accels.clear();
+            accels.extend(words.map(f32::from_le_bytes));
+            let result = self.step_actions(peer, id, handle, StepActions::Continuous(&accels));
+            self.accels = accels;
+            return result;
         }
         let mut actions = std::mem::take(&mut self.actions);
         actions.clear();
-        actions.extend(bytes.chunks_exact(4).map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]) as i64));
-        let result = self.step_actions(peer, id, handle, &actions);
+        actions.extend(words.map(|w| i32::from_le_bytes(w) as i64));
+        let result = self.step_actions(peer, id, handle, StepActions::Discrete(&actions));
         self.actions = actions;
         result
     }
 
-    fn step_actions(&mut self, peer: &[u8], id: Option<u64>, handle: u64, actions: &[i64]) -> Reply {
+    fn step_actions(&mut self, peer: &[u8], id: Option<u64>, handle: u64, actions: StepActions<'_>) -> Reply {
         let pool = &self.pool;
         let h = match self.handles.get_mut(&handle) {
             Some(h) if h.owner == peer => h,
@@ -863,7 +924,7 @@ impl State {
             .map(|s| if s.done { restart_cost(&s.env) } else { s.env.run_on_bound() })
             .fold(0, u64::saturating_add);
         if starting > OFFLOAD_COST {
-            return self.defer(id, handle, Work::Step { actions: actions.to_vec() });
+            return self.defer(id, handle, Work::Step { actions: OwnedActions::of(actions) });
         }
         // Episodes that end in this step restart in it (same-step autoreset): those beyond the
         // budget are left to a job, as it cannot be known before the step how many end.

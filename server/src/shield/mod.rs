@@ -10,7 +10,7 @@
 pub mod certificate;
 pub(crate) mod overlap;
 
-use crate::scenario::{Scenario, ShieldSpec};
+use crate::scenario::{ActionKind, Scenario, ShieldSpec, ACCEL_GRID};
 use crate::sensing::Track;
 use crate::world::ego::{Ego, EgoMotion};
 use crate::world::footprint::Footprint;
@@ -19,8 +19,9 @@ use crate::world::World;
 use certificate::kappa_n;
 use overlap::{clipped_span, spans_meet};
 
-/// Most go profiles per ego (the scenario allows 1 to 8).
-pub(crate) const MAX_GO: usize = 8;
+/// Most go profiles per ego: the scenario allows 1 to 8 `go_accels`, the continuous variant
+/// plans its grid of [`ACCEL_GRID`] accelerations.
+pub(crate) const MAX_GO: usize = ACCEL_GRID;
 /// Most actions per ego: wait plus the go profiles.
 pub(crate) const MAX_ACTIONS: usize = MAX_GO + 1;
 
@@ -124,6 +125,10 @@ pub struct ShieldPlan {
     traffic_length: f64,
     emergency_decel: f64,
     dt: f64,
+    half_band: f64,
+    /// The plans are the continuous variant's grid, not actions: a committed ego's go is
+    /// none of them.
+    grid: bool,
 }
 
 /// The shield's verdict for one ego at one step.
@@ -155,69 +160,154 @@ impl Decision {
     }
 }
 
-/// Steps at which a profile from rest at the stop line completes, with the ego's state per step.
-fn drive(path: &EgoPath, target: f64, accel: f64, dt: f64, horizon: u32) -> (Vec<Ego>, Option<u32>) {
-    let mut e = Ego::waiting(path.stop_s, target);
-    e.commit(accel);
-    let mut states = Vec::new();
-    for k in 1..=horizon {
-        e.step(dt);
-        states.push(e);
-        if e.s >= path.clear_s && e.speed >= e.target_speed {
-            return (states, Some(k));
+/// What a go plan is built from: the shield's margins and the world's step (a
+/// [`ShieldPlan`]'s own, so a plan built later for any acceleration matches the precomputed ones
+/// bit for bit).
+#[derive(Debug, Clone, Copy)]
+struct PlanParams {
+    spec: ShieldSpec,
+    dt: f64,
+    /// Half the traffic band's width: half a vehicle plus the lateral margin.
+    half_band: f64,
+}
+
+impl GoPlan {
+    /// An empty plan with room for `lanes` lanes and `horizon` steps, so that [`GoPlan::fill`]
+    /// never allocates.
+    fn with_room(lanes: usize, horizon: usize) -> Self {
+        Self {
+            accel: 0.0,
+            steps: None,
+            lane_steps: (0..lanes).map(|_| Vec::with_capacity(horizon)).collect(),
+            bounds: vec![None; lanes],
+            footprints: Vec::with_capacity(horizon),
+            k_min: f64::INFINITY,
         }
     }
-    (states, None)
+
+    /// The plan of a go at `accel` from rest at the stop line of `path`, predicted step by step
+    /// until the manoeuvre is complete (past every conflict zone at `target` speed) or the
+    /// horizon ends, written over this plan's buffers: within their room it allocates nothing.
+    fn fill(
+        &mut self,
+        p: &PlanParams,
+        path: &EgoPath,
+        lanes: &[crate::world::road::Lane],
+        target: f64,
+        accel: f64,
+    ) {
+        let spec = &p.spec;
+        let sigma_m = |t: f64| quadratic(&spec.traffic_quadratic, t) / spec.quadratic_sigmas;
+        self.accel = accel;
+        self.steps = None;
+        self.k_min = f64::INFINITY;
+        self.footprints.clear();
+        self.lane_steps.resize_with(lanes.len(), Vec::new);
+        self.lane_steps.iter_mut().for_each(Vec::clear);
+        let mut e = Ego::waiting(path.stop_s, target);
+        e.commit(accel);
+        for k in 1..=spec.horizon_steps {
+            e.step(p.dt);
+            let t = k as f64 * p.dt;
+            let fp = path.footprint(e.s).inflated(quadratic(&spec.ego_quadratic, t));
+            self.footprints.push(fp);
+            let margin = spec.detection_margin + quadratic(&spec.traffic_quadratic, t) + spec.extra_margin;
+            for lane in lanes {
+                if let Some((lo, hi)) = clipped_span(lane, &fp, p.half_band) {
+                    self.lane_steps[lane.id.0 as usize].push(LaneStep { t, lo, hi, margin });
+                    if sigma_m(t) > 0.0 {
+                        self.k_min = self.k_min.min(margin / sigma_m(t));
+                    }
+                }
+            }
+            if e.s >= path.clear_s && e.speed >= e.target_speed {
+                self.steps = Some(k);
+                break;
+            }
+        }
+        self.bounds.resize(lanes.len(), None);
+        for (b, steps) in self.bounds.iter_mut().zip(&self.lane_steps) {
+            *b = StepBounds::of(steps);
+        }
+    }
 }
 
 impl ShieldPlan {
-    /// Precomputes every ego's go profiles on `road` under the scenario's shield.
+    /// Precomputes every ego's go profiles on `road` under the scenario's shield: its
+    /// `go_accels`, or with `env.action = "continuous"` the accelerations of its grid
+    /// ([`crate::scenario::EgoSpec::accel_grid`]).
     pub fn new(sc: &Scenario, road: &Road) -> Self {
-        let spec = sc.shield;
-        let dt = sc.time.dt;
-        let half_band = sc.traffic.width / 2.0 + spec.lateral_margin;
-        let sigma_m = |t: f64| quadratic(&spec.traffic_quadratic, t) / spec.quadratic_sigmas;
+        let params = PlanParams {
+            spec: sc.shield,
+            dt: sc.time.dt,
+            half_band: sc.traffic.width / 2.0 + sc.shield.lateral_margin,
+        };
         let plans = sc
             .ego
             .iter()
             .zip(&road.paths)
             .map(|(e, path)| {
-                e.go_accels
-                    .iter()
-                    .map(|&accel| {
-                        let (states, steps) = drive(path, e.target_speed, accel, dt, spec.horizon_steps);
-                        let mut lane_steps = vec![Vec::new(); road.lanes.len()];
-                        let mut footprints = Vec::with_capacity(states.len());
-                        let mut k_min = f64::INFINITY;
-                        for (i, st) in states.iter().enumerate() {
-                            let t = (i + 1) as f64 * dt;
-                            let fp = path.footprint(st.s).inflated(quadratic(&spec.ego_quadratic, t));
-                            footprints.push(fp);
-                            let margin = spec.detection_margin
-                                + quadratic(&spec.traffic_quadratic, t)
-                                + spec.extra_margin;
-                            for lane in &road.lanes {
-                                if let Some((lo, hi)) = clipped_span(lane, &fp, half_band) {
-                                    lane_steps[lane.id.0 as usize].push(LaneStep { t, lo, hi, margin });
-                                    if sigma_m(t) > 0.0 {
-                                        k_min = k_min.min(margin / sigma_m(t));
-                                    }
-                                }
-                            }
-                        }
-                        let bounds = lane_steps.iter().map(|l| StepBounds::of(l)).collect();
-                        GoPlan { accel, steps, lane_steps, bounds, footprints, k_min }
+                e.planned_accels(sc.env.action)
+                    .into_iter()
+                    .map(|accel| {
+                        let mut plan = GoPlan::with_room(road.lanes.len(), 0);
+                        plan.fill(&params, path, &road.lanes, e.target_speed, accel);
+                        plan.footprints.shrink_to_fit();
+                        plan
                     })
                     .collect()
             })
             .collect();
         Self {
-            spec,
+            spec: sc.shield,
             plans,
             traffic_length: sc.traffic.length,
             emergency_decel: sc.traffic.idm.emergency_decel,
-            dt,
+            dt: sc.time.dt,
+            half_band: params.half_band,
+            grid: sc.env.action == ActionKind::Continuous,
         }
+    }
+
+    /// A plan with room for any go of this scenario's egos on `road` (for
+    /// [`ShieldPlan::accel_safe`], which rebuilds it in place without allocating).
+    pub fn scratch_plan(&self, road: &Road) -> GoPlan {
+        GoPlan::with_room(road.lanes.len(), self.spec.horizon_steps as usize)
+    }
+
+    /// Whether a go of waiting ego `me` at `accel` (any acceleration, not only a precomputed
+    /// profile's) is safe now: its own plan, predicted into `scratch` (see
+    /// [`ShieldPlan::scratch_plan`]), is checked exactly as a precomputed profile is (every
+    /// track, unseen traffic, the other egos; it must complete within the horizon). With the
+    /// shield disabled every go is safe. `scratch` holds the plan afterwards (its `k_min` gives
+    /// the go's δ).
+    pub fn accel_safe(
+        &self,
+        world: &World,
+        me: EgoId,
+        tracks: &[Track],
+        accel: f64,
+        scratch: &mut GoPlan,
+    ) -> bool {
+        let i = me.0 as usize;
+        let params = PlanParams { spec: self.spec, dt: self.dt, half_band: self.half_band };
+        scratch.fill(
+            &params,
+            &world.road.paths[i],
+            &world.road.lanes,
+            world.scenario.ego[i].target_speed,
+            accel,
+        );
+        if !self.spec.enabled {
+            return true;
+        }
+        scratch.steps.is_some() && self.plan_safe(world, i, scratch, tracks)
+    }
+
+    /// The union-bound δ of a go planned as `plan` when the check covered `agents_checked`
+    /// vehicles and egos (a [`Decision`]'s).
+    pub fn delta_of(&self, plan: &GoPlan, agents_checked: u32) -> f64 {
+        certificate::union_delta(agents_checked, kappa_n(plan.k_min, self.spec.alpha_c, self.spec.kappa_c))
     }
 
     /// The verdict for ego `me` given the tracks its sensor holds.
@@ -229,8 +319,9 @@ impl ShieldPlan {
             Decision { mask: [false; MAX_ACTIONS], n_actions, delta: [f64::NAN; MAX_GO], agents_checked: 0 };
         let ego = &world.egos[i];
         if let EgoMotion::Driving { accel } = ego.motion {
-            // Committed: only the committed action is offered.
-            if let Some(j) = plans.iter().position(|p| p.accel == accel) {
+            // Committed: only the committed action is offered (the grid offers nothing: its
+            // plans are not actions).
+            if let Some(j) = plans.iter().position(|p| p.accel == accel).filter(|_| !self.grid) {
                 d.mask[j + 1] = true;
             }
             return d;
@@ -264,7 +355,7 @@ impl ShieldPlan {
         let i = me.0 as usize;
         let plans = &self.plans[i];
         if let EgoMotion::Driving { accel } = world.egos[i].motion {
-            return plans.iter().any(|p| p.accel == accel);
+            return self.grid || plans.iter().any(|p| p.accel == accel);
         }
         if !self.spec.enabled {
             return !plans.is_empty();

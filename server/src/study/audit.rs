@@ -276,9 +276,11 @@ impl Auditor {
                     record(env, w);
                 }
             }
-            Moment::Decision { actions } => {
+            Moment::Decision { actions, .. } => {
+                // A continuous go is planned for its own acceleration, not a profile: its
+                // envelope is not followed (collisions and costs are still counted).
                 for mut w in std::mem::take(&mut self.pending) {
-                    let a = actions[w.agent];
+                    let Some(&a) = actions.get(w.agent) else { continue };
                     let took_go = a > 0 && w.decision.offered(a as usize) && !env.infos()[w.agent].replaced;
                     if took_go {
                         w.profile = Some(a as usize - 1);

@@ -1,7 +1,7 @@
 //! Whole episodes with a built-in policy, through the env (sensing, shield, rewards), and their
 //! summary with the key names of docs/environment.md "Metrics".
 
-use crate::env::{Env, EnvError, EpisodeMetrics, Moment, Outcome};
+use crate::env::{Env, EnvError, EpisodeMetrics, Moment, Outcome, StepActions};
 use crate::scenario::{CostTerm, Scenario};
 use crate::shield::Decision;
 use crate::world::rng::Stream;
@@ -20,6 +20,10 @@ pub enum PolicyKind {
     GoWhenSafe,
     /// Never go (every trial times out).
     Wait,
+    /// The continuous variant (`env.action = "continuous"`): uniform in [-1, 1) at every
+    /// decision step, so half the steps wait and half ask for a go at a uniform acceleration
+    /// in (0, `ego.max_accel`), whatever the shield's verdict.
+    RandomContinuous,
 }
 
 /// A built-in policy and its parameter.
@@ -41,7 +45,7 @@ impl Policy {
     /// that came over the wire), drawing from `rng` exactly as [`Policy::act`] does.
     pub fn act_on(&self, offered: impl Fn(usize) -> bool, n_actions: usize, rng: &mut ChaCha8Rng) -> usize {
         match self.kind {
-            PolicyKind::Wait => 0,
+            PolicyKind::Wait | PolicyKind::RandomContinuous => 0,
             PolicyKind::GoWhenSafe => {
                 if self.go_action < n_actions && offered(self.go_action) {
                     self.go_action
@@ -53,6 +57,26 @@ impl Policy {
                 let n_offered = (0..n_actions).filter(|&a| offered(a)).count();
                 let pick = rng.random_range(0..n_offered.max(1));
                 (0..n_actions).filter(|&a| offered(a)).nth(pick).unwrap_or(0)
+            }
+        }
+    }
+}
+
+impl Policy {
+    /// The policy's continuous action (`env.action = "continuous"`), in [-1, 1]: the random
+    /// continuous policy's uniform draw, or the discrete choice over the grid the shield
+    /// shows (`offered`, `n_actions` = 1 + the grid) as k / grid (0 = wait).
+    pub fn act_continuous(
+        &self,
+        offered: impl Fn(usize) -> bool,
+        n_actions: usize,
+        rng: &mut ChaCha8Rng,
+    ) -> f32 {
+        match self.kind {
+            PolicyKind::RandomContinuous => rng.random::<f32>() * 2.0 - 1.0,
+            _ => {
+                let k = self.act_on(offered, n_actions, rng);
+                (k as f64 / (n_actions.max(2) - 1) as f64) as f32
             }
         }
     }
@@ -229,7 +253,14 @@ pub fn play_episode_counted(
     observe(env, Moment::Reset);
     let n = env.n_agents();
     let mut rngs: Vec<ChaCha8Rng> = (0..n).map(|i| Stream::Policy { agent: i as u16 }.rng(seed)).collect();
-    let mut actions = vec![0i64; n];
+    let continuous = env.spec().is_continuous();
+    // In the continuous variant the discrete policies pick from the grid the shield shows;
+    // the random continuous policy needs a continuous env.
+    if policy.kind == PolicyKind::RandomContinuous && !continuous {
+        return Err(EnvError::ActionKind { expected: "discrete (integer)", kind: "discrete" });
+    }
+    let mut actions = vec![0i64; if continuous { 0 } else { n }];
+    let mut accels = vec![0f32; if continuous { n } else { 0 }];
     while !env.done() {
         for (i, a) in actions.iter_mut().enumerate() {
             // What the agent is shown offered: the shield's mask, or everything (replace, off).
@@ -240,9 +271,19 @@ pub fn play_episode_counted(
                 0
             };
         }
+        for (i, a) in accels.iter_mut().enumerate() {
+            let n_actions = env.decision(i).n_actions;
+            *a = if env.active(i) {
+                policy.act_continuous(|k| env.offers(i, k), n_actions, &mut rngs[i])
+            } else {
+                0.0
+            };
+        }
         before_step(env, &actions);
-        env.step_with(&actions, |e| observe(e, Moment::World))?;
-        observe(env, Moment::Decision { actions: &actions });
+        let step =
+            if continuous { StepActions::Continuous(&accels) } else { StepActions::Discrete(&actions) };
+        env.step_actions_with(step, |e| observe(e, Moment::World))?;
+        observe(env, Moment::Decision { actions: &actions, accels: &accels });
         for info in env.infos() {
             if let Some(m) = &info.episode {
                 on_trial(m);
