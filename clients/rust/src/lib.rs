@@ -381,11 +381,31 @@ impl Client {
         self.step_wait(pending)
     }
 
+    /// One decision step of every env of a handle of the continuous variant
+    /// (`envs.spec.action == "continuous"`): one action in [-1, 1] per env and agent,
+    /// env-major, sent as float32 (a ≤ 0 waits, a > 0 asks for a go at a × `spec.max_accel`).
+    /// The server refuses a NaN, an infinity or a value outside [-1, 1] with `bad_action`, and
+    /// nothing moves; so does a discrete handle.
+    pub fn step_continuous(&mut self, envs: &EnvSet, actions: &[f32]) -> Result<Batch> {
+        let pending = self.step_continuous_async(envs, actions)?;
+        self.step_wait(pending)
+    }
+
+    /// [`Client::step_continuous`] without waiting; collect it with [`Client::step_wait`].
+    pub fn step_continuous_async(&mut self, envs: &EnvSet, actions: &[f32]) -> Result<PendingStep> {
+        let bytes: Vec<u8> = actions.iter().flat_map(|a| a.to_le_bytes()).collect();
+        self.send_step(envs, bytes)
+    }
+
     /// Sends a step without waiting for its batch: a trainer with two handles chooses one's
     /// actions while the server steps the other. Collect it with [`Client::step_wait`].
     pub fn step_async(&mut self, envs: &EnvSet, actions: &[i32]) -> Result<PendingStep> {
-        let id = self.id();
         let bytes: Vec<u8> = actions.iter().flat_map(|a| a.to_le_bytes()).collect();
+        self.send_step(envs, bytes)
+    }
+
+    fn send_step(&mut self, envs: &EnvSet, bytes: Vec<u8>) -> Result<PendingStep> {
+        let id = self.id();
         let req = Step {
             cmd: "step".into(),
             v: Some(PROTOCOL_VERSION),

@@ -294,6 +294,54 @@ fn strict_scenario_refuses_unoffered_actions() {
 }
 
 #[test]
+fn continuous_actions_go_as_float32_and_bad_ones_change_nothing() {
+    let srv = server();
+    let mut c = client(&srv);
+    let cont = || {
+        MakeOptions::builtin("t-junction-left")
+            .seed(4)
+            .num_envs(2)
+            .set("env.action", Value::Str("continuous".into()))
+            .set("env.fast_forward", Value::Bool(false))
+    };
+    let (envs, twin) = (c.make(&cont()).unwrap(), c.make(&cont()).unwrap());
+    let spec = &envs.spec;
+    assert!(spec.is_continuous() && spec.action == "continuous", "{spec:?}");
+    assert_eq!(
+        (spec.max_accel, spec.safe_accels.len(), spec.obs_len, spec.n_actions),
+        (Some(1.5), 15, 175, 16)
+    );
+    assert!(spec.obs_fields.iter().any(|f| f.name == "safe_accels" && f.offset == 160));
+    c.reset(&envs, &ResetOptions::default()).unwrap();
+    c.reset(&twin, &ResetOptions::default()).unwrap();
+    // Bad actions: refused, naming the env, agent and action; nothing moves.
+    for bad in [f32::NAN, f32::INFINITY, 1.5, -1.01, f32::from_bits(1)] {
+        match c.step_continuous(&envs, &[0.0, bad]) {
+            Err(Error::Server { code: ErrorCode::BadAction, message }) => {
+                assert!(message.contains("env 1 agent 0") && message.contains("action"), "{message}")
+            }
+            other => panic!("{bad}: {other:?}"),
+        }
+    }
+    assert_eq!(
+        server_code(c.step(&envs, &[0, 1])),
+        ErrorCode::BadAction,
+        "int32 actions to a continuous handle"
+    );
+    for actions in [[0.0, 0.0], [-1.0, 0.4], [1.0, 0.0], [0.2, 0.9]] {
+        let a = c.step_continuous(&envs, &actions).unwrap();
+        let b = c.step_continuous(&twin, &actions).unwrap();
+        assert_eq!(a.observations(), b.observations(), "the refused steps changed nothing");
+        assert_eq!((a.rewards(), a.cost()), (b.rewards(), b.cost()));
+    }
+    // A discrete handle refuses float32 actions.
+    let discrete = c.make(&MakeOptions::builtin("t-junction-left")).unwrap();
+    assert_eq!(discrete.spec.action, "discrete");
+    c.reset(&discrete, &ResetOptions::default()).unwrap();
+    assert_eq!(server_code(c.step_continuous(&discrete, &[0.5])), ErrorCode::BadAction);
+}
+
+#[test]
 fn handles_belong_to_their_client() {
     let srv = server();
     let mut a = client(&srv);
