@@ -388,7 +388,17 @@ def client(server: str, connect: Callable[..., Client]) -> Client:
 
 def test_hello_reports_protocol_and_limits(client: Client) -> None:
     r = client.ok({"cmd": "hello", "v": 1, "id": 7, "client": "pytest", "token": None})
-    assert set(r) == {"ok", "id", "protocol", "server", "limits", "threads", "idle_timeout", "auth", "costs"}
+    assert set(r) == {
+        "ok",
+        "id",
+        "protocol",
+        "server",
+        "limits",
+        "threads",
+        "idle_timeout",
+        "auth",
+        "costs",
+    }
     assert r["costs"] is True
     assert r["id"] == 7 and r["protocol"] == 1 and r["threads"] == 2
     assert r["server"].startswith("junction ")
@@ -811,6 +821,45 @@ def test_multi_agent_layout_and_finished_agents(client: Client) -> None:
     expect_error(client.request(step_msg(handle, [0, 0, 0])), "bad_action")
 
 
+def test_continuous_actions_travel_as_float32_and_bad_ones_are_refused(client: Client) -> None:
+    """§3.6: a continuous handle reads `bin` actions as float32 LE and a list as numbers; NaN,
+    infinite, out-of-range and subnormal actions are `bad_action`, naming the env; a discrete
+    handle refuses floats."""
+    cont = {"overrides": {"env.action": "continuous", "env.fast_forward": False}}
+    handle, made = client.make(num_envs=2, **cont)
+    spec = made["spec"]
+    assert (spec["action"], spec["max_accel"], spec["obs_len"]) == ("continuous", 1.5, 175)
+    assert spec["safe_accels"] == pytest.approx([1.5 * k / 15 for k in range(1, 16)])
+    assert spec["obs_fields"][-1]["name"] == "safe_accels"
+    client.reset(handle, seed=3)
+    twin, _ = client.make(num_envs=2, **cont)
+    client.reset(twin, seed=3)
+
+    def floats(h: int, actions: list[float]) -> Msg:
+        return {"cmd": "step", "v": 1, "handle": h, "actions": np.asarray(actions, "<f4").tobytes()}
+
+    subnormal = np.frombuffer(np.int32(1).tobytes(), "<f4")[0]
+    for bad in [np.nan, np.inf, 1.5, -3.0, subnormal]:
+        msg = expect_error(client.request(floats(handle, [0.0, bad])), "bad_action")
+        assert "env 1 agent 0" in msg and "action" in msg, msg
+    expect_error(
+        client.request({"cmd": "step", "handle": handle, "actions": [0.0, 2.5]}), "bad_action"
+    )
+    for actions in ([0.0, 0.0], [-1.0, 0.25], [1, 0]):
+        # Lists of numbers (integers included) are read as floats.
+        a = Batch.of(client.ok({"cmd": "step", "handle": handle, "actions": actions}))
+        b = Batch.of(client.ok(floats(twin, [float(x) for x in actions])))
+        assert np.array_equal(a.obs, b.obs), "the refused steps changed nothing"
+    d, made = client.make()
+    assert (made["spec"]["action"], made["spec"]["max_accel"], made["spec"]["safe_accels"]) == (
+        "discrete",
+        None,
+        [],
+    )
+    client.reset(d, seed=1)
+    expect_error(client.request({"cmd": "step", "handle": d, "actions": [0.5]}), "bad_action")
+
+
 # ------------------------------------------------------------------------------------------------
 # Errors (§8).
 
@@ -842,7 +891,7 @@ MALFORMED: list[tuple[str, bytes]] = [
     ("missing handle", pack({"cmd": "close"})),
     ("handle a string", pack({"cmd": "step", "handle": "1", "actions": [0]})),
     ("actions missing", pack({"cmd": "step", "handle": 1})),
-    ("actions floats", pack({"cmd": "step", "handle": 1, "actions": [0.5]})),
+    ("actions strings", pack({"cmd": "step", "handle": 1, "actions": ["0"]})),
     ("actions nil", pack({"cmd": "step", "handle": 1, "actions": None})),
     ("envs not a list", pack({"cmd": "reset", "handle": 1, "envs": 0})),
 ]

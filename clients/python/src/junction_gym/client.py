@@ -45,6 +45,7 @@ DEFAULT_TIMEOUT = 60.0
 
 _POLL_SLICE_MS = 200
 _I32 = np.dtype("<i4")
+_F32 = np.dtype("<f4")
 
 
 class _Default(enum.Enum):
@@ -128,6 +129,8 @@ class Client:
         # arrived while another reply was awaited.
         self._pending: dict[int, str] = {}
         self._early: dict[int, dict[str, Any]] = {}
+        # Handles of the continuous variant made by this client: their actions go as float32.
+        self._continuous: set[int] = set()
         self._socket: zmq.Socket[Any] | None = None
         # One packer per client (a client is used by one thread): no packer made per request.
         self._pack = msgpack.Packer(use_bin_type=True).pack
@@ -366,7 +369,10 @@ class Client:
             fields["toml"] = toml
         if overrides:
             fields["overrides"] = plain_overrides(overrides)
-        return MakeInfo.from_reply(self.request("make", fields))
+        made = MakeInfo.from_reply(self.request("make", fields))
+        if made.spec.continuous:
+            self._continuous.add(made.handle)
+        return made
 
     def reset(
         self,
@@ -395,12 +401,14 @@ class Client:
         return Batch.from_reply(self.request("reset", fields))
 
     def step(self, handle: int, actions: ArrayLike) -> Batch:
-        """One step of every env: ``actions`` ``[num_envs, num_agents]`` (sent as int32 bytes)."""
+        """One step of every env: ``actions`` ``[num_envs, num_agents]`` (sent as int32 bytes,
+        or as float32 bytes for a handle of the continuous variant this client made)."""
         return self.step_wait(self.step_async(handle, actions))
 
     def step_async(self, handle: int, actions: ArrayLike) -> int:
         """Sends a step without waiting (see :meth:`send`); :meth:`step_wait` gets its batch."""
-        raw = np.asarray(actions, dtype=_I32).tobytes()  # C order, whatever the input's layout
+        dtype = _F32 if int(handle) in self._continuous else _I32
+        raw = np.asarray(actions, dtype=dtype).tobytes()  # C order, whatever the input's layout
         return self.send("step", {"handle": int(handle), "actions": raw})
 
     def step_wait(self, request_id: int, *, timeout: Timeout = DEFAULT) -> Batch:
@@ -433,6 +441,7 @@ class Client:
     def close_handle(self, handle: int, *, timeout: Timeout = DEFAULT) -> None:
         """Frees a handle's envs on the server."""
         self.request("close", {"handle": int(handle)}, timeout=timeout)
+        self._continuous.discard(int(handle))
 
 
 def plain_overrides(overrides: Mapping[str, OverrideValue]) -> dict[str, Any]:

@@ -8,7 +8,7 @@ from typing import Any, SupportsInt
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from junction_gym._connection import (
     Connection,
@@ -24,8 +24,11 @@ from junction_gym.protocol import Batch, EnvSpec, EpisodeDict, OverrideValue
 from junction_gym.server import Server
 
 __all__ = [
+    "ACTION_SPACES",
     "NEVER_WENT",
     "RENDER_MODES",
+    "action_space_of",
+    "action_space_overrides",
     "JunctionEnv",
     "check_render_mode",
     "cost_info",
@@ -36,6 +39,7 @@ __all__ = [
     "observation_space",
     "offer_wait_when_finished",
     "random_seed",
+    "carried_out_continuous",
     "render_fps",
     "sends_costs",
     "single_env_error",
@@ -48,6 +52,49 @@ def observation_space(spec: EnvSpec) -> spaces.Box:
     """``Box(low, high, (obs_len,), float32)``, the bounds taken from ``spec.obs_fields``."""
     low, high = spec.obs_bounds()
     return spaces.Box(low=low, high=high, shape=(spec.obs_len,), dtype=np.float32)
+
+
+ACTION_SPACES: tuple[str, ...] = ("discrete", "continuous")
+"""The values of the envs' ``action_space=`` argument (the scenario's ``env.action``)."""
+
+
+def action_space_overrides(
+    action_space: str | None, overrides: dict[str, OverrideValue]
+) -> dict[str, OverrideValue]:
+    """``overrides`` with ``env.action`` set for ``action_space=`` (``None``: the scenario's
+    own, nothing added)."""
+    if action_space is None:
+        return overrides
+    if action_space not in ACTION_SPACES:
+        raise ValueError(
+            f"action_space must be 'discrete' (Discrete(n): wait or a go profile) or "
+            f"'continuous' (Box(-1, 1, (1,), float32)), not {action_space!r}"
+        )
+    given = overrides.get("env.action")
+    if given is not None and given != action_space:
+        raise ValueError(
+            f"action_space={action_space!r} and overrides['env.action']={given!r} disagree; "
+            "give one"
+        )
+    return {**overrides, "env.action": action_space}
+
+
+def action_space_of(spec: EnvSpec) -> spaces.Discrete | spaces.Box:
+    """One agent's action space: ``Discrete(n_actions)``, or the continuous variant's
+    ``Box(-1, 1, (1,), float32)`` (a ≤ 0 waits, a > 0 asks for a go at a × max_accel)."""
+    if spec.continuous:
+        return spaces.Box(low=-1.0, high=1.0, shape=(1,), dtype=np.float32)
+    return spaces.Discrete(spec.n_actions)
+
+
+def carried_out_continuous(
+    sent: NDArray[np.float32], replaced: NDArray[np.bool_]
+) -> NDArray[np.float32]:
+    """The continuous actions the env carried out: the sent value, or 0 (wait) where the shield
+    replaced it (a committed agent's action is ignored: it drives on with its go)."""
+    return np.where(replaced, np.float32(0.0), np.asarray(sent, dtype=np.float32)).astype(
+        np.float32
+    )
 
 
 def random_seed(rng: np.random.Generator) -> int:
@@ -168,7 +215,7 @@ def frame_size(size: tuple[int, int] | None) -> tuple[int | None, int | None]:
     return width, height
 
 
-class JunctionEnv(gym.Env[NDArray[np.float32], np.int64]):
+class JunctionEnv(gym.Env[NDArray[np.float32], Any]):
     """A single-agent junction scenario served by ``junction serve``.
 
     Observation: the agent's flat float32 vector (lane grid, then the ego features; see
@@ -203,6 +250,15 @@ class JunctionEnv(gym.Env[NDArray[np.float32], np.int64]):
             frame of the env, ``[height, width, 3]`` uint8 (``gymnasium.wrappers.RecordVideo``
             works with it; ``metadata["render_fps"]`` is 1 / dt).
         render_size: ``(width, height)`` of the frames (default 600 × 400).
+        action_space: ``"continuous"``: the continuous variant (``env.action``,
+            docs/environment.md): ``Box(-1, 1, (1,), float32)``, a ≤ 0 waits, a > 0 asks for a
+            go at a × ``max_accel`` (1.5 m/s² by default), which the shield checks with that
+            acceleration's own plan; an unsafe request is carried out as wait (``replaced``,
+            an ``intervention`` cost) unless ``shield.mode = "off"``. The observation then ends
+            with the shield's verdict on ``junction_spec.safe_accels`` (15 accelerations from
+            max_accel/15 to max_accel), also ``info["safe_accels"]``; ``info["action"]`` is the
+            value carried out (0.0 where replaced). ``"discrete"`` or ``None`` (default): the
+            scenario's own (the built-ins are discrete).
 
     ``reset(options={"overrides": {...}})`` sets scenario overrides for the coming episodes
     (other option keys are ignored, as they may be meant for wrappers).
@@ -210,7 +266,7 @@ class JunctionEnv(gym.Env[NDArray[np.float32], np.int64]):
 
     metadata: dict[str, Any] = {"render_modes": list(RENDER_MODES), "render_fps": 5}
     observation_space: spaces.Box  # type: ignore[assignment]
-    action_space: spaces.Discrete
+    action_space: spaces.Discrete | spaces.Box  # type: ignore[assignment]
 
     def __init__(
         self,
@@ -229,12 +285,16 @@ class JunctionEnv(gym.Env[NDArray[np.float32], np.int64]):
         timeout: float | None = DEFAULT_TIMEOUT,
         render_mode: str | None = None,
         render_size: tuple[int, int] | None = None,
+        action_space: str | None = None,
     ) -> None:
         check_render_mode(render_mode)
         self.render_mode = render_mode
         self._render_size = frame_size(render_size)
-        made_overrides = scenario_overrides(
-            density=density, reward=reward, z=z, margin=margin, overrides=overrides
+        made_overrides = action_space_overrides(
+            action_space,
+            scenario_overrides(
+                density=density, reward=reward, z=z, margin=margin, overrides=overrides
+            ),
         )
         self._conn = Connection(
             endpoint=endpoint, server=server, token=token, timeout=timeout, curve=curve
@@ -253,7 +313,8 @@ class JunctionEnv(gym.Env[NDArray[np.float32], np.int64]):
         self.handle: int = made.handle
         self.metadata = {**type(self).metadata, "render_fps": render_fps(spec)}
         self.observation_space = observation_space(spec)
-        self.action_space = spaces.Discrete(spec.n_actions)
+        self.action_space = action_space_of(spec)
+        self._continuous = spec.continuous
         self._mask = offer_wait_when_finished(np.zeros(spec.n_actions, dtype=np.int8))
         self._seeded = False
         self._costs = sends_costs(self._conn.client)
@@ -278,6 +339,8 @@ class JunctionEnv(gym.Env[NDArray[np.float32], np.int64]):
         batch = self._conn.client.reset(self.handle, seed=seed, options=reset_overrides(options))
         self._seeded = True
         info: dict[str, Any] = {"action_mask": self._take_mask(batch)}
+        if self._continuous:
+            info["safe_accels"] = self.junction_spec.safe_accels_of(batch.obs[0, 0]).copy()
         for entry in batch.infos:
             seed_used = entry.get("seed")
             if seed_used is not None:
@@ -286,15 +349,41 @@ class JunctionEnv(gym.Env[NDArray[np.float32], np.int64]):
         return batch.obs[0, 0].copy(), info
 
     def step(
-        self, action: SupportsInt
+        self, action: SupportsInt | ArrayLike
     ) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
-        sent = int(action)
+        if self._continuous:
+            return self._step_continuous(action)
+        sent = int(action)  # type: ignore[arg-type]
         offered = self._mask
         try:
             batch = self._conn.client.step(self.handle, [[sent]])
         except JunctionError as err:
             raise single_env_error(err, "JunctionEnv") from None
+        info = self._step_info(batch)
+        info["action"] = int(executed_actions(np.int64(sent), offered, np.bool_(info["replaced"])))
+        return self._result(batch, info)
+
+    def _step_continuous(
+        self, action: ArrayLike
+    ) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
+        sent = np.asarray(action, dtype=np.float32).reshape(-1)
+        if sent.size != 1:
+            raise ValueError(
+                f"action: the continuous variant takes one float in [-1, 1] (shape (1,)), got "
+                f"shape {np.shape(action)}"
+            )
+        try:
+            batch = self._conn.client.step(self.handle, sent.reshape(1, 1))
+        except JunctionError as err:
+            raise single_env_error(err, "JunctionEnv") from None
+        info = self._step_info(batch)
+        info["action"] = float(carried_out_continuous(sent[0], np.bool_(info["replaced"])))
+        return self._result(batch, info)
+
+    def _step_info(self, batch: Batch) -> dict[str, Any]:
         info: dict[str, Any] = {"action_mask": self._take_mask(batch), "replaced": False}
+        if self._continuous:
+            info["safe_accels"] = self.junction_spec.safe_accels_of(batch.obs[0, 0]).copy()
         terms = self.junction_spec.cost_terms
         if self._costs:
             cost_info(info, terms, batch.cost[0, 0], batch.costs[0, 0])
@@ -302,7 +391,11 @@ class JunctionEnv(gym.Env[NDArray[np.float32], np.int64]):
             for agent in entry["agents"][:1]:
                 info["replaced"] = bool(agent["replaced"])
                 episode_info(info, agent["episode"], terms)
-        info["action"] = int(executed_actions(np.int64(sent), offered, np.bool_(info["replaced"])))
+        return info
+
+    def _result(
+        self, batch: Batch, info: dict[str, Any]
+    ) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
         return (
             batch.obs[0, 0].copy(),
             float(batch.reward[0, 0]),

@@ -22,6 +22,9 @@ from junction_gym._connection import (
 from junction_gym.client import DEFAULT_TIMEOUT, Client
 from junction_gym.env import (
     RENDER_MODES,
+    action_space_of,
+    action_space_overrides,
+    carried_out_continuous,
     check_render_mode,
     cost_info,
     episode_info,
@@ -66,7 +69,11 @@ class JunctionParallelEnv(ParallelEnv[str, AgentObs, int]):  # type: ignore[misc
     mask offers wait alone and its steps earn nothing and are not counted as decision steps.
 
     Arguments as for :class:`~junction_gym.JunctionEnv` (default scenario
-    ``t-junction-two-egos``); single-agent scenarios work too.
+    ``t-junction-two-egos``); single-agent scenarios work too. ``action_space="continuous"``
+    gives each agent ``Box(-1, 1, (1,), float32)`` (the continuous variant; its observation
+    ends with the shield's verdict on ``junction_spec.safe_accels``, also each step's
+    ``info["safe_accels"]``; ``info["action"]`` is the float carried out, 0.0 where replaced;
+    a Box has no mask, so its observation is ``{"observation": ...}`` alone).
     """
 
     metadata: dict[str, Any] = {
@@ -93,13 +100,17 @@ class JunctionParallelEnv(ParallelEnv[str, AgentObs, int]):  # type: ignore[misc
         timeout: float | None = DEFAULT_TIMEOUT,
         render_mode: str | None = None,
         render_size: tuple[int, int] | None = None,
+        action_space: str | None = None,
     ) -> None:
         check_render_mode(render_mode)
         self._render_size = frame_size(render_size)
         if scenario is None and toml is None:
             scenario = "t-junction-two-egos"
-        made_overrides = scenario_overrides(
-            density=density, reward=reward, z=z, margin=margin, overrides=overrides
+        made_overrides = action_space_overrides(
+            action_space,
+            scenario_overrides(
+                density=density, reward=reward, z=z, margin=margin, overrides=overrides
+            ),
         )
         self._conn = Connection(
             endpoint=endpoint, server=server, token=token, timeout=timeout, curve=curve
@@ -117,14 +128,19 @@ class JunctionParallelEnv(ParallelEnv[str, AgentObs, int]):  # type: ignore[misc
         self._index = {agent: i for i, agent in enumerate(self.possible_agents)}
         box = observation_space(spec)
         mask_box = spaces.Box(low=0, high=1, shape=(spec.n_actions,), dtype=np.int8)
+        # A Box action has no mask: the continuous variant's agents observe the vector alone
+        # (its safe_accels block is the shield's verdict).
+        parts: dict[str, spaces.Space[Any]] = {"observation": box}
+        if not spec.continuous:
+            parts["action_mask"] = mask_box
         self.observation_spaces = {
-            agent: spaces.Dict({"observation": box, "action_mask": mask_box})
-            for agent in self.possible_agents
+            agent: spaces.Dict(dict(parts)) for agent in self.possible_agents
         }
-        self.action_spaces = {
-            agent: spaces.Discrete(spec.n_actions) for agent in self.possible_agents
-        }
-        self._actions = np.zeros((1, len(self.possible_agents)), dtype="<i4")
+        self.action_spaces = {agent: action_space_of(spec) for agent in self.possible_agents}
+        self._continuous = spec.continuous
+        self._actions = np.zeros(
+            (1, len(self.possible_agents)), dtype="<f4" if self._continuous else "<i4"
+        )
         self._masks = offer_wait_when_finished(
             np.zeros((len(self.possible_agents), spec.n_actions), dtype=np.int8)
         )
@@ -170,7 +186,16 @@ class JunctionParallelEnv(ParallelEnv[str, AgentObs, int]):  # type: ignore[misc
             i = self._index.get(agent)
             if i is None:
                 raise KeyError(f"unknown agent {agent!r} (agents: {self.possible_agents})")
-            acts[0, i] = int(action)
+            if self._continuous:
+                value = np.asarray(action, dtype=np.float32).reshape(-1)
+                if value.size != 1:
+                    raise ValueError(
+                        f"action of {agent!r}: the continuous variant takes one float in [-1, 1] "
+                        f"(shape (1,)), got shape {np.shape(action)}"
+                    )
+                acts[0, i] = value[0]
+            else:
+                acts[0, i] = int(action)
         offered = self._masks
         try:
             batch = self._conn.client.step(self.handle, acts)
@@ -196,14 +221,22 @@ class JunctionParallelEnv(ParallelEnv[str, AgentObs, int]):  # type: ignore[misc
             if agent_infos and i < len(agent_infos):
                 info["replaced"] = bool(agent_infos[i]["replaced"])
                 episode_info(info, agent_infos[i]["episode"], terms)
-            info["action"] = int(
-                executed_actions(acts[0, i], offered[i], np.bool_(info["replaced"]))
-            )
+            if self._continuous:
+                info["safe_accels"] = self.junction_spec.safe_accels_of(batch.obs[0, i]).copy()
+                info["action"] = float(
+                    carried_out_continuous(acts[0, i], np.bool_(info["replaced"]))
+                )
+            else:
+                info["action"] = int(
+                    executed_actions(acts[0, i], offered[i], np.bool_(info["replaced"]))
+                )
             infos[agent] = info
         self.agents = [a for a in live if not (terminations[a] or truncations[a])]
         return observations, rewards, terminations, truncations, infos
 
     def _observe(self, batch: Batch, i: int) -> AgentObs:
+        if self._continuous:
+            return {"observation": batch.obs[0, i].copy()}
         return {"observation": batch.obs[0, i].copy(), "action_mask": self._masks[i].copy()}
 
     def render(self) -> NDArray[np.uint8] | None:

@@ -157,6 +157,16 @@ class EnvSpec:
     cost_terms: tuple[str, ...] = ()
     """The safety cost terms, in the order of a batch's ``costs`` axis (docs/environment.md,
     "Costs"); empty from a server older than the cost channel."""
+    action: str = "discrete"
+    """The action space: ``"discrete"`` (``Discrete(n_actions)``, the default) or
+    ``"continuous"`` (``Box(-1, 1, (1,), float32)``, sent as float32); ``"discrete"`` from a
+    server older than the continuous variant."""
+    max_accel: float | None = None
+    """The continuous variant's largest acceleration, m/s² (a > 0 asks for a go at
+    a × max_accel); ``None`` in the discrete variant."""
+    safe_accels: tuple[float, ...] = ()
+    """The continuous variant's grid of accelerations, m/s², on which the observation's
+    ``safe_accels`` block gives the shield's verdict (1 = a go at it is safe now)."""
 
     @classmethod
     def from_reply(cls, spec: Mapping[str, Any]) -> EnvSpec:
@@ -182,7 +192,21 @@ class EnvSpec:
             decision_steps=int(spec["decision_steps"]),
             dt=float(spec["dt"]),
             cost_terms=tuple(str(t) for t in spec.get("cost_terms", ())),
+            action=str(spec.get("action", "discrete")),
+            max_accel=None if spec.get("max_accel") is None else float(spec["max_accel"]),
+            safe_accels=tuple(float(a) for a in spec.get("safe_accels", ())),
         )
+
+    @property
+    def continuous(self) -> bool:
+        """The action space is the continuous variant's ``Box(-1, 1, (1,), float32)``."""
+        return self.action == "continuous"
+
+    def safe_accels_of(self, obs: NDArray[np.float32]) -> NDArray[np.float32]:
+        """The ``safe_accels`` block of observations ``obs`` (``[..., obs_len]``): the
+        shield's verdict on :attr:`safe_accels` (1 = safe now; 0 once the agent has gone)."""
+        field = next(f for f in self.obs_fields if f.name == "safe_accels")
+        return obs[..., field.slice()]
 
     @property
     def num_agents(self) -> int:

@@ -87,6 +87,11 @@ class RecordEpisode(gym.Wrapper[NDArray[np.float32], np.int64, NDArray[np.float3
         base = env.unwrapped
         if not hasattr(base, "junction_source"):
             raise TypeError("RecordEpisode wraps a junction_gym.JunctionEnv")
+        if base.junction_spec.continuous:
+            raise TypeError(
+                "RecordEpisode records discrete actions: the continuous variant "
+                "(action_space='continuous') is not recorded"
+            )
         self._base = base
         self.folder = None if folder is None else Path(folder)
         self.recording: dict[str, Any] | None = None

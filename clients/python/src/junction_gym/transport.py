@@ -23,7 +23,7 @@ from __future__ import annotations
 import contextlib
 import re
 from collections.abc import Mapping, Sequence
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -59,7 +59,7 @@ class Transport(Protocol):
         """As :meth:`Client.reset` of one handle holding every env."""
         ...
 
-    def step_async(self, actions: NDArray[np.int64]) -> None:
+    def step_async(self, actions: NDArray[Any]) -> None:
         """Sends a step (``[num_envs]`` actions); :meth:`step_wait` returns its batch."""
         ...
 
@@ -118,7 +118,7 @@ class OneServer:
             self.handle, seed=seed, seeds=seeds, options=options, envs=envs
         )
 
-    def step_async(self, actions: NDArray[np.int64]) -> None:
+    def step_async(self, actions: NDArray[Any]) -> None:
         self._pending = self.conn.client.step_async(self.handle, actions.reshape(-1, 1))
 
     def step_wait(self, timeout: Timeout = DEFAULT) -> Batch:
@@ -248,7 +248,7 @@ class ServerSpan:
         self._ended &= ~wanted
         return _joined(replies, self._at)
 
-    def step_async(self, actions: NDArray[np.int64]) -> None:
+    def step_async(self, actions: NDArray[Any]) -> None:
         if actions.size != self.num_envs:
             raise JunctionError(
                 "bad_action",
@@ -291,7 +291,7 @@ class ServerSpan:
             self._ended = (batch.terminated | batch.truncated).reshape(self.num_envs)
         return batch
 
-    def _check(self, acts: NDArray[np.int64]) -> None:
+    def _check(self, acts: NDArray[Any]) -> None:
         """The checks a server makes of a whole step before any env moves (as one server)."""
         n_actions = self.spec.n_actions
         for e in range(self.num_envs):
@@ -305,6 +305,16 @@ class ServerSpan:
                         "episode_over",
                         f"env {e}'s episode is over and autoreset is disabled: reset it "
                         f"(envs=[{e}])",
+                        "step",
+                    )
+                continue
+            if self.spec.continuous:
+                a = np.float32(acts[e])
+                if not np.isfinite(a) or not -1.0 <= a <= 1.0 or (a != 0 and abs(a) < _TINY):
+                    raise JunctionError(
+                        "bad_action",
+                        f"actions: env {e} agent 0: action {a!r} is not a finite float32 in "
+                        "[-1, 1] (Box(-1, 1, (1,), float32); subnormals are refused)",
                         "step",
                     )
                 continue
@@ -332,6 +342,9 @@ def _drain(part: OneServer) -> None:
     with contextlib.suppress(Exception):  # the first error is the one raised
         part.step_wait()
 
+
+_TINY = np.finfo(np.float32).tiny
+"""The smallest normal float32: a continuous action below it (and not 0) is subnormal."""
 
 _ENV_INDEX = re.compile(r"\benv (\d+)")
 

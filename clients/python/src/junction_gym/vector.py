@@ -19,7 +19,6 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
-from gymnasium import spaces
 from gymnasium.error import AlreadyPendingCallError, NoAsyncCallError
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
@@ -36,6 +35,9 @@ from junction_gym.client import DEFAULT, DEFAULT_TIMEOUT, Client, Timeout
 from junction_gym.env import (
     NEVER_WENT,
     RENDER_MODES,
+    action_space_of,
+    action_space_overrides,
+    carried_out_continuous,
     check_render_mode,
     executed_actions,
     frame_size,
@@ -98,7 +100,7 @@ StepResult = tuple[
 """What ``step`` (and ``step_wait``) return: observations, rewards, terminated, truncated, infos."""
 
 
-class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.int64], NDArray[Any]]):
+class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[Any], NDArray[Any]]):
     """``num_envs`` copies of a single-agent junction scenario, stepped in one request.
 
     Args:
@@ -115,6 +117,10 @@ class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.int64], NDArra
             ``"next-step"``, ``"same-step"``, ``"disabled"``); it is the handle's mode on the
             server and ``metadata["autoreset_mode"]``.
         copy: return writable copies of the observations instead of read-only views.
+        action_space: ``"continuous"``: the continuous variant, as for
+            :class:`~junction_gym.JunctionEnv` (``single_action_space`` is ``Box(-1, 1, (1,),
+            float32)``; actions ``[num_envs, 1]`` or ``[num_envs]``, sent as float32; every
+            info holds ``safe_accels`` ``[num_envs, 15]``, the observations' verdict block).
 
     ``reset(seed=s)`` gives env i the seed ``s + i`` (a list gives one seed per env);
     ``options={"reset_mask": mask}`` resets only the masked envs (what disabled autoreset
@@ -148,14 +154,18 @@ class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.int64], NDArra
         render_mode: str | None = None,
         render_size: tuple[int, int] | None = None,
         copy: bool = False,
+        action_space: str | None = None,
     ) -> None:
         check_render_mode(render_mode)
         self._render_size = frame_size(render_size)
         if int(num_envs) < 1:
             raise ValueError(f"num_envs must be at least 1, not {num_envs}")
         mode = _mode_of(autoreset_mode)
-        made_overrides = scenario_overrides(
-            density=density, reward=reward, z=z, margin=margin, overrides=overrides
+        made_overrides = action_space_overrides(
+            action_space,
+            scenario_overrides(
+                density=density, reward=reward, z=z, margin=margin, overrides=overrides
+            ),
         )
         self._transport: Transport
         if endpoints is not None:
@@ -204,7 +214,8 @@ class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.int64], NDArra
         self.autoreset_mode = mode
         self.copy = copy
         self.single_observation_space = observation_space(spec)
-        self.single_action_space = spaces.Discrete(spec.n_actions)
+        self.single_action_space = action_space_of(spec)
+        self._continuous = spec.continuous
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self._n_actions = spec.n_actions
@@ -216,7 +227,9 @@ class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.int64], NDArra
         self._stepping = False  # a step_async awaits its step_wait
         # The actions of the step in flight and the masks they were chosen under (for
         # info["action"]).
-        self._sent = np.zeros(self.num_envs, dtype=np.int64)
+        self._sent: NDArray[Any] = np.zeros(
+            self.num_envs, dtype=np.float32 if self._continuous else np.int64
+        )
         self._sent_mask = self._mask
         self._costs = all(sends_costs(c) for c in self._transport.clients)
 
@@ -284,6 +297,7 @@ class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.int64], NDArra
             self._seeded = True
         mask = self._masks(batch)
         info: dict[str, Any] = {"action_mask": mask, "_action_mask": np.ones(n, dtype=bool)}
+        self._add_safe_accels(info, batch)
         reset = np.zeros(n, dtype=bool)
         seed_arr = np.zeros(n, dtype=np.uint64)
         for entry in batch.infos:
@@ -309,7 +323,7 @@ class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.int64], NDArra
                 "step_async was called while a step is pending: call step_wait first", "step"
             )
         # A copy: the caller may refill its array before step_wait (info["action"] reads it).
-        acts = np.array(actions, dtype=np.int64).reshape(-1)
+        acts = np.array(actions, dtype=np.float32 if self._continuous else np.int64).reshape(-1)
         self._transport.step_async(acts)  # a wrong count is refused (bad_action) by the server
         self._stepping = True
         self._sent = acts
@@ -361,12 +375,17 @@ class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.int64], NDArra
             "action_mask": self._masks(batch),
             "_action_mask": np.ones(n, dtype=bool),
         }
+        self._add_safe_accels(info, batch)
         done = np.zeros(n, dtype=bool)
         done[[e["env"] for e in finished]] = True
         # Keys only where some env has them (as SyncVectorEnv): an env that was reset did not
         # step, and under same-step autoreset a finished env's step info is its final_info.
         stepped = ~(reset | done) if same_step else ~reset
-        executed = executed_actions(self._sent, self._sent_mask, replaced)
+        executed: NDArray[Any] = (
+            carried_out_continuous(self._sent, replaced)
+            if self._continuous
+            else executed_actions(self._sent, self._sent_mask, replaced)
+        )
         costs = self._cost_columns(batch) if self._costs else {}
         if stepped.any():
             info["replaced"], info["_replaced"] = replaced & stepped, stepped
@@ -408,6 +427,13 @@ class JunctionVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.int64], NDArra
         info["final_info"] = final
         info["_final_info"] = done.copy()
         return info
+
+    def _add_safe_accels(self, info: dict[str, Any], batch: Batch) -> None:
+        """The continuous variant's ``safe_accels`` ``[num_envs, 15]`` (every env has it)."""
+        if self._continuous:
+            obs = batch.obs.reshape(self.num_envs, self._obs_len)
+            info["safe_accels"] = self.junction_spec.safe_accels_of(obs).copy()
+            info["_safe_accels"] = np.ones(self.num_envs, dtype=bool)
 
     def _cost_columns(self, batch: Batch) -> dict[str, NDArray[np.float64]]:
         """The step's ``cost`` and ``cost_<term>`` per env (float64, as a ``SyncVectorEnv``
