@@ -172,8 +172,6 @@ fn an_unsafe_go_replaced_costs_one_intervention() {
 /// Plays `episodes` episodes with a random policy over the shown actions and checks, per
 /// agent, that the step costs add up to the trial's `cost` and per term to its `costs`, and
 /// the indicator / weighted rule at every step. Returns the trials and their collisions.
-// Indexed by agent and term on purpose: `sum[i]` and the env's agent-major costs side by side.
-#[allow(clippy::needless_range_loop)]
 fn sums_hold(name: &str, overrides: &[(&str, toml::Value)], episodes: u64) -> (u64, u64, [f64; 3]) {
     let mut env = make(name, overrides);
     let sc = env.scenario().cost;
