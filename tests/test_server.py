@@ -388,7 +388,17 @@ def client(server: str, connect: Callable[..., Client]) -> Client:
 
 def test_hello_reports_protocol_and_limits(client: Client) -> None:
     r = client.ok({"cmd": "hello", "v": 1, "id": 7, "client": "pytest", "token": None})
-    assert set(r) == {"ok", "id", "protocol", "server", "limits", "threads", "idle_timeout", "auth", "costs"}
+    assert set(r) == {
+        "ok",
+        "id",
+        "protocol",
+        "server",
+        "limits",
+        "threads",
+        "idle_timeout",
+        "auth",
+        "costs",
+    }
     assert r["costs"] is True
     assert r["id"] == 7 and r["protocol"] == 1 and r["threads"] == 2
     assert r["server"].startswith("junction ")
@@ -398,6 +408,7 @@ def test_hello_reports_protocol_and_limits(client: Client) -> None:
         "max_envs_total": 100_000,
         "max_handles_per_client": 256,
         "max_envs_per_client": 16_384,
+        "reserved_envs": 64,
         "max_request_cost": 16_000_000,
         "max_request_work": 1_000_000_000,
         "max_render_pixels": 2048 * 2048,
@@ -417,6 +428,7 @@ def test_hello_reports_configured_limits(limited: str, connect: Callable[..., Cl
         "max_envs_total": 6,
         "max_handles_per_client": 2,
         "max_envs_per_client": 16_384,
+        "reserved_envs": 64,
         "max_request_cost": 16_000_000,
         "max_request_work": 1_000_000_000,
         "max_render_pixels": 2048 * 2048,

@@ -247,10 +247,15 @@ pub struct Limits {
     pub max_envs_per_handle: u32,
     /// Most envs the server holds over all clients.
     pub max_envs_total: u32,
-    /// Most handles one client (connection) may hold.
+    /// Most handles one client may hold: one identity (a CURVE key, an authenticated user)
+    /// over all its connections, else one connection (docs/protocol.md §9, "Quotas").
     pub max_handles_per_client: u32,
-    /// Most envs one client (connection) may hold over all its handles.
+    /// Most envs one client may hold over all its handles (counted as
+    /// `max_handles_per_client`).
     pub max_envs_per_client: u32,
+    /// Envs kept for newcomers: a `make` that takes a client beyond its first
+    /// `reserved_envs` envs must leave this many of `max_envs_total` free.
+    pub reserved_envs: u32,
     /// Most world steps one request may cost: `num_envs ×` an episode start's steps (warm-up,
     /// the wait for the first go, one trial), checked at `make` and at `reset` with options.
     pub max_request_cost: u64,
@@ -277,6 +282,7 @@ impl Default for Limits {
             max_envs_total: 100_000,
             max_handles_per_client: 256,
             max_envs_per_client: 16_384,
+            reserved_envs: 64,
             max_request_cost: 16_000_000,
             max_request_work: DEFAULT_MAX_REQUEST_WORK,
             max_render_pixels: 2048 * 2048,

@@ -236,12 +236,17 @@ enum Command {
         /// Most envs alive on the server, over all clients.
         #[arg(long, default_value_t = 100_000)]
         max_envs: u32,
-        /// Most handles one client may hold at once.
+        /// Most handles one client may hold at once (a client: a CURVE key or authenticated
+        /// user over all its connections, else one connection).
         #[arg(long, default_value_t = 256)]
         max_handles_per_client: u32,
         /// Most envs one client may hold over all its handles.
         #[arg(long, default_value_t = 16_384)]
         max_envs_per_client: u32,
+        /// Envs kept for newcomers: a make that takes a client beyond its first this many envs
+        /// must leave this many of --max-envs free.
+        #[arg(long, default_value_t = 64)]
+        reserved_envs: u32,
         /// Most world steps one request may cost (envs x an episode start's steps); dearer
         /// requests are refused with limit_exceeded before any work.
         #[arg(long, default_value_t = 16_000_000)]
@@ -610,6 +615,7 @@ fn run(cmd: Command) -> Result<ExitCode> {
             max_envs,
             max_handles_per_client,
             max_envs_per_client,
+            reserved_envs,
             max_request_cost,
             max_request_work,
             max_road_sensing,
@@ -674,6 +680,7 @@ fn run(cmd: Command) -> Result<ExitCode> {
                         max_envs_total: max_envs,
                         max_handles_per_client,
                         max_envs_per_client,
+                        reserved_envs,
                         max_request_cost,
                         max_request_work,
                         max_render_pixels,

@@ -414,6 +414,7 @@ impl Env {
     /// Charges `units`; past the budget the env is left needing a reset.
     #[inline]
     fn charge(&mut self, units: u64) -> Result<(), EnvError> {
+        crate::world::preempt::tick(units);
         if self.meter.add(units) {
             return Ok(());
         }

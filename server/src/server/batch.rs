@@ -1,8 +1,7 @@
 //! A handle's envs: batched reset and step over a worker pool, autoreset, and the reply's
 //! contiguous little-endian blocks.
 
-use super::cost;
-use super::reply::{self, f32_bytes, Blocks, ReplyBlocks, Shape};
+use super::reply::{self, f32_bytes, ReplyBlocks, Shape};
 pub(crate) use super::reply::{Kept, SlotReport};
 pub(crate) use super::workers::Workers;
 use crate::env::Outcome;
@@ -13,7 +12,6 @@ use bytes::BytesMut;
 use junction_protocol::encode;
 use junction_protocol::{AgentInfo, Autoreset, EnvInfo, EnvSpec, Episode};
 use serde_bytes::ByteBuf;
-use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 
 /// One env of a handle and its place in its seed sequence.
@@ -97,36 +95,6 @@ pub(crate) struct Batch {
     pub(super) reports: Vec<SlotReport>,
     /// The order the workers take the envs in (reused from request to request).
     order: Vec<u32>,
-    /// Where the blocks of a step reply start whose same-step restarts were left for
-    /// [`Batch::finish_restarts`].
-    unfinished: Option<Blocks>,
-}
-
-/// How [`Batch::step_within`] left its reply.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-#[must_use]
-pub enum Stepped {
-    /// The reply is complete.
-    Complete,
-    /// Episodes that ended in this step (same-step autoreset) did not all fit the step's
-    /// restart budget: the envs whose restart is left are `done`, and
-    /// [`Batch::finish_restarts`] restarts them and completes the reply.
-    RestartsPending,
-}
-
-/// World steps of episode restarts a step may still run, shared by its threads.
-struct Budget(AtomicU64);
-
-impl Budget {
-    /// Takes `cost` if it is left; `u64::MAX` is no bound.
-    fn take(&self, cost: u64) -> bool {
-        self.0
-            .fetch_update(Ordering::Relaxed, Ordering::Relaxed, |left| match left {
-                u64::MAX => Some(left),
-                _ => left.checked_sub(cost),
-            })
-            .is_ok()
-    }
 }
 
 /// Why a step failed after its actions were accepted (a bug: an env or the reply's encoding).
@@ -153,7 +121,7 @@ impl Refusal {
 impl Batch {
     pub(crate) fn new(slots: Vec<Slot>, spec: Arc<EnvSpec>, autoreset: Autoreset) -> Self {
         let reports = (0..slots.len()).map(|_| SlotReport::default()).collect();
-        Self { slots, spec, autoreset, reports, order: Vec::new(), unfinished: None }
+        Self { slots, spec, autoreset, reports, order: Vec::new() }
     }
 
     pub(crate) fn n_agents(&self) -> usize {
@@ -261,7 +229,6 @@ impl Batch {
                 cut.push(e as u32);
             }
         }
-        self.unfinished = None;
         cut
     }
 
@@ -347,38 +314,17 @@ impl Batch {
     /// Steps every env (actions already checked), applies the autoreset mode and writes the
     /// batch reply to `out`: each env's part of the reply's blocks is written by the thread that
     /// stepped it, while its data is in that core's cache. On an error `out` holds no reply.
-    #[cfg(test)]
+    /// `work` is the request's work budget, shared equally by the envs (their restarts in this
+    /// request included).
     pub(crate) fn step(
         &mut self,
         workers: &Workers,
         actions: &[i64],
         id: Option<u64>,
         handle: u64,
-        out: &mut BytesMut,
-    ) -> Result<(), StepError> {
-        let stepped = self.step_within(workers, actions, id, handle, u64::MAX, u64::MAX, out)?;
-        debug_assert_eq!(stepped, Stepped::Complete, "an unbounded step restarts every env");
-        Ok(())
-    }
-
-    /// [`Batch::step`], running at most `budget` world steps of same-step restarts (by their
-    /// bound, [`cost::restart_cost`]; `u64::MAX`: no bound): the others are left for
-    /// [`Batch::finish_restarts`], so that a step whose episodes all end at once does not hold
-    /// the serving loop. Which restarts run here changes no byte of the reply. `work` is the
-    /// request's work budget, shared equally by the envs (their restarts in this request
-    /// included).
-    #[allow(clippy::too_many_arguments)]
-    pub(crate) fn step_within(
-        &mut self,
-        workers: &Workers,
-        actions: &[i64],
-        id: Option<u64>,
-        handle: u64,
-        budget: u64,
         work: u64,
         out: &mut BytesMut,
-    ) -> Result<Stepped, StepError> {
-        let budget = Budget(AtomicU64::new(budget));
+    ) -> Result<(), StepError> {
         self.share_work(work, self.slots.len());
         let na = self.n_agents();
         let mode = self.autoreset;
@@ -421,58 +367,20 @@ impl Batch {
                         terminated: slot.env.terminated().to_vec(),
                         truncated: slot.env.truncated().to_vec(),
                     });
-                    if budget.take(cost::restart_cost(&slot.env)) {
-                        restart(e, slot, rep)?;
-                    }
+                    restart(e, slot, rep)?;
                 }
             }
             Ok(())
         };
         let run = |e: usize, slot: &mut Slot, rep: &mut SlotReport| -> Result<(), EnvError> {
             advance(e, slot, rep)?;
-            // An env whose same-step restart is left is filled once it restarted.
-            if !(mode == Autoreset::SameStep && slot.done) {
-                // SAFETY: `for_each` runs each env once.
-                unsafe { blocks.fill(e, &slot.env, rep.kept.as_ref()) };
-            }
+            // SAFETY: `for_each` runs each env once.
+            unsafe { blocks.fill(e, &slot.env, rep.kept.as_ref()) };
             Ok(())
         };
         // The envs this step resets (next-step autoreset) are the costly ones.
         let stepped = workers.for_each(&mut self.slots, &mut self.reports, &mut self.order, |s| s.done, run);
-        let left = mode == Autoreset::SameStep && self.slots.iter().any(|s| s.done);
-        if stepped.is_ok() && left {
-            self.unfinished = Some(at);
-            return Ok(Stepped::RestartsPending);
-        }
         if let Err(e) = stepped
-            .map_err(StepError::from)
-            .and_then(|()| Ok(reply::finish(&self.reports, self.slots.len(), out)?))
-        {
-            out.clear();
-            return Err(e);
-        }
-        Ok(Stepped::Complete)
-    }
-
-    /// Restarts the envs a [`Batch::step_within`] left (those whose episode ended in that step)
-    /// and completes its reply in `out`, which holds that reply as the step left it. On an
-    /// error `out` holds no reply.
-    pub(crate) fn finish_restarts(&mut self, workers: &Workers, out: &mut BytesMut) -> Result<(), StepError> {
-        let Some(at) = self.unfinished.take() else {
-            return Ok(());
-        };
-        let blocks = ReplyBlocks::new(out, at);
-        let run = |e: usize, slot: &mut Slot, rep: &mut SlotReport| -> Result<(), EnvError> {
-            if slot.done {
-                restart(e, slot, rep)?;
-                // SAFETY: `for_each` runs each env once.
-                unsafe { blocks.fill(e, &slot.env, rep.kept.as_ref()) };
-            }
-            Ok(())
-        };
-        let restarted =
-            workers.for_each(&mut self.slots, &mut self.reports, &mut self.order, |s| s.done, run);
-        if let Err(e) = restarted
             .map_err(StepError::from)
             .and_then(|()| Ok(reply::finish(&self.reports, self.slots.len(), out)?))
         {
@@ -552,7 +460,7 @@ mod tests {
                 // the previous reply's bytes.
                 let mut out = BytesMut::from(&written(&b, Some(1), 2)[..]);
                 out.clear();
-                b.step(&pool, &actions, id, 1 << 33, &mut out).unwrap();
+                b.step(&pool, &actions, id, 1 << 33, u64::MAX, &mut out).unwrap();
                 infos_seen += b.reports.iter().filter(|r| r.info.is_some()).count();
                 let expected = encode(&b.reply(id, 1 << 33));
                 assert_eq!(out.to_vec(), expected, "{name} step {step}");
@@ -587,7 +495,7 @@ mod tests {
             let mut b = batch(name, n, mode, &o);
             let na = b.n_agents();
             let terms = b.spec.cost_terms.len();
-            let chosen = b.reset(&pool, None, None, None).unwrap();
+            let chosen = b.reset(&pool, None, None, None, u64::MAX).unwrap();
             b.set_reset_reports(&chosen);
             let r = b.reply(None, 1);
             assert!(f32s(&r.cost).iter().chain(&f32s(&r.costs)).all(|&c| c == 0.0), "zero after reset");
@@ -608,7 +516,7 @@ mod tests {
                     .collect();
                 b.check_actions(&actions).map_err(|r| r.message).unwrap();
                 let mut out = BytesMut::new();
-                b.step(&pool, &actions, None, 1, &mut out).unwrap();
+                b.step(&pool, &actions, None, 1, u64::MAX, &mut out).unwrap();
                 let r = b.reply(None, 1);
                 let (cost, costs) = (f32s(&r.cost), f32s(&r.costs));
                 let reset_here: Vec<bool> = (0..n)
@@ -648,42 +556,5 @@ mod tests {
             assert!(episodes >= 200, "{name} {mode:?}: {episodes} episodes");
             assert!(costly > 0, "{name} {mode:?}: some episodes cost something");
         }
-    }
-
-    /// A step whose same-step restarts do not fit its budget, finished by
-    /// `finish_restarts`, gives the very bytes and states of a step that restarts every env
-    /// itself, on one thread and on several.
-    #[test]
-    fn restarts_left_by_a_step_give_the_same_reply() {
-        let pool = Workers::new(2).unwrap();
-        let short = [("time.decision_steps", toml::Value::Integer(3))];
-        let mut left = 0;
-        for n in [3, 24] {
-            let mut whole = batch("t-junction-left", n, Autoreset::SameStep, &short);
-            let mut parts = batch("t-junction-left", n, Autoreset::SameStep, &short);
-            for b in [&mut whole, &mut parts] {
-                let chosen = b.reset(&pool, None, None, None, u64::MAX).unwrap();
-                b.set_reset_reports(&chosen);
-            }
-            for step in 0..12u64 {
-                let actions: Vec<i64> = (0..n).map(|k| ((k as u64 + step) % 2) as i64).collect();
-                let mut a = BytesMut::new();
-                whole.step(&pool, &actions, Some(step), 7, &mut a).unwrap();
-                let mut b = BytesMut::new();
-                // Budget 0: every restart is left.
-                if parts.step_within(&pool, &actions, Some(step), 7, 0, u64::MAX, &mut b).unwrap()
-                    == Stepped::RestartsPending
-                {
-                    left += 1;
-                    parts.finish_restarts(&pool, &mut b).unwrap();
-                }
-                assert_eq!(a.to_vec(), b.to_vec(), "n {n} step {step}");
-                assert!(parts.slots.iter().all(|s| !s.done));
-                for (x, y) in whole.slots.iter().zip(&parts.slots) {
-                    assert_eq!((x.episode, x.env.observations()), (y.episode, y.env.observations()));
-                }
-            }
-        }
-        assert!(left > 0, "episodes ended and their restarts were left");
     }
 }

@@ -4,9 +4,10 @@
 //! `Session` (`session.rs`); this module only reads and sets its authorisation.
 
 use super::admit::Admission;
-use super::batch::{Batch, Refusal, Slot, StepError, Stepped, Workers};
-use super::cost::{build_cost, restart_cost};
-pub(crate) use super::cost::{episode_cost, OFFLOAD_COST};
+use super::batch::{Batch, Refusal, Slot, StepError, Workers};
+pub(crate) use super::cost::episode_cost;
+use super::quota::{self, Holding};
+use super::sched::ClientKey;
 use super::session::Session;
 use super::wire;
 use crate::env::{Env, EnvError};
@@ -18,7 +19,7 @@ use junction_protocol::{
 };
 use serde::de::DeserializeOwned;
 use std::collections::HashMap;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 /// Server settings that clients can see (`hello`).
 #[derive(Debug, Clone, Copy)]
@@ -30,8 +31,18 @@ pub struct Config {
 }
 
 struct Handle {
+    /// The connection that made it: the only one that can use it.
     owner: Vec<u8>,
+    /// Whom its envs count against (`quota.rs`).
+    client: ClientKey,
     batch: Batch,
+    /// When a request last used it (made, reset, stepped, rendered): one unused for the idle
+    /// timeout is freed.
+    last_used: Instant,
+    /// The current step's actions (reused from step to step).
+    actions: Vec<i64>,
+    /// Its replies are written here; the storage is reused once the last one was sent.
+    out: BytesMut,
 }
 
 /// Everything the server holds between requests: the config, the handles and their envs; it answers each decoded request.
@@ -51,38 +62,38 @@ pub struct State {
     handles: HashMap<u64, Handle>,
     /// Handles out with a [`Job`], by their owner (forgotten peers' are dropped on return).
     busy: HashMap<u64, Vec<u8>>,
+    /// The clients of handles being made (their envs are counted from the `make`).
+    pending: HashMap<u64, ClientKey>,
     next_handle: u64,
     envs_total: u64,
-    /// Batch replies are written here; its storage is reused once the last reply was sent.
-    out: BytesMut,
+    /// Envs and handles held by each client identity (those out with a job included).
+    holding: HashMap<ClientKey, Holding>,
     /// The current step's actions, decoded (reused from request to request).
     actions: Vec<i64>,
 }
 
-/// A reply: encoded by itself, a batch reply waiting in `State::out`, or work for another
-/// thread.
+/// A reply: encoded by itself, or env work for a worker thread.
 enum Answer {
     Encoded(Vec<u8>),
-    Batch,
     Deferred(Box<Job>),
 }
 
 /// What [`State::respond_in`] gives back.
 pub(crate) enum Response {
     Reply(Bytes),
-    /// A request too costly to run on the serving thread: run [`Job::run`] elsewhere, then
-    /// hand its [`Done`] to [`State::finish`] for the reply. The handle travels with the job.
+    /// Env work (every `make`, `reset`, `step` and `render` that passed its checks): run
+    /// [`Job::run`] on a worker thread, then hand its [`Done`] to [`State::finish`] for the
+    /// reply. The handle travels with the job.
     Deferred(Box<Job>),
 }
 
-/// World steps of same-step restarts (by their bound) one step runs on the serving thread
-/// before it leaves the others to a [`Job`]: a quarter of [`OFFLOAD_COST`], as a step is what
-/// the other clients wait behind, and a warm-up start's bound is nearly all spent.
-pub(crate) const STEP_RESTART_BUDGET: u64 = OFFLOAD_COST / 4;
+/// Work units one pixel of a `render` is charged (some 20 ns to draw), against
+/// `max_request_work`, before it is drawn.
+pub(crate) const RENDER_PIXEL_WORK: u64 = 1;
 
-/// Frames above this many pixels (724 × 724, some 30 ms to draw) are rendered off the serving
-/// thread; the default 600 × 400 frame is drawn on it.
-pub(crate) const OFFLOAD_PIXELS: u64 = 1 << 19;
+/// Work units each go-profile step a `render` draws is charged (some 2 µs: finding 10 of
+/// issue 30 drew 320,000 in 0.75 s).
+pub(crate) const RENDER_PLAN_STEP_WORK: u64 = 64;
 
 enum Work {
     Reset {
@@ -90,13 +101,8 @@ enum Work {
         seeds: Option<Vec<u64>>,
         options: Option<toml::Table>,
     },
-    Step {
-        actions: Vec<i64>,
-    },
-    /// The restarts a step left ([`Stepped::RestartsPending`]), and its reply so far.
-    Restarts {
-        out: BytesMut,
-    },
+    /// The actions are in the handle's `actions`.
+    Step,
     Render {
         env: usize,
         opts: crate::render::RenderOptions,
@@ -120,12 +126,12 @@ enum Task {
     Make(Box<Making>),
 }
 
-/// A costly request (a reset, a step, a step's restarts, a large render, a `make` of a long
-/// profile), run off the serving thread.
+/// A request's env work (a reset, a step, a render, a `make`), run off the serving thread.
 pub(crate) struct Job {
     id: Option<u64>,
     key: u64,
     owner: Vec<u8>,
+    client: ClientKey,
     task: Task,
     pool: std::sync::Arc<Workers>,
     /// The request's work budget (`max_request_work`).
@@ -139,7 +145,7 @@ pub(crate) struct Done {
     owner: Vec<u8>,
     handle: Option<Handle>,
     envs: u64,
-    reply: Vec<u8>,
+    reply: Bytes,
 }
 
 impl Done {
@@ -150,21 +156,45 @@ impl Done {
 }
 
 impl Job {
-    pub(crate) fn run(self) -> Done {
-        let Job { id, key, owner, task, pool, work: budget } = self;
+    /// Whom the job's CPU time is charged to (server::sched).
+    pub(crate) fn client(&self) -> ClientKey {
+        self.client.clone()
+    }
+
+    /// Runs the job. Input never panics it (fuzzed); should a bug do so anyway, the request
+    /// gets an `internal` error, its handle is lost and its envs are given back, and the
+    /// server, and every other client's envs, live on.
+    pub(crate) fn run(mut self) -> Done {
+        let (id, key) = (self.id, self.key);
+        let envs = match &self.task {
+            Task::On(h, _) => h.batch.slots.len() as u64,
+            Task::Make(m) => m.n as u64,
+        };
+        let owner = std::mem::take(&mut self.owner);
+        let ran = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| self.work(&owner)));
+        let (handle, reply) = ran.unwrap_or_else(|_| {
+            tracing::error!("a request panicked its job; answered with an internal error");
+            let e =
+                err(id, ErrorCode::Internal, "the server hit a bug running this request; its handle is lost");
+            (None, Bytes::from(encode(&e)))
+        });
+        Done { key, owner, handle, envs, reply }
+    }
+
+    fn work(self, owner: &[u8]) -> (Option<Handle>, Bytes) {
+        let Job { id, key, client, task, pool, work: budget, .. } = self;
         let (mut handle, work) = match task {
             Task::On(handle, work) => (handle, work),
             Task::Make(making) => {
-                let envs = making.n as u64;
-                let (handle, reply) = match build(id, key, &owner, *making) {
+                let (handle, reply) = match build(id, key, owner, client, *making) {
                     Ok((h, reply)) => (Some(h), reply),
                     Err(e) => (None, encode(&e)),
                 };
-                return Done { key, owner, handle, envs, reply };
+                return (handle, Bytes::from(reply));
             }
         };
-        let envs = handle.batch.slots.len() as u64;
-        let mut out = BytesMut::new();
+        let mut out = std::mem::take(&mut handle.out);
+        out.clear();
         let result = match work {
             Work::Reset { envs, seeds, options } => {
                 let count = envs.as_ref().map_or(handle.batch.slots.len(), |e| e.len());
@@ -180,40 +210,42 @@ impl Job {
                             .map_err(|e| err(id, ErrorCode::Internal, format!("encoding the reply: {e}")))
                     })
             }
-            Work::Step { actions } => {
+            Work::Step => {
                 let n = handle.batch.slots.len();
-                match handle.batch.step_within(&pool, &actions, id, key, u64::MAX, budget, &mut out) {
-                    Ok(stepped) => {
-                        debug_assert_eq!(stepped, Stepped::Complete, "an unbounded step restarts every env");
-                        Ok(())
-                    }
-                    Err(e) => Err(step_error(id, e, &mut handle.batch, budget, n)),
-                }
-            }
-            Work::Restarts { out: mut so_far } => {
-                let done = handle.batch.finish_restarts(&pool, &mut so_far);
-                out = so_far;
-                let n = handle.batch.slots.len();
-                done.map_err(|e| step_error(id, e, &mut handle.batch, budget, n))
+                let actions = std::mem::take(&mut handle.actions);
+                let stepped = handle.batch.step(&pool, &actions, id, key, budget, &mut out);
+                handle.actions = actions;
+                stepped.map_err(|e| step_error(id, e, &mut handle.batch, budget, n))
             }
             Work::Render { env, opts } => {
                 // The frame's reply as it is encoded, without a copy through `out`.
                 let reply =
                     render_reply(id, &handle.batch.slots[env].env, &opts).unwrap_or_else(|e| encode(&e));
-                return Done { key, owner, handle: Some(handle), envs, reply };
+                handle.out = out;
+                return (Some(handle), Bytes::from(reply));
             }
         };
         let reply = match result {
-            Ok(()) => out.to_vec(),
-            Err(e) => encode(&e),
+            Ok(()) => out.split().freeze(),
+            Err(e) => {
+                out.clear();
+                Bytes::from(encode(&e))
+            }
         };
-        Done { key, owner, handle: Some(handle), envs, reply }
+        handle.out = out;
+        (Some(handle), reply)
     }
 }
 
 /// Builds a handle's envs (the first from the scenario, the others sharing its road and plans)
 /// and the `make` reply.
-fn build(id: Option<u64>, key: u64, owner: &[u8], m: Making) -> Result<(Handle, Vec<u8>), ErrorReply> {
+fn build(
+    id: Option<u64>,
+    key: u64,
+    owner: &[u8],
+    client: ClientKey,
+    m: Making,
+) -> Result<(Handle, Vec<u8>), ErrorReply> {
     let Making { scenario, n, seed, autoreset } = m;
     let first = Env::new(scenario).map_err(|e| env_error(id, e, ErrorCode::BadScenario))?;
     let spec = first.spec().clone();
@@ -226,7 +258,15 @@ fn build(id: Option<u64>, key: u64, owner: &[u8], m: Making) -> Result<(Handle, 
     }
     let reply =
         encode(&MakeReply { ok: true, id, handle: key, num_envs: n, autoreset, spec: (*spec).clone() });
-    Ok((Handle { owner: owner.to_vec(), batch: Batch::new(slots, spec, autoreset) }, reply))
+    let handle = Handle {
+        owner: owner.to_vec(),
+        client,
+        batch: Batch::new(slots, spec, autoreset),
+        last_used: Instant::now(),
+        actions: Vec::new(),
+        out: BytesMut::new(),
+    };
+    Ok((handle, reply))
 }
 
 type Reply = Result<Answer, ErrorReply>;
@@ -367,9 +407,10 @@ impl State {
             pool,
             handles: HashMap::new(),
             busy: HashMap::new(),
+            pending: HashMap::new(),
             next_handle: 1,
             envs_total: 0,
-            out: BytesMut::new(),
+            holding: HashMap::new(),
             actions: Vec::new(),
         })
     }
@@ -408,7 +449,7 @@ impl State {
         let mut session = self.local.remove(peer).unwrap_or_else(|| Session::new(None, None));
         let reply = match self.respond_in(peer, &mut session, payload) {
             Response::Reply(b) => b.to_vec(),
-            Response::Deferred(job) => self.finish((*job).run()),
+            Response::Deferred(job) => self.finish((*job).run()).to_vec(),
         };
         self.local.insert(peer.to_vec(), session);
         reply
@@ -416,24 +457,34 @@ impl State {
 
     /// Puts a finished job's handle back (unless its owner was forgotten meanwhile) and
     /// returns its reply.
-    pub(crate) fn finish(&mut self, done: Done) -> Vec<u8> {
+    pub(crate) fn finish(&mut self, done: Done) -> Bytes {
         match (self.busy.remove(&done.key), done.handle) {
-            (Some(owner), Some(handle)) if owner == done.owner => {
+            (Some(owner), Some(mut handle)) if owner == done.owner => {
+                handle.last_used = Instant::now();
                 self.handles.insert(done.key, handle);
             }
-            _ => self.envs_total -= done.envs,
+            (_, handle) => {
+                // A failed make, a lost job, or a handle whose owner was forgotten meanwhile.
+                self.envs_total -= done.envs;
+                let client = match &handle {
+                    Some(h) => Some(h.client.clone()),
+                    None => self.pending.remove(&done.key),
+                };
+                if let Some(c) = client {
+                    quota::give_back(&mut self.holding, &c, done.envs);
+                }
+            }
         }
+        self.pending.remove(&done.key);
         done.reply
     }
 
-    /// Answers one request from `peer` on the connection of `session`, without copying the
-    /// reply: batch replies are written into a buffer that is reused once the previous reply
-    /// has been sent (and dropped).
+    /// Answers one request from `peer` on the connection of `session`; batch replies are
+    /// written into their handle's buffer, which is reused once the previous reply has been
+    /// sent (and dropped).
     pub(crate) fn respond_in(&mut self, peer: &[u8], session: &mut Session, payload: &[u8]) -> Response {
-        self.out.clear();
         match self.answer(peer, session, payload) {
             Answer::Encoded(v) => Response::Reply(Bytes::from(v)),
-            Answer::Batch => Response::Reply(self.out.split().freeze()),
             Answer::Deferred(job) => Response::Deferred(job),
         }
     }
@@ -489,7 +540,7 @@ impl State {
         let result = match header.cmd.as_str() {
             "hello" => self.hello(session, payload, id),
             "scenarios" => self.scenarios(payload, id),
-            "make" => self.make(peer, payload, id),
+            "make" => self.make(peer, session, payload, id),
             "reset" => self.reset(peer, payload, id),
             "step" => self.step(peer, payload, id),
             "close" => self.close(peer, payload, id),
@@ -534,11 +585,34 @@ impl State {
         self.busy.retain(|_, owner| owner != peer);
         let gone: Vec<u64> = self.handles.iter().filter(|(_, h)| h.owner == peer).map(|(k, _)| *k).collect();
         for k in &gone {
-            if let Some(h) = self.handles.remove(k) {
-                self.envs_total -= h.batch.slots.len() as u64;
-            }
+            self.drop_handle(*k);
         }
         gone.len()
+    }
+
+    /// Frees handle `key` (not out with a job) and gives its envs back.
+    fn drop_handle(&mut self, key: u64) {
+        if let Some(h) = self.handles.remove(&key) {
+            let envs = h.batch.slots.len() as u64;
+            self.envs_total -= envs;
+            quota::give_back(&mut self.holding, &h.client, envs);
+        }
+    }
+
+    /// Frees the handles no request has used for longer than `after` (whatever else their
+    /// connection sends: `hello` keeps no envs); returns them by owner.
+    pub(crate) fn expire_unused(&mut self, now: Instant, after: Duration) -> Vec<(Vec<u8>, u64)> {
+        let mut old: Vec<(Vec<u8>, u64)> = self
+            .handles
+            .iter()
+            .filter(|(_, h)| now.saturating_duration_since(h.last_used) > after)
+            .map(|(k, h)| (h.owner.clone(), *k))
+            .collect();
+        old.sort_unstable();
+        for (_, k) in &old {
+            self.drop_handle(*k);
+        }
+        old
     }
 
     /// The keys of `peer`'s handles (those out with a job included).
@@ -617,7 +691,7 @@ impl State {
         Ok(encode(&ScenariosReply { ok: true, id: b.id, scenarios }).into())
     }
 
-    fn make(&mut self, peer: &[u8], payload: &[u8], id: Option<u64>) -> Reply {
+    fn make(&mut self, peer: &[u8], session: &Session, payload: &[u8], id: Option<u64>) -> Reply {
         let m: Make = Self::parse(payload, id, "make")?;
         let id = m.id;
         let limits = self.config.limits;
@@ -632,38 +706,9 @@ impl State {
                 format!("num_envs {n} exceeds max_envs_per_handle {}", limits.max_envs_per_handle),
             ));
         }
-        if self.envs_total + n as u64 > limits.max_envs_total as u64 {
-            return Err(err(
-                id,
-                ErrorCode::LimitExceeded,
-                format!(
-                    "{} envs exist; {n} more exceed max_envs_total {}",
-                    self.envs_total, limits.max_envs_total
-                ),
-            ));
-        }
-        let (mine, my_envs) = self
-            .handles
-            .values()
-            .filter(|h| h.owner == peer)
-            .fold((0u32, 0u64), |(h, e), x| (h + 1, e + x.batch.slots.len() as u64));
-        if mine >= limits.max_handles_per_client {
-            return Err(err(
-                id,
-                ErrorCode::LimitExceeded,
-                format!("this client has {mine} handles, the limit is {}", limits.max_handles_per_client),
-            ));
-        }
-        if my_envs + n as u64 > limits.max_envs_per_client as u64 {
-            return Err(err(
-                id,
-                ErrorCode::LimitExceeded,
-                format!(
-                    "this client has {my_envs} envs; {n} more exceed max_envs_per_client {}",
-                    limits.max_envs_per_client
-                ),
-            ));
-        }
+        let client = quota::client_of(peer, session.user.as_deref());
+        let held = self.holding.get(&client).copied().unwrap_or_default();
+        quota::check(&limits, held, self.envs_total, n).map_err(|m| err(id, ErrorCode::LimitExceeded, m))?;
         if m.toml.as_ref().is_some_and(|t| t.len() > MAX_TOML_BYTES) {
             return Err(err(
                 id,
@@ -702,34 +747,29 @@ impl State {
         }
         self.admission.admit(&scenario, n as u64).map_err(|m| err(id, ErrorCode::LimitExceeded, m))?;
         check_cost(id, &scenario, n as u64, limits.max_request_cost)?;
-        let long = build_cost(&scenario) > OFFLOAD_COST;
         let making = Making { scenario, n, seed: m.seed, autoreset: m.autoreset };
         let key = self.next_handle;
-        if long {
-            // The key and the envs are taken now; a failed build gives the envs back.
-            self.next_handle += 1;
-            self.envs_total += n as u64;
-            self.busy.insert(key, peer.to_vec());
-            let (owner, task, pool) = (peer.to_vec(), Task::Make(Box::new(making)), self.pool.clone());
-            let work = limits.max_request_work;
-            return Ok(Answer::Deferred(Box::new(Job { id, key, owner, task, pool, work })));
-        }
-        let (handle, reply) = build(id, key, peer, making)?;
+        // The key and the envs are taken now; a failed build gives the envs back.
         self.next_handle += 1;
         self.envs_total += n as u64;
-        self.handles.insert(key, handle);
-        Ok(reply.into())
+        quota::take(&mut self.holding, &client, n as u64);
+        self.busy.insert(key, peer.to_vec());
+        self.pending.insert(key, client.clone());
+        let (owner, task, pool) = (peer.to_vec(), Task::Make(Box::new(making)), self.pool.clone());
+        let work = limits.max_request_work;
+        Ok(Answer::Deferred(Box::new(Job { id, key, owner, client, task, pool, work })))
     }
 
     /// Takes the handle `key` (known to exist) out for a job doing `work` on it.
     fn defer(&mut self, id: Option<u64>, key: u64, work: Work) -> Reply {
         let handle = self.take_busy(key).ok_or_else(|| err(id, ErrorCode::Internal, "handle vanished"))?;
-        let (owner, pool) = (handle.owner.clone(), self.pool.clone());
+        let (owner, client, pool) = (handle.owner.clone(), handle.client.clone(), self.pool.clone());
         let budget = self.config.limits.max_request_work;
         Ok(Answer::Deferred(Box::new(Job {
             id,
             key,
             owner,
+            client,
             task: Task::On(handle, work),
             pool,
             work: budget,
@@ -739,7 +779,6 @@ impl State {
     fn reset(&mut self, peer: &[u8], payload: &[u8], id: Option<u64>) -> Reply {
         let r: Reset = Self::parse(payload, id, "reset")?;
         let id = r.id;
-        let pool = &self.pool;
         let h = match self.handles.get_mut(&r.handle) {
             Some(h) if h.owner == peer => h,
             _ => {
@@ -780,37 +819,15 @@ impl State {
             (None, s) => s,
         };
         let options = r.options.as_ref().map(overrides_table);
-        let mut work = match &r.envs {
-            Some(envs) => envs
-                .iter()
-                .map(|&i| restart_cost(&h.batch.slots[i as usize].env))
-                .fold(0, u64::saturating_add),
-            None => h.batch.slots.iter().map(|s| restart_cost(&s.env)).fold(0, u64::saturating_add),
-        };
         if let Some(o) = options.as_ref().filter(|o| !o.is_empty()) {
             // Options may make an episode dearer (a longer warm-up, a smaller dt): its cost is
-            // checked before any env moves (invalid options are refused by the reset below).
+            // checked before any env moves (invalid options are refused by the reset itself).
             if let Ok(sc) = h.batch.slots[0].env.base_scenario().with_overrides(o.clone()) {
                 self.admission.admit(&sc, n as u64).map_err(|m| err(id, ErrorCode::LimitExceeded, m))?;
                 check_cost(id, &sc, count as u64, self.config.limits.max_request_cost)?;
-                // Each env is rebuilt for the options, beside its world steps.
-                work = episode_cost(&sc).saturating_add(build_cost(&sc)).saturating_mul(count as u64);
             }
         }
-        if work > OFFLOAD_COST {
-            return self.defer(id, r.handle, Work::Reset { envs: r.envs, seeds, options });
-        }
-        let budget = self.config.limits.max_request_work;
-        let chosen = h
-            .batch
-            .reset(pool, r.envs.as_deref(), seeds, options.as_ref(), budget)
-            .map_err(|e| reset_error(id, e, &mut h.batch, budget, count))?;
-        h.batch.set_reset_reports(&chosen);
-        if let Err(e) = h.batch.write_reply(id, r.handle, &mut self.out) {
-            self.out.clear();
-            return Err(err(id, ErrorCode::Internal, format!("encoding the reply: {e}")));
-        }
-        Ok(Answer::Batch)
+        self.defer(id, r.handle, Work::Reset { envs: r.envs, seeds, options })
     }
 
     fn step(&mut self, peer: &[u8], payload: &[u8], id: Option<u64>) -> Reply {
@@ -846,7 +863,6 @@ impl State {
     }
 
     fn step_actions(&mut self, peer: &[u8], id: Option<u64>, handle: u64, actions: &[i64]) -> Reply {
-        let pool = &self.pool;
         let h = match self.handles.get_mut(&handle) {
             Some(h) if h.owner == peer => h,
             _ => {
@@ -854,33 +870,9 @@ impl State {
             }
         };
         h.batch.check_actions(actions).map_err(|Refusal { code, message }| err(id, code, message))?;
-        // Envs whose episode is over start their next one in this step (next-step autoreset);
-        // an env with an agent still waiting for its clock may run on to that agent's first go.
-        let starting = h
-            .batch
-            .slots
-            .iter()
-            .map(|s| if s.done { restart_cost(&s.env) } else { s.env.run_on_bound() })
-            .fold(0, u64::saturating_add);
-        if starting > OFFLOAD_COST {
-            return self.defer(id, handle, Work::Step { actions: actions.to_vec() });
-        }
-        // Episodes that end in this step restart in it (same-step autoreset): those beyond the
-        // budget are left to a job, as it cannot be known before the step how many end.
-        let budget = STEP_RESTART_BUDGET.saturating_sub(starting);
-        let work = self.config.limits.max_request_work;
-        let n = h.batch.slots.len();
-        let stepped = h
-            .batch
-            .step_within(pool, actions, id, handle, budget, work, &mut self.out)
-            .map_err(|e| step_error(id, e, &mut h.batch, work, n))?;
-        match stepped {
-            Stepped::Complete => Ok(Answer::Batch),
-            Stepped::RestartsPending => {
-                let out = self.out.split();
-                self.defer(id, handle, Work::Restarts { out })
-            }
-        }
+        h.actions.clear();
+        h.actions.extend_from_slice(actions);
+        self.defer(id, handle, Work::Step)
     }
 
     fn render(&mut self, peer: &[u8], payload: &[u8], id: Option<u64>) -> Reply {
@@ -910,19 +902,33 @@ impl State {
                 format!("a {width} x {height} frame has {pixels} pixels; max_render_pixels is {max}"),
             ));
         }
-        let opts = crate::render::RenderOptions::sized(width, height);
-        if pixels > OFFLOAD_PIXELS && sides.contains(&width) && sides.contains(&height) {
-            return self.defer(id, r.handle, Work::Render { env: r.env as usize, opts });
+        if sides.contains(&width) && sides.contains(&height) {
+            // Charged before it is drawn: its pixels and the go-profile steps it draws.
+            let plan_steps = crate::env::size::EnvSize::of(slot.env.scenario()).plan_steps;
+            let work = pixels
+                .saturating_mul(RENDER_PIXEL_WORK)
+                .saturating_add(plan_steps.saturating_mul(RENDER_PLAN_STEP_WORK));
+            let budget = self.config.limits.max_request_work;
+            if work > budget {
+                return Err(err(
+                    id,
+                    ErrorCode::LimitExceeded,
+                    format!(
+                        "a {width} x {height} frame drawing {plan_steps} go-profile steps costs {work} work \
+                         units ({RENDER_PIXEL_WORK} per pixel, {RENDER_PLAN_STEP_WORK} per go-profile step); \
+                         max_request_work is {budget}"
+                    ),
+                ));
+            }
         }
-        Ok(render_reply(id, &slot.env, &opts)?.into())
+        let opts = crate::render::RenderOptions::sized(width, height);
+        self.defer(id, r.handle, Work::Render { env: r.env as usize, opts })
     }
 
     fn close(&mut self, peer: &[u8], payload: &[u8], id: Option<u64>) -> Reply {
         let c: Close = Self::parse(payload, id, "close")?;
         self.owned(peer, c.handle, c.id)?;
-        if let Some(h) = self.handles.remove(&c.handle) {
-            self.envs_total -= h.batch.slots.len() as u64;
-        }
+        self.drop_handle(c.handle);
         Ok(encode(&OkReply { ok: true, id: c.id }).into())
     }
 }

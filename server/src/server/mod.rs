@@ -1,7 +1,9 @@
 //! `junction serve`: a libzmq ROUTER socket speaking the protocol of `docs/protocol.md`.
 //!
-//! One loop receives a request, answers it (batched env work runs on a worker pool) and queues
-//! the reply. What a peer can cost is bounded by the socket itself (docs/security.md): a frame
+//! One loop receives a request, checks it and queues the reply; it does I/O and bookkeeping
+//! only. Every env job (`make`, `reset`, `step`, `render`) runs on the worker threads, which
+//! share the cores fairly between clients (`sched.rs`); the loop sends the job's reply when it
+//! is done. What a peer can cost is bounded by the socket itself (docs/security.md): a frame
 //! larger than `max_message_bytes` is refused by libzmq's decoder before it is allocated and
 //! its connection is closed; each peer's queues hold at most `peer_queue` messages each way; a
 //! reply that does not fit is held (one per peer, the peer's later requests wait behind it) and
@@ -17,7 +19,9 @@ pub(crate) mod cost;
 pub mod curve;
 pub mod echo;
 pub mod handler;
+pub(crate) mod quota;
 mod reply;
+pub(crate) mod sched;
 pub(crate) mod session;
 pub(crate) mod signals;
 pub(crate) mod wire;
@@ -31,7 +35,7 @@ use anyhow::{bail, Context, Result};
 use handler::{Config, Done, Job, Response, State};
 use session::{Arrival, Conn, Sessions};
 use std::collections::{HashMap, VecDeque};
-use std::sync::mpsc;
+use std::sync::{mpsc, Arc};
 use std::time::{Duration, Instant};
 
 /// What `junction serve` serves and how (its command-line options).
@@ -174,27 +178,33 @@ fn configure(sock: &zmq::Socket, opts: &ServeOptions) -> Result<()> {
     Ok(())
 }
 
-/// The thread that runs costly requests ([`Job`]s) one after another, off the serving loop.
+/// The env jobs out on the worker threads (`sched.rs`), and how their ends come back.
 struct Jobs {
-    to_run: mpsc::Sender<Job>,
+    sched: sched::Sched<Box<Job>>,
     done: mpsc::Receiver<Done>,
+    wake: Arc<sched::Wake>,
     in_flight: usize,
 }
 
 impl Jobs {
-    fn start() -> Result<Self> {
-        let (to_run, jobs) = mpsc::channel::<Job>();
-        let (finished, done) = mpsc::channel();
-        std::thread::Builder::new().name("jobs".into()).spawn(move || {
-            for job in jobs {
-                if finished.send(job.run()).is_err() {
-                    return;
-                }
+    fn start(threads: usize) -> Result<Self> {
+        let (finished, done) = mpsc::channel::<Done>();
+        let wake = Arc::new(sched::Wake::new().context("creating the jobs' eventfd")?);
+        let woken = wake.clone();
+        let run = Arc::new(move |job: Box<Job>| {
+            if finished.send(job.run()).is_ok() {
+                woken.notify();
             }
-        })?;
-        Ok(Self { to_run, done, in_flight: 0 })
+        });
+        Ok(Self { sched: sched::Sched::new(threads, run), done, wake, in_flight: 0 })
     }
 }
+
+/// Most requests of one peer that wait for its job beyond `peer_queue`, if they are small.
+const WAITING_SMALL: usize = 1024;
+
+/// Most bytes of the requests one peer has waiting beyond `peer_queue` of them.
+const WAITING_BYTES: usize = 1 << 20;
 
 /// A peer whose request runs as a job: its later requests wait here, in order, for its reply.
 struct Waiting {
@@ -259,7 +269,7 @@ pub fn serve(opts: ServeOptions) -> Result<()> {
         sock: &sock,
         state,
         sessions,
-        jobs: Jobs::start()?,
+        jobs: Jobs::start(opts.config.threads)?,
         waiting: HashMap::new(),
         held: HashMap::new(),
         send_timeout: opts.send_timeout,
@@ -274,13 +284,16 @@ pub fn serve(opts: ServeOptions) -> Result<()> {
     let sweep_every = Duration::from_millis(250);
     let mut next_sweep = Instant::now() + sweep_every;
     while !stop.requested() {
-        // Short waits: a stop request is seen within 100 ms when idle, a job's end within 2 ms.
-        let wait = if srv.jobs.in_flight > 0 || !srv.held.is_empty() { 2 } else { 100 };
-        match sock.poll(zmq::POLLIN, wait) {
+        // A stop request is seen within 100 ms when idle; a job's end wakes the loop at once.
+        let wait = if !srv.held.is_empty() { 2 } else { 100 };
+        let mut items =
+            [sock.as_poll_item(zmq::POLLIN), zmq::PollItem::from_fd(srv.jobs.wake.fd(), zmq::POLLIN)];
+        match zmq::poll(&mut items, wait) {
             Ok(_) => {}
             Err(zmq::Error::EINTR) => continue,
             Err(e) => bail!("polling the socket: {e}"),
         }
+        srv.jobs.wake.clear();
         // At most this many requests between two looks at the clock and the stop flag.
         for _ in 0..64 {
             if stop.requested() {
@@ -325,6 +338,15 @@ pub fn serve(opts: ServeOptions) -> Result<()> {
             if freed > 0 {
                 tracing::info!(freed, disconnected = gone.len(), idle = idle.len(), "peers' handles freed");
             }
+            if let Some(after) = opts.idle_timeout {
+                // A handle no request used for the idle timeout is freed, however often its
+                // connection sends anything else (`hello` keeps no envs).
+                let unused = srv.state.expire_unused(now, after);
+                if !unused.is_empty() {
+                    let handles: Vec<u64> = unused.iter().map(|(_, k)| *k).collect();
+                    tracing::warn!(?handles, "handles unused for longer than --idle-timeout: freed");
+                }
+            }
         }
     }
     tracing::info!(handles = srv.state.handle_count(), "stopping");
@@ -357,7 +379,12 @@ impl Serving<'_> {
         }
         if let Some(w) = self.waiting.get_mut(&msg.peer) {
             // Replies go out in request order: this one waits for the job's.
-            if w.queue.len() < self.state.limits().peer_queue as usize {
+            // Up to `peer_queue` requests of any size; more while they are small (a trainer
+            // pipelining steps): at most WAITING_SMALL, of WAITING_BYTES in all.
+            let len = msg.payload.as_ref().map_or(0, |p| p.len());
+            let bytes: usize = w.queue.iter().map(|m| m.payload.as_ref().map_or(0, |p| p.len())).sum();
+            let small = w.queue.len() < WAITING_SMALL && bytes + len <= WAITING_BYTES;
+            if w.queue.len() < self.state.limits().peer_queue as usize || small {
                 w.queue.push_back(msg);
             } else if !std::mem::replace(&mut w.warned, true) {
                 tracing::debug!("a peer sent more requests than its queue holds while it waited; dropped");
@@ -395,9 +422,14 @@ impl Serving<'_> {
         match response {
             Response::Reply(reply) => self.reply(&peer, delimited, &reply),
             Response::Deferred(job) => {
-                if self.jobs.to_run.send(*job).is_ok() {
-                    self.jobs.in_flight += 1;
-                    self.waiting.insert(peer, Waiting { delimited, queue: VecDeque::new(), warned: false });
+                let client = job.client();
+                match self.jobs.sched.submit(client, job) {
+                    Ok(()) => {
+                        self.jobs.in_flight += 1;
+                        self.waiting
+                            .insert(peer, Waiting { delimited, queue: VecDeque::new(), warned: false });
+                    }
+                    Err(e) => tracing::error!(error = %e, "no thread could be started for a job"),
                 }
             }
         }
@@ -444,6 +476,8 @@ impl Serving<'_> {
                     self.waiting.remove(&peer);
                     let freed = self.state.forget_peer(&peer);
                     let Some(s) = self.sessions.get_mut(&peer) else { continue };
+                    // The replies libzmq queued for it go with its connection.
+                    s.shut_down();
                     s.deaf = true;
                     if !std::mem::replace(&mut s.warned, true) {
                         tracing::warn!(

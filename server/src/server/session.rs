@@ -42,6 +42,15 @@ impl Conn {
     pub(crate) fn alive(&self) -> bool {
         Conn::of_fd(self.fd) == Some(*self)
     }
+
+    /// Shuts the connection down (libzmq then closes it, and drops what it queued for it);
+    /// nothing when its descriptor names another socket by now.
+    pub(crate) fn shut_down(&self) {
+        if self.alive() {
+            // SAFETY: shutdown takes no pointers; the descriptor is libzmq's, still this socket.
+            unsafe { libc::shutdown(self.fd, libc::SHUT_RDWR) };
+        }
+    }
 }
 
 pub(crate) struct Session {
@@ -59,6 +68,13 @@ pub(crate) struct Session {
 }
 
 impl Session {
+    /// Shuts its connection down (see [`Conn::shut_down`]).
+    pub(crate) fn shut_down(&self) {
+        if let Some(c) = &self.conn {
+            c.shut_down();
+        }
+    }
+
     pub(crate) fn new(conn: Option<Conn>, user: Option<String>) -> Self {
         Self { conn, last_seen: Instant::now(), authorized: false, user, deaf: false, warned: false }
     }

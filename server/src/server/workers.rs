@@ -1,9 +1,11 @@
 //! The threads that step a handle's envs, and the one unsafe part of the scheduling: handing
 //! each thread distinct slots of one batch.
 
+use super::sched::{self, JobCpu};
 use crate::env::EnvError;
+use std::panic::{catch_unwind, resume_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::{Mutex, PoisonError};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard, PoisonError};
 
 /// Batches smaller than this are stepped and reset on the server's own thread: handing a few
 /// envs to the worker pool costs two thread wake-ups (tens of µs), more than their work.
@@ -24,7 +26,9 @@ pub(crate) struct Workers {
 impl Workers {
     pub(crate) fn new(threads: usize) -> Result<Self, rayon::ThreadPoolBuildError> {
         let threads = threads.max(1);
-        let pool = rayon::ThreadPoolBuilder::new().num_threads((threads - 1).max(1)).build()?;
+        // More pool threads than helpers one request uses: a helper parked in its client's
+        // turn (server::sched) keeps its thread, and other requests' helpers need others.
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(4 * threads).build()?;
         Ok(Self { pool, threads })
     }
 
@@ -70,16 +74,33 @@ impl Workers {
                 let Some(&i) = order.get(cursor.fetch_add(1, Ordering::Relaxed)) else { return };
                 // SAFETY: `order` holds every index of `slots` (and `items`, as long) exactly
                 // once, and each of its positions is taken by exactly one thread, so no two
-                // threads ever hold the same slot or item; both outlive the scope.
+                // threads ever hold the same slot or item; both outlive every helper's use
+                // of them (`Help::close`).
                 let (slot, item) = unsafe { shared.get(i as usize) };
                 run(i as usize, slot, item);
             };
-            self.pool.in_place_scope(|s| {
-                for _ in 1..self.threads {
-                    s.spawn(|_| drain());
-                }
-                drain();
-            });
+            let help = Arc::new(Help::default());
+            let job = JobCpu::current();
+            let task: &(dyn Fn() + Sync) = &drain;
+            // SAFETY: the lifetime is erased only for the helpers, which call `task` between
+            // `Help::enter` and `Help::leave`; `Help::close` below returns only once no helper
+            // is inside and none can enter any more, before anything `task` borrows is gone.
+            let task: &'static (dyn Fn() + Sync) = unsafe { std::mem::transmute(task) };
+            for _ in 1..self.threads {
+                let (help, job) = (help.clone(), job.clone());
+                self.pool.spawn(move || help.run(task, job));
+            }
+            // Helpers that never started are not waited for (their pool threads may all be
+            // parked in other clients' turns): the caller's thread alone completes the envs.
+            let mine = catch_unwind(AssertUnwindSafe(drain));
+            help.close(job.as_ref());
+            if let Err(p) = mine {
+                resume_unwind(p);
+            }
+            let panicked = lock(&help.state).panic.take();
+            if let Some(p) = panicked {
+                resume_unwind(p);
+            }
         }
         match failed.into_inner().unwrap_or_else(PoisonError::into_inner) {
             Some((_, e)) => Err(e),
@@ -104,5 +125,75 @@ impl<S, T> Disjoint<S, T> {
     #[allow(clippy::mut_from_ref)]
     unsafe fn get(&self, i: usize) -> (&mut S, &mut T) {
         unsafe { (&mut *self.slots.add(i), &mut *self.items.add(i)) }
+    }
+}
+
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(PoisonError::into_inner)
+}
+
+#[derive(Default)]
+struct HelpState {
+    closed: bool,
+    inside: usize,
+    panic: Option<Box<dyn std::any::Any + Send>>,
+}
+
+/// The helpers of one [`Workers::for_each`]: they may start late or never; the call waits
+/// only for those that entered.
+#[derive(Default)]
+struct Help {
+    state: Mutex<HelpState>,
+    left: Condvar,
+}
+
+impl Help {
+    fn run(&self, task: &(dyn Fn() + Sync), job: Option<JobCpu>) {
+        {
+            let mut s = lock(&self.state);
+            if s.closed {
+                return;
+            }
+            s.inside += 1;
+        }
+        // Under the scheduler a helper computes in its client's turns, like the caller; it
+        // gives up waiting for one once the caller finished the envs.
+        let turn = match &job {
+            Some(j) => match j.turn(&|| lock(&self.state).closed) {
+                Some(t) => Some(t),
+                None => return self.leave(None),
+            },
+            None => None,
+        };
+        let result = catch_unwind(AssertUnwindSafe(task));
+        drop(turn);
+        self.leave(result.err());
+    }
+
+    fn leave(&self, panic: Option<Box<dyn std::any::Any + Send>>) {
+        let mut s = lock(&self.state);
+        s.inside -= 1;
+        if panic.is_some() && s.panic.is_none() {
+            s.panic = panic;
+        }
+        drop(s);
+        self.left.notify_all();
+    }
+
+    /// Lets no more helpers in and waits (without a CPU slot) for those inside.
+    fn close(&self, job: Option<&JobCpu>) {
+        lock(&self.state).closed = true;
+        if let Some(j) = job {
+            j.wake_waiters();
+        }
+        if lock(&self.state).inside == 0 {
+            return;
+        }
+        sched::blocking(|| {
+            let mut s = lock(&self.state);
+            while s.inside > 0 {
+                s = self.left.wait(s).unwrap_or_else(PoisonError::into_inner);
+            }
+        });
     }
 }

@@ -11,6 +11,7 @@ pub mod ego;
 pub(crate) mod footprint;
 pub mod geometry;
 pub mod idm;
+pub mod preempt;
 pub mod rng;
 pub mod road;
 pub(crate) mod start;

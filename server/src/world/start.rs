@@ -55,6 +55,9 @@ impl FreeFlow {
                 x += v * dt;
                 disp[m] += x;
                 speed[m] += v;
+                if m % 1024 == 0 {
+                    super::preempt::tick(1024);
+                }
             }
         }
         let scale = 1.0 / (PROFILE_RUNS as f64 * v0.max(1e-9));
