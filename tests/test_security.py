@@ -280,7 +280,9 @@ def test_handles_of_peers_that_vanish_while_the_server_is_busy_are_freed(
     """2,000 clients each hold an env and vanish at once while the server runs a long reset:
     every env is freed (none is left to an event queue that overflowed)."""
     n = 2000
-    proc, endpoint = start(junction_bin, "--max-envs", str(n + 64), "--threads", "1")
+    proc, endpoint = start(
+        junction_bin, "--max-envs", str(n + 64), "--reserved-envs", "0", "--threads", "1"
+    )
     stop.append(proc)
     ctx = zmq.Context()
     ctx.setsockopt(zmq.LINGER, 0)

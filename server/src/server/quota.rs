@@ -98,10 +98,11 @@ mod tests {
         let l = limits(1000, 64);
         let none = Holding::default();
         let some = Holding { envs: 10, handles: 1 };
+        let many = Holding { envs: 100, handles: 1 };
         // Bulk takers stop 64 short of the total.
         assert!(check(&l, none, 0, 936).is_ok());
         assert!(check(&l, none, 0, 937).is_err());
-        assert!(check(&l, some, 936, 1).is_err());
+        assert!(check(&l, many, 936, 1).is_err());
         // A newcomer still gets 64; a client's first 64 may use the reserve.
         assert!(check(&l, none, 936, 64).is_ok());
         assert!(check(&l, none, 936, 65).is_err());

@@ -7,15 +7,16 @@ use std::panic::{catch_unwind, resume_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard, PoisonError};
 
-/// Batches smaller than this are stepped and reset on the server's own thread: handing a few
-/// envs to the worker pool costs two thread wake-ups (tens of µs), more than their work.
+/// Batches smaller than this are stepped and reset on the job's own thread: handing a few
+/// envs to helpers costs two thread wake-ups (tens of µs), more than their work.
 pub(crate) const PARALLEL_MIN_ENVS: usize = 8;
 
-/// The threads that step a handle's envs: the server's own thread and `threads − 1` pool
-/// workers. The server's thread starts on the envs at once and the workers join as they wake,
-/// taking one env at a time from a shared cursor, the costly ones (episode resets: a fresh
-/// road's warm-up costs hundreds of steps) first: a step waits neither for a sleeping worker to
-/// start (tens of µs on an idle VM) nor for one thread's late reset while another idles. Which
+/// The threads that step a handle's envs: the job's own thread and up to `threads − 1`
+/// helpers from a pool. The job's thread starts on the envs at once and the helpers join as
+/// they wake, taking one env at a time from a shared cursor, the costly ones (episode resets: a
+/// fresh road's warm-up costs hundreds of steps) first. Under the server's scheduler
+/// (`sched.rs`) a helper computes only in a CPU slot of its job's client, and gives up once the
+/// job's thread finished the envs; a helper that never started is not waited for. Which
 /// thread runs an env changes nothing: every env is independent, so the results are the same
 /// for any thread count.
 pub(crate) struct Workers {
