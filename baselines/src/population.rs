@@ -2,16 +2,30 @@
 //! parameters one row of a [P, N] tensor, so that one forward gives every net's Q values and one
 //! Double-DQN gradient step updates every learning net at once.
 //!
-//! Convolutions are im2col (`unfold`) + `baddbmm` over the population dimension, the fully
-//! connected layers `baddbmm`: each net's arithmetic is its own slice of a batched GEMM, and
-//! libtorch's CPU `bmm` computes a slice the same whatever the other slices are (measured:
-//! `baselines/tests/population.rs`). RMSProp runs on the learning nets' rows, element by element
-//! as [`crate::optim::RmsProp`] does, and the gradient norm of the clip is summed per net on the
-//! host in f64, so no reduction's shape depends on the population's size.
+//! The step is written out by hand in no-grad mode (no autograd graph): the online nets' forward
+//! on s and s′ in one pass ([k, 2B, …]), the targets' on s′ reusing its first convolution's
+//! patches, then the backward on the s half. Convolutions are channels-last im2col (one strided
+//! copy into a preallocated buffer, patches in (kh, kw, channel) order so that each is a few runs
+//! of consecutive floats) + `baddbmm` over the population dimension; their backward is `bmm` for
+//! the weights, a GEMM with ones for the biases and strided sums per kernel offset (col2im) for
+//! the input. Fully connected layers are `baddbmm`. Every buffer is allocated once
+//! ([`Workspace`]); gradients are written by `bmm_out` straight into one [k, N] tensor in row
+//! order, and RMSProp runs on whole [k, N] rows, one IEEE operation per pass as
+//! [`crate::optim::RmsProp`] does. A row holds a net's parameters in the order the step reads
+//! them (a convolution's weight [out, kh, kw, ch], the first fully connected layer's inputs in
+//! the convolutions' channels-last order), converted from and to torch's order when a net is
+//! made, saved or loaded.
+//!
+//! Same science: each net's arithmetic is its own slice of a batched GEMM or element-by-element
+//! work, and libtorch's CPU `bmm` computes a slice the same whatever the other slices are
+//! (measured for every GEMM of the step: `baselines/tests/population.rs` learns 48 nets in rounds
+//! of different sets and compares each, bit for bit, with the net learning alone). The one
+//! exception found is the clip's norm: a [1, N]·[N, 1] `bmm` rounds a batch of one differently
+//! from a batch of 48, so the norm is summed per net on the host in f64 in a fixed order.
 //!
 //! Each net's rows start as [`crate::agent::Agent::new`]'s weights for its seed, and a net's
-//! checkpoint is written in the per-net format (`online.ot`, `target.ot`, `optim.ot`), so `eval`
-//! and `train --resume` read it as they read a net trained alone.
+//! checkpoint is written in the per-net format (`online.ot`, `target.ot`, `optim.ot`, torch's
+//! layout), so `eval` and `train --resume` read it as they read a net trained alone.
 
 use crate::agent::{init_net, td_target, ONLINE_FILE, OPTIM_FILE, TARGET_FILE};
 use crate::config::{DqnConfig, NetKind};
@@ -20,7 +34,7 @@ use crate::optim::key;
 use crate::replay::Batch;
 use anyhow::{bail, Context, Result};
 use std::path::Path;
-use tch::{Device, Kind, Reduction, Tensor};
+use tch::{Device, Kind, Tensor};
 
 /// `--device`: `cpu`, or `cuda` when this libtorch build sees a CUDA device (a clear error
 /// otherwise: nothing depends on a GPU).
@@ -36,22 +50,155 @@ pub fn parse_device(name: &str) -> Result<Device> {
     }
 }
 
+/// The leaky ReLU's negative slope (tch's default, which [`crate::net::QNet`] uses).
+const SLOPE: f64 = 0.01;
+
+/// How a parameter's torch layout (a [`crate::net::QNet`] variable, a checkpoint) is ordered in
+/// a population's row.
+#[derive(Debug, Clone, Copy)]
+enum Order {
+    /// The same element order.
+    Same,
+    /// A convolution's weight: torch's [out, ch, kh, kw] is the row's [out, kh, kw, ch], the
+    /// order of the channels-last patches, so that a patch is runs of `kw·ch` consecutive floats.
+    Conv { out: i64, ch: i64, kh: i64, kw: i64 },
+    /// The first fully connected layer after the convolutions: torch's input columns
+    /// (channel, row, column) then the ego's are the row's (row, column, channel) then the ego's,
+    /// so the channels-last output of the last convolution is its input as it lies.
+    Flat { rows: i64, ch: i64, h: i64, w: i64 },
+}
+
 /// One parameter's place in a net's row.
 #[derive(Debug, Clone)]
 struct Param {
     name: String,
+    /// Its shape as torch holds it.
     shape: Vec<i64>,
+    /// Its shape in the row (a convolution's weight as [out, kh·kw·ch]).
+    row_shape: Vec<i64>,
+    order: Order,
     offset: i64,
     numel: i64,
 }
 
-/// One convolution as the batched forward needs it.
+impl Param {
+    /// A torch-shaped tensor as this parameter's stretch of a row ([numel]).
+    fn to_row(&self, t: &Tensor) -> Tensor {
+        match self.order {
+            Order::Same => t.reshape([-1]),
+            Order::Conv { .. } => t.permute([0, 2, 3, 1]).reshape([-1]),
+            Order::Flat { rows, ch, h, w } => {
+                let feat = ch * h * w;
+                let conv = t
+                    .narrow(1, 0, feat)
+                    .reshape([rows, ch, h, w])
+                    .permute([0, 2, 3, 1])
+                    .reshape([rows, feat]);
+                Tensor::cat(&[conv, t.narrow(1, feat, self.shape[1] - feat)], 1).reshape([-1])
+            }
+        }
+    }
+
+    /// This parameter's stretch of a row ([numel]) as torch shapes it (contiguous).
+    fn torch_shaped(&self, flat: &Tensor) -> Tensor {
+        match self.order {
+            Order::Same => flat.reshape(self.shape.as_slice()).contiguous(),
+            Order::Conv { out, ch, kh, kw } => {
+                flat.reshape([out, kh, kw, ch]).permute([0, 3, 1, 2]).contiguous()
+            }
+            Order::Flat { rows, ch, h, w } => {
+                let (feat, cols) = (ch * h * w, self.shape[1]);
+                let m = flat.reshape([rows, cols]);
+                let conv = m
+                    .narrow(1, 0, feat)
+                    .reshape([rows, h, w, ch])
+                    .permute([0, 3, 1, 2])
+                    .reshape([rows, feat]);
+                Tensor::cat(&[conv, m.narrow(1, feat, cols - feat)], 1)
+            }
+        }
+    }
+}
+
+/// One convolution as the batched forward needs it (input and output channels-last).
 #[derive(Debug, Clone, Copy)]
 struct Conv {
+    /// Input rows (lanes), columns (bins) and channels.
+    h: i64,
+    w: i64,
+    ch: i64,
     kh: i64,
     kw: i64,
     stride: i64,
     out: i64,
+    /// Output rows and columns.
+    h2: i64,
+    w2: i64,
+}
+
+impl Conv {
+    /// Floats in a patch.
+    fn patch(&self) -> i64 {
+        self.kh * self.kw * self.ch
+    }
+
+    /// Output positions per observation.
+    fn pos(&self) -> i64 {
+        self.h2 * self.w2
+    }
+}
+
+/// A forward's activations for up to `cap` nets of `m` observations each (post-activation:
+/// the leaky ReLU's sign is its input's, so its backward reads them).
+struct Acts {
+    /// Per convolution: its patches [cap, m·pos, patch] and its output [cap, m·pos, out].
+    cols: Vec<Tensor>,
+    a: Vec<Tensor>,
+    /// The first fully connected layer's input [cap, m, features] (after convolutions).
+    x0: Tensor,
+    /// Per fully connected layer its output [cap, m, width]; the last is Q.
+    h: Vec<Tensor>,
+}
+
+impl Acts {
+    fn new(convs: &[Conv], fcs: &[(i64, i64)], cap: i64, m: i64, dev: Device) -> Self {
+        let z = |s: &[i64]| Tensor::zeros(s, (Kind::Float, dev));
+        Self {
+            cols: convs.iter().map(|c| z(&[cap, m * c.pos(), c.patch()])).collect(),
+            a: convs.iter().map(|c| z(&[cap, m * c.pos(), c.out])).collect(),
+            x0: if convs.is_empty() { z(&[0]) } else { z(&[cap, m, fcs[0].0]) },
+            h: fcs.iter().map(|&(_, out)| z(&[cap, m, out])).collect(),
+        }
+    }
+}
+
+/// Everything a gradient step writes, allocated once for all P nets and a batch size; a step of
+/// k nets uses the first k rows of each buffer.
+struct Workspace {
+    batch: i64,
+    /// Online input: each net's batch of s then its batch of s′ [P, 2B, L].
+    x: Tensor,
+    /// The online nets' forward on [s; s′] and the targets' on s′.
+    on: Acts,
+    tg: Acts,
+    /// Gradients with respect to Q [P, B, A], to each hidden layer's output [P, B, width] and to
+    /// each convolution's output [P, B·pos, out]; a convolution's patches' [P, B·pos, patch].
+    dq: Tensor,
+    dh: Vec<Tensor>,
+    da: Vec<Tensor>,
+    dcols: Vec<Tensor>,
+    /// Ones [P, 1, B·max pos]: a bias's gradient is a GEMM with them (no reduction whose order
+    /// depends on the number of nets).
+    ones: Tensor,
+    /// The gradient [P, N] (each parameter's gradient a view, in row order) and a temporary.
+    g: Tensor,
+    t: Tensor,
+    /// The learning nets' rows when they are not consecutive (gathered, updated, scattered back).
+    wo: Tensor,
+    wt: Tensor,
+    sq: Tensor,
+    ga: Tensor,
+    mb: Tensor,
 }
 
 /// P nets' weights, their targets and RMSProp state, one row per net.
@@ -59,7 +206,8 @@ pub struct Population {
     pub config: DqnConfig,
     pub layout: ObsLayout,
     convs: Vec<Conv>,
-    fcs: usize,
+    /// Fully connected layers (hidden, then the Q head): (inputs, outputs).
+    fcs: Vec<(i64, i64)>,
     params: Vec<Param>,
     /// Parameters per net.
     n: i64,
@@ -71,6 +219,7 @@ pub struct Population {
     /// Gradient steps taken by each net (its target is copied every `dqn.target_update`).
     pub gradient_steps: Vec<u64>,
     device: Device,
+    ws: Option<Workspace>,
 }
 
 /// The variables of a [`crate::net::QNet`] in the order the forward uses them.
@@ -91,6 +240,16 @@ fn param_names(config: &DqnConfig) -> Vec<String> {
     names
 }
 
+/// The Huber loss of one error (torch's formula).
+fn huber(x: f64, delta: f64) -> f64 {
+    let z = x.abs();
+    if z < delta {
+        0.5 * z * z
+    } else {
+        delta * (z - 0.5 * delta)
+    }
+}
+
 impl Population {
     /// One net per seed, each initialised exactly as [`crate::agent::Agent::new`] initialises a
     /// net with that seed; the targets equal the online nets.
@@ -98,26 +257,66 @@ impl Population {
         if seeds.is_empty() {
             bail!("a population needs at least one net");
         }
+        let mut convs = Vec::new();
+        let mut features = layout.obs_len as i64;
+        if config.net.kind == NetKind::Conv {
+            let (mut h, mut w, mut ch) = (layout.lanes as i64, layout.bins as i64, layout.channels as i64);
+            for c in &config.net.conv {
+                let (h2, w2) = (h - c.height + 1, (w - c.width) / c.stride + 1);
+                convs.push(Conv {
+                    h,
+                    w,
+                    ch,
+                    kh: c.height,
+                    kw: c.width,
+                    stride: c.stride,
+                    out: c.channels,
+                    h2,
+                    w2,
+                });
+                (h, w, ch) = (h2, w2, c.channels);
+            }
+            features = h * w * ch + layout.ego_len as i64;
+        }
+        let mut fcs = Vec::new();
+        for &width in config.net.hidden.iter().chain(std::iter::once(&(layout.n_actions as i64))) {
+            fcs.push((features, width));
+            features = width;
+        }
         let names = param_names(&config);
         let mut rows = Vec::with_capacity(seeds.len());
-        let mut params = Vec::new();
+        let mut params: Vec<Param> = Vec::new();
         for &seed in seeds {
             let (vs, _) = init_net(&config, layout, seed)?;
             let vars = vs.variables();
             let mut parts = Vec::with_capacity(names.len());
             let mut offset = 0;
-            for name in &names {
+            for (j, name) in names.iter().enumerate() {
                 let Some(t) = vars.get(name) else { bail!("the net has no variable '{name}'") };
                 if params.len() < names.len() {
+                    let shape = t.size();
+                    let (order, row_shape) = match (j < 2 * convs.len(), j == 2 * convs.len()) {
+                        (true, _) if j % 2 == 0 => {
+                            let c = convs[j / 2];
+                            (Order::Conv { out: c.out, ch: c.ch, kh: c.kh, kw: c.kw }, vec![c.out, c.patch()])
+                        }
+                        (false, true) if !convs.is_empty() => {
+                            let c = convs[convs.len() - 1];
+                            (Order::Flat { rows: shape[0], ch: c.out, h: c.h2, w: c.w2 }, shape.clone())
+                        }
+                        _ => (Order::Same, shape.clone()),
+                    };
                     params.push(Param {
                         name: name.clone(),
-                        shape: t.size(),
+                        shape,
+                        row_shape,
+                        order,
                         offset,
                         numel: t.numel() as i64,
                     });
                 }
                 offset += t.numel() as i64;
-                parts.push(t.detach().flatten(0, -1));
+                parts.push(params[j].to_row(&t.detach()));
             }
             if vars.len() != names.len() {
                 bail!("the net has variables the population does not know: {:?}", vars.keys());
@@ -126,17 +325,6 @@ impl Population {
         }
         let n = params.iter().map(|p| p.numel).sum();
         let online = Tensor::stack(&rows, 0).to_device(device);
-        let convs = if config.net.kind == NetKind::Conv {
-            config
-                .net
-                .conv
-                .iter()
-                .map(|c| Conv { kh: c.height, kw: c.width, stride: c.stride, out: c.channels })
-                .collect()
-        } else {
-            Vec::new()
-        };
-        let fcs = config.net.hidden.len() + 1;
         let zeros = || online.zeros_like();
         Ok(Self {
             convs,
@@ -152,6 +340,7 @@ impl Population {
             config,
             layout,
             device,
+            ws: None,
         })
     }
 
@@ -173,53 +362,69 @@ impl Population {
         self.device
     }
 
-    /// Views of `rows` ([k, N]) as each parameter's [k, …shape].
+    /// Views of `rows` ([k, N]) as each parameter's [k, …row shape].
     fn views(&self, rows: &Tensor) -> Vec<Tensor> {
         let k = rows.size()[0];
         self.params
             .iter()
             .map(|p| {
                 let mut shape = vec![k];
-                shape.extend(&p.shape);
+                shape.extend(&p.row_shape);
                 rows.narrow(1, p.offset, p.numel).view(shape.as_slice())
             })
             .collect()
     }
 
-    /// Q values [k, B, A] of k nets (their parameter views `w`) on their observations [k, B, L].
-    fn forward(&self, w: &[Tensor], x: &Tensor) -> Tensor {
-        let (k, b) = (x.size()[0], x.size()[1]);
+    /// Q values [k, m, A] of k nets (their parameter views `w`) on their observations x
+    /// [k, m, L], written into `acts` (its first k rows). With `cols0` the first convolution's
+    /// patches are those given (the patches of the same observations, made by another forward).
+    fn forward(&self, w: &[Tensor], x: &Tensor, acts: &Acts, cols0: Option<&Tensor>) -> Tensor {
+        let (k, m) = (x.size()[0], x.size()[1]);
         let l = &self.layout;
         let mut j = 0;
         let mut h = if self.convs.is_empty() {
             x.shallow_clone()
         } else {
-            // The grid channels-last, [k·B, lanes, bins, channels], as the observation stores it.
-            let (mut hh, mut ww, mut ch) = (l.lanes as i64, l.bins as i64, l.channels as i64);
-            let mut g = x.narrow(2, l.grid_offset as i64, l.grid_len() as i64).reshape([k * b, hh, ww, ch]);
-            for c in &self.convs {
-                let (h2, w2) = (hh - c.kh + 1, (ww - c.kw) / c.stride + 1);
-                // Patches [k·B, h2, w2, ch, kh, kw]: the (channel, row, column) order of torch's
-                // weight [out, ch, kh, kw], so the weight is used as it is stored.
-                let cols = g.unfold(1, c.kh, 1).unfold(2, c.kw, c.stride).reshape([
-                    k,
-                    b * h2 * w2,
-                    ch * c.kh * c.kw,
-                ]);
-                let wt = w[j].view([k, c.out, ch * c.kh * c.kw]).transpose(1, 2);
-                g = w[j + 1].unsqueeze(1).baddbmm(&cols, &wt, 1, 1).leaky_relu().view([k * b, h2, w2, c.out]);
+            // The grid channels-last, [k, m, lanes, bins, channels], as the observation stores it.
+            let mut input = x.narrow(2, l.grid_offset as i64, l.grid_len() as i64).view([
+                k,
+                m,
+                l.lanes as i64,
+                l.bins as i64,
+                l.channels as i64,
+            ]);
+            for (i, c) in self.convs.iter().enumerate() {
+                let cols = match cols0 {
+                    Some(given) if i == 0 => given.shallow_clone(),
+                    _ => {
+                        // Patches [k, m, h2, w2, kh, kw, ch]: runs of kw·ch consecutive floats.
+                        let cols = acts.cols[i].narrow(0, 0, k);
+                        let src =
+                            input.unfold(2, c.kh, 1).unfold(3, c.kw, c.stride).permute([0, 1, 2, 3, 5, 6, 4]);
+                        cols.view(&[k, m, c.h2, c.w2, c.kh, c.kw, c.ch][..]).copy_(&src);
+                        cols
+                    }
+                };
+                let mut a = acts.a[i].narrow(0, 0, k);
+                let _ = w[j + 1].unsqueeze(1).baddbmm_out(&a, &cols, &w[j].transpose(1, 2));
+                let _ = a.leaky_relu_();
                 j += 2;
-                (hh, ww, ch) = (h2, w2, c.out);
+                input = a.view([k, m, c.h2, c.w2, c.out]);
             }
-            // Flattened channel-major, as QNet flattens [B, channels, lanes, bins].
-            let flat = g.permute([0, 3, 1, 2]).reshape([k, b, ch * hh * ww]);
-            Tensor::cat(&[flat, x.narrow(2, l.ego_offset as i64, l.ego_len as i64)], 2)
+            // The flattened output (row, column, channel: the first layer's row order), then the ego.
+            let feat = self.fcs[0].0 - l.ego_len as i64;
+            let x0 = acts.x0.narrow(0, 0, k);
+            x0.narrow(2, 0, feat).copy_(&input.view([k, m, feat]));
+            x0.narrow(2, feat, l.ego_len as i64).copy_(&x.narrow(2, l.ego_offset as i64, l.ego_len as i64));
+            x0
         };
-        for i in 0..self.fcs {
-            h = w[j + 1].unsqueeze(1).baddbmm(&h, &w[j].transpose(1, 2), 1, 1);
-            if i + 1 < self.fcs {
-                h = h.leaky_relu();
+        for i in 0..self.fcs.len() {
+            let mut out = acts.h[i].narrow(0, 0, k);
+            let _ = w[j + 1].unsqueeze(1).baddbmm_out(&out, &h, &w[j].transpose(1, 2));
+            if i + 1 < self.fcs.len() {
+                let _ = out.leaky_relu_();
             }
+            h = out;
             j += 2;
         }
         h
@@ -227,102 +432,275 @@ impl Population {
 
     /// Every net's Q values [P, n, A] on its own observations [P, n, L] (no gradient).
     pub fn q_values(&self, obs: &Tensor) -> Tensor {
-        tch::no_grad(|| self.forward(&self.views(&self.online), &obs.to_device(self.device)))
+        tch::no_grad(|| {
+            let x = obs.to_device(self.device);
+            let (p, m) = (x.size()[0], x.size()[1]);
+            let acts = Acts::new(&self.convs, &self.fcs, p, m, self.device);
+            self.forward(&self.views(&self.online), &x, &acts, None)
+        })
+    }
+
+    fn workspace(&self, batch: i64) -> Workspace {
+        let (p, n, dev) = (self.len() as i64, self.n, self.device);
+        let z = |s: &[i64]| Tensor::zeros(s, (Kind::Float, dev));
+        let hidden = &self.fcs[..self.fcs.len() - 1];
+        let max_pos = self.convs.iter().map(|c| c.pos()).max().unwrap_or(1);
+        Workspace {
+            batch,
+            x: z(&[p, 2 * batch, self.layout.obs_len as i64]),
+            on: Acts::new(&self.convs, &self.fcs, p, 2 * batch, dev),
+            tg: Acts::new(&self.convs, &self.fcs, p, batch, dev),
+            dq: z(&[p, batch, self.layout.n_actions as i64]),
+            dh: hidden.iter().map(|&(_, out)| z(&[p, batch, out])).collect(),
+            da: self.convs.iter().map(|c| z(&[p, batch * c.pos(), c.out])).collect(),
+            dcols: self.convs.iter().map(|c| z(&[p, batch * c.pos(), c.patch()])).collect(),
+            ones: Tensor::ones([p, 1, batch * max_pos], (Kind::Float, dev)),
+            g: z(&[p, n]),
+            t: z(&[p, n]),
+            wo: z(&[p, n]),
+            wt: z(&[p, n]),
+            sq: z(&[p, n]),
+            ga: z(&[p, n]),
+            mb: z(&[p, n]),
+        }
     }
 
     /// One Double-DQN gradient step for each net in `nets` (distinct indices) on its batch of
     /// `b` ([k, B, …], net `nets[i]`'s batch at index i); returns each net's mean Huber loss.
-    /// A net's step is the same arithmetic whichever other nets learn with it.
+    /// A net's step is the same arithmetic whichever other nets learn with it: every operation
+    /// is either one batched GEMM slice per net or element by element.
     pub fn learn(&mut self, nets: &[usize], b: &Batch) -> Result<Vec<f64>> {
-        let k = nets.len() as i64;
+        let k = nets.len();
         if k == 0 {
             return Ok(Vec::new());
         }
+        let p = self.len();
+        let mut seen = vec![false; p];
+        for &i in nets {
+            if i >= p || std::mem::replace(&mut seen[i], true) {
+                bail!("learn: net {i} is not a distinct net of this population of {p}");
+            }
+        }
+        let batch = b.obs.size().get(1).copied().unwrap_or(0);
+        let want = [k as i64, batch, self.layout.obs_len as i64];
+        if b.obs.size() != want || b.next_obs.size() != want || batch == 0 {
+            bail!(
+                "learn: a batch of {k} nets' observations is [{k}, B, {}], not {:?}",
+                want[2],
+                b.obs.size()
+            );
+        }
+        if self.ws.as_ref().is_none_or(|w| w.batch != batch) {
+            self.ws = Some(self.workspace(batch));
+        }
+        let ws = self.ws.take().expect("the workspace was just made");
+        let losses = tch::no_grad(|| self.step(nets, b, &ws));
+        self.ws = Some(ws);
+        let losses = losses?;
         let d = self.config.dqn;
-        let dev = self.device;
-        let idx = Tensor::from_slice(&nets.iter().map(|&i| i as i64).collect::<Vec<_>>()).to_device(dev);
-        let (obs, next_obs) = (b.obs.to_device(dev), b.next_obs.to_device(dev));
-        let (wo, wt) =
-            tch::no_grad(|| (self.online.index_select(0, &idx), self.target.index_select(0, &idx)));
-        let target = tch::no_grad(|| {
-            let (mask, reward, term) =
-                (b.next_mask.to_device(dev), b.reward.to_device(dev), b.terminal.to_device(dev));
-            if d.double {
-                // Online and target nets on s′ in one forward: 2k nets.
-                let both = Tensor::cat(&[&wo, &wt], 0);
-                let q2 = self.forward(&self.views(&both), &Tensor::cat(&[&next_obs, &next_obs], 0));
-                td_target(&q2.narrow(0, k, k), Some(&q2.narrow(0, 0, k)), &mask, &reward, &term, d.gamma)
-            } else {
-                let qt = self.forward(&self.views(&wt), &next_obs);
-                td_target(&qt, None, &mask, &reward, &term, d.gamma)
-            }
-        });
-        // One leaf per parameter (views of the selected rows): their gradients are then the
-        // parameters' own, not k·N-sized sums of zero-padded pieces.
-        let leaves: Vec<Tensor> =
-            self.views(&wo).iter().map(|v| v.detach().set_requires_grad(true)).collect();
-        let q_all = self.forward(&leaves, &obs);
-        let q = q_all.gather(2, &b.action.to_device(dev).unsqueeze(2), false).squeeze_dim(2);
-        let elem = q.huber_loss(&target.to_kind(Kind::Float), Reduction::None, d.huber_delta);
-        let batch = elem.size()[1];
-        // Each net's loss is its mean: the gradient of every element is 1/B, whatever k is.
-        (elem.sum(Kind::Float) * (1.0 / batch as f64)).backward();
-        let elem_host = Vec::<f32>::try_from(elem.detach().to_device(Device::Cpu).flatten(0, -1))?;
-        let losses: Vec<f64> = elem_host
-            .chunks(batch as usize)
-            .map(|row| row.iter().map(|&x| x as f64).sum::<f64>() / batch as f64)
-            .collect();
-        let mut g = Tensor::cat(&leaves.iter().map(|t| t.grad().view([k, -1])).collect::<Vec<_>>(), 1);
-        tch::no_grad(|| -> Result<()> {
-            let c = self.config.optim;
-            if c.grad_clip_norm > 0.0 {
-                // Each net's joint L2 norm, summed on the host in f64 in parameter order.
-                let host = Vec::<f32>::try_from(g.to_device(Device::Cpu).flatten(0, -1))?;
-                let coefs: Vec<f32> = host
-                    .chunks(self.n as usize)
-                    .map(|row| {
-                        let total = row.iter().map(|&x| (x as f64) * (x as f64)).sum::<f64>().sqrt();
-                        let coef = c.grad_clip_norm / (total + 1e-6);
-                        if coef < 1.0 {
-                            coef as f32
-                        } else {
-                            1.0
-                        }
-                    })
-                    .collect();
-                let _ = g.g_mul_(&Tensor::from_slice(&coefs).to_device(dev).view([k, 1]));
-            }
-            let mut sq = self.square_avg.index_select(0, &idx);
-            let _ = sq.g_mul_scalar_(c.alpha);
-            let _ = sq.g_add_(&(g.square() * (1.0 - c.alpha)));
-            let var = if c.centered {
-                let mut ga = self.grad_avg.index_select(0, &idx);
-                let _ = ga.g_mul_scalar_(c.alpha);
-                let _ = ga.g_add_(&(&g * (1.0 - c.alpha)));
-                let _ = self.grad_avg.index_copy_(0, &idx, &ga);
-                &sq - ga.square()
-            } else {
-                sq.shallow_clone()
-            };
-            let step = &g / (var.sqrt() + c.eps);
-            let mut p = wo;
-            if c.momentum > 0.0 {
-                let mut buf = self.momentum_buf.index_select(0, &idx);
-                let _ = buf.g_mul_scalar_(c.momentum);
-                let _ = buf.g_add_(&step);
-                let _ = self.momentum_buf.index_copy_(0, &idx, &buf);
-                let _ = p.g_sub_(&(&buf * c.lr));
-            } else {
-                let _ = p.g_sub_(&(step * c.lr));
-            }
-            let _ = self.square_avg.index_copy_(0, &idx, &sq);
-            let _ = self.online.index_copy_(0, &idx, &p);
-            Ok(())
-        })?;
         for &i in nets {
             self.gradient_steps[i] += 1;
             if self.gradient_steps[i].is_multiple_of(d.target_update) {
                 self.sync_target(i);
+            }
+        }
+        Ok(losses)
+    }
+
+    /// Each row's sum of squares of `g` ([k, N], contiguous). On the CPU a loop over the row in
+    /// f64 in one fixed order, so a net's norm is the same whatever k is (a batched GEMM or a
+    /// reduction is not: libtorch's `bmm` of [1, N]·[N, 1] slices gives a one-slice batch another
+    /// rounding than a batch of 48, measured by tests/population.rs); on a GPU one reduction,
+    /// and there bit-identity across k is not claimed.
+    fn squared_norms(&self, g: &Tensor) -> Result<Vec<f64>> {
+        let (k, n) = (g.size()[0] as usize, self.n as usize);
+        if self.device != Device::Cpu {
+            let sums = g.square().sum_dim_intlist(1, false, Kind::Float).to_device(Device::Cpu);
+            return Ok(Vec::<f32>::try_from(sums)?.into_iter().map(f64::from).collect());
+        }
+        assert!(g.is_contiguous() && g.kind() == Kind::Float && g.numel() == k * n);
+        // SAFETY: `g` is a contiguous f32 CPU tensor of k·n elements that lives, unaliased by
+        // any writer, for the whole of this call.
+        let data = unsafe { std::slice::from_raw_parts(g.data_ptr() as *const f32, k * n) };
+        Ok(data
+            .chunks_exact(n)
+            .map(|row| {
+                let mut acc = [0f64; 8];
+                let chunks = row.chunks_exact(8);
+                let tail = chunks.remainder();
+                for c in chunks {
+                    for (a, &x) in acc.iter_mut().zip(c) {
+                        *a += f64::from(x) * f64::from(x);
+                    }
+                }
+                for (a, &x) in acc.iter_mut().zip(tail) {
+                    *a += f64::from(x) * f64::from(x);
+                }
+                ((acc[0] + acc[1]) + (acc[2] + acc[3])) + ((acc[4] + acc[5]) + (acc[6] + acc[7]))
+            })
+            .collect())
+    }
+
+    /// [`Population::learn`]'s arithmetic: forwards, the hand-written backward, the clip and
+    /// RMSProp, all into `ws` and the nets' rows.
+    fn step(&mut self, nets: &[usize], b: &Batch, ws: &Workspace) -> Result<Vec<f64>> {
+        let (d, c, dev) = (self.config.dqn, self.config.optim, self.device);
+        let (k, bs) = (nets.len() as i64, ws.batch);
+        // The learning nets' rows: views when they are consecutive, gathered copies otherwise.
+        let first = nets[0];
+        let consecutive = nets.iter().enumerate().all(|(i, &n)| n == first + i);
+        let idx = (!consecutive)
+            .then(|| Tensor::from_slice(&nets.iter().map(|&i| i as i64).collect::<Vec<_>>()).to_device(dev));
+        let rows = |all: &Tensor, buf: &Tensor| match &idx {
+            None => all.narrow(0, first as i64, k),
+            Some(ix) => all.index_select_out(&buf.narrow(0, 0, k), 0, ix),
+        };
+        let (mut wo, wt) = (rows(&self.online, &ws.wo), rows(&self.target, &ws.wt));
+        let (vo, vt) = (self.views(&wo), self.views(&wt));
+
+        // Forwards: the online nets on [s; s′] in one pass, the targets on s′ (its first
+        // convolution's patches are the online pass's).
+        let x = ws.x.narrow(0, 0, k);
+        x.narrow(1, 0, bs).copy_(&b.obs);
+        x.narrow(1, bs, bs).copy_(&b.next_obs);
+        let q_on = self.forward(&vo, &x, &ws.on, None);
+        let cols0 =
+            self.convs.first().map(|c| ws.on.cols[0].narrow(0, 0, k).narrow(1, bs * c.pos(), bs * c.pos()));
+        let q_t = self.forward(&vt, &x.narrow(1, bs, bs), &ws.tg, cols0.as_ref());
+        let (mask, reward, term) =
+            (b.next_mask.to_device(dev), b.reward.to_device(dev), b.terminal.to_device(dev));
+        let next_online = q_on.narrow(1, bs, bs);
+        let y = td_target(&q_t, d.double.then_some(&next_online), &mask, &reward, &term, d.gamma);
+        let act = b.action.to_device(dev).unsqueeze(2);
+        let diff = q_on.narrow(1, 0, bs).gather(2, &act, false).squeeze_dim(2) - y.to_kind(Kind::Float);
+        let host = Vec::<f32>::try_from(diff.to_device(Device::Cpu).reshape([-1]))?;
+        let losses = host
+            .chunks(bs as usize)
+            .map(|row| row.iter().map(|&x| huber(x as f64, d.huber_delta)).sum::<f64>() / bs as f64)
+            .collect();
+
+        // Backward by hand, on the s half of the online pass. dL/dq of each net's mean loss.
+        let gq = diff.clamp(-d.huber_delta, d.huber_delta) * (1.0 / bs as f64);
+        let mut dq = ws.dq.narrow(0, 0, k);
+        let _ = dq.zero_();
+        let _ = dq.scatter_(2, &act, &gq.unsqueeze(2));
+        let g = ws.g.narrow(0, 0, k);
+        let gv = self.views(&g);
+        let ones = |n: i64| ws.ones.narrow(0, 0, k).narrow(2, 0, n);
+        let mut j = 2 * (self.convs.len() + self.fcs.len());
+        let mut dout = dq;
+        for i in (0..self.fcs.len()).rev() {
+            j -= 2;
+            let input = if i > 0 {
+                ws.on.h[i - 1].narrow(0, 0, k).narrow(1, 0, bs)
+            } else if self.convs.is_empty() {
+                x.narrow(1, 0, bs)
+            } else {
+                ws.on.x0.narrow(0, 0, k).narrow(1, 0, bs)
+            };
+            let _ = dout.transpose(1, 2).bmm_out(&gv[j], &input);
+            let _ = ones(bs).bmm_out(&gv[j + 1].unsqueeze(1), &dout);
+            if i > 0 {
+                let dh = ws.dh[i - 1].narrow(0, 0, k);
+                let _ = dout.bmm_out(&dh, &vo[j]);
+                let _ = input.leaky_relu_backward_grad_input(&dh, &dh, SLOPE, true);
+                dout = dh;
+            } else if let Some(last) = self.convs.last() {
+                let da = ws.da[self.convs.len() - 1].narrow(0, 0, k);
+                let feat = last.pos() * last.out;
+                let _ = dout.bmm_out(&da.view([k, bs, feat]), &vo[j].narrow(2, 0, feat));
+                dout = da;
+            }
+        }
+        for (i, cv) in self.convs.iter().enumerate().rev() {
+            j -= 2;
+            let n = bs * cv.pos();
+            let dz = dout;
+            let _ = ws.on.a[i]
+                .narrow(0, 0, k)
+                .narrow(1, 0, n)
+                .leaky_relu_backward_grad_input(&dz, &dz, SLOPE, true);
+            let _ = dz.transpose(1, 2).bmm_out(&gv[j], &ws.on.cols[i].narrow(0, 0, k).narrow(1, 0, n));
+            let _ = ones(n).bmm_out(&gv[j + 1].unsqueeze(1), &dz);
+            if i == 0 {
+                break;
+            }
+            // Into the previous output: each patch element back where it was read from (col2im),
+            // one strided sum per kernel offset.
+            let dcols = ws.dcols[i].narrow(0, 0, k);
+            let _ = dz.bmm_out(&dcols, &vo[j]);
+            let mut da = ws.da[i - 1].narrow(0, 0, k);
+            let _ = da.zero_();
+            let da4 = da.view([k * bs, cv.h, cv.w, cv.ch]);
+            let dc = dcols.view([k * bs, cv.h2, cv.w2, cv.kh, cv.kw, cv.ch]);
+            for u in 0..cv.kh {
+                for v in 0..cv.kw {
+                    let mut dst =
+                        da4.narrow(1, u, cv.h2).slice(2, v, v + cv.stride * (cv.w2 - 1) + 1, cv.stride);
+                    let _ = dst.g_add_(&dc.select(3, u).select(3, v));
+                }
+            }
+            dout = da;
+        }
+
+        // The clip: each net's joint L2 norm and its factor.
+        let mut g = g;
+        if c.grad_clip_norm > 0.0 {
+            let squares = self.squared_norms(&g)?;
+            let coefs: Vec<f32> = squares
+                .iter()
+                .map(|&s| {
+                    let coef = c.grad_clip_norm / (s.sqrt() + 1e-6);
+                    if coef < 1.0 {
+                        coef as f32
+                    } else {
+                        1.0
+                    }
+                })
+                .collect();
+            if coefs.iter().any(|&x| x < 1.0) {
+                let _ = g.g_mul_(&Tensor::from_slice(&coefs).to_device(dev).view([k, 1]));
+            }
+        }
+
+        // RMSProp over the k rows at once, one IEEE operation per pass (as crate::optim::RmsProp).
+        let mut t = ws.t.narrow(0, 0, k);
+        let mut sq = rows(&self.square_avg, &ws.sq);
+        let _ = sq.g_mul_scalar_(c.alpha);
+        let _ = g.mul_out(&t, &g);
+        let _ = t.g_mul_scalar_(1.0 - c.alpha);
+        let _ = sq.g_add_(&t);
+        let mut ga = None;
+        if c.centered {
+            let mut avg = rows(&self.grad_avg, &ws.ga);
+            let _ = avg.g_mul_scalar_(c.alpha);
+            let _ = avg.g_add_(&(&g * (1.0 - c.alpha)));
+            let _ = (&sq - avg.square()).sqrt_out(&t);
+            ga = Some(avg);
+        } else {
+            let _ = sq.sqrt_out(&t);
+        }
+        let _ = t.g_add_scalar_(c.eps);
+        let _ = g.div_out(&t, &t);
+        let mut mb = None;
+        if c.momentum > 0.0 {
+            let mut buf = rows(&self.momentum_buf, &ws.mb);
+            let _ = buf.g_mul_scalar_(c.momentum);
+            let _ = buf.g_add_(&t);
+            let _ = wo.g_sub_(&(&buf * c.lr));
+            mb = Some(buf);
+        } else {
+            let _ = t.g_mul_scalar_(c.lr);
+            let _ = wo.g_sub_(&t);
+        }
+        if let Some(ix) = &idx {
+            let _ = self.online.index_copy_(0, ix, &wo);
+            let _ = self.square_avg.index_copy_(0, ix, &sq);
+            if let Some(avg) = &ga {
+                let _ = self.grad_avg.index_copy_(0, ix, avg);
+            }
+            if let Some(buf) = &mb {
+                let _ = self.momentum_buf.index_copy_(0, ix, buf);
             }
         }
         Ok(losses)
@@ -338,7 +716,7 @@ impl Population {
         let row = rows.get(i as i64).to_device(Device::Cpu);
         self.params
             .iter()
-            .map(|p| (p.name.clone(), row.narrow(0, p.offset, p.numel).view(p.shape.as_slice()).contiguous()))
+            .map(|p| (p.name.clone(), p.torch_shaped(&row.narrow(0, p.offset, p.numel))))
             .collect()
     }
 
@@ -383,7 +761,7 @@ impl Population {
                 if t.size() != p.shape {
                     bail!("{}: '{want}' has shape {:?}, the net {:?}", path.display(), t.size(), p.shape);
                 }
-                parts.push(t.flatten(0, -1));
+                parts.push(p.to_row(t));
             }
             Ok(Some(Tensor::cat(&parts, 0).to_device(self.device)))
         };

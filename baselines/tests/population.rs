@@ -4,11 +4,13 @@
 //! resumed gives what an uninterrupted one gives.
 
 use junction::scenario::RewardKind;
-use junction_baselines::agent::{ONLINE_FILE, OPTIM_FILE, TARGET_FILE};
+use junction_baselines::agent::{Agent, ONLINE_FILE, OPTIM_FILE, TARGET_FILE};
 use junction_baselines::checkpoint::{self, LOG_FILE};
 use junction_baselines::config::DqnConfig;
 use junction_baselines::poptrain::{train_population, NetSpec, PopulationOptions};
+use junction_baselines::population::Population;
 use junction_baselines::remote::RemotePopulation;
+use junction_baselines::replay::{BatchBuf, Replay, Transition};
 use junction_baselines::scenario::Overrides;
 use junction_baselines::source::{InProcess, PopEnvs, Source};
 use junction_client::local::{find_binary, LocalServer};
@@ -159,4 +161,139 @@ fn a_population_through_one_server_handle_trains_as_in_process() {
     }
     let _ = std::fs::remove_dir_all(&local);
     let _ = std::fs::remove_dir_all(&remote);
+}
+
+/// A replay of random transitions in the reference layout, and the layout.
+fn random_replay(n: usize, seed: u64) -> (junction_baselines::layout::ObsLayout, Replay) {
+    use rand::{Rng, SeedableRng};
+    let env =
+        junction::env::Env::new(junction::scenario::Scenario::load("t-junction-left").unwrap()).unwrap();
+    let layout = junction_baselines::layout::ObsLayout::from_spec(env.spec()).unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut r = Replay::new(n, layout.obs_len, layout.n_actions);
+    for _ in 0..n {
+        let obs: Vec<f32> = (0..layout.obs_len).map(|_| rng.random::<f32>()).collect();
+        let next: Vec<f32> = (0..layout.obs_len).map(|_| rng.random::<f32>()).collect();
+        let mask: Vec<u8> = (0..layout.n_actions).map(|a| u8::from(a == 0 || rng.random_bool(0.5))).collect();
+        r.push(&Transition {
+            obs: &obs,
+            action: rng.random_range(0..layout.n_actions),
+            reward: 4.0 * rng.random::<f32>() - 2.0,
+            next_obs: &next,
+            next_mask: &mask,
+            terminal: rng.random_bool(0.3),
+        });
+    }
+    (layout, r)
+}
+
+/// The population's hand-written backward and RMSProp are `Agent::learn`'s autograd step: the
+/// same net, on the same batches, moves the same way up to rounding (through target copies and
+/// clipped gradients), while a wrong gradient would be off by the order of the learning rate.
+#[test]
+fn a_population_step_is_the_agents_autograd_step_up_to_rounding() {
+    use rand::SeedableRng;
+    tch::set_num_threads(1);
+    let (layout, replay) = random_replay(500, 11);
+    let mut config = DqnConfig::reference();
+    config.dqn.target_update = 3;
+    config.optim.grad_clip_norm = 1.0; // small enough that the clip acts
+    let bs = config.dqn.batch_size;
+    let mut agent = Agent::new(config.clone(), layout, 5).unwrap();
+    let mut pop = Population::new(config, layout, &[5], Device::Cpu).unwrap();
+    let dir = out_dir("autograd");
+    let (a0, p0) = (dir.join("agent0"), dir.join("pop0"));
+    for d in [&a0, &p0] {
+        std::fs::create_dir_all(d).unwrap();
+    }
+    agent.save_weights(&a0).unwrap();
+    pop.save_net(0, &p0).unwrap();
+    let weights = |d: &Path| tensors(&d.join(ONLINE_FILE));
+    assert_eq!(weights(&a0), weights(&p0), "a population starts from the agent's weights");
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+    for _ in 0..8 {
+        let mut buf = BatchBuf::default();
+        replay.sample_into(bs, &mut rng.clone(), &mut buf);
+        let la = agent.learn(&replay.sample(bs, &mut rng));
+        let lp = pop.learn(&[0], &buf.tensors(1, bs, layout.obs_len, layout.n_actions)).unwrap()[0];
+        assert!((la - lp).abs() <= 1e-5 * la.abs().max(1.0), "loss {la} vs {lp}");
+    }
+    let (a1, p1) = (dir.join("agent1"), dir.join("pop1"));
+    for d in [&a1, &p1] {
+        std::fs::create_dir_all(d).unwrap();
+    }
+    agent.save_weights(&a1).unwrap();
+    pop.save_net(0, &p1).unwrap();
+    let (before, agent_w, pop_w) = (weights(&a0), weights(&a1), weights(&p1));
+    let mut moved = 0f32;
+    for (((name, w0), (_, wa)), (_, wp)) in before.iter().zip(&agent_w).zip(&pop_w) {
+        for ((x0, xa), xp) in w0.iter().zip(wa).zip(wp) {
+            moved = moved.max((xa - x0).abs());
+            assert!((xa - xp).abs() <= 2e-6, "'{name}': agent {xa}, population {xp} (from {x0})");
+        }
+    }
+    assert!(moved > 1e-3, "the nets learn: largest move {moved}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Every net of a population of 48 that learns in rounds of different sets of nets (all, a
+/// consecutive run, scattered ones, one) ends bit-identical to the same net learning alone in a
+/// population of one: weights, target and RMSProp state.
+#[test]
+fn a_nets_steps_do_not_depend_on_which_nets_learn_with_it() {
+    use rand::SeedableRng;
+    tch::set_num_threads(1);
+    let (layout, replay) = random_replay(400, 12);
+    let mut config = DqnConfig::reference();
+    config.dqn.target_update = 2;
+    config.optim.grad_clip_norm = 2.0;
+    let bs = config.dqn.batch_size;
+    let p = 48;
+    let seeds: Vec<u64> = (1..=p as u64).collect();
+    let mut all = Population::new(config.clone(), layout, &seeds, Device::Cpu).unwrap();
+    let mut alone: Vec<Population> =
+        seeds.iter().map(|&s| Population::new(config.clone(), layout, &[s], Device::Cpu).unwrap()).collect();
+    let mut rngs: Vec<_> = seeds.iter().map(|&s| rand_chacha::ChaCha8Rng::seed_from_u64(s)).collect();
+    let rounds: Vec<Vec<usize>> = vec![
+        (0..p).collect(),
+        (5..17).collect(),
+        vec![0, 3, 4, 30, 47],
+        vec![9],
+        (0..p).rev().step_by(2).collect(),
+    ];
+    for nets in rounds.iter().chain(&rounds) {
+        let mut buf = BatchBuf::default();
+        let mut losses = Vec::new();
+        for &i in nets {
+            let mut one = BatchBuf::default();
+            replay.sample_into(bs, &mut rngs[i], &mut one);
+            buf.extend(&one);
+            losses.push(
+                alone[i].learn(&[0], &one.tensors(1, bs, layout.obs_len, layout.n_actions)).unwrap()[0],
+            );
+        }
+        let together =
+            all.learn(nets, &buf.tensors(nets.len(), bs, layout.obs_len, layout.n_actions)).unwrap();
+        assert_eq!(together, losses, "losses of nets {nets:?}");
+    }
+    let dir = out_dir("subsets");
+    for (i, one) in alone.iter().enumerate() {
+        let (a, b) = (dir.join(format!("all-{i}")), dir.join(format!("alone-{i}")));
+        for d in [&a, &b] {
+            std::fs::create_dir_all(d).unwrap();
+        }
+        all.save_net(i, &a).unwrap();
+        one.save_net(0, &b).unwrap();
+        for f in [ONLINE_FILE, TARGET_FILE, OPTIM_FILE] {
+            let bits = |d: &Path| {
+                tensors(&d.join(f))
+                    .into_iter()
+                    .map(|(n, v)| (n, v.iter().map(|x| x.to_bits()).collect::<Vec<_>>()))
+                    .collect::<Vec<_>>()
+            };
+            assert_eq!(bits(&a), bits(&b), "net {i}: {f}");
+        }
+    }
+    assert_eq!(all.gradient_steps, alone.iter().map(|a| a.gradient_steps[0]).collect::<Vec<_>>());
+    let _ = std::fs::remove_dir_all(&dir);
 }
