@@ -250,6 +250,120 @@ fn huber(x: f64, delta: f64) -> f64 {
     }
 }
 
+/// A contiguous f32 CPU tensor's elements.
+fn floats(t: &Tensor) -> &[f32] {
+    assert!(t.device() == Device::Cpu && t.kind() == Kind::Float && t.is_contiguous());
+    // SAFETY: the tensor is a contiguous f32 CPU tensor of numel() elements, and the slice
+    // borrows the handle for as long as it is read.
+    unsafe { std::slice::from_raw_parts(t.data_ptr() as *const f32, t.numel()) }
+}
+
+/// [`floats`], writable: the caller holds the only handle that reads or writes these elements
+/// while the slice lives (the population's buffers are not shared with autograd or threads).
+fn floats_mut(t: &mut Tensor) -> &mut [f32] {
+    assert!(t.device() == Device::Cpu && t.kind() == Kind::Float && t.is_contiguous());
+    // SAFETY: as in `floats`; the `&mut` handle is held for the slice's life.
+    unsafe { std::slice::from_raw_parts_mut(t.data_ptr() as *mut f32, t.numel()) }
+}
+
+/// RMSProp with the clip over k rows on the CPU in one pass: per element exactly the IEEE
+/// operations of the whole-tensor passes (and of [`crate::optim::RmsProp`]): g ← g·coef,
+/// v ← v·α + (g·g)·(1−α) (centered: ḡ ← ḡ·α + g·(1−α), v − ḡ·ḡ under the root),
+/// s ← g / (√v + ε), through the momentum buffer when there is one, p ← p − s·lr. Rust does not
+/// contract these into fused multiply-adds, so the result is the passes' bit for bit.
+fn rmsprop_cpu(
+    c: &crate::config::OptimConfig,
+    g: &Tensor,
+    coefs: &[f32],
+    p: &mut Tensor,
+    sq: &mut Tensor,
+    ga: Option<&mut Tensor>,
+    mb: Option<&mut Tensor>,
+) {
+    let (a, b, eps, lr, m) =
+        (c.alpha as f32, (1.0 - c.alpha) as f32, c.eps as f32, c.lr as f32, c.momentum as f32);
+    let n = g.numel() / coefs.len();
+    let (g, p, sq) = (floats(g), floats_mut(p), floats_mut(sq));
+    let mut ga = ga.map(floats_mut);
+    let mut mb = mb.map(floats_mut);
+    for (r, &coef) in coefs.iter().enumerate() {
+        let span = r * n..(r + 1) * n;
+        let (g, p, sq) = (&g[span.clone()], &mut p[span.clone()], &mut sq[span.clone()]);
+        match (ga.as_deref_mut(), mb.as_deref_mut()) {
+            (None, None) => {
+                for ((&g, p), v) in g.iter().zip(p.iter_mut()).zip(sq.iter_mut()) {
+                    let g = g * coef;
+                    *v = *v * a + (g * g) * b;
+                    *p -= (g / (v.sqrt() + eps)) * lr;
+                }
+            }
+            (ga, mb) => {
+                let mut ga = ga.map(|x| &mut x[span.clone()]);
+                let mut mb = mb.map(|x| &mut x[span.clone()]);
+                for i in 0..n {
+                    let gi = g[i] * coef;
+                    sq[i] = sq[i] * a + (gi * gi) * b;
+                    let var = match ga.as_deref_mut() {
+                        Some(avg) => {
+                            avg[i] = avg[i] * a + gi * b;
+                            sq[i] - avg[i] * avg[i]
+                        }
+                        None => sq[i],
+                    };
+                    let step = gi / (var.sqrt() + eps);
+                    match mb.as_deref_mut() {
+                        Some(buf) => {
+                            buf[i] = buf[i] * m + step;
+                            p[i] -= buf[i] * lr;
+                        }
+                        None => p[i] -= step * lr,
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// [`rmsprop_cpu`] as whole-tensor passes (any device), `t` a scratch of `g`'s shape.
+#[allow(clippy::too_many_arguments)]
+fn rmsprop_tensors(
+    c: &crate::config::OptimConfig,
+    g: &mut Tensor,
+    coefs: &[f32],
+    t: &Tensor,
+    wo: &mut Tensor,
+    sq: &mut Tensor,
+    ga: Option<&mut Tensor>,
+    mb: Option<&mut Tensor>,
+) {
+    let (k, dev) = (coefs.len() as i64, g.device());
+    let mut t = t.shallow_clone();
+    if coefs.iter().any(|&x| x < 1.0) {
+        let _ = g.g_mul_(&Tensor::from_slice(coefs).to_device(dev).view([k, 1]));
+    }
+    let _ = sq.g_mul_scalar_(c.alpha);
+    let _ = g.mul_out(&t, g);
+    let _ = t.g_mul_scalar_(1.0 - c.alpha);
+    let _ = sq.g_add_(&t);
+    if let Some(avg) = ga {
+        let _ = avg.g_mul_scalar_(c.alpha);
+        let _ = avg.g_add_(&(&*g * (1.0 - c.alpha)));
+        let _ = (&*sq - avg.square()).sqrt_out(&t);
+    } else {
+        let _ = sq.sqrt_out(&t);
+    }
+    let _ = t.g_add_scalar_(c.eps);
+    let _ = g.div_out(&t, &t);
+    if let Some(buf) = mb {
+        let _ = buf.g_mul_scalar_(c.momentum);
+        let _ = buf.g_add_(&t);
+        let _ = wo.g_sub_(&(&*buf * c.lr));
+    } else {
+        let _ = t.g_mul_scalar_(c.lr);
+        let _ = wo.g_sub_(&t);
+    }
+}
+
 impl Population {
     /// One net per seed, each initialised exactly as [`crate::agent::Agent::new`] initialises a
     /// net with that seed; the targets equal the online nets.
@@ -645,9 +759,8 @@ impl Population {
 
         // The clip: each net's joint L2 norm and its factor.
         let mut g = g;
-        if c.grad_clip_norm > 0.0 {
-            let squares = self.squared_norms(&g)?;
-            let coefs: Vec<f32> = squares
+        let coefs: Vec<f32> = if c.grad_clip_norm > 0.0 {
+            self.squared_norms(&g)?
                 .iter()
                 .map(|&s| {
                     let coef = c.grad_clip_norm / (s.sqrt() + 1e-6);
@@ -657,41 +770,27 @@ impl Population {
                         1.0
                     }
                 })
-                .collect();
-            if coefs.iter().any(|&x| x < 1.0) {
-                let _ = g.g_mul_(&Tensor::from_slice(&coefs).to_device(dev).view([k, 1]));
-            }
-        }
+                .collect()
+        } else {
+            vec![1.0; k as usize]
+        };
 
-        // RMSProp over the k rows at once, one IEEE operation per pass (as crate::optim::RmsProp).
-        let mut t = ws.t.narrow(0, 0, k);
         let mut sq = rows(&self.square_avg, &ws.sq);
-        let _ = sq.g_mul_scalar_(c.alpha);
-        let _ = g.mul_out(&t, &g);
-        let _ = t.g_mul_scalar_(1.0 - c.alpha);
-        let _ = sq.g_add_(&t);
-        let mut ga = None;
-        if c.centered {
-            let mut avg = rows(&self.grad_avg, &ws.ga);
-            let _ = avg.g_mul_scalar_(c.alpha);
-            let _ = avg.g_add_(&(&g * (1.0 - c.alpha)));
-            let _ = (&sq - avg.square()).sqrt_out(&t);
-            ga = Some(avg);
+        let mut ga = c.centered.then(|| rows(&self.grad_avg, &ws.ga));
+        let mut mb = (c.momentum > 0.0).then(|| rows(&self.momentum_buf, &ws.mb));
+        if dev == Device::Cpu {
+            rmsprop_cpu(&c, &g, &coefs, &mut wo, &mut sq, ga.as_mut(), mb.as_mut());
         } else {
-            let _ = sq.sqrt_out(&t);
-        }
-        let _ = t.g_add_scalar_(c.eps);
-        let _ = g.div_out(&t, &t);
-        let mut mb = None;
-        if c.momentum > 0.0 {
-            let mut buf = rows(&self.momentum_buf, &ws.mb);
-            let _ = buf.g_mul_scalar_(c.momentum);
-            let _ = buf.g_add_(&t);
-            let _ = wo.g_sub_(&(&buf * c.lr));
-            mb = Some(buf);
-        } else {
-            let _ = t.g_mul_scalar_(c.lr);
-            let _ = wo.g_sub_(&t);
+            rmsprop_tensors(
+                &c,
+                &mut g,
+                &coefs,
+                &ws.t.narrow(0, 0, k),
+                &mut wo,
+                &mut sq,
+                ga.as_mut(),
+                mb.as_mut(),
+            );
         }
         if let Some(ix) = &idx {
             let _ = self.online.index_copy_(0, ix, &wo);
@@ -790,5 +889,81 @@ impl Population {
         })?;
         self.gradient_steps[i] = gradient_steps;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::OptimConfig;
+
+    /// The CPU's one-pass RMSProp is the whole-tensor passes, for every variant (plain,
+    /// centered, momentum) and with the clip's factors: the running averages bit for bit, the
+    /// weights and the momentum buffer to an ulp of the step's size. Only the square root differs: libtorch's CPU
+    /// `sqrt` is MKL VML's, which is not correctly rounded (measured: 1 ulp off IEEE √ for ~20 %
+    /// of uniform random floats), Rust's `f32::sqrt` is IEEE's.
+    #[test]
+    fn one_pass_rmsprop_is_the_tensor_passes() {
+        tch::manual_seed(3);
+        let base = DqnConfig::reference().optim;
+        for (centered, momentum) in [(false, 0.0), (true, 0.0), (false, 0.9), (true, 0.5)] {
+            let c = OptimConfig { centered, momentum, ..base };
+            let (k, n) = (3, 1001);
+            let g = Tensor::randn([k, n], (Kind::Float, Device::Cpu));
+            let p = Tensor::randn([k, n], (Kind::Float, Device::Cpu));
+            let sq = Tensor::rand([k, n], (Kind::Float, Device::Cpu)) + 1.0; // above ḡ², no NaN
+            let ga = Tensor::randn([k, n], (Kind::Float, Device::Cpu)) * 0.1;
+            let mb = Tensor::randn([k, n], (Kind::Float, Device::Cpu));
+            let coefs = [1.0f32, 0.37, 1.0];
+            let run = |one_pass: bool| {
+                let (mut g, mut p, mut sq, mut ga, mut mb) =
+                    (g.copy(), p.copy(), sq.copy(), ga.copy(), mb.copy());
+                let (ga_o, mb_o) = (centered.then_some(&mut ga), (momentum > 0.0).then_some(&mut mb));
+                if one_pass {
+                    rmsprop_cpu(&c, &g, &coefs, &mut p, &mut sq, ga_o, mb_o);
+                } else {
+                    let t = g.zeros_like();
+                    rmsprop_tensors(&c, &mut g, &coefs, &t, &mut p, &mut sq, ga_o, mb_o);
+                }
+                [p, sq, ga, mb].map(|t| {
+                    Vec::<f32>::try_from(t.reshape([-1]))
+                        .unwrap()
+                        .iter()
+                        .map(|x| x.to_bits())
+                        .collect::<Vec<_>>()
+                })
+            };
+            let (a, b) = (run(true), run(false));
+            // Exact where no square root enters; else within an ulp of the step's size (the
+            // roots differ by an ulp, see above).
+            let exact = [false, true, true, false];
+            for ((what, (x, y)), exact) in
+                ["weights", "square_avg", "grad_avg", "momentum"].iter().zip(a.iter().zip(&b)).zip(exact)
+            {
+                let off = |u: u32, v: u32| {
+                    let (u, v) = (f32::from_bits(u), f32::from_bits(v));
+                    if exact {
+                        u.to_bits() != v.to_bits()
+                    } else {
+                        (u - v).abs() > 1e-6 * v.abs().max(1.0)
+                    }
+                };
+                let wrong = x.iter().zip(y).filter(|(u, v)| off(**u, **v)).count();
+                let first = x
+                    .iter()
+                    .zip(y)
+                    .position(|(u, v)| off(*u, *v))
+                    .map(|i| (i, f32::from_bits(x[i]), f32::from_bits(y[i])));
+                assert_eq!(wrong, 0, "{what} (centered {centered}, momentum {momentum}): first {first:?}");
+            }
+            assert_ne!(
+                a[0],
+                Vec::<f32>::try_from(p.reshape([-1]))
+                    .unwrap()
+                    .iter()
+                    .map(|x| x.to_bits())
+                    .collect::<Vec<_>>()
+            );
+        }
     }
 }
