@@ -621,6 +621,29 @@ impl Population {
         Ok(losses)
     }
 
+    /// A bias's gradient: the column sums of `dz` ([k, n, out], contiguous) into parameter
+    /// `pi`'s stretch of each of `g`'s k rows (`view`, [k, out]). On the CPU a loop that adds the
+    /// n rows in order, the same for a net whatever k is; elsewhere one GEMM with `ones`.
+    fn bias_grad(&self, g: &Tensor, pi: usize, dz: &Tensor, view: &Tensor, ones: &Tensor) {
+        if self.device != Device::Cpu {
+            let _ = ones.bmm_out(&view.unsqueeze(1), dz);
+            return;
+        }
+        let (k, n, out) = (dz.size()[0] as usize, dz.size()[1] as usize, dz.size()[2] as usize);
+        let (offset, width) = (self.params[pi].offset as usize, self.n as usize);
+        let mut g = g.shallow_clone();
+        let (dst, src) = (floats_mut(&mut g), floats(dz));
+        for r in 0..k {
+            let sum = &mut dst[r * width + offset..][..out];
+            sum.fill(0.0);
+            for row in src[r * n * out..(r + 1) * n * out].chunks_exact(out) {
+                for (s, &x) in sum.iter_mut().zip(row) {
+                    *s += x;
+                }
+            }
+        }
+    }
+
     /// Each row's sum of squares of `g` ([k, N], contiguous). On the CPU a loop over the row in
     /// f64 in one fixed order, so a net's norm is the same whatever k is (a batched GEMM or a
     /// reduction is not: libtorch's `bmm` of [1, N]·[N, 1] slices gives a one-slice batch another
@@ -713,7 +736,7 @@ impl Population {
                 ws.on.x0.narrow(0, 0, k).narrow(1, 0, bs)
             };
             let _ = dout.transpose(1, 2).bmm_out(&gv[j], &input);
-            let _ = ones(bs).bmm_out(&gv[j + 1].unsqueeze(1), &dout);
+            self.bias_grad(&g, j + 1, &dout, &gv[j + 1], &ones(bs));
             if i > 0 {
                 let dh = ws.dh[i - 1].narrow(0, 0, k);
                 let _ = dout.bmm_out(&dh, &vo[j]);
@@ -735,7 +758,7 @@ impl Population {
                 .narrow(1, 0, n)
                 .leaky_relu_backward_grad_input(&dz, &dz, SLOPE, true);
             let _ = dz.transpose(1, 2).bmm_out(&gv[j], &ws.on.cols[i].narrow(0, 0, k).narrow(1, 0, n));
-            let _ = ones(n).bmm_out(&gv[j + 1].unsqueeze(1), &dz);
+            self.bias_grad(&g, j + 1, &dz, &gv[j + 1], &ones(n));
             if i == 0 {
                 break;
             }
