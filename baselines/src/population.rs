@@ -7,11 +7,12 @@
 //! patches, then the backward on the s half. Convolutions are channels-last im2col (one strided
 //! copy into a preallocated buffer, patches in (kh, kw, channel) order so that each is a few runs
 //! of consecutive floats) + `baddbmm` over the population dimension; their backward is `bmm` for
-//! the weights, a GEMM with ones for the biases and strided sums per kernel offset (col2im) for
-//! the input. Fully connected layers are `baddbmm`. Every buffer is allocated once
-//! ([`Workspace`]); gradients are written by `bmm_out` straight into one [k, N] tensor in row
-//! order, and RMSProp runs on whole [k, N] rows, one IEEE operation per pass as
-//! [`crate::optim::RmsProp`] does. A row holds a net's parameters in the order the step reads
+//! the weights, column sums for the biases (on the CPU a loop per net, on a GPU a GEMM with
+//! ones) and strided sums per kernel offset (col2im) for the input. Fully connected layers are
+//! `baddbmm`. Every buffer is allocated once ([`Workspace`]); gradients are written by `bmm_out`
+//! straight into one [k, N] tensor in row order, and RMSProp with the clip runs on whole [k, N]
+//! rows (on the CPU one pass, [`rmsprop_cpu`]; on a GPU the same IEEE operations as whole-tensor
+//! passes, as [`crate::optim::RmsProp`] does). A row holds a net's parameters in the order the step reads
 //! them (a convolution's weight [out, kh, kw, ch], the first fully connected layer's inputs in
 //! the convolutions' channels-last order), converted from and to torch's order when a net is
 //! made, saved or loaded.
@@ -187,8 +188,7 @@ struct Workspace {
     dh: Vec<Tensor>,
     da: Vec<Tensor>,
     dcols: Vec<Tensor>,
-    /// Ones [P, 1, B·max pos]: a bias's gradient is a GEMM with them (no reduction whose order
-    /// depends on the number of nets).
+    /// Ones [P, 1, B·max pos]: off the CPU a bias's gradient is a GEMM with them.
     ones: Tensor,
     /// The gradient [P, N] (each parameter's gradient a view, in row order) and a temporary.
     g: Tensor,
