@@ -192,16 +192,33 @@ fn random_replay(n: usize, seed: u64) -> (junction_baselines::layout::ObsLayout,
 /// clipped gradients), while a wrong gradient would be off by the order of the learning rate.
 #[test]
 fn a_population_step_is_the_agents_autograd_step_up_to_rounding() {
-    use rand::SeedableRng;
-    tch::set_num_threads(1);
-    let (layout, replay) = random_replay(500, 11);
     let mut config = DqnConfig::reference();
     config.dqn.target_update = 3;
     config.optim.grad_clip_norm = 1.0; // small enough that the clip acts
+    steps_like_the_agent(config.clone(), "conv");
+    // The other paths of the step: an MLP with two hidden layers and the plain DQN target; a
+    // conv net with two hidden layers and centered RMSProp with momentum.
+    let mut mlp = config.clone();
+    mlp.net.kind = junction_baselines::config::NetKind::Mlp;
+    mlp.net.conv.clear();
+    mlp.net.hidden = vec![64, 32];
+    mlp.dqn.double = false;
+    steps_like_the_agent(mlp, "mlp");
+    let mut centered = config;
+    centered.net.hidden = vec![100, 50];
+    centered.optim.centered = true;
+    centered.optim.momentum = 0.9;
+    steps_like_the_agent(centered, "centered");
+}
+
+fn steps_like_the_agent(config: DqnConfig, name: &str) {
+    use rand::SeedableRng;
+    tch::set_num_threads(1);
+    let (layout, replay) = random_replay(500, 11);
     let bs = config.dqn.batch_size;
     let mut agent = Agent::new(config.clone(), layout, 5).unwrap();
     let mut pop = Population::new(config, layout, &[5], Device::Cpu).unwrap();
-    let dir = out_dir("autograd");
+    let dir = out_dir(&format!("autograd-{name}"));
     let (a0, p0) = (dir.join("agent0"), dir.join("pop0"));
     for d in [&a0, &p0] {
         std::fs::create_dir_all(d).unwrap();
@@ -216,7 +233,7 @@ fn a_population_step_is_the_agents_autograd_step_up_to_rounding() {
         replay.sample_into(bs, &mut rng.clone(), &mut buf);
         let la = agent.learn(&replay.sample(bs, &mut rng));
         let lp = pop.learn(&[0], &buf.tensors(1, bs, layout.obs_len, layout.n_actions)).unwrap()[0];
-        assert!((la - lp).abs() <= 1e-5 * la.abs().max(1.0), "loss {la} vs {lp}");
+        assert!((la - lp).abs() <= 1e-5 * la.abs().max(1.0), "{name}: loss {la} vs {lp}");
     }
     let (a1, p1) = (dir.join("agent1"), dir.join("pop1"));
     for d in [&a1, &p1] {
@@ -226,13 +243,13 @@ fn a_population_step_is_the_agents_autograd_step_up_to_rounding() {
     pop.save_net(0, &p1).unwrap();
     let (before, agent_w, pop_w) = (weights(&a0), weights(&a1), weights(&p1));
     let mut moved = 0f32;
-    for (((name, w0), (_, wa)), (_, wp)) in before.iter().zip(&agent_w).zip(&pop_w) {
+    for (((param, w0), (_, wa)), (_, wp)) in before.iter().zip(&agent_w).zip(&pop_w) {
         for ((x0, xa), xp) in w0.iter().zip(wa).zip(wp) {
             moved = moved.max((xa - x0).abs());
-            assert!((xa - xp).abs() <= 2e-6, "'{name}': agent {xa}, population {xp} (from {x0})");
+            assert!((xa - xp).abs() <= 2e-6, "{name} '{param}': agent {xa}, population {xp} (from {x0})");
         }
     }
-    assert!(moved > 1e-3, "the nets learn: largest move {moved}");
+    assert!(moved > 1e-3, "{name}: the nets learn: largest move {moved}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
