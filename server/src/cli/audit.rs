@@ -3,7 +3,7 @@
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use junction::scenario::{Scenario, ShieldMode};
+use junction::scenario::{Scenario, ShieldMode, STRESS_KNOBS};
 use junction::study::audit::{audit, AuditReport};
 use junction::study::play::{Policy, PolicyKind};
 use serde::Serialize;
@@ -33,6 +33,12 @@ pub struct AuditArgs {
     /// The shield off: the same as --shield-mode off.
     #[arg(long, conflicts_with = "shield_mode")]
     no_shield: bool,
+    /// A stress knob, by its scenario field: --stress sensing.p_detect=0.9 (repeatable; all
+    /// apply together). Knobs: sensing.occluders, sensing.p_detect, sensing.clutter,
+    /// sensing.latency, traffic.speeders.share / .min / .max, traffic.non_yielding
+    /// (docs/scenarios.md; docs/safety.md, "When the assumptions break").
+    #[arg(long = "stress", value_name = "KNOB=VALUE", value_parser = parse_stress)]
+    stress: Vec<(String, toml::Value)>,
     /// Override any scenario field: --set traffic.imperfection=0 (repeatable).
     #[arg(long = "set", value_name = "KEY=VALUE", value_parser = junction::scenario::parse_override)]
     set: Vec<(String, toml::Value)>,
@@ -49,6 +55,15 @@ pub struct AuditArgs {
     json: bool,
 }
 
+/// `KNOB=VALUE` for one of [`STRESS_KNOBS`], its value as TOML (as `--set`).
+fn parse_stress(s: &str) -> Result<(String, toml::Value), String> {
+    let (k, v) = junction::scenario::parse_override(s)?;
+    if !STRESS_KNOBS.contains(&k.as_str()) {
+        return Err(format!("'{k}' is not a stress knob (knobs: {})", STRESS_KNOBS.join(", ")));
+    }
+    Ok((k, v))
+}
+
 #[derive(Serialize)]
 struct Row {
     density: f64,
@@ -61,6 +76,8 @@ struct Output<'a> {
     scenario: &'a str,
     shield_mode: ShieldMode,
     policy: PolicyKind,
+    /// The stress knobs given, as set (field → value).
+    stress: serde_json::Map<String, serde_json::Value>,
     seed: u64,
     episodes_per_density: u64,
     threads: usize,
@@ -72,17 +89,23 @@ fn print_table(out: &Output<'_>) -> std::io::Result<()> {
     outln!(
         "shield audit: {} × {} episodes per density, shield {}, policy {:?}, seed {}, {} threads",
         out.scenario,
-        out.shield_mode.name(),
         out.episodes_per_density,
+        out.shield_mode.name(),
         out.policy,
         out.seed,
         out.threads
     )?;
+    if !out.stress.is_empty() {
+        let knobs: Vec<String> = out.stress.iter().map(|(k, v)| format!("{k} = {v}")).collect();
+        outln!("stress: {}", knobs.join(", "))?;
+    }
     outln!(
-        "{:>8} {:>9} {:>6} {:>9} {:>10} {:>6} {:>11} {:>11} {:>7} {:>11} {:>7} {:>10} {:>10} {:>11} {:>8}",
+        "{:>8} {:>9} {:>6} {:>19} {:>8} {:>9} {:>10} {:>6} {:>11} {:>11} {:>7} {:>11} {:>7} {:>10} {:>10} {:>11} {:>8}",
         "density",
         "episodes",
         "coll.",
+        "coll./10⁶ gos [95%]",
+        "timeouts",
         "gos",
         "veh-gos",
         "exits",
@@ -99,9 +122,16 @@ fn print_table(out: &Output<'_>) -> std::io::Result<()> {
     let line = |label: String, r: &AuditReport| -> std::io::Result<()> {
         let t = &r.tally;
         outln!(
-            "{label:>8} {:>9} {:>6} {:>9} {:>10} {:>6} {:>11.3e} {:>11.3e} {:>7} {:>11.3e} {:>7} {:>10.3e} {:>10.3e} {:>11.3e} {:>8.1}",
+            "{label:>8} {:>9} {:>6} {:>19} {:>8} {:>9} {:>10} {:>6} {:>11.3e} {:>11.3e} {:>7} {:>11.3e} {:>7} {:>10.3e} {:>10.3e} {:>11.3e} {:>8.1}",
             t.episodes,
             t.collisions,
+            format!(
+                "{:.0} [{:.0}, {:.0}]",
+                r.collisions_per_million_gos,
+                r.collisions_per_million_gos_ci95[0],
+                r.collisions_per_million_gos_ci95[1]
+            ),
+            r.timeouts(),
             t.go_decisions,
             t.vehicle_decisions,
             t.vehicle_exits,
@@ -142,6 +172,10 @@ pub fn run(args: AuditArgs) -> Result<ExitCode> {
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().context("worker pool")?;
     let mut base = Scenario::load(&args.scenario)?;
     let mut set: toml::Table = args.set.iter().cloned().collect();
+    if let Some((k, _)) = args.stress.iter().find(|(k, _)| set.contains_key(k)) {
+        bail!("{k} is given by both --set and --stress");
+    }
+    set.extend(args.stress.iter().cloned());
     if let Some(m) = if args.no_shield { Some(ShieldMode::Off) } else { args.shield_mode } {
         set.insert("shield.mode".into(), toml::Value::String(m.name().into()));
     }
@@ -169,6 +203,7 @@ pub fn run(args: AuditArgs) -> Result<ExitCode> {
         scenario: &args.scenario,
         shield_mode: mode,
         policy: args.policy,
+        stress: args.stress.iter().map(|(k, v)| (k.clone(), toml_to_json(v))).collect(),
         seed: args.seed,
         episodes_per_density: args.episodes,
         threads,
@@ -189,4 +224,9 @@ pub fn run(args: AuditArgs) -> Result<ExitCode> {
         return Ok(ExitCode::FAILURE);
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// A TOML value as JSON (the values a stress knob takes: numbers and arrays of them).
+fn toml_to_json(v: &toml::Value) -> serde_json::Value {
+    serde_json::to_value(v).unwrap_or(serde_json::Value::Null)
 }

@@ -427,10 +427,11 @@ impl Env {
         vehicles * (self.world.params.idm.sub_steps() as u64) + self.world.egos.len() as u64 + 1
     }
 
-    /// The work of one update of every sensor: each scans every vehicle and updates its tracks.
+    /// The work of one update of every sensor: each scans every vehicle (against every
+    /// occluder edge) and updates its tracks.
     fn sensor_units(&self) -> u64 {
         let vehicles = self.world.vehicle_count() as u64;
-        self.sensors.iter().map(|s| vehicles + s.tracks.len() as u64 + 1).sum()
+        self.sensors.iter().map(|s| s.observe_units(&self.world.scenario, vehicles)).sum()
     }
 
     /// The work of one shield verdict for agent `i`: its tracks, the other egos and the lanes'

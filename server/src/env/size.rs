@@ -3,6 +3,7 @@
 
 use super::spec::{EGO_FEATURES, GRID_CHANNELS};
 use crate::scenario::Scenario;
+use crate::sensing::stress::{Detection, MAX_CLUTTER};
 use crate::sensing::Track;
 use crate::shield::MAX_ACTIONS;
 use crate::world::traffic::Vehicle;
@@ -55,9 +56,21 @@ impl EnvSize {
         let vehicles = per_lane.saturating_mul(LANES);
         let vehicle_bytes = vehicles.saturating_mul(std::mem::size_of::<Vehicle>() as u64);
         let track_bytes = vehicles.saturating_mul(agents).saturating_mul(std::mem::size_of::<Track>() as u64);
+        // With `sensing.latency`: every sensor keeps that many steps of detections, each with
+        // room for every vehicle and the most false detections of a step.
+        let latency = sc.sensing.latency_steps(sc.time.dt);
+        let delayed =
+            if sc.sensing.clutter > 0.0 { vehicles.saturating_add(MAX_CLUTTER as u64) } else { vehicles };
+        let delay_bytes = delayed
+            .saturating_mul(latency)
+            .saturating_mul(agents)
+            .saturating_mul(std::mem::size_of::<Detection>() as u64);
         let outputs = agents * (obs_len * 4 + n_actions + 64) + LANES * bins * 8;
-        let env_bytes =
-            vehicle_bytes.saturating_add(track_bytes).saturating_add(outputs).saturating_add(16_384);
+        let env_bytes = vehicle_bytes
+            .saturating_add(track_bytes)
+            .saturating_add(delay_bytes)
+            .saturating_add(outputs)
+            .saturating_add(16_384);
         let warmup_steps = steps(sc.time.warmup, sc.time.dt);
         let plans: u64 = sc.ego.iter().map(|e| e.go_accels.len() as u64).sum();
         let plan_steps = plans.saturating_mul(sc.shield.horizon_steps as u64);

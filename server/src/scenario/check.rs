@@ -2,6 +2,16 @@
 
 use super::{CostTerm, Layout, Route, Scenario, ScenarioError, ShieldMode};
 
+/// Most false detections per step `sensing.clutter` may ask for (its Poisson draw is also cut
+/// at `sensing::MAX_CLUTTER` per step).
+const MAX_CLUTTER_RATE: f64 = 10.0;
+/// Most steps of `sensing.latency`: each sensor keeps this many steps of detections.
+pub(crate) const MAX_LATENCY_STEPS: u64 = 50;
+/// Most polygons in `sensing.occluders`, and corners per polygon: every detection is tested
+/// against every edge.
+const MAX_OCCLUDERS: usize = 16;
+const MAX_OCCLUDER_CORNERS: usize = 16;
+
 struct Check(Vec<String>);
 
 impl Check {
@@ -69,6 +79,11 @@ pub(super) fn validate(s: &Scenario) -> Result<(), ScenarioError> {
     c.range("traffic.imperfection", tr.imperfection, 0.0, 1.0, "");
     c.range("traffic.brake_light.base", tr.brake_light.base, 0.0, 10.0, "");
     c.range("traffic.brake_light.per_speed", tr.brake_light.per_speed, 0.0, 10.0, "");
+    let sp = &tr.speeders;
+    c.range("traffic.speeders.share", sp.share, 0.0, 1.0, " (share of drivers)");
+    c.range("traffic.speeders.min", sp.min, 1.0, 5.0, " (a speed factor)");
+    c.range("traffic.speeders.max", sp.max, sp.min.max(1.0), 5.0, " (at least traffic.speeders.min)");
+    c.range("traffic.non_yielding", tr.non_yielding, 0.0, 1.0, " (share of drivers)");
 
     if s.ego.is_empty() {
         c.fail("ego: a scenario needs at least one [[ego]]".into());
@@ -130,6 +145,40 @@ pub(super) fn validate(s: &Scenario) -> Result<(), ScenarioError> {
     c.positive("sensing.process_noise", se.process_noise, 20.0, " m/s²");
     c.positive("sensing.initial_speed_std", se.initial_speed_std, 50.0, " m/s");
     c.range("sensing.warmup", se.warmup, 0.0, t.warmup.max(0.0), " s (at most time.warmup)");
+    c.range("sensing.p_detect", se.p_detect, 0.0, 1.0, " (probability per vehicle and step)");
+    c.range("sensing.clutter", se.clutter, 0.0, MAX_CLUTTER_RATE, " false detections per step");
+    c.range("sensing.latency", se.latency, 0.0, 5.0, " s");
+    if se.latency.is_finite() && se.latency > 0.0 && t.dt > 0.0 {
+        let steps = se.latency / t.dt;
+        if (steps - steps.round()).abs() > 1e-6 {
+            c.fail(format!(
+                "sensing.latency = {}: must be a whole number of time.dt = {} s steps",
+                se.latency, t.dt
+            ));
+        } else if steps.round() > MAX_LATENCY_STEPS as f64 {
+            c.fail(format!(
+                "sensing.latency = {}: {} steps of time.dt, at most {MAX_LATENCY_STEPS}",
+                se.latency,
+                steps.round()
+            ));
+        }
+    }
+    if se.occluders.len() > MAX_OCCLUDERS {
+        c.fail(format!("sensing.occluders: {} polygons, at most {MAX_OCCLUDERS}", se.occluders.len()));
+    }
+    for (n, poly) in se.occluders.iter().enumerate() {
+        if !(3..=MAX_OCCLUDER_CORNERS).contains(&poly.len()) {
+            c.fail(format!(
+                "sensing.occluders[{n}]: {} corners, a polygon needs 3 to {MAX_OCCLUDER_CORNERS}",
+                poly.len()
+            ));
+        }
+        for (j, p) in poly.iter().enumerate() {
+            for (axis, v) in ["x", "y"].iter().zip(p) {
+                c.range(&format!("sensing.occluders[{n}][{j}].{axis}"), *v, -10_000.0, 10_000.0, " m");
+            }
+        }
+    }
     let sh = &s.shield;
     c.range("shield.detection_margin", sh.detection_margin, 0.0, 50.0, " m");
     for (i, q) in sh.traffic_quadratic.iter().enumerate() {

@@ -49,6 +49,20 @@ pub enum ScenarioError {
     Invalid(Vec<String>),
 }
 
+/// The stress knobs (docs/scenarios.md; docs/safety.md, "When the assumptions break"): the
+/// scenario fields that break an assumption of the shield, each off by default. `junction
+/// audit --stress KNOB=VALUE` takes these names and no others.
+pub const STRESS_KNOBS: [&str; 8] = [
+    "sensing.occluders",
+    "sensing.p_detect",
+    "sensing.clutter",
+    "sensing.latency",
+    "traffic.speeders.share",
+    "traffic.speeders.min",
+    "traffic.speeders.max",
+    "traffic.non_yielding",
+];
+
 /// Every number the simulator uses, in the sections of a scenario file (docs/scenarios.md).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -335,7 +349,7 @@ impl Default for IdmParams {
 }
 
 /// The scenario's `[sensing]` section: the detector and the Kalman tracker behind it.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SensingSpec {
     /// Vehicles whose centre is within this distance of the junction centre, along the main
@@ -350,6 +364,44 @@ pub struct SensingSpec {
     /// The sensors run only during the last this-many seconds of the warm-up: enough for every
     /// track to converge, and the warm-up before it costs only the world.
     pub warmup: f64,
+    /// Stress knob: probability that a vehicle in range (and in sight) is detected, per vehicle
+    /// and step (1 = always, the default).
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub p_detect: f64,
+    /// Stress knob: mean number of false detections per step within range (Poisson; 0 = none).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub clutter: f64,
+    /// Stress knob: detections are delivered this many seconds late, s (whole steps; 0 = none).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub latency: f64,
+    /// Stress knob: static occluders, each a polygon of `[x, y]` corners (m), that block the
+    /// line of sight from the ego's front bumper to a vehicle's centre (empty = none).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub occluders: Vec<Vec<[f64; 2]>>,
+}
+
+impl SensingSpec {
+    /// `latency` in world steps of `dt`.
+    pub fn latency_steps(&self, dt: f64) -> u64 {
+        let s = (self.latency / dt).round();
+        if s.is_finite() && s > 0.0 {
+            s as u64
+        } else {
+            0
+        }
+    }
+}
+
+fn one() -> f64 {
+    1.0
+}
+
+fn is_one(v: &f64) -> bool {
+    *v == 1.0
+}
+
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
 }
 
 /// The scenario's `[shield]` section: the margins of the prediction shield and its certificate.
@@ -472,6 +524,38 @@ pub struct TrafficSpec {
     pub(crate) imperfection: f64,
     /// When a traffic vehicle counts as braking (reward B and the braking metrics).
     pub brake_light: BrakeLightSpec,
+    /// Stress knob: a share of drivers faster than the shield's unseen-traffic speed.
+    #[serde(default, skip_serializing_if = "SpeedersSpec::is_off")]
+    pub speeders: SpeedersSpec,
+    /// Stress knob: the share of drivers that do not yield to an ego: they ignore it until
+    /// only their hardest braking could still stop them (0 = every driver yields, the default).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub non_yielding: f64,
+}
+
+/// `[traffic.speeders]`: a share of drivers whose speed factor is drawn, instead of from
+/// `traffic.speed_factor`, uniformly from `[min, max]` (by default above the phantom's 1.4).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SpeedersSpec {
+    /// Share of drivers that are speeders, in [0, 1] (0 = none, the default).
+    pub share: f64,
+    /// Lowest speed factor of a speeder.
+    pub min: f64,
+    /// Highest speed factor of a speeder.
+    pub max: f64,
+}
+
+impl Default for SpeedersSpec {
+    fn default() -> Self {
+        Self { share: 0.0, min: 1.5, max: 2.0 }
+    }
+}
+
+impl SpeedersSpec {
+    fn is_off(&self) -> bool {
+        *self == Self::default()
+    }
 }
 
 /// Desired speed = `road.speed_limit × f`, f normal, clipped to `[min, max]` (SUMO's `speedFactor`).

@@ -4,16 +4,19 @@
 //! paper's tracker is not the subject). The shield and the observation read only these tracks.
 
 pub mod kalman;
+pub mod stress;
 
 use crate::scenario::Scenario;
 use crate::world::geometry::Vec2;
 use crate::world::rng::UnitHash;
 use crate::world::road::LaneId;
+use crate::world::road::Road;
 use crate::world::traffic::VehicleId;
 use crate::world::World;
 use kalman::{CvModel, Gains, Kalman};
 use nalgebra::Vector2;
 use std::sync::Arc;
+use stress::{hidden, DelayLine, Detection, Stress, MAX_CLUTTER};
 
 /// What the ego believes about one traffic vehicle.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -62,6 +65,8 @@ pub struct Sensor {
     ego: u16,
     /// The covariances and gains every track goes through (shared by the sensors of a scenario).
     gains: Arc<Gains>,
+    /// With `sensing.latency` > 0: the detections not delivered yet.
+    delay: Option<DelayLine>,
 }
 
 /// Salt of the detection-noise draws (see [`UnitHash`]).
@@ -105,7 +110,10 @@ impl Sensor {
         let spacing = t.length + t.idm.min_gap / 2.0;
         let in_range = ((2.0 * s.range + t.length) / spacing).ceil() as usize + 1;
         let cap = world.lanes.iter().map(|l| l.vehicles.capacity().min(in_range)).sum::<usize>();
+        let latency = s.latency_steps(world.params.dt) as usize;
+        let clutter = if s.clutter > 0.0 { MAX_CLUTTER as usize } else { 0 };
         Self {
+            delay: (latency > 0).then(|| DelayLine::new(latency, cap + clutter)),
             model: CvModel::new(world.params.dt, s.process_noise, s.position_noise),
             range: s.range,
             noise: s.position_noise,
@@ -125,52 +133,121 @@ impl Sensor {
     /// Drops every track (a new episode's sensor starts blind).
     pub fn reset(&mut self) {
         self.tracks.clear();
+        if let Some(d) = &mut self.delay {
+            d.reset();
+        }
     }
 
-    /// Detects every vehicle in range and updates, creates or drops tracks.
+    /// Detects every vehicle in range (and in sight, and not missed) and updates, creates or
+    /// drops tracks; with `sensing.latency`, from the detections of that many steps ago.
     pub fn observe(&mut self, world: &World) {
-        let length = world.scenario.traffic.length;
-        let n_old = self.tracks.len();
-        let mut old = 0;
-        let noise = noise_sources(world.seed, self.ego);
-        for (lane, traffic) in world.road.lanes.iter().zip(&world.lanes) {
-            for v in &traffic.vehicles {
-                let centre = v.pos - length / 2.0;
-                if (centre - lane.centre_s).abs() > self.range {
-                    continue;
-                }
-                let key = (lane.id, v.id);
-                while old < n_old && (self.tracks[old].lane, self.tracks[old].vehicle) < key {
-                    old += 1; // its vehicle left the range: dropped
-                }
-                let truth = lane.start + lane.dir.scale(centre);
-                let (nx, ny) = normal_pair(noise, v.id.0, world.step);
-                let z = Vector2::new(truth.x + self.noise * nx, truth.y + self.noise * ny);
-                if old < n_old && (self.tracks[old].lane, self.tracks[old].vehicle) == key {
-                    // Copied to its place in the new list and updated there.
-                    self.tracks.extend_from_within(old..old + 1);
-                    old += 1;
-                    if let Some(t) = self.tracks.last_mut() {
-                        t.filter.predict_update(&self.model, z, &self.gains, t.age);
-                        t.age += 1;
-                    }
-                } else {
-                    // Prior: moving along the lane at its speed limit.
-                    let v_prior = lane.dir.scale(lane.speed_limit);
-                    self.tracks.push(Track {
-                        lane: lane.id,
-                        vehicle: v.id,
-                        filter: Kalman::start(
-                            &self.model,
-                            z,
-                            Vector2::new(v_prior.x, v_prior.y),
-                            self.initial_speed_std,
-                        ),
-                        age: 0,
-                    });
-                }
+        let now = detections(world, self.ego, self.range, self.noise);
+        let prior = Prior { model: &self.model, gains: &self.gains, speed_std: self.initial_speed_std };
+        match &mut self.delay {
+            None => merge(&mut self.tracks, now, &world.road, &prior),
+            Some(d) => {
+                let late = if d.full() { d.oldest() } else { &[] };
+                merge(&mut self.tracks, late.iter().copied(), &world.road, &prior);
+                d.push(now);
             }
         }
-        self.tracks.drain(..n_old);
     }
+
+    /// Units of work of one [`Sensor::observe`] over `vehicles` vehicles (the env's meter):
+    /// each vehicle is scanned (and tested against every occluder edge), each track updated,
+    /// each false detection placed.
+    pub(crate) fn observe_units(&self, sc: &Scenario, vehicles: u64) -> u64 {
+        let s = &sc.sensing;
+        let edges: u64 = s.occluders.iter().map(|p| p.len() as u64).sum();
+        let clutter = if s.clutter > 0.0 { MAX_CLUTTER as u64 } else { 0 };
+        vehicles * (1 + edges) + self.tracks.len() as u64 + clutter + 1
+    }
+}
+
+/// What a new track starts from, and the filter every track runs.
+struct Prior<'a> {
+    model: &'a CvModel,
+    gains: &'a Gains,
+    speed_std: f64,
+}
+
+/// The detections of ego `ego`'s sensor now, in (lane, vehicle) order: every vehicle whose
+/// centre is within `range` of the junction along its lane, not hidden by an occluder and not
+/// missed (`sensing.p_detect`), its true centre plus noise; then, per lane, the step's false
+/// detections on it (`sensing.clutter`).
+fn detections(world: &World, ego: u16, range: f64, noise: f64) -> impl Iterator<Item = Detection> + '_ {
+    let sc = &*world.scenario;
+    let length = sc.traffic.length;
+    let sources = noise_sources(world.seed, ego);
+    let stress = Stress::new(sc, world.seed, ego);
+    let step = world.step;
+    let eye = stress.occluded.then(|| {
+        let i = ego as usize;
+        world.road.paths[i].curve.pose(world.egos[i].s).pos
+    });
+    let n_clutter = stress.clutter_count(step);
+    let n_lanes = world.road.lanes.len();
+    world.road.lanes.iter().zip(&world.lanes).enumerate().flat_map(move |(l, (lane, traffic))| {
+        let real = traffic.vehicles.iter().filter_map(move |v| {
+            let centre = v.pos - length / 2.0;
+            if (centre - lane.centre_s).abs() > range {
+                return None;
+            }
+            let truth = lane.start + lane.dir.scale(centre);
+            if eye.is_some_and(|e| hidden(e, truth, &sc.sensing.occluders)) || !stress.detects(v.id, step) {
+                return None;
+            }
+            let (nx, ny) = normal_pair(sources, v.id.0, step);
+            let z = Vector2::new(truth.x + noise * nx, truth.y + noise * ny);
+            Some(Detection { lane: lane.id, vehicle: v.id, z })
+        });
+        let fake = (0..n_clutter).filter_map(move |k| {
+            let (on, u) = stress.clutter_at(k, step, n_lanes);
+            (on == l).then(|| {
+                let p = lane.start + lane.dir.scale(lane.centre_s + range * (2.0 * u - 1.0));
+                Detection {
+                    lane: lane.id,
+                    vehicle: VehicleId(stress::CLUTTER_ID + k),
+                    z: Vector2::new(p.x, p.y),
+                }
+            })
+        });
+        real.chain(fake)
+    })
+}
+
+/// Updates, creates or drops tracks from one step's detections (in (lane, vehicle) order):
+/// the tracks are kept in that order, so this is a merge of two sorted lists, the new one
+/// written after the old one in the same buffer, which then drops the old part. A detection
+/// continues its vehicle's track; a vehicle not detected loses its track; a false detection
+/// always starts a new one.
+fn merge(tracks: &mut Vec<Track>, dets: impl Iterator<Item = Detection>, road: &Road, p: &Prior) {
+    let n_old = tracks.len();
+    let mut old = 0;
+    for d in dets {
+        let key = (d.lane, d.vehicle);
+        while old < n_old && (tracks[old].lane, tracks[old].vehicle) < key {
+            old += 1; // its vehicle left the range: dropped
+        }
+        if !d.is_clutter() && old < n_old && (tracks[old].lane, tracks[old].vehicle) == key {
+            // Copied to its place in the new list and updated there.
+            tracks.extend_from_within(old..old + 1);
+            old += 1;
+            if let Some(t) = tracks.last_mut() {
+                t.filter.predict_update(p.model, d.z, p.gains, t.age);
+                t.age += 1;
+            }
+        } else {
+            // Prior: moving along the lane at its speed limit.
+            let lane = &road.lanes[d.lane.0 as usize];
+            let v_prior = lane.dir.scale(lane.speed_limit);
+            tracks.push(Track {
+                lane: d.lane,
+                vehicle: d.vehicle,
+                filter: Kalman::start(p.model, d.z, Vector2::new(v_prior.x, v_prior.y), p.speed_std),
+                age: 0,
+            });
+        }
+    }
+    tracks.drain(..n_old);
 }

@@ -24,6 +24,7 @@ use crate::env::{Env, EnvError, EpisodeMetrics, Moment, Outcome};
 use crate::scenario::{CostTerm, Scenario};
 use crate::shield::certificate::{kappa_n, union_delta};
 use crate::shield::Decision;
+use crate::study::interval::clopper_pearson;
 use crate::study::play::{play_episode_with, Policy};
 use crate::world::ego::EgoMotion;
 use crate::world::traffic::VehicleId;
@@ -214,6 +215,10 @@ pub struct AuditReport {
     /// Mean per-vehicle bound 1/(2κ_n²) over go decisions.
     pub mean_vehicle_bound: f64,
     pub(crate) mean_vehicles_per_decision: f64,
+    /// Collisions per 10⁶ go decisions (agent trials that collided ÷ go decisions × 10⁶).
+    pub collisions_per_million_gos: f64,
+    /// Its two-sided 95 % Clopper–Pearson interval, per 10⁶ go decisions.
+    pub collisions_per_million_gos_ci95: [f64; 2],
     /// Wall-clock time of the audit, s.
     pub seconds: f64,
 }
@@ -222,6 +227,7 @@ impl AuditReport {
     pub(crate) fn new(tally: Tally, seconds: f64) -> Self {
         let per = |a: u64, b: u64| if b > 0 { a as f64 / b as f64 } else { 0.0 };
         let mean = |s: f64, n: u64| if n > 0 { s / n as f64 } else { 0.0 };
+        let ci = clopper_pearson(tally.collisions, tally.go_decisions, 0.05);
         Self {
             exit_rate_per_vehicle: per(tally.vehicle_exits, tally.vehicle_decisions),
             exit_rate_per_decision: per(tally.decisions_with_exit, tally.go_decisions),
@@ -230,9 +236,16 @@ impl AuditReport {
             mean_delta: mean(tally.sum_delta, tally.go_decisions),
             mean_vehicle_bound: mean(tally.sum_vehicle_bound, tally.go_decisions),
             mean_vehicles_per_decision: per(tally.vehicle_decisions, tally.go_decisions),
+            collisions_per_million_gos: per(tally.collisions, tally.go_decisions) * 1e6,
+            collisions_per_million_gos_ci95: [ci.0 * 1e6, ci.1 * 1e6],
             seconds,
             tally,
         }
+    }
+
+    /// Agent trials that ended in a timeout.
+    pub fn timeouts(&self) -> u64 {
+        self.tally.timeouts
     }
 
     /// Several reports as one (e.g. all densities of a sweep).

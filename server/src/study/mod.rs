@@ -5,5 +5,6 @@
 pub mod audit;
 pub mod calibrate;
 pub mod car_following;
+pub mod interval;
 pub mod measure;
 pub mod play;

@@ -7,6 +7,7 @@
 //! 4. emission and insertion at lane starts, removal past lane ends;
 //! 5. truth: collisions and footprint gaps between every ego and every vehicle.
 
+pub mod drivers;
 pub mod ego;
 pub(crate) mod footprint;
 pub mod geometry;
@@ -17,6 +18,7 @@ pub(crate) mod start;
 pub mod traffic;
 
 use crate::scenario::Scenario;
+use drivers::Drivers;
 use ego::Ego;
 use footprint::Footprint;
 use idm::Idm;
@@ -34,6 +36,8 @@ pub struct WorldParams {
     pub(crate) insertion: Insertion,
     /// Probability that a lane emits a vehicle in one step: `density · dt`.
     pub emit_per_step: f64,
+    /// The drivers' stress knobs (speeders, non-yielding drivers).
+    pub drivers: Drivers,
 }
 
 impl WorldParams {
@@ -51,6 +55,7 @@ impl WorldParams {
                 t.speed_factor,
             ),
             emit_per_step: t.density * sc.time.dt,
+            drivers: Drivers::new(sc),
         }
     }
 }
@@ -321,6 +326,7 @@ impl World {
             seed: self.seed,
             step: self.step,
             dt: self.params.dt,
+            drivers: &self.params.drivers,
         };
         let mut braking = 0;
         self.ego_braking.fill(0);
@@ -348,6 +354,7 @@ impl World {
                 &mut self.factor_rng[i],
                 &mut self.next_id,
                 &self.obstacles[i],
+                (&self.params.drivers, self.seed),
             );
         }
     }

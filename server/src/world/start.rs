@@ -111,7 +111,8 @@ impl World {
             let mut prev: Option<(u64, f64)> = None;
             let mut e = next_emission(&mut em, p, 0);
             while e < horizon {
-                let v0 = ins.speed_limit * ins.speed_factor(&mut fr);
+                let drawn = ins.speed_factor(&mut fr);
+                let v0 = ins.speed_limit * self.params.drivers.speed_factor(self.seed, self.next_id, drawn);
                 // At most one insertion per step, in emission order, once there is room.
                 let mut s = e.max(prev.map_or(0, |(sp, _)| sp + 1));
                 let inserted = loop {

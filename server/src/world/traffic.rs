@@ -1,5 +1,6 @@
 //! Main-road traffic: vehicles on a lane, their IDM step, emission and removal.
 
+use super::drivers::Drivers;
 use super::idm::{Idm, Leader};
 use super::rng::UnitHash;
 use crate::scenario::{BrakeLightSpec, SpeedFactorSpec};
@@ -57,6 +58,7 @@ pub(crate) struct TrafficModel<'a> {
     pub(crate) seed: u64,
     pub(crate) step: u64,
     pub(crate) dt: f64,
+    pub(crate) drivers: &'a Drivers,
 }
 
 impl LaneTraffic {
@@ -83,7 +85,10 @@ impl LaneTraffic {
             let mut led_by = None;
             if let Some(o) = obstacles.iter().find(|o| o.rear > me.pos - m.length) {
                 let gap = (o.rear - me.pos).max(0.0);
-                if leader.is_none_or(|l| gap < l.gap) {
+                // A driver who does not yield sees the ego only when nothing else would stop it.
+                let sees =
+                    m.drivers.yields(m.seed, me.id.0) || m.drivers.must_brake(me.speed, o.speed, gap, dt);
+                if sees && leader.is_none_or(|l| gap < l.gap) {
                     leader = Some(Leader { gap, speed: o.speed });
                     led_by = Some(o.ego as usize);
                 }
@@ -128,6 +133,7 @@ impl LaneTraffic {
         rng: &mut ChaCha8Rng,
         next_id: &mut u32,
         obstacles: &[Obstacle],
+        (drivers, seed): (&Drivers, u64),
     ) {
         if self.pending == 0 {
             return;
@@ -142,7 +148,8 @@ impl LaneTraffic {
             return;
         }
         // One draw per vehicle, in insertion order, however long it waits for room.
-        let factor = *self.next_factor.get_or_insert_with(|| ins.speed_factor(rng));
+        let drawn = *self.next_factor.get_or_insert_with(|| ins.speed_factor(rng));
+        let factor = drivers.speed_factor(seed, *next_id, drawn);
         let v0 = ins.speed_limit * factor;
         let mut v = v0 * ins.depart_speed_factor;
         if gap < ins.min_gap + v * ins.tau {
