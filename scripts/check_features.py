@@ -29,13 +29,16 @@ BUILDS = {
 
 def features(args: list[str]) -> dict[str, set[str]]:
     """Each package of the build and the features it is compiled with."""
-    out = subprocess.run(
-        ["cargo", "tree", "--offline", "--prefix", "none", "-f", "{p}|{f}", *args],
+    # Not --offline: on a fresh clone the dev-dependencies' sources are not fetched yet.
+    run = subprocess.run(
+        ["cargo", "tree", "--prefix", "none", "-f", "{p}|{f}", *args],
         cwd=ROOT,
-        check=True,
         capture_output=True,
         text=True,
-    ).stdout
+    )
+    if run.returncode != 0:
+        sys.exit(f"check_features: cargo tree {' '.join(args)} failed:\n{run.stderr}")
+    out = run.stdout
     found: dict[str, set[str]] = {}
     for line in out.splitlines():
         line = line.removesuffix(" (*)").strip()
@@ -61,9 +64,13 @@ def main() -> int:
     if problems:
         print("check_features: builds resolve different features, so each compiles these again:")
         print("\n".join(f"  {p}" for p in problems))
-        print("name the features in server/Cargo.toml's workspace-hack block (or [workspace.dependencies])")
+        print(
+            "name the features in server/Cargo.toml's workspace-hack block"
+            " (or [workspace.dependencies])"
+        )
         return 1
-    print(f"check_features: {len(BUILDS)} builds resolve the same features for every shared package")
+    n = len(BUILDS)
+    print(f"check_features: {n} builds resolve the same features for every shared package")
     return 0
 
 

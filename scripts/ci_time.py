@@ -30,11 +30,15 @@ RECORDS = ROOT / "bench" / "results" / "ci.json"
 
 
 def git(*args: str, cwd: Path = ROOT) -> str:
-    return subprocess.run(["git", *args], cwd=cwd, check=True, capture_output=True, text=True).stdout.strip()
+    return subprocess.run(
+        ["git", *args], cwd=cwd, check=True, capture_output=True, text=True
+    ).stdout.strip()
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--ref", default="HEAD", help="the commit to clone and test (default HEAD)")
     ap.add_argument("--label", required=True, help="what the record is, e.g. before / after")
     ap.add_argument("--records", type=Path, default=RECORDS)
@@ -51,7 +55,9 @@ def main() -> int:
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.monotonic()
     with log.open("w") as out:
-        rc = subprocess.run(["bash", ".ci/run"], cwd=clone, stdout=out, stderr=subprocess.STDOUT).returncode
+        rc = subprocess.run(
+            ["bash", ".ci/run"], cwd=clone, stdout=out, stderr=subprocess.STDOUT
+        ).returncode
     wall = time.monotonic() - t0
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
