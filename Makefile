@@ -128,8 +128,8 @@ test: setup
 	# `cargo bench --no-run` would rebuild the workspace in the bench profile); `--bench` names
 	# the one bench target, as `--benches` would also rerun every library's unit tests.
 	cargo test --release -p junction --bench hot_paths
-	$(VENV)/bin/ruff check clients/python tests bench
-	$(VENV)/bin/ruff format --check clients/python tests bench
+	$(VENV)/bin/ruff check clients/python tests bench scripts
+	$(VENV)/bin/ruff format --check clients/python tests bench scripts
 	# Two workers (pytest-xdist): most tests wait on a server's replies; each file stays on one
 	# worker (--dist loadfile), as its module-scoped servers and fixtures expect.
 	$(VENV)/bin/pytest -q -n 2 --dist loadfile tests clients/python/tests
