@@ -486,10 +486,12 @@ fn type_ok(kind: Kind, v: &Mp) -> bool {
         Kind::OptU32s => {
             *v == Mp::Nil || matches!(v, Mp::Arr(a) if a.iter().all(|x| is_uint(x, u32_max))) || utf8_bin(v)
         }
-        // bin, a str (read as bytes), or a list of integers (i64, or bytes).
+        // bin, a str (read as bytes), or a list of numbers: integers for a discrete handle, and
+        // any numbers as the continuous variant's actions (which a discrete handle refuses as
+        // bad_action, not malformed).
         Kind::Actions => {
             matches!(v, Mp::Bin(_) | Mp::Str(_))
-                || matches!(v, Mp::Arr(a) if a.iter().all(|x| matches!(x, Mp::Int(_)) || is_uint(x, i64::MAX as u64)))
+                || matches!(v, Mp::Arr(a) if a.iter().all(|x| matches!(x, Mp::Int(_) | Mp::UInt(_) | Mp::F32(_) | Mp::F64(_))))
         }
     }
 }
@@ -892,9 +894,10 @@ fn extreme_values_get_the_right_error() {
         (step(ints(&[0, 4])), vec![Some(BadAction)]),
         (step(ints(&[i64::MIN, 0])), vec![Some(BadAction)]),
         (step(ints(&[0, i64::MAX])), vec![Some(BadAction)]),
-        (step(Mp::Arr(vec![Mp::UInt(0), u64max.clone()])), vec![Some(Malformed)]),
-        (step(Mp::Arr(vec![Mp::F64(1.0), Mp::F64(0.0)])), vec![Some(Malformed)]),
-        (step(Mp::Arr(vec![Mp::F64(f64::NAN), Mp::F64(f64::INFINITY)])), vec![Some(Malformed)]),
+        // Numbers that are not int64 are continuous actions, which a discrete handle refuses.
+        (step(Mp::Arr(vec![Mp::UInt(0), u64max.clone()])), vec![Some(BadAction)]),
+        (step(Mp::Arr(vec![Mp::F64(1.0), Mp::F64(0.0)])), vec![Some(BadAction)]),
+        (step(Mp::Arr(vec![Mp::F64(f64::NAN), Mp::F64(f64::INFINITY)])), vec![Some(BadAction)]),
         (step(i32s(&[i32::MIN, i32::MAX])), vec![Some(BadAction)]),
         (step(i32s(&[0, -1])), vec![Some(BadAction)]),
         (step(Mp::Bin(vec![0; 7])), vec![Some(BadAction)]),
