@@ -60,7 +60,17 @@ GENERATED_BY = (
 
 
 # The sections in the order a full run measures them (the keys of bench/results/latest.json).
-SECTIONS = ["inprocess", "fresh", "transport", "memory", "peers", "profile", "sb3", "train", "learner"]
+SECTIONS = [
+    "inprocess",
+    "fresh",
+    "transport",
+    "memory",
+    "peers",
+    "profile",
+    "sb3",
+    "train",
+    "learner",
+]
 
 
 def sections(args: argparse.Namespace, nproc: int) -> dict[str, Callable[[], Any]]:

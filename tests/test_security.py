@@ -297,7 +297,15 @@ def test_handles_of_peers_that_vanish_while_the_server_is_busy_are_freed(
     every env is freed (none is left to an event queue that overflowed)."""
     n = 2000
     proc, endpoint = start(
-        junction_bin, "--max-envs", str(n + 64), "--reserved-envs", "0", "--threads", "1", "--max-connections", str(n + 64)
+        junction_bin,
+        "--max-envs",
+        str(n + 64),
+        "--reserved-envs",
+        "0",
+        "--threads",
+        "1",
+        "--max-connections",
+        str(n + 64),
     )
     stop.append(proc)
     ctx = zmq.Context()
