@@ -130,14 +130,22 @@ def step_latencies(peer: Peer, handle: int, steps: int) -> list[float]:
     return out
 
 
+def busy_loops(n: int) -> list[subprocess.Popen[bytes]]:
+    """`n` processes that only spin, at the server's own priority: CPU load from outside it."""
+    return [subprocess.Popen(["sh", "-c", "while :; do :; done"]) for _ in range(n)]
+
+
 def test_an_honest_clients_step_latency_holds_while_others_run_their_largest_jobs(
     junction_bin: Path, servers: list[subprocess.Popen[bytes]]
 ) -> None:
-    """A 16-env client stepping every 2 ms keeps its p99 step latency within 3x of its
-    unloaded p99 (plus 3 ms for a loaded two-core machine's scheduling of the client process
-    itself) while three other connections run the dearest jobs the server admits back to back;
-    the jobs make progress meanwhile. Before the scheduling (0cd7df8) such a client stalled
-    10-11 s whenever another client's job ran."""
+    """A 16-env client stepping every 2 ms while three other connections run the dearest jobs
+    the server admits back to back: its p99 step latency stays within 2.5 times what the same
+    client gets while two busy loops outside the server (one per server thread, at the
+    server's priority) load the machine, and the jobs make progress meanwhile. That floor, not
+    the unloaded latency, is the reference: on a 2-core machine any CPU-bound load raises a
+    client's p99 several times over, whoever runs it (docs/security.md has the figures).
+    Before the scheduling (0cd7df8) such a client stalled 10-11 s whenever another client's
+    job ran."""
     proc, endpoint = start(junction_bin, "--threads", "2")
     servers.append(proc)
     honest = Peer(endpoint)
@@ -146,9 +154,19 @@ def test_an_honest_clients_step_latency_holds_while_others_run_their_largest_job
     handle = made["handle"]
     assert honest.call({"cmd": "reset", "handle": handle, "seed": 1})["ok"]
     step_latencies(honest, handle, 50)  # warm
+    steps = 800
     cpu0, t0 = sum(proc_cpu(proc.pid)), time.monotonic()
-    unloaded = step_latencies(honest, handle, 400)
+    unloaded = step_latencies(honest, handle, steps)
     cpu_unloaded = (sum(proc_cpu(proc.pid)) - cpu0) / (time.monotonic() - t0)
+
+    loops = busy_loops(2)
+    try:
+        time.sleep(0.5)
+        floor = step_latencies(honest, handle, steps)
+    finally:
+        for p in loops:
+            p.kill()
+            p.wait()
 
     stop = threading.Event()
     jobs = [
@@ -164,22 +182,24 @@ def test_an_honest_clients_step_latency_holds_while_others_run_their_largest_job
     try:
         time.sleep(3.0)  # the handles are made and their jobs run
         cpu0, t0 = sum(proc_cpu(proc.pid)), time.monotonic()
-        loaded = step_latencies(honest, handle, 400)
+        loaded = step_latencies(honest, handle, steps)
         cpu_loaded = (sum(proc_cpu(proc.pid)) - cpu0) / (time.monotonic() - t0)
     finally:
         stop.set()
         for t in threads:
             t.join(timeout=30)
-    p99_unloaded, p99_loaded = percentile(unloaded, 0.99), percentile(loaded, 0.99)
+    p99 = {k: percentile(v, 0.99) for k, v in (("u", unloaded), ("f", floor), ("l", loaded))}
+    p50 = {k: percentile(v, 0.5) for k, v in (("u", unloaded), ("f", floor), ("l", loaded))}
     report = (
-        f"p50 {percentile(unloaded, 0.5) * 1e3:.2f} -> {percentile(loaded, 0.5) * 1e3:.2f} ms, "
-        f"p99 {p99_unloaded * 1e3:.2f} -> {p99_loaded * 1e3:.2f} ms, server CPU "
-        f"{cpu_unloaded:.2f} -> {cpu_loaded:.2f} cores"
+        f"p50 {p50['u'] * 1e3:.2f} / {p50['f'] * 1e3:.2f} / {p50['l'] * 1e3:.2f} ms, "
+        f"p99 {p99['u'] * 1e3:.2f} / {p99['f'] * 1e3:.2f} / {p99['l'] * 1e3:.2f} ms "
+        f"(unloaded / two busy loops / the attack), max {max(loaded) * 1e3:.1f} ms, "
+        f"server CPU {cpu_unloaded:.2f} -> {cpu_loaded:.2f} cores"
     )
     print(report)
     # The others' jobs did run meanwhile (a loaded machine may lend the server little).
     assert cpu_loaded > cpu_unloaded + 0.2, report
-    assert p99_loaded < 3 * p99_unloaded + 0.003, report
+    assert p99["l"] < 2.5 * p99["f"], report
     honest.close()
 
 
