@@ -346,7 +346,9 @@ impl<J: Send + 'static> Sched<J> {
         let (m, cv) = &*self.queue;
         let mut q = lock(m);
         q.tasks.push_back((client, job));
-        if q.idle == 0 && q.runners < MAX_RUNNERS {
+        // Every queued task needs a runner of its own: an idle runner that was notified but
+        // has not woken yet still counts as idle, with the earlier task still queued for it.
+        if q.tasks.len() > q.idle && q.runners < MAX_RUNNERS {
             q.runners += 1;
             let (queue, cpu, run) = (self.queue.clone(), self.cpu.clone(), self.run.clone());
             let spawned =
@@ -429,5 +431,40 @@ impl Wake {
         let mut n: u64 = 0;
         // SAFETY: reads at most 8 bytes into a live u64.
         let _ = unsafe { libc::read(self.fd(), (&mut n as *mut u64).cast(), 8) };
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::mpsc;
+
+    /// Two jobs submitted back to back while one runner is idle run at once: the second does
+    /// not wait in the queue for the first to end (it did when the idle runner, notified but
+    /// not yet awake, was counted as free for both).
+    #[test]
+    fn a_job_submitted_beside_another_gets_a_runner_of_its_own() {
+        let (first_saw_second, report) = mpsc::channel::<bool>();
+        let (second_ran, wait_second) = mpsc::channel::<()>();
+        let wait_second = Mutex::new(wait_second);
+        let run = Arc::new(move |job: u32| match job {
+            0 => {}
+            1 => {
+                let seen = lock(&wait_second).recv_timeout(Duration::from_secs(5)).is_ok();
+                first_saw_second.send(seen).unwrap();
+            }
+            _ => second_ran.send(()).unwrap(),
+        });
+        let sched = Sched::new(2, run);
+        // One runner, idle after a first job.
+        sched.submit(ClientKey::from(&b"a"[..]), 0).unwrap();
+        let deadline = Instant::now() + Duration::from_secs(5);
+        while lock(&sched.queue.0).idle != 1 {
+            assert!(Instant::now() < deadline, "the first runner never went idle");
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        sched.submit(ClientKey::from(&b"a"[..]), 1).unwrap();
+        sched.submit(ClientKey::from(&b"b"[..]), 2).unwrap();
+        assert!(report.recv_timeout(Duration::from_secs(10)).unwrap(), "the second job waited for the first");
     }
 }
