@@ -31,7 +31,10 @@ ENVS_PER_CLIENT = 2
 # Room for every client's live envs plus those of vanished clients whose disconnect the server
 # has not seen yet; a leak of ENVS_PER_CLIENT per vanished client exhausts it within a few waves.
 MAX_ENVS = CLIENTS * ENVS_PER_CLIENT + 32
-WARMUP_WAVES = 3
+# Since every env job runs on a runner thread of its own (server/sched.rs), the first waves
+# also grow the runners and glibc's per-thread malloc arenas (16 on 2 cores): RSS rose 16 -> 29
+# MiB over the first 10 waves, then about 0.1 MiB a wave, levelling off near 39 MiB.
+WARMUP_WAVES = 10
 MAX_WAVES = 100
 TIME_BUDGET_S = 30.0
 RECV_TIMEOUT_MS = 20_000
@@ -179,7 +182,9 @@ def server(junction_bin: Path) -> Iterator[Server]:
         transport="tcp",
         threads=2,
         log_level="warn",
-        args=["--max-envs", str(MAX_ENVS)],
+        # No reserve for newcomers: the end fills the server from one client to prove the
+        # vanished clients' envs were freed (the reserve is tested in test_fairness.py).
+        args=["--max-envs", str(MAX_ENVS), "--reserved-envs", "0"],
     )
     try:
         yield s
