@@ -602,7 +602,17 @@ def page_ci(records: list[Json]) -> str:
         return "_Not measured yet_ (`python3 scripts/ci_time.py --label NAME`)."
 
     def load(r: Json) -> str:
-        return " ".join(map(str, r["load"]["start"])) + " → " + " ".join(map(str, r["load"]["end"]))
+        def three(xs: list[float]) -> str:
+            return " ".join(f"{x:.2f}" for x in xs)
+
+        return three(r["load"]["start"]) + " → " + three(r["load"]["end"])
+
+    def pytest_summary(r: Json) -> str:
+        """pytest's last line ("378 passed in 146.84s"), without the time."""
+        for line in reversed(r.get("log_tail", [])):
+            if " passed" in line or " failed" in line:
+                return line.strip("= ").split(" in ")[0]
+        return "—"
 
     rows = [
         [
@@ -610,6 +620,7 @@ def page_ci(records: list[Json]) -> str:
             f"`{r['commit']}`",
             r["date"],
             "passed" if r["exit"] == 0 else f"**failed** (exit {r['exit']})",
+            pytest_summary(r),
             f"**{r['wall_s'] / 60:.1f} min**",
             f"{r['cpu_s'] / 60:.1f} min",
             load(r),
@@ -617,9 +628,18 @@ def page_ci(records: list[Json]) -> str:
         for r in records
     ]
     return md_table(
-        ["run", "commit", "date", "result", "wall", "CPU (all processes)", "load before → after"],
+        [
+            "run",
+            "commit",
+            "date",
+            "result",
+            "pytest",
+            "wall",
+            "CPU (all processes)",
+            "load before → after",
+        ],
         rows,
-        "llllrrl",
+        "lllllrrl",
     )
 
 

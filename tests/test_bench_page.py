@@ -176,3 +176,30 @@ def test_only_names_an_unknown_section() -> None:
     )
     assert done.returncode != 0
     assert "--only: unknown section nosuch" in done.stderr
+
+
+def test_ci_records_are_rows_in_their_order_with_pytests_summary() -> None:
+    from page import page_ci
+
+    def record(label: str, exit_code: int, summary: str) -> Json:
+        return {
+            "label": label,
+            "commit": label[:3],
+            "date": "2026-12-22 10:00 UTC",
+            "exit": exit_code,
+            "wall_s": 600.0,
+            "cpu_s": 900.0,
+            "load": {"start": [1.234, 1.0, 0.5], "end": [2.0, 1.5, 1.0]},
+            "log_tail": ["...", f"===== {summary} in 146.84s (0:02:26) ====="],
+        }
+
+    table = page_ci([record("before", 2, "1 failed, 302 passed"), record("after", 0, "378 passed")])
+    rows = [
+        line
+        for line in table.splitlines()
+        if line.startswith("| before") or line.startswith("| after")
+    ]
+    assert [r.split(" | ")[0] for r in rows] == ["| before", "| after"]
+    assert "**failed** (exit 2) | 1 failed, 302 passed | **10.0 min** | 15.0 min" in rows[0]
+    assert "passed | 378 passed |" in rows[1] and "1.23 1.00 0.50 → 2.00 1.50 1.00" in rows[1]
+    assert "Not measured yet" in page_ci([])
