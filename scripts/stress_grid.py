@@ -1,0 +1,269 @@
+#!/usr/bin/env python3
+"""The shield under its broken assumptions: `junction audit --stress` over a grid of knob values.
+
+    .venv/bin/python scripts/stress_grid.py --episodes 100000 --densities 0.1  # runs, renders
+    .venv/bin/python scripts/stress_grid.py --render-only                      # table, figures
+
+Each point is one `junction audit` command (seeds 0 … episodes−1, so every point and policy
+plays the same episode seeds), inside the shield (`mask`), with the random policy and the
+paper's go-when-safe rule. The records go to bench/results/stress/grid.json (a point already
+there with the same knob, value, policy, density and episodes is not run again); docs/safety.md
+§8 gets the table (`--table`) and docs/figures/stress_*.png the figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+RECORDS = ROOT / "bench" / "results" / "stress" / "grid.json"
+FIGURES = ROOT / "docs" / "figures"
+
+OCCLUDED_CORNERS = (
+    "[[[-100,-5],[-5,-5],[-5,-100],[-100,-100]],[[5,-5],[100,-5],[100,-100],[5,-100]]]"
+)
+
+# (knob, value as the audit takes it, value as a number for the figure's axis, label)
+GRID: list[tuple[str, str, float, str]] = [
+    ("none", "", 0.0, "—"),
+    *[("sensing.p_detect", v, float(v), v) for v in ("0.99", "0.95", "0.9", "0.8")],
+    *[("sensing.latency", v, float(v), f"{v} s") for v in ("0.2", "0.4", "0.6")],
+    *[("traffic.speeders.share", v, float(v), f"{float(v):.0%}") for v in ("0.01", "0.05", "0.1")],
+    *[("traffic.non_yielding", v, float(v), f"{float(v):.0%}") for v in ("0.01", "0.05")],
+    *[("sensing.clutter", v, float(v), f"{v} / step") for v in ("0.1", "1")],
+    ("sensing.occluders", OCCLUDED_CORNERS, 1.0, "corners"),
+]
+POLICIES = ["random", "go-when-safe"]
+
+
+def key(r: dict[str, Any]) -> tuple[str, str, str, float, int]:
+    return (r["knob"], r["value"], r["policy"], r["density"], r["episodes"])
+
+
+def run_point(
+    binary: Path, knob: str, value: str, policy: str, density: float, episodes: int, threads: int
+) -> dict[str, Any]:
+    cmd = [str(binary), "audit", "--episodes", str(episodes), "--densities", str(density)]
+    cmd += ["--seed", "0", "--threads", str(threads), "--json", "--policy", policy]
+    if knob != "none":
+        cmd += ["--stress", f"{knob}={value}"]
+    t0 = time.monotonic()
+    out = subprocess.run(cmd, capture_output=True, text=True)
+    if out.returncode not in (0, 1):  # 1: the shield let a collision through
+        sys.exit(f"{' '.join(cmd)} failed ({out.returncode}):\n{out.stderr}")
+    report = json.loads(out.stdout)
+    row = report["rows"][0]
+    return {
+        "knob": knob,
+        "value": value,
+        "policy": policy,
+        "density": density,
+        "episodes": episodes,
+        "command": " ".join(cmd[1:]),
+        "wall_s": round(time.monotonic() - t0, 2),
+        "row": row,
+    }
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--binary", type=Path, default=ROOT / "target" / "release" / "junction")
+    ap.add_argument("--episodes", type=int, default=100_000)
+    ap.add_argument("--densities", default="0.1")
+    ap.add_argument("--policies", default=",".join(POLICIES))
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--render-only", action="store_true")
+    args = ap.parse_args()
+    records: list[dict[str, Any]] = json.loads(RECORDS.read_text()) if RECORDS.exists() else []
+    if not args.render_only:
+        from tqdm import tqdm
+
+        done = {key(r) for r in records}
+        todo = [
+            (k, v, p, float(d))
+            for d in args.densities.split(",")
+            for p in args.policies.split(",")
+            for (k, v, _, _) in GRID
+            if (k, v, p, float(d), args.episodes) not in done
+        ]
+        for k, v, p, d in tqdm(todo, desc="stress grid", unit="point"):
+            records.append(run_point(args.binary, k, v, p, d, args.episodes, args.threads))
+            RECORDS.parent.mkdir(parents=True, exist_ok=True)
+            RECORDS.write_text(json.dumps(records, indent=1) + "\n")
+    print(table(records))
+    for d in sorted({r["density"] for r in records}):
+        for name, fig in figures([r for r in records if r["density"] == d]).items():
+            path = FIGURES / f"stress_{name}_{d}.png"
+            fig.save(path)
+            print(f"wrote {path.relative_to(ROOT)}")
+    return 0
+
+
+# ----------------------------------------------------------------------------------------------
+# Figures (Pillow only: the venv has no plotting library): one panel per knob, the knob's values
+# left to right, a log y axis.
+
+KNOBS = [
+    ("sensing.p_detect", "detection probability"),
+    ("sensing.latency", "latency (s)"),
+    ("traffic.speeders.share", "share of speeders"),
+    ("traffic.non_yielding", "share not yielding"),
+    ("sensing.clutter", "false detections / step"),
+    ("sensing.occluders", "occluders"),
+]
+COLOURS = {"random": (31, 119, 180), "go-when-safe": (214, 39, 40), "delta": (90, 90, 90)}
+
+
+def log_axis(lo: float, hi: float, y0: int, y1: int) -> Any:
+    import math
+
+    a, b = math.log10(lo), math.log10(hi)
+    return lambda v: y1 - (math.log10(max(v, lo)) - a) / (b - a) * (y1 - y0)
+
+
+def panels(
+    records: list[dict[str, Any]],
+    title: str,
+    series: list[tuple[str, str, Any]],
+    lo: float,
+    hi: float,
+    ylabel: str,
+) -> Any:
+    """`series`: (policy, colour key, row -> (value, low, high) or None)."""
+    from PIL import Image, ImageDraw, ImageFont
+
+    font = ImageFont.load_default(size=13)
+    small = ImageFont.load_default(size=11)
+    pw, ph, left, top = 300, 260, 70, 50
+    img = Image.new("RGB", (left + 3 * pw + 20, top + 2 * ph + 60), "white")
+    g = ImageDraw.Draw(img)
+    g.text((left, 12), title, fill="black", font=ImageFont.load_default(size=16))
+    base = {r["policy"]: r for r in records if r["knob"] == "none"}
+    for i, (knob, label) in enumerate(KNOBS):
+        x0 = left + (i % 3) * pw
+        y0 = top + (i // 3) * ph
+        x1, y1 = x0 + pw - 40, y0 + ph - 60
+        g.rectangle([x0, y0, x1, y1], outline="black")
+        y = log_axis(lo, hi, y0, y1)
+        e = lo
+        while e <= hi * 1.0001:
+            g.line([x0 - 4, y(e), x0, y(e)], fill="black")
+            g.line([x0, y(e), x1, y(e)], fill=(230, 230, 230))
+            g.text(
+                (x0 - 8, y(e)),
+                f"{e:.0e}".replace("e-0", "e-").replace("e+0", "e"),
+                fill="black",
+                font=small,
+                anchor="rm",
+            )
+            e *= 10
+        values = [(lab, v) for (k, v, _, lab) in GRID if k == knob]
+        points = [("off", None), *values]
+        for j, (lab, _v) in enumerate(points):
+            cx = x0 + (j + 0.5) * (x1 - x0) / len(points)
+            g.text((cx, y1 + 6), lab, fill="black", font=small, anchor="ma")
+        g.text(((x0 + x1) / 2, y1 + 24), label, fill="black", font=font, anchor="ma")
+        for s_i, (policy, colour, f) in enumerate(series):
+            for j, (_lab, v) in enumerate(points):
+                r = (
+                    base.get(policy)
+                    if v is None
+                    else next(
+                        (
+                            r
+                            for r in records
+                            if r["knob"] == knob and r["value"] == v and r["policy"] == policy
+                        ),
+                        None,
+                    )
+                )
+                got = f(r["row"]) if r else None
+                if got is None:
+                    continue
+                val, vlo, vhi = got
+                cx = x0 + (j + 0.5) * (x1 - x0) / len(points) + (s_i - (len(series) - 1) / 2) * 10
+                c = COLOURS[colour]
+                if vlo is not None:
+                    g.line([cx, y(max(vlo, lo)), cx, y(vhi)], fill=c, width=2)
+                if val > 0:
+                    g.ellipse([cx - 4, y(val) - 4, cx + 4, y(val) + 4], fill=c)
+                else:  # zero: an open marker on the axis floor
+                    g.ellipse([cx - 4, y(lo) - 4, cx + 4, y(lo) + 4], outline=c, width=2)
+    g.text((12, top + ph), ylabel, fill="black", font=font, anchor="lm")
+    lx = left
+    for policy, colour, _ in series:
+        g.ellipse([lx, img.height - 22, lx + 8, img.height - 14], fill=COLOURS[colour])
+        name = "stated mean delta" if colour == "delta" else policy
+        g.text((lx + 14, img.height - 18), name, fill="black", font=font, anchor="lm")
+        lx += 170
+    return img
+
+
+def figures(records: list[dict[str, Any]]) -> dict[str, Any]:
+    d = records[0]["density"] if records else 0
+    policies = sorted({r["policy"] for r in records})
+
+    def rate(row: dict[str, Any]) -> tuple[float, float, float]:
+        lo, hi = row["collisions_per_million_gos_ci95"]
+        return row["collisions_per_million_gos"], lo, hi
+
+    collisions = panels(
+        records,
+        f"Collisions per 10^6 go decisions inside the shield, 95 % Clopper-Pearson (density {d}; "
+        "open marker: 0)",
+        [(p, p, rate) for p in policies],
+        1.0,
+        1e6,
+        "",
+    )
+    envelope = panels(
+        records,
+        f"Exits toward the ego per go decision (dots) vs the shield's stated mean delta (grey), "
+        f"density {d}",
+        [(p, p, lambda row: (row["toward_rate_per_decision"], None, None)) for p in policies]
+        + [(policies[0], "delta", lambda row: (row["mean_delta"], None, None))],
+        1e-4,
+        1.0,
+        "",
+    )
+    return {"collisions": collisions, "envelope": envelope}
+
+
+def table(records: list[dict[str, Any]]) -> str:
+    labels = {(k, v): lab for (k, v, _, lab) in GRID}
+    head = (
+        "| policy | density | knob | value | episodes | collisions | per 10⁶ gos [95 % CI] "
+        "| timeouts | gos | gos with an unseen intrusion | toward-ego exits / decision "
+        "| mean stated δ |\n"
+        "| --- | ---: | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"
+    )
+    lines = [head]
+    order = {(k, v): i for i, (k, v, _, _) in enumerate(GRID)}
+    for r in sorted(
+        records, key=lambda r: (r["policy"], r["density"], order.get((r["knob"], r["value"]), 99))
+    ):
+        row = r["row"]
+        lo, hi = row["collisions_per_million_gos_ci95"]
+        rate = row["collisions_per_million_gos"]
+        col = f"**{row['collisions']:,}**" if row["collisions"] == 0 else f"{row['collisions']:,}"
+        knob = "—" if r["knob"] == "none" else f"`{r['knob']}`"
+        value = labels.get((r["knob"], r["value"]), r["value"])
+        lines.append(
+            f"| {r['policy']} | {r['density']} | {knob} | {value} | {r['episodes']:,} | {col} "
+            f"| {rate:,.0f} [{lo:,.0f}, {hi:,.0f}] | {row['timeouts']:,} | {row['go_decisions']:,} "
+            f"| {row.get('decisions_with_unseen_intrusion', 0):,} "
+            f"| {row['toward_rate_per_decision']:.2e} | {row['mean_delta']:.2e} |"
+        )
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,58 @@
+"""scripts/stress_grid.py's table and figures from records (the audits themselves are
+junction audit's, tested in server/tests/stress.rs)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+
+import stress_grid  # noqa: E402
+
+
+def record(knob: str, value: str, policy: str, collisions: int) -> dict[str, Any]:
+    gos = 1000
+    rate = collisions / gos * 1e6
+    return {
+        "knob": knob,
+        "value": value,
+        "policy": policy,
+        "density": 0.1,
+        "episodes": gos,
+        "row": {
+            "collisions": collisions,
+            "collisions_per_million_gos": rate,
+            "collisions_per_million_gos_ci95": [rate * 0.8, rate * 1.2 + 3000],
+            "timeouts": 7,
+            "go_decisions": gos,
+            "toward_rate_per_decision": 2e-3,
+            "mean_delta": 1.7e-2,
+        },
+    }
+
+
+def test_the_table_orders_points_as_the_grid_and_bolds_no_collision() -> None:
+    records = [
+        record("sensing.p_detect", "0.9", "random", 120),
+        record("none", "", "random", 0),
+        record("sensing.latency", "0.2", "random", 0),
+    ]
+    rows = [line for line in stress_grid.table(records).splitlines() if line.startswith("| random")]
+    assert [r.split(" | ")[2] for r in rows] == ["—", "`sensing.p_detect`", "`sensing.latency`"]
+    assert "| **0** | 0 [0, 3,000] |" in rows[0]
+    assert "| 120 | 120,000 [96,000, 147,000] | 7 | 1,000 | 0 |" in rows[1]
+    assert "| 0.2 s |" in rows[2]
+
+
+def test_figures_are_drawn_for_every_knob_even_with_points_missing() -> None:
+    records = [record("none", "", p, 0) for p in ("random", "go-when-safe")]
+    records.append(record("sensing.occluders", stress_grid.OCCLUDED_CORNERS, "random", 200))
+    figs = stress_grid.figures(records)
+    assert set(figs) == {"collisions", "envelope"}
+    for img in figs.values():
+        assert img.size[0] > 900 and img.size[1] > 500
+        # Something beyond white was drawn in every panel's box.
+        colours = img.getcolors(1 << 20)
+        assert colours is not None and len(colours) > 10
