@@ -881,32 +881,27 @@ impl State {
             Actions::Bytes(b) => self.step_bin(peer, s.id, s.handle, b),
             // A list of integers: the discrete variant's indices, or (continuous) values
             // -1, 0 or 1.
-            Actions::List(l) if !continuous => {
-                let mut actions = std::mem::take(&mut self.actions);
-                actions.clear();
-                actions.extend_from_slice(l);
-                let result = self.step_actions(peer, s.id, s.handle, StepActions::Discrete(&actions));
-                self.actions = actions;
-                result
-            }
-            Actions::List(l) => {
-                let mut accels = std::mem::take(&mut self.accels);
-                accels.clear();
-                accels.extend(l.iter().map(|&v| v as f32));
-                let result = self.step_actions(peer, s.id, s.handle, StepActions::Continuous(&accels));
-                self.accels = accels;
-                result
-            }
-            Actions::Numbers(l) => {
-                let mut accels = std::mem::take(&mut self.accels);
-                accels.clear();
-                // As float32 (a value beyond its range becomes ±inf and is refused).
-                accels.extend(l.iter().map(|&v| v as f32));
-                let result = self.step_actions(peer, s.id, s.handle, StepActions::Continuous(&accels));
-                self.accels = accels;
-                result
-            }
+            Actions::List(l) if !continuous => self.step_discrete(peer, s.id, s.handle, l.iter().copied()),
+            Actions::List(l) => self.step_continuous(peer, s.id, s.handle, l.iter().map(|&v| v as f32)),
+            // As float32 (a value beyond its range becomes ±inf and is refused).
+            Actions::Numbers(l) => self.step_continuous(peer, s.id, s.handle, l.iter().map(|&v| v as f32)),
         }
+    }
+
+    /// `step` with continuous actions, decoded into the reused buffer.
+    fn step_continuous(
+        &mut self,
+        peer: &[u8],
+        id: Option<u64>,
+        handle: u64,
+        values: impl Iterator<Item = f32>,
+    ) -> Reply {
+        let mut accels = std::mem::take(&mut self.accels);
+        accels.clear();
+        accels.extend(values);
+        let result = self.step_actions(peer, id, handle, StepActions::Continuous(&accels));
+        self.accels = accels;
+        result
     }
 
     /// Whether `handle` is a handle of the continuous variant (false for an unknown handle,
@@ -928,16 +923,22 @@ impl State {
         }
         let words = bytes.chunks_exact(4).map(|c| [c[0], c[1], c[2], c[3]]);
         if continuous {
-            let mut accels = std::mem::take(&mut self.accels);
-            accels.clear();
-            accels.extend(words.map(f32::from_le_bytes));
-            let result = self.step_actions(peer, id, handle, StepActions::Continuous(&accels));
-            self.accels = accels;
-            return result;
+            return self.step_continuous(peer, id, handle, words.map(f32::from_le_bytes));
         }
+        self.step_discrete(peer, id, handle, words.map(|w| i32::from_le_bytes(w) as i64))
+    }
+
+    /// `step` with discrete actions, decoded into the reused buffer.
+    fn step_discrete(
+        &mut self,
+        peer: &[u8],
+        id: Option<u64>,
+        handle: u64,
+        values: impl Iterator<Item = i64>,
+    ) -> Reply {
         let mut actions = std::mem::take(&mut self.actions);
         actions.clear();
-        actions.extend(words.map(|w| i32::from_le_bytes(w) as i64));
+        actions.extend(values);
         let result = self.step_actions(peer, id, handle, StepActions::Discrete(&actions));
         self.actions = actions;
         result
