@@ -141,6 +141,8 @@ fn track(lane: u16, id: u32, x: f64, y: f64, vx: f64, vy: f64) -> Track {
         vehicle: VehicleId(id),
         filter: Kalman { x: Vector4::new(x, y, vx, vy), p: Matrix4::identity() },
         age: 3,
+        missed: 0,
+        lead: 0.0,
     }
 }
 
@@ -1760,6 +1762,34 @@ fn a_step_allocates_nothing() {
         assert!(steps > 300, "{name}");
         assert_eq!(allocs, 0, "{name} ff {ff}: allocations in {steps} steps");
     }
+
+    // With the stress knobs and their fixes on (docs/safety.md §8.1, "Fixes"): coasting tracks
+    // (false detections' too) and tracks read ahead by the latency allocate nothing per step
+    // either.
+    let mut env = make(
+        LEFT,
+        &[
+            ("traffic.density", v(0.3)),
+            ("env.fast_forward", v(false)),
+            ("time.decision_steps", v(100_000)),
+            ("sensing.p_detect", v(0.8)),
+            ("sensing.clutter", v(2.0)),
+            ("sensing.coast_steps", v(8)),
+            ("sensing.latency", v(0.4)),
+            ("sensing.compensate_latency", v(true)),
+        ],
+    );
+    env.reset(1, None).unwrap();
+    for _ in 0..50 {
+        env.step(&[0]).unwrap();
+    }
+    let (_, n) = count_allocs(|| {
+        for _ in 0..1000 {
+            env.step(&[0]).unwrap();
+        }
+    });
+    assert!(env.sensors[0].tracks.iter().any(|t| t.missed > 0), "no track coasted");
+    assert_eq!(n, 0, "allocations in 1,000 wait steps with the fixes on");
 }
 
 #[test]

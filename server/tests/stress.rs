@@ -1,11 +1,13 @@
 //! The stress knobs (issue 29; docs/scenarios.md, docs/safety.md "When the assumptions break"):
 //! a hand-built scene per knob in which it must act, and every knob at its off value leaving the
-//! default scenario's episodes bit-identical.
+//! default scenario's episodes bit-identical. The same for their fixes (docs/safety.md §8.1,
+//! "Fixes"): `sensing.coast_steps` and `sensing.compensate_latency`.
 
 use junction::env::{Env, Moment};
 use junction::scenario::Scenario;
 use junction::study::play::{play_episode_with, world_for, Policy, PolicyKind};
-use junction::world::road::LaneId;
+use junction::world::geometry::Vec2;
+use junction::world::road::{EgoId, LaneId};
 use junction::world::traffic::{Vehicle, VehicleId};
 use junction::world::World;
 
@@ -67,7 +69,7 @@ fn a_vehicle_behind_an_occluder_is_not_observed_and_its_track_is_dropped() {
     assert!(tracked(&walled, 0, 1) && tracked(&walled, 1, 2), "vehicles in sight were not observed");
 
     // A tracked vehicle that moves behind the building loses its track, as one leaving the range
-    // does today (point 3 of the issue, keeping it, is not done).
+    // does (with `sensing.coast_steps` at its default, 0: the coasting tests below keep it).
     scene(&mut walled, &[(0, -15.0, 13.4)], 101);
     walled.sensors[0].observe(&walled.world);
     assert!(tracked(&walled, 0, 0));
@@ -178,6 +180,145 @@ fn a_late_detection_is_late_by_exactly_the_latency() {
     scene(&mut late, &[(0, along(0), 13.4)], 600);
     late.sensors[0].observe(&late.world);
     assert!(!tracked(&late, 0, 0));
+}
+
+/// The true centre of vehicle 0 when `scene` put it `along` m along lane `lane`.
+fn centre(env: &Env, lane: u16, along: f64) -> Vec2 {
+    let l = &env.world.road.lanes[lane as usize];
+    l.start + l.dir.scale(l.centre_s + along)
+}
+
+#[test]
+fn a_missed_vehicle_keeps_a_coasting_track_that_the_shield_still_masks_a_go_for() {
+    // No noise and a vehicle at the speed limit, the tracks' prior: every estimate is exact, so
+    // a coasting track's position can be compared with v·k·dt to rounding.
+    let coast = 3u16;
+    let knobs = "\"sensing.p_detect\" = 0.5\n\"sensing.position_noise\" = 0.0";
+    let mut off = Env::new(scenario(knobs)).unwrap();
+    let mut on = Env::new(scenario(&format!("{knobs}\n\"sensing.coast_steps\" = {coast}"))).unwrap();
+    let (v, dt) = (13.4, 0.2);
+    let along = |k: u64| -150.0 + v * dt * k as f64;
+    // The shield masks every go for a vehicle this close on the near lane, and offers one on
+    // an empty road (the phantom for unseen traffic, moved in by `coast` steps, still allows
+    // one).
+    let window = -42.0..-30.0;
+    let (mut coasted, mut masked, mut dropped) = (0, 0, 0);
+    for base in (0..40u64).map(|b| 1_000 * b) {
+        for env in [&mut off, &mut on] {
+            env.sensors[0].reset();
+        }
+        // The last step vehicle 0 was detected, and its track's position then.
+        let mut last: Option<(u64, Vec2)> = None;
+        for k in 0..60u64 {
+            for env in [&mut off, &mut on] {
+                scene(env, &[(0, along(k), v)], base + k);
+                env.sensors[0].observe(&env.world);
+            }
+            let t_off = off.sensors[0].tracks.iter().find(|t| t.vehicle == VehicleId(0)).copied();
+            let t_on = on.sensors[0].tracks.iter().find(|t| t.vehicle == VehicleId(0)).copied();
+            // The same detections in both (the fix draws nothing): detected exactly where the
+            // sensor without coasting has a track and the one with it has an updated one.
+            let detected = t_off.is_some();
+            assert_eq!(detected, t_on.is_some_and(|t| t.missed == 0), "base {base}, step {k}");
+            if detected {
+                last = Some((k, t_on.unwrap().position()));
+                continue;
+            }
+            let Some((k0, p0)) = last else { continue };
+            let missed = k - k0;
+            match t_on {
+                Some(t) => {
+                    assert!(missed <= coast as u64, "a track coasted {missed} steps, at most {coast}");
+                    assert_eq!(t.missed as u64, missed);
+                    // Predicted forward, not updated: advanced by v·k·dt along the lane, where
+                    // the vehicle is.
+                    let expect = p0 + on.world.road.lanes[0].dir.scale(v * dt * missed as f64);
+                    let now = centre(&on, 0, along(k));
+                    assert!((t.position() - expect).norm() < 1e-6, "{:?} vs {:?}", t.position(), expect);
+                    assert!((t.position() - now).norm() < 1e-6);
+                    assert!((t.staleness(dt) - dt * missed as f64).abs() < 1e-12);
+                    coasted += 1;
+                    if window.contains(&along(k)) {
+                        // Without the fix the vehicle has no track and the shield offers a go
+                        // into its path; with it, the coasting track masks every go, and the
+                        // same shield with no track would offer one.
+                        assert!(off.decide(EgoId(0)).any_go(), "base {base}, step {k}");
+                        assert!(!on.decide(EgoId(0)).any_go(), "base {base}, step {k}");
+                        assert!(on.shield.decide(&on.world, EgoId(0), &[]).any_go());
+                        masked += 1;
+                    }
+                }
+                None => {
+                    // Dropped after `coast` misses in a row.
+                    assert!(missed > coast as u64, "dropped after {missed} misses");
+                    dropped += 1;
+                }
+            }
+        }
+    }
+    assert!(
+        coasted > 100 && masked > 5 && dropped > 5,
+        "{coasted} coasted, {masked} masked, {dropped} dropped"
+    );
+}
+
+#[test]
+fn a_coasting_track_predicted_past_the_sensed_stretch_is_dropped() {
+    let mut env =
+        Env::new(scenario("\"sensing.coast_steps\" = 10\n\"sensing.position_noise\" = 0.0")).unwrap();
+    env.sensors[0].reset();
+    let range = env.world.scenario.sensing.range;
+    // Detected 1 m short of the range's far end, then gone (left the road): kept while its
+    // prediction is within the range, then dropped.
+    scene(&mut env, &[(0, range - 1.0, 13.4)], 10);
+    env.sensors[0].observe(&env.world);
+    assert!(tracked(&env, 0, 0));
+    scene(&mut env, &[], 11);
+    env.sensors[0].observe(&env.world);
+    assert!(!tracked(&env, 0, 0), "a track predicted {} m past the range was kept", 13.4 * 0.2 - 1.0);
+    // The same vehicle 100 m from the junction coasts.
+    scene(&mut env, &[(0, 100.0, 13.4)], 12);
+    env.sensors[0].observe(&env.world);
+    scene(&mut env, &[], 13);
+    env.sensors[0].observe(&env.world);
+    assert!(tracked(&env, 0, 0));
+}
+
+#[test]
+fn a_late_detection_compensated_lands_where_the_vehicle_is_now() {
+    let (v, dt, latency_steps) = (13.4, 0.2, 3u64);
+    let latency = dt * latency_steps as f64;
+    let knobs = format!("\"sensing.latency\" = {latency}\n\"sensing.position_noise\" = 0.0");
+    let mut late = Env::new(scenario(&knobs)).unwrap();
+    let mut comp = Env::new(scenario(&format!("{knobs}\n\"sensing.compensate_latency\" = true"))).unwrap();
+    let along = |k: u64| -150.0 + v * dt * k as f64;
+    for env in [&mut late, &mut comp] {
+        env.sensors[0].reset();
+    }
+    for k in 0..12u64 {
+        for env in [&mut late, &mut comp] {
+            scene(env, &[(0, along(k), v)], 500 + k);
+            env.sensors[0].observe(&env.world);
+        }
+        // The same deliveries: nothing before the first detection is `latency` steps old.
+        assert_eq!(tracked(&comp, 0, 0), k >= latency_steps, "step {k}");
+        assert_eq!(tracked(&late, 0, 0), k >= latency_steps, "step {k}");
+        if k < latency_steps {
+            continue;
+        }
+        let now = centre(&comp, 0, along(k));
+        let (t_late, t_comp) = (late.sensors[0].tracks[0], comp.sensors[0].tracks[0]);
+        // Uncompensated, the track is where the vehicle was `latency` ago; compensated, where
+        // it is now (the prior is the vehicle's speed and there is no noise: exact to rounding,
+        // and to the f32 lead's 2.4e-8 s).
+        assert!(((now - t_late.position()).norm() - v * latency).abs() < 1e-6, "step {k}");
+        assert!((now - t_comp.position()).norm() < 1e-5, "step {k}: {:?} vs {:?}", t_comp.position(), now);
+        // The filter itself is the late one in both; the shield reads the compensated track as
+        // a prediction `latency` old.
+        assert_eq!(t_comp.filter, t_late.filter);
+        assert_eq!(t_late.staleness(dt), 0.0);
+        assert!((t_comp.staleness(dt) - latency).abs() < 1e-6);
+    }
 }
 
 /// Every vehicle the world inserts or places in `steps` steps of `w`: (id, speed factor).
@@ -349,12 +490,25 @@ fn every_knob_off_leaves_the_default_episodes_bit_identical() {
         "\"sensing.occluders\" = [[[-50, 150], [50, 150], [50, 160], [-50, 160]]]",
         "\"traffic.speeders.share\" = 0.0\n\"traffic.speeders.min\" = 3.0\n\"traffic.speeders.max\" = 4.0",
         "\"traffic.non_yielding\" = 0.0",
+        // The fixes off, and latency compensation with no latency to compensate.
+        "\"sensing.coast_steps\" = 0",
+        "\"sensing.compensate_latency\" = false",
+        "\"sensing.compensate_latency\" = true",
     ] {
         let got = episodes(scenario(&format!("\"traffic.density\" = 0.2\n{off}")), 12);
         assert!(got == base, "{off} changed the default episodes");
     }
-    // Not vacuous: each knob on changes them.
+    // Not vacuous: each fix on changes its knob's episodes.
     let corners = format!("\"sensing.occluders\" = {CORNERS}");
+    for (knob, fix) in [
+        ("\"sensing.p_detect\" = 0.9", "\"sensing.coast_steps\" = 3"),
+        ("\"sensing.latency\" = 0.4", "\"sensing.compensate_latency\" = true"),
+    ] {
+        let plain = episodes(scenario(&format!("\"traffic.density\" = 0.2\n{knob}")), 12);
+        let fixed = episodes(scenario(&format!("\"traffic.density\" = 0.2\n{knob}\n{fix}")), 12);
+        assert!(plain != fixed, "{fix} did not change the episodes under {knob}");
+    }
+    // Not vacuous: each knob on changes them.
     for on in [
         "\"sensing.p_detect\" = 0.9",
         "\"sensing.clutter\" = 0.5",
@@ -380,6 +534,10 @@ fn bad_knob_values_are_refused_naming_the_field() {
         ("\"traffic.speeders.share\" = 2", "traffic.speeders.share = 2"),
         ("\"traffic.speeders.min\" = 1.8\n\"traffic.speeders.max\" = 1.6", "traffic.speeders.max = 1.6"),
         ("\"traffic.non_yielding\" = -0.1", "traffic.non_yielding = -0.1"),
+        ("\"sensing.coast_steps\" = 51", "sensing.coast_steps = 51: must be in [0, 50]"),
+        ("\"sensing.coast_steps\" = -1", "sensing.coast_steps"),
+        ("\"sensing.coast_steps\" = 2.5", "sensing.coast_steps"),
+        ("\"sensing.compensate_latency\" = 1", "sensing.compensate_latency"),
     ] {
         let o: toml::Table = over.parse().unwrap();
         let err = Scenario::load("t-junction-left").unwrap().with_overrides(o).unwrap_err().to_string();

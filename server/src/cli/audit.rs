@@ -3,7 +3,7 @@
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use junction::scenario::{Scenario, ShieldMode, STRESS_KNOBS};
+use junction::scenario::{Scenario, ShieldMode, STRESS_FIXES, STRESS_KNOBS};
 use junction::study::audit::{audit, AuditReport};
 use junction::study::play::{Policy, PolicyKind};
 use serde::Serialize;
@@ -37,7 +37,8 @@ pub struct AuditArgs {
     /// A stress knob, by its scenario field: --stress sensing.p_detect=0.9 (repeatable; all
     /// apply together). Knobs: sensing.occluders, sensing.p_detect, sensing.clutter,
     /// sensing.latency, traffic.speeders.share / .min / .max, traffic.non_yielding
-    /// (docs/scenarios.md; docs/safety.md, "When the assumptions break").
+    /// (docs/scenarios.md; docs/safety.md, "When the assumptions break"); and their fixes,
+    /// sensing.coast_steps and sensing.compensate_latency (docs/safety.md §8.1, "Fixes").
     #[arg(long = "stress", value_name = "KNOB=VALUE", value_parser = parse_stress)]
     stress: Vec<(String, toml::Value)>,
     /// Override any scenario field: --set traffic.imperfection=0 (repeatable).
@@ -56,11 +57,16 @@ pub struct AuditArgs {
     json: bool,
 }
 
-/// `KNOB=VALUE` for one of [`STRESS_KNOBS`], its value as TOML (as `--set`).
+/// `KNOB=VALUE` for one of [`STRESS_KNOBS`] or [`STRESS_FIXES`], its value as TOML (as
+/// `--set`).
 fn parse_stress(s: &str) -> Result<(String, toml::Value), String> {
     let (k, v) = junction::scenario::parse_override(s)?;
-    if !STRESS_KNOBS.contains(&k.as_str()) {
-        return Err(format!("'{k}' is not a stress knob (knobs: {})", STRESS_KNOBS.join(", ")));
+    if !STRESS_KNOBS.contains(&k.as_str()) && !STRESS_FIXES.contains(&k.as_str()) {
+        return Err(format!(
+            "'{k}' is not a stress knob (knobs: {}; fixes: {})",
+            STRESS_KNOBS.join(", "),
+            STRESS_FIXES.join(", ")
+        ));
     }
     Ok((k, v))
 }

@@ -61,7 +61,13 @@ impl EnvSize {
         let per_lane = if lane.is_finite() { lane.ceil().min(1e12) as u64 + 1 } else { u64::MAX };
         let vehicles = per_lane.saturating_mul(LANES);
         let vehicle_bytes = vehicles.saturating_mul(std::mem::size_of::<Vehicle>() as u64);
-        let track_bytes = vehicles.saturating_mul(agents).saturating_mul(std::mem::size_of::<Track>() as u64);
+        // With `sensing.coast_steps` and `sensing.clutter`, false detections' tracks coast too.
+        let coasting =
+            if sc.sensing.clutter > 0.0 { MAX_CLUTTER as u64 * sc.sensing.coast_steps as u64 } else { 0 };
+        let track_bytes = vehicles
+            .saturating_add(coasting)
+            .saturating_mul(agents)
+            .saturating_mul(std::mem::size_of::<Track>() as u64);
         // With `sensing.latency`: every sensor keeps that many steps of detections, each with
         // room for every vehicle and the most false detections of a step.
         let latency = sc.sensing.latency_steps(sc.time.dt);

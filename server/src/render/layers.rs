@@ -99,7 +99,9 @@ pub(crate) fn go_regions(c: &mut Canvas, s: &Scene) {
 }
 
 /// Optional: where the shield predicted each tracked vehicle (constant velocity along its
-/// lane, grown by the traffic margin of each horizon a go plan covers that lane at).
+/// lane, grown by the traffic margin of each horizon a go plan covers that lane at, a stale
+/// track's at the horizon plus its staleness). The phantoms for unseen and hidden traffic are
+/// not drawn.
 pub(crate) fn traffic_regions(c: &mut Canvas, s: &Scene) {
     let t = &s.world.scenario.traffic;
     let lateral = s.world.scenario.shield.lateral_margin;
@@ -113,11 +115,14 @@ pub(crate) fn traffic_regions(c: &mut Canvas, s: &Scene) {
             let lane = &s.world.road.lanes[track.lane.0 as usize];
             let front = lane.along(track.position()) + t.length / 2.0;
             let v = track.velocity().dot(lane.dir).max(0.0);
+            // A stale track (coasting, or read ahead of a late detection) with its wider margin.
+            let shift = track.staleness(s.world.scenario.time.dt);
             for plan in plans {
                 for step in plan.lane_steps(track.lane) {
                     let x = front + v * step.t;
-                    let len = t.length + 2.0 * step.margin;
-                    regions.push(lane.vehicle_footprint(x + step.margin, len, t.width + 2.0 * lateral));
+                    let margin = s.shield.traffic_margin(step, shift);
+                    let len = t.length + 2.0 * margin;
+                    regions.push(lane.vehicle_footprint(x + margin, len, t.width + 2.0 * lateral));
                 }
             }
         }

@@ -11,6 +11,10 @@ pub(crate) const MAX_LATENCY_STEPS: u64 = 50;
 /// against every edge.
 const MAX_OCCLUDERS: usize = 16;
 const MAX_OCCLUDER_CORNERS: usize = 16;
+/// Most steps `sensing.coast_steps` may keep a track without a detection: the shield widens a
+/// coasting track's margin to `traffic_quadratic` at the horizon plus the coasted time, fitted
+/// only up to the slowest go's horizon, so a long coast extrapolates the fit.
+pub(crate) const MAX_COAST_STEPS: u32 = 50;
 
 struct Check(Vec<String>);
 
@@ -179,6 +183,12 @@ pub(super) fn validate(s: &Scenario) -> Result<(), ScenarioError> {
                 steps.round()
             ));
         }
+    }
+    if se.coast_steps > MAX_COAST_STEPS {
+        c.fail(format!(
+            "sensing.coast_steps = {}: must be in [0, {MAX_COAST_STEPS}] steps of time.dt",
+            se.coast_steps
+        ));
     }
     if se.occluders.len() > MAX_OCCLUDERS {
         c.fail(format!("sensing.occluders: {} polygons, at most {MAX_OCCLUDERS}", se.occluders.len()));

@@ -63,6 +63,10 @@ pub const STRESS_KNOBS: [&str; 8] = [
     "traffic.non_yielding",
 ];
 
+/// The fixes for the stress knobs (docs/safety.md §8.1, "Fixes"), each off by default: scenario
+/// fields that `junction audit --stress` takes beside the knobs.
+pub const STRESS_FIXES: [&str; 2] = ["sensing.coast_steps", "sensing.compensate_latency"];
+
 /// Every number the simulator uses, in the sections of a scenario file (docs/scenarios.md).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -414,6 +418,17 @@ pub struct SensingSpec {
     /// line of sight from the ego's front bumper to a vehicle's centre (empty = none).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub occluders: Vec<Vec<[f64; 2]>>,
+    /// Fix for missed detections: a track not updated at a step is predicted forward (the
+    /// Kalman predict without update) for up to this many consecutive steps instead of dropped,
+    /// and the shield widens its margins by the horizon it has coasted (0 = off, the default:
+    /// a missed vehicle loses its track). docs/safety.md §8.1, "Fixes".
+    #[serde(default, skip_serializing_if = "is_zero_u32")]
+    pub coast_steps: u32,
+    /// Fix for latency: every track's estimate is predicted `latency` seconds ahead at its
+    /// velocity when read (by the shield, the observation and the audit), and the shield widens
+    /// its margins by that horizon (false = off, the default).
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub compensate_latency: bool,
 }
 
 impl SensingSpec {
@@ -438,6 +453,14 @@ fn is_one(v: &f64) -> bool {
 
 fn is_zero(v: &f64) -> bool {
     *v == 0.0
+}
+
+fn is_zero_u32(v: &u32) -> bool {
+    *v == 0
+}
+
+fn is_false(v: &bool) -> bool {
+    !*v
 }
 
 /// The scenario's `[shield]` section: the margins of the prediction shield and its certificate.

@@ -2,6 +2,11 @@
 //!
 //! Detections are the true centre plus Gaussian noise; association is by vehicle identity (the
 //! paper's tracker is not the subject). The shield and the observation read only these tracks.
+//!
+//! Two fixes for the stress knobs, each off by default (docs/safety.md §8.1, "Fixes"): with
+//! `sensing.coast_steps` a track without a detection is predicted forward instead of dropped
+//! (it *coasts*), and with `sensing.compensate_latency` every track is read `sensing.latency`
+//! ahead of its filter's (late) estimate.
 
 pub mod kalman;
 pub mod stress;
@@ -27,15 +32,27 @@ pub struct Track {
     pub vehicle: VehicleId,
     /// The filter's estimate of the vehicle's position and velocity.
     pub filter: Kalman,
-    /// Steps since the track was created (0 on its first detection).
+    /// Updates since the track was created (0 on its first detection).
     pub age: u32,
+    /// Consecutive steps without a detection, for which the filter only predicted (coasted;
+    /// 0 when the last step updated it). Above 0 only with `sensing.coast_steps`.
+    pub missed: u16,
+    /// How far behind now the filter's estimate is, s: the latency it was delivered with when
+    /// `sensing.compensate_latency` is on (else 0). [`Track::position`] predicts it forward by
+    /// this much. (An f32 so that a track takes no more room than before the fixes.)
+    pub lead: f32,
 }
 
 impl Track {
-    /// Estimated position of the vehicle's centre, m.
+    /// Estimated position of the vehicle's centre now, m: the filter's estimate, predicted
+    /// [`Track::lead`] seconds ahead at its velocity (constant velocity, the filter's model).
     pub fn position(&self) -> Vec2 {
         let p = self.filter.position();
-        Vec2::new(p.x, p.y)
+        if self.lead == 0.0 {
+            return Vec2::new(p.x, p.y);
+        }
+        let (v, lead) = (self.filter.velocity(), self.lead as f64);
+        Vec2::new(p.x + v.x * lead, p.y + v.y * lead)
     }
     /// Estimated velocity, m/s.
     pub fn velocity(&self) -> Vec2 {
@@ -45,6 +62,16 @@ impl Track {
     /// Heading of the estimated velocity, radians (0 = east, counter-clockwise).
     pub fn heading(&self) -> f64 {
         self.filter.heading()
+    }
+    /// How old the information behind [`Track::position`] is, s: the steps it coasted and its
+    /// lead. A constant-velocity prediction from it at horizon t is the prediction from its last
+    /// measurement at horizon t + this, so the shield checks it with that horizon's margin.
+    /// 0 for every track with both fixes off.
+    pub fn staleness(&self, dt: f64) -> f64 {
+        if self.missed == 0 && self.lead == 0.0 {
+            return 0.0;
+        }
+        self.missed as f64 * dt + self.lead as f64
     }
 }
 
@@ -67,6 +94,10 @@ pub struct Sensor {
     gains: Arc<Gains>,
     /// With `sensing.latency` > 0: the detections not delivered yet.
     delay: Option<DelayLine>,
+    /// `sensing.coast_steps`: most consecutive steps a track is kept without a detection.
+    coast: u16,
+    /// Every track's [`Track::lead`]: `sensing.latency` with `sensing.compensate_latency`.
+    lead: f32,
 }
 
 /// Salt of the detection-noise draws (see [`UnitHash`]).
@@ -112,6 +143,9 @@ impl Sensor {
         let cap = world.lanes.iter().map(|l| l.vehicles.capacity().min(in_range)).sum::<usize>();
         let latency = s.latency_steps(world.params.dt) as usize;
         let clutter = if s.clutter > 0.0 { MAX_CLUTTER as usize } else { 0 };
+        // Coasting keeps a false detection's track too (the tracker cannot tell it from a
+        // vehicle): up to `coast_steps + 1` steps' worth of them.
+        let coasting = clutter * s.coast_steps as usize;
         Self {
             delay: (latency > 0).then(|| DelayLine::new(latency, cap + clutter)),
             model: CvModel::new(world.params.dt, s.process_noise, s.position_noise),
@@ -119,9 +153,11 @@ impl Sensor {
             noise: s.position_noise,
             initial_speed_std: s.initial_speed_std,
             // The old list and the new one side by side during `observe`.
-            tracks: Vec::with_capacity(2 * cap),
+            tracks: Vec::with_capacity(2 * (cap + coasting)),
             ego,
             gains,
+            coast: s.coast_steps.min(u16::MAX as u32) as u16,
+            lead: if s.compensate_latency && latency > 0 { s.latency as f32 } else { 0.0 },
         }
     }
 
@@ -138,11 +174,19 @@ impl Sensor {
         }
     }
 
-    /// Detects every vehicle in range (and in sight, and not missed) and updates, creates or
-    /// drops tracks; with `sensing.latency`, from the detections of that many steps ago.
+    /// Detects every vehicle in range (and in sight, and not missed) and updates, creates,
+    /// coasts (`sensing.coast_steps`) or drops tracks; with `sensing.latency`, from the
+    /// detections of that many steps ago.
     pub fn observe(&mut self, world: &World) {
         let now = detections(world, self.ego, self.range, self.noise);
-        let prior = Prior { model: &self.model, gains: &self.gains, speed_std: self.initial_speed_std };
+        let prior = Prior {
+            model: &self.model,
+            gains: &self.gains,
+            speed_std: self.initial_speed_std,
+            coast: self.coast,
+            range: self.range,
+            lead: self.lead,
+        };
         match &mut self.delay {
             None => merge(&mut self.tracks, now, &world.road, &prior),
             Some(d) => {
@@ -164,11 +208,38 @@ impl Sensor {
     }
 }
 
-/// What a new track starts from, and the filter every track runs.
+/// What a new track starts from, the filter every track runs, and how long a track coasts.
 struct Prior<'a> {
     model: &'a CvModel,
     gains: &'a Gains,
     speed_std: f64,
+    /// `sensing.coast_steps` (0: a track without a detection is dropped).
+    coast: u16,
+    /// `sensing.range`: a coasting track predicted beyond it, past the junction, is dropped.
+    range: f64,
+    /// Every track's [`Track::lead`].
+    lead: f32,
+}
+
+impl Prior<'_> {
+    /// Track `t` had no detection this step: with coasting, predicted one step and kept at the
+    /// end of `tracks` while it has missed at most `coast` steps in a row and its predicted
+    /// centre is not beyond the sensed stretch past the junction (traffic only moves on, and
+    /// no detection could confirm it there); otherwise dropped.
+    fn coast_or_drop(&self, tracks: &mut Vec<Track>, i: usize, road: &Road) {
+        if self.coast == 0 || tracks[i].missed >= self.coast {
+            return;
+        }
+        let mut t = tracks[i];
+        t.filter.predict(self.model);
+        t.missed += 1;
+        let lane = &road.lanes[t.lane.0 as usize];
+        let p = t.filter.position();
+        if lane.along(Vec2::new(p.x, p.y)) - lane.centre_s > self.range {
+            return;
+        }
+        tracks.push(t);
+    }
 }
 
 /// The detections of ego `ego`'s sensor now, in (lane, vehicle) order: every vehicle whose
@@ -216,18 +287,20 @@ fn detections(world: &World, ego: u16, range: f64, noise: f64) -> impl Iterator<
     })
 }
 
-/// Updates, creates or drops tracks from one step's detections (in (lane, vehicle) order):
-/// the tracks are kept in that order, so this is a merge of two sorted lists, the new one
-/// written after the old one in the same buffer, which then drops the old part. A detection
-/// continues its vehicle's track; a vehicle not detected loses its track; a false detection
-/// always starts a new one.
+/// Updates, creates, coasts or drops tracks from one step's detections (in (lane, vehicle)
+/// order): the tracks are kept in that order, so this is a merge of two sorted lists, the new
+/// one written after the old one in the same buffer, which then drops the old part. A
+/// detection continues its vehicle's track; a vehicle not detected loses its track, or with
+/// `sensing.coast_steps` keeps it, predicted, for a while (see [`Prior::coast_or_drop`]); a false
+/// detection always starts a new one.
 fn merge(tracks: &mut Vec<Track>, dets: impl Iterator<Item = Detection>, road: &Road, p: &Prior) {
     let n_old = tracks.len();
     let mut old = 0;
     for d in dets {
         let key = (d.lane, d.vehicle);
         while old < n_old && (tracks[old].lane, tracks[old].vehicle) < key {
-            old += 1; // its vehicle left the range: dropped
+            p.coast_or_drop(tracks, old, road); // not detected: dropped, or kept coasting
+            old += 1;
         }
         if !d.is_clutter() && old < n_old && (tracks[old].lane, tracks[old].vehicle) == key {
             // Copied to its place in the new list and updated there.
@@ -236,6 +309,7 @@ fn merge(tracks: &mut Vec<Track>, dets: impl Iterator<Item = Detection>, road: &
             if let Some(t) = tracks.last_mut() {
                 t.filter.predict_update(p.model, d.z, p.gains, t.age);
                 t.age += 1;
+                t.missed = 0;
             }
         } else {
             // Prior: moving along the lane at its speed limit.
@@ -246,8 +320,14 @@ fn merge(tracks: &mut Vec<Track>, dets: impl Iterator<Item = Detection>, road: &
                 vehicle: d.vehicle,
                 filter: Kalman::start(p.model, d.z, Vector2::new(v_prior.x, v_prior.y), p.speed_std),
                 age: 0,
+                missed: 0,
+                lead: p.lead,
             });
         }
+    }
+    while old < n_old {
+        p.coast_or_drop(tracks, old, road);
+        old += 1;
     }
     tracks.drain(..n_old);
 }

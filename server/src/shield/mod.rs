@@ -6,6 +6,12 @@
 //! by `lateral_margin`. Ego: along its path for each go profile, footprint grown by
 //! `ego_quadratic(t)`. The check runs at every step until the ego completes the manoeuvre
 //! (past every conflict zone at its target speed).
+//!
+//! A track whose information is old (it coasted through missed detections, `sensing.coast_steps`,
+//! or is read ahead of a late detection, `sensing.compensate_latency`; see
+//! [`Track::staleness`]) is the constant-velocity prediction from its last measurement, so at
+//! horizon t it is checked with the margin of horizon t + its staleness. With either fix on, the
+//! phantom for unseen traffic stands that much further in (see `ShieldPlan::unseen_clear`).
 
 pub mod certificate;
 pub(crate) mod overlap;
@@ -129,6 +135,10 @@ pub struct ShieldPlan {
     /// The plans are the continuous variant's grid, not actions: a committed ego's go is
     /// none of them.
     grid: bool,
+    /// How far inside the range the phantom for unseen traffic starts, in seconds of its
+    /// travel: `sensing.coast_steps` steps plus, with `sensing.compensate_latency`, the latency
+    /// (0 with both fixes off).
+    unseen_advance: f64,
 }
 
 /// The shield's verdict for one ego at one step.
@@ -266,7 +276,25 @@ impl ShieldPlan {
             dt: sc.time.dt,
             half_band: params.half_band,
             grid: sc.env.action == ActionKind::Continuous,
+            unseen_advance: {
+                let se = &sc.sensing;
+                let latency =
+                    if se.compensate_latency && se.latency_steps(sc.time.dt) > 0 { se.latency } else { 0.0 };
+                se.coast_steps as f64 * sc.time.dt + latency
+            },
         }
+    }
+
+    /// The traffic margin the shield checks a track of staleness `shift` (s, see
+    /// [`Track::staleness`]) with at plan step `s`: the margin of horizon `s.t + shift`
+    /// (`s.margin` itself for a fresh track).
+    pub(crate) fn traffic_margin(&self, s: &LaneStep, shift: f64) -> f64 {
+        if shift == 0.0 {
+            return s.margin;
+        }
+        self.spec.detection_margin
+            + quadratic(&self.spec.traffic_quadratic, s.t + shift)
+            + self.spec.extra_margin
     }
 
     /// A plan with room for any go of this scenario's egos on `road` (for
@@ -374,6 +402,12 @@ impl ShieldPlan {
     /// Traffic not yet in range: on every lane the plan covers, a phantom vehicle centred just
     /// outside the sensing range and arriving at the speed limit × `unseen_speed_factor`. That
     /// speed is already a worst case, so only the fixed detection margin is added to it.
+    ///
+    /// With `sensing.coast_steps` = K, a vehicle that entered the range may still be untracked
+    /// after K missed detections (the assumption coasting rests on: no vehicle in range is
+    /// missed more than K steps in a row); with `sensing.compensate_latency`, one that entered
+    /// less than the latency ago is not delivered yet. Either way it is at most that long's
+    /// travel inside the range, so the phantom starts that far in (`unseen_advance`).
     fn unseen_clear(&self, world: &World, plan: &GoPlan) -> bool {
         let factor = self.spec.unseen_speed_factor;
         if factor <= 0.0 {
@@ -383,7 +417,10 @@ impl ShieldPlan {
         let range = world.scenario.sensing.range;
         world.road.lanes.iter().all(|lane| {
             let v = lane.speed_limit * factor;
-            let front = lane.centre_s - range + len / 2.0;
+            let mut front = lane.centre_s - range + len / 2.0;
+            if self.unseen_advance > 0.0 {
+                front += v * self.unseen_advance;
+            }
             let margin = self.spec.detection_margin;
             !plan.lane_steps[lane.id.0 as usize]
                 .iter()
@@ -427,12 +464,19 @@ impl ShieldPlan {
         }
         let a = self.spec.acceleration_allowance;
         let obstructed = self.obstructed(world, me, t, front);
+        // How old the track's information is: its prediction at t is one from t + shift.
+        let shift = t.staleness(self.dt);
         if !obstructed && (a == 0.0 || v >= lane.speed_limit) {
             // The paper's case: constant velocity, symmetric margins.
-            if plan.bounds[t.lane.0 as usize].is_some_and(|b| b.rule_out(front, v, len)) {
-                return true;
+            if shift == 0.0 {
+                if plan.bounds[t.lane.0 as usize].is_some_and(|b| b.rule_out(front, v, len)) {
+                    return true;
+                }
+                return !steps.iter().any(|s| spans_meet(front + v * s.t, len, s.margin, s.lo, s.hi));
             }
-            return !steps.iter().any(|s| spans_meet(front + v * s.t, len, s.margin, s.lo, s.hi));
+            return !steps
+                .iter()
+                .any(|s| spans_meet(front + v * s.t, len, self.traffic_margin(s, shift), s.lo, s.hi));
         }
         let (dv, t_up) =
             (lane.speed_limit - v, if a > 0.0 { (lane.speed_limit - v).max(0.0) / a } else { 0.0 });
@@ -457,9 +501,11 @@ impl ShieldPlan {
                 v * t - v * v / (2.0 * b)
             }
         };
+        // From its last measurement, `shift` before now, the vehicle may have sped up or braked.
         !steps.iter().any(|s| {
             let x = front + v * s.t;
-            x + s.margin + ahead(s.t) >= s.lo && x - lag(s.t) - len - s.margin <= s.hi
+            let (margin, since) = (self.traffic_margin(s, shift), s.t + shift);
+            x + margin + ahead(since) >= s.lo && x - lag(since) - len - margin <= s.hi
         })
     }
 
@@ -525,5 +571,43 @@ mod tests {
             }
         }
         assert!(ruled_out > checked / 4, "{ruled_out} of {checked} ruled out");
+    }
+
+    /// A fresh track is checked with the plan's own margins, to the bit; a stale one with the
+    /// margin of the later horizon, which is wider (every `traffic_quadratic` term is ≥ 0).
+    #[test]
+    fn a_stale_track_is_checked_with_the_margin_of_its_later_horizon() {
+        let sc = Scenario::load("t-junction-left").unwrap();
+        let road = Road::build(&sc);
+        let shield = ShieldPlan::new(&sc, &road);
+        assert_eq!(shield.unseen_advance, 0.0);
+        let spec = &shield.spec;
+        let mut n = 0;
+        for s in shield.plans[0].iter().flat_map(|p| p.lane_steps.iter().flatten()) {
+            assert_eq!(shield.traffic_margin(s, 0.0).to_bits(), s.margin.to_bits());
+            for shift in [0.2, 0.6, 1.6] {
+                let m = shield.traffic_margin(s, shift);
+                let later = spec.detection_margin
+                    + quadratic(&spec.traffic_quadratic, s.t + shift)
+                    + spec.extra_margin;
+                assert_eq!(m, later);
+                assert!(m > s.margin, "t {}: {m} at +{shift} s, {} fresh", s.t, s.margin);
+            }
+            n += 1;
+        }
+        assert!(n > 10, "{n} plan steps");
+        // The fixes move the phantom in by their time: coasting steps, and the latency only
+        // where it is compensated.
+        let with = |o: &[(&str, toml::Value)]| {
+            let t: toml::Table = o.iter().map(|(k, v)| (k.to_string(), v.clone())).collect();
+            let sc = sc.clone().with_overrides(t).unwrap();
+            ShieldPlan::new(&sc, &road).unseen_advance
+        };
+        let coast = [("sensing.coast_steps", toml::Value::Integer(3))];
+        assert!((with(&coast) - 0.6).abs() < 1e-12);
+        let late = [("sensing.latency", toml::Value::Float(0.4))];
+        assert_eq!(with(&late), 0.0);
+        let compensated = [late[0].clone(), ("sensing.compensate_latency", toml::Value::Boolean(true))];
+        assert!((with(&compensated) - 0.4).abs() < 1e-12);
     }
 }

@@ -16,6 +16,10 @@
 //! lane the plan covers, at a step it checks. The shield cannot see those, and the stated δ does
 //! not count them.
 //!
+//! A track whose information is old (`sensing.coast_steps`, `sensing.compensate_latency`; see
+//! `Track::staleness`) is followed with the margin the shield checked it with: that of the
+//! horizon plus its staleness.
+//!
 //! The envelope is the paper's constant-velocity one. In scenarios with
 //! `shield.acceleration_allowance` > 0, or where another committed ego obstructs a vehicle, the
 //! shield checks a wider region than this envelope, so the audit is stricter than the shield.
@@ -51,6 +55,9 @@ struct Watched {
     speed: f64,
     /// The shield skipped it: it follows the waiting ego on the ego's own lane.
     follower: bool,
+    /// Its track's staleness (s, 0 for a fresh track): its margins are the shield's at the
+    /// horizon plus this.
+    shift: f64,
     /// True front bumper after 1, 2, … world steps (NaN once the vehicle has left the road).
     fronts: Vec<f64>,
 }
@@ -334,12 +341,14 @@ impl Auditor {
                         front0: f64::NAN,
                         speed: f64::NAN,
                         follower: false,
+                        shift: 0.0,
                         fronts: Vec::new(),
                     };
                     if let Some(t) = tracks.iter().find(|t| t.lane.0 as usize == l && t.vehicle == v.id) {
                         w.tracked = true;
                         w.front0 = lane.along(t.position()) + len / 2.0;
                         w.speed = t.velocity().dot(lane.dir).max(0.0);
+                        w.shift = t.staleness(world.params.dt);
                         // The shield's rule for the waiting ego's own lane (see `track_clear`).
                         w.follower =
                             path.conflicts.iter().any(|c| c.lane == t.lane && c.ego_enter <= path.stop_s)
@@ -395,14 +404,15 @@ impl Auditor {
                 t.checked_steps += 1;
                 let predicted = v.front0 + v.speed * s.t;
                 let error = truth - predicted;
-                t.max_error_ratio = t.max_error_ratio.max(error.abs() / s.margin);
-                ahead |= error > s.margin;
-                behind |= error < -s.margin;
+                let margin = shield.traffic_margin(s, v.shift);
+                t.max_error_ratio = t.max_error_ratio.max(error.abs() / margin);
+                ahead |= error > margin;
+                behind |= error < -margin;
                 // The offered go kept the ego's span [lo, hi] clear of the predicted region on
                 // one side: the dangerous error is the one towards that side.
-                let ego_ahead = predicted + s.margin < s.lo;
-                let ego_behind = predicted - len - s.margin > s.hi;
-                toward |= (ego_ahead && error > s.margin) || (ego_behind && error < -s.margin);
+                let ego_ahead = predicted + margin < s.lo;
+                let ego_behind = predicted - len - margin > s.hi;
+                toward |= (ego_ahead && error > margin) || (ego_behind && error < -margin);
             }
             if ahead || behind {
                 t.vehicle_exits += 1;
