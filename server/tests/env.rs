@@ -1764,8 +1764,14 @@ fn a_step_allocates_nothing() {
     }
 
     // With the stress knobs and their fixes on (docs/safety.md §8.1, "Fixes"): coasting tracks
-    // (false detections' too) and tracks read ahead by the latency allocate nothing per step
-    // either.
+    // (false detections' too), tracks read ahead by the latency and occlusion phantoms allocate
+    // nothing per step either.
+    // Buildings on the stem's corners (docs/safety.md §8), so the phantoms have hidden stretches.
+    let corners = toml::Value::try_from(vec![
+        vec![[-100.0, -5.0], [-5.0, -5.0], [-5.0, -100.0], [-100.0, -100.0]],
+        vec![[5.0, -5.0], [100.0, -5.0], [100.0, -100.0], [5.0, -100.0]],
+    ])
+    .unwrap();
     let mut env = make(
         LEFT,
         &[
@@ -1777,6 +1783,8 @@ fn a_step_allocates_nothing() {
             ("sensing.coast_steps", v(8)),
             ("sensing.latency", v(0.4)),
             ("sensing.compensate_latency", v(true)),
+            ("sensing.occluders", corners),
+            ("shield.occlusion_phantoms", v(true)),
         ],
     );
     env.reset(1, None).unwrap();

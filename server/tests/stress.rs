@@ -1,7 +1,7 @@
 //! The stress knobs (issue 29; docs/scenarios.md, docs/safety.md "When the assumptions break"):
 //! a hand-built scene per knob in which it must act, and every knob at its off value leaving the
 //! default scenario's episodes bit-identical. The same for their fixes (docs/safety.md §8.1,
-//! "Fixes"): `sensing.coast_steps` and `sensing.compensate_latency`.
+//! "Fixes"): `sensing.coast_steps`, `sensing.compensate_latency` and `shield.occlusion_phantoms`.
 
 use junction::env::{Env, Moment};
 use junction::scenario::Scenario;
@@ -321,6 +321,32 @@ fn a_late_detection_compensated_lands_where_the_vehicle_is_now() {
     }
 }
 
+#[test]
+fn occlusion_phantoms_mask_a_go_that_a_hidden_vehicle_could_meet() {
+    let walled = format!("\"sensing.occluders\" = {CORNERS}");
+    let mut blind = Env::new(scenario(&walled)).unwrap();
+    let mut fixed = Env::new(scenario(&format!("{walled}\n\"shield.occlusion_phantoms\" = true"))).unwrap();
+    for env in [&mut blind, &mut fixed] {
+        env.sensors[0].reset();
+        // 60 m west on the near lane, behind the south-west building, arriving in about 4 s.
+        scene(env, &[(0, -60.0, 13.4)], 100);
+        env.sensors[0].observe(&env.world);
+        assert!(!tracked(env, 0, 0));
+    }
+    // Without the fix the shield sees an empty road and offers a go into the hidden car's path;
+    // with it, the hidden stretch may hold a car, and no go is offered.
+    assert!(blind.decide(EgoId(0)).any_go());
+    assert!(!fixed.decide(EgoId(0)).any_go());
+    // Not a blanket refusal: an occluder that hides no part of the road leaves the gos the
+    // open road has.
+    let far = "\"sensing.occluders\" = [[[-50, 150], [50, 150], [50, 160], [-50, 160]]]";
+    let mut open = Env::new(scenario(&format!("{far}\n\"shield.occlusion_phantoms\" = true"))).unwrap();
+    open.sensors[0].reset();
+    scene(&mut open, &[], 100);
+    open.sensors[0].observe(&open.world);
+    assert!(open.decide(EgoId(0)).any_go());
+}
+
 /// Every vehicle the world inserts or places in `steps` steps of `w`: (id, speed factor).
 fn factors(w: &mut World, steps: u64) -> Vec<(u32, f64)> {
     let limit = w.scenario.road.speed_limit;
@@ -490,10 +516,13 @@ fn every_knob_off_leaves_the_default_episodes_bit_identical() {
         "\"sensing.occluders\" = [[[-50, 150], [50, 150], [50, 160], [-50, 160]]]",
         "\"traffic.speeders.share\" = 0.0\n\"traffic.speeders.min\" = 3.0\n\"traffic.speeders.max\" = 4.0",
         "\"traffic.non_yielding\" = 0.0",
-        // The fixes off, and latency compensation with no latency to compensate.
+        // The fixes off, and latency compensation with no latency to compensate, occlusion
+        // phantoms with no occluder.
         "\"sensing.coast_steps\" = 0",
         "\"sensing.compensate_latency\" = false",
         "\"sensing.compensate_latency\" = true",
+        "\"shield.occlusion_phantoms\" = false",
+        "\"shield.occlusion_phantoms\" = true",
     ] {
         let got = episodes(scenario(&format!("\"traffic.density\" = 0.2\n{off}")), 12);
         assert!(got == base, "{off} changed the default episodes");
@@ -503,6 +532,7 @@ fn every_knob_off_leaves_the_default_episodes_bit_identical() {
     for (knob, fix) in [
         ("\"sensing.p_detect\" = 0.9", "\"sensing.coast_steps\" = 3"),
         ("\"sensing.latency\" = 0.4", "\"sensing.compensate_latency\" = true"),
+        (corners.as_str(), "\"shield.occlusion_phantoms\" = true"),
     ] {
         let plain = episodes(scenario(&format!("\"traffic.density\" = 0.2\n{knob}")), 12);
         let fixed = episodes(scenario(&format!("\"traffic.density\" = 0.2\n{knob}\n{fix}")), 12);
@@ -538,6 +568,7 @@ fn bad_knob_values_are_refused_naming_the_field() {
         ("\"sensing.coast_steps\" = -1", "sensing.coast_steps"),
         ("\"sensing.coast_steps\" = 2.5", "sensing.coast_steps"),
         ("\"sensing.compensate_latency\" = 1", "sensing.compensate_latency"),
+        ("\"shield.occlusion_phantoms\" = \"yes\"", "shield.occlusion_phantoms"),
     ] {
         let o: toml::Table = over.parse().unwrap();
         let err = Scenario::load("t-junction-left").unwrap().with_overrides(o).unwrap_err().to_string();

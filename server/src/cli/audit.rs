@@ -38,7 +38,8 @@ pub struct AuditArgs {
     /// apply together). Knobs: sensing.occluders, sensing.p_detect, sensing.clutter,
     /// sensing.latency, traffic.speeders.share / .min / .max, traffic.non_yielding
     /// (docs/scenarios.md; docs/safety.md, "When the assumptions break"); and their fixes,
-    /// sensing.coast_steps and sensing.compensate_latency (docs/safety.md §8.1, "Fixes").
+    /// sensing.coast_steps, sensing.compensate_latency and shield.occlusion_phantoms
+    /// (docs/safety.md §8.1, "Fixes").
     #[arg(long = "stress", value_name = "KNOB=VALUE", value_parser = parse_stress)]
     stress: Vec<(String, toml::Value)>,
     /// Override any scenario field: --set traffic.imperfection=0 (repeatable).

@@ -65,7 +65,8 @@ pub const STRESS_KNOBS: [&str; 8] = [
 
 /// The fixes for the stress knobs (docs/safety.md §8.1, "Fixes"), each off by default: scenario
 /// fields that `junction audit --stress` takes beside the knobs.
-pub const STRESS_FIXES: [&str; 2] = ["sensing.coast_steps", "sensing.compensate_latency"];
+pub const STRESS_FIXES: [&str; 3] =
+    ["sensing.coast_steps", "sensing.compensate_latency", "shield.occlusion_phantoms"];
 
 /// Every number the simulator uses, in the sections of a scenario file (docs/scenarios.md).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -492,6 +493,12 @@ pub struct ShieldSpec {
     /// every lane a go covers, at the speed limit times this factor (0 = none). Without it a
     /// slow go that spends long in a lane can meet a car that was beyond the range.
     pub(crate) unseen_speed_factor: f64,
+    /// Fix for `sensing.occluders`: traffic hidden by an occluder, like traffic beyond the
+    /// range, is a phantom: on every lane a go covers, every stretch within the range hidden
+    /// from the waiting ego may hold vehicles, the foremost at the stretch's far edge arriving
+    /// at the speed limit × `unseen_speed_factor` (false = off, the default).
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub occlusion_phantoms: bool,
     /// The ego's own margin with horizon t: c0 + c1·t + c2·t², m.
     pub(crate) ego_quadratic: [f64; 3],
     /// Longest prediction horizon, steps; a go that cannot complete within it is unsafe.

@@ -9,7 +9,7 @@
 use crate::scenario::Scenario;
 use crate::world::geometry::Vec2;
 use crate::world::rng::UnitHash;
-use crate::world::road::LaneId;
+use crate::world::road::{Lane, LaneId};
 use crate::world::traffic::VehicleId;
 use nalgebra::Vector2;
 
@@ -119,6 +119,40 @@ pub(crate) fn hidden(eye: Vec2, target: Vec2, occluders: &[Vec<[f64; 2]>]) -> bo
         }
         inside
     })
+}
+
+/// Spacing of the samples [`hidden_runs`] tests along a lane, m.
+pub(crate) const HIDDEN_SAMPLE: f64 = 0.25;
+
+/// The stretches of `lane` within `range` of the junction where a vehicle's centre would be
+/// hidden from `eye` by `occluders` (as [`hidden`] judges a detection), as `(from, to)` arc
+/// lengths of the centre along the lane, in order. Found by testing centres every
+/// [`HIDDEN_SAMPLE`] m and widening each hidden run by one sample on each side, so every
+/// hidden centre within the range lies in a run unless its shadow is narrower than a sample
+/// (a building's corner casts a shadow metres wide). Computed once per scenario and ego (a
+/// waiting ego's eye stands still), so it may allocate.
+pub(crate) fn hidden_runs(
+    lane: &Lane,
+    eye: Vec2,
+    range: f64,
+    occluders: &[Vec<[f64; 2]>],
+) -> Vec<(f64, f64)> {
+    let (lo, hi) = (lane.centre_s - range, lane.centre_s + range);
+    let n = ((hi - lo) / HIDDEN_SAMPLE).ceil() as usize;
+    let at = |k: usize| (lo + k as f64 * HIDDEN_SAMPLE).min(hi);
+    let mut runs: Vec<(f64, f64)> = Vec::new();
+    for k in 0..=n {
+        let c = at(k);
+        if !hidden(eye, lane.start + lane.dir.scale(c), occluders) {
+            continue;
+        }
+        let (from, to) = ((c - HIDDEN_SAMPLE).max(lo), (c + HIDDEN_SAMPLE).min(hi));
+        match runs.last_mut() {
+            Some(r) if r.1 >= from => r.1 = to,
+            _ => runs.push((from, to)),
+        }
+    }
+    runs
 }
 
 /// Whether segments pq and ab share a point (touching counts).

@@ -12,11 +12,14 @@
 //! [`Track::staleness`]) is the constant-velocity prediction from its last measurement, so at
 //! horizon t it is checked with the margin of horizon t + its staleness. With either fix on, the
 //! phantom for unseen traffic stands that much further in (see `ShieldPlan::unseen_clear`).
+//! With `shield.occlusion_phantoms`, traffic hidden by `sensing.occluders` gets phantoms too
+//! (see `ShieldPlan::occluded_clear`).
 
 pub mod certificate;
 pub(crate) mod overlap;
 
 use crate::scenario::{ActionKind, Scenario, ShieldSpec, ACCEL_GRID};
+use crate::sensing::stress::hidden_runs;
 use crate::sensing::Track;
 use crate::world::ego::{Ego, EgoMotion};
 use crate::world::footprint::Footprint;
@@ -139,6 +142,10 @@ pub struct ShieldPlan {
     /// travel: `sensing.coast_steps` steps plus, with `sensing.compensate_latency`, the latency
     /// (0 with both fixes off).
     unseen_advance: f64,
+    /// With `shield.occlusion_phantoms`: `hidden[ego][lane]`, the stretches of the lane within
+    /// the range hidden from that ego's eye while it waits at its stop line (centre arc
+    /// lengths); empty without the fix or without occluders.
+    hidden: Vec<Vec<Vec<(f64, f64)>>>,
 }
 
 /// The shield's verdict for one ego at one step.
@@ -282,6 +289,21 @@ impl ShieldPlan {
                     if se.compensate_latency && se.latency_steps(sc.time.dt) > 0 { se.latency } else { 0.0 };
                 se.coast_steps as f64 * sc.time.dt + latency
             },
+            hidden: if sc.shield.occlusion_phantoms && !sc.sensing.occluders.is_empty() {
+                road.paths
+                    .iter()
+                    .map(|path| {
+                        // Where the sensor's eye is while the ego waits (its front at the stop line).
+                        let eye = path.curve.pose(path.stop_s).pos;
+                        road.lanes
+                            .iter()
+                            .map(|l| hidden_runs(l, eye, sc.sensing.range, &sc.sensing.occluders))
+                            .collect()
+                    })
+                    .collect()
+            } else {
+                Vec::new()
+            },
         }
     }
 
@@ -396,6 +418,7 @@ impl ShieldPlan {
     fn plan_safe(&self, world: &World, i: usize, plan: &GoPlan, tracks: &[Track]) -> bool {
         tracks.iter().all(|t| self.track_clear(world, i, plan, t))
             && self.unseen_clear(world, plan)
+            && self.occluded_clear(world, i, plan)
             && (0..world.egos.len()).filter(|&o| o != i).all(|o| self.ego_clear(world, plan, o))
     }
 
@@ -425,6 +448,32 @@ impl ShieldPlan {
             !plan.lane_steps[lane.id.0 as usize]
                 .iter()
                 .any(|s| spans_meet(front + v * s.t, len, margin, s.lo, s.hi))
+        })
+    }
+
+    /// Traffic hidden by an occluder (`shield.occlusion_phantoms`): the reachability treatment.
+    /// A stretch `[a, b]` of a lane hidden from waiting ego `i` may hold vehicles, stopped or
+    /// moving at up to the phantom's speed (the limit × `unseen_speed_factor`), so at horizon t
+    /// their centres lie in `[a, b + v·t]`: a go whose span on the lane meets that region, grown
+    /// by half a vehicle and the fixed detection margin, is unsafe. As for the phantom at the
+    /// range's edge, a vehicle just out of the shadow may still be untracked for the fixes'
+    /// `unseen_advance`, so the region's leading edge is that much further on.
+    fn occluded_clear(&self, world: &World, i: usize, plan: &GoPlan) -> bool {
+        let Some(lanes) = self.hidden.get(i) else {
+            return true;
+        };
+        let (len, margin) = (self.traffic_length, self.spec.detection_margin);
+        let factor = self.spec.unseen_speed_factor.max(0.0);
+        world.road.lanes.iter().zip(lanes).all(|(lane, runs)| {
+            let v = lane.speed_limit * factor;
+            let steps = &plan.lane_steps[lane.id.0 as usize];
+            runs.iter().all(|&(a, b)| {
+                let rear = a - len / 2.0;
+                !steps.iter().any(|s| {
+                    let front = b + len / 2.0 + v * (s.t + self.unseen_advance);
+                    spans_meet(front, front - rear, margin, s.lo, s.hi)
+                })
+            })
         })
     }
 
