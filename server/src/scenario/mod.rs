@@ -63,6 +63,11 @@ pub const STRESS_KNOBS: [&str; 8] = [
     "traffic.non_yielding",
 ];
 
+/// The fixes for the stress knobs (docs/safety.md §8.1, "Fixes"), each off by default: scenario
+/// fields that `junction audit --stress` takes beside the knobs.
+pub const STRESS_FIXES: [&str; 3] =
+    ["sensing.coast_steps", "sensing.compensate_latency", "shield.occlusion_phantoms"];
+
 /// Every number the simulator uses, in the sections of a scenario file (docs/scenarios.md).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -414,6 +419,17 @@ pub struct SensingSpec {
     /// line of sight from the ego's front bumper to a vehicle's centre (empty = none).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub occluders: Vec<Vec<[f64; 2]>>,
+    /// Fix for missed detections: a track not updated at a step is predicted forward (the
+    /// Kalman predict without update) for up to this many consecutive steps instead of dropped,
+    /// and the shield widens its margins by the horizon it has coasted (0 = off, the default:
+    /// a missed vehicle loses its track). docs/safety.md §8.1, "Fixes".
+    #[serde(default, skip_serializing_if = "is_zero_u32")]
+    pub coast_steps: u32,
+    /// Fix for latency: every track's estimate is predicted `latency` seconds ahead at its
+    /// velocity when read (by the shield, the observation and the audit), and the shield widens
+    /// its margins by that horizon (false = off, the default).
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub compensate_latency: bool,
 }
 
 impl SensingSpec {
@@ -438,6 +454,14 @@ fn is_one(v: &f64) -> bool {
 
 fn is_zero(v: &f64) -> bool {
     *v == 0.0
+}
+
+fn is_zero_u32(v: &u32) -> bool {
+    *v == 0
+}
+
+fn is_false(v: &bool) -> bool {
+    !*v
 }
 
 /// The scenario's `[shield]` section: the margins of the prediction shield and its certificate.
@@ -469,6 +493,12 @@ pub struct ShieldSpec {
     /// every lane a go covers, at the speed limit times this factor (0 = none). Without it a
     /// slow go that spends long in a lane can meet a car that was beyond the range.
     pub(crate) unseen_speed_factor: f64,
+    /// Fix for `sensing.occluders`: traffic hidden by an occluder, like traffic beyond the
+    /// range, is a phantom: on every lane a go covers, every stretch within the range hidden
+    /// from the waiting ego may hold vehicles, the foremost at the stretch's far edge arriving
+    /// at the speed limit × `unseen_speed_factor` (false = off, the default).
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub occlusion_phantoms: bool,
     /// The ego's own margin with horizon t: c0 + c1·t + c2·t², m.
     pub(crate) ego_quadratic: [f64; 3],
     /// Longest prediction horizon, steps; a go that cannot complete within it is unsafe.
