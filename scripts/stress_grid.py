@@ -41,18 +41,37 @@ GRID: list[tuple[str, str, float, str]] = [
 ]
 POLICIES = ["random", "go-when-safe"]
 
+# The fixes of §8.1, each at the knob values it answers (`--fixes`): (knob, value, switch).
+# coast_steps K from §8.1's rule with ε = 10⁻⁶.
+FIXES: list[tuple[str, str, str]] = [
+    ("sensing.p_detect", "0.99", "sensing.coast_steps=2"),
+    ("sensing.p_detect", "0.95", "sensing.coast_steps=4"),
+    ("sensing.p_detect", "0.9", "sensing.coast_steps=5"),
+    ("sensing.p_detect", "0.8", "sensing.coast_steps=8"),
+    *[("sensing.latency", v, "sensing.compensate_latency=true") for v in ("0.2", "0.4", "0.6")],
+    ("sensing.occluders", OCCLUDED_CORNERS, "shield.occlusion_phantoms=true"),
+]
 
-def key(r: dict[str, Any]) -> tuple[str, str, str, float, int]:
-    return (r["knob"], r["value"], r["policy"], r["density"], r["episodes"])
+
+def key(r: dict[str, Any]) -> tuple[str, str, str, str, float, int]:
+    return (r["knob"], r["value"], r.get("fix", ""), r["policy"], r["density"], r["episodes"])
 
 
 def run_point(
-    binary: Path, knob: str, value: str, policy: str, density: float, episodes: int, threads: int
+    binary: Path,
+    point: tuple[str, str, str],
+    policy: str,
+    density: float,
+    episodes: int,
+    threads: int,
 ) -> dict[str, Any]:
+    knob, value, fix = point
     cmd = [str(binary), "audit", "--episodes", str(episodes), "--densities", str(density)]
     cmd += ["--seed", "0", "--threads", str(threads), "--json", "--policy", policy]
     if knob != "none":
         cmd += ["--stress", f"{knob}={value}"]
+    if fix:
+        cmd += ["--stress", fix]
     t0 = time.monotonic()
     out = subprocess.run(cmd, capture_output=True, text=True)
     if out.returncode not in (0, 1):  # 1: the shield let a collision through
@@ -62,6 +81,7 @@ def run_point(
     return {
         "knob": knob,
         "value": value,
+        "fix": fix,
         "policy": policy,
         "density": density,
         "episodes": episodes,
@@ -80,6 +100,7 @@ def main() -> int:
     ap.add_argument("--densities", default="0.1")
     ap.add_argument("--policies", default=",".join(POLICIES))
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--fixes", action="store_true", help="the fixed points of FIXES, not GRID")
     ap.add_argument("--render-only", action="store_true")
     args = ap.parse_args()
     records: list[dict[str, Any]] = json.loads(RECORDS.read_text()) if RECORDS.exists() else []
@@ -87,20 +108,22 @@ def main() -> int:
         from tqdm import tqdm
 
         done = {key(r) for r in records}
+        points = FIXES if args.fixes else [(k, v, "") for (k, v, _, _) in GRID]
         todo = [
-            (k, v, p, float(d))
+            (pt, p, float(d))
             for d in args.densities.split(",")
             for p in args.policies.split(",")
-            for (k, v, _, _) in GRID
-            if (k, v, p, float(d), args.episodes) not in done
+            for pt in points
+            if (*pt, p, float(d), args.episodes) not in done
         ]
-        for k, v, p, d in tqdm(todo, desc="stress grid", unit="point"):
-            records.append(run_point(args.binary, k, v, p, d, args.episodes, args.threads))
+        for pt, p, d in tqdm(todo, desc="stress grid", unit="point"):
+            records.append(run_point(args.binary, pt, p, d, args.episodes, args.threads))
             RECORDS.parent.mkdir(parents=True, exist_ok=True)
             RECORDS.write_text(json.dumps(records, indent=1) + "\n")
     print(table(records))
     for d in sorted({r["density"] for r in records}):
-        for name, fig in figures([r for r in records if r["density"] == d]).items():
+        plain = [r for r in records if r["density"] == d and not r.get("fix")]
+        for name, fig in figures(plain).items():
             path = FIGURES / f"stress_{name}_{d}.png"
             fig.save(path)
             print(f"wrote {path.relative_to(ROOT)}")
@@ -240,15 +263,21 @@ def figures(records: list[dict[str, Any]]) -> dict[str, Any]:
 def table(records: list[dict[str, Any]]) -> str:
     labels = {(k, v): lab for (k, v, _, lab) in GRID}
     head = (
-        "| policy | density | knob | value | episodes | collisions | per 10⁶ gos [95 % CI] "
+        "| policy | density | knob | value | fix | episodes | collisions | per 10⁶ gos [95 % CI] "
         "| timeouts | gos | gos with an unseen intrusion | toward-ego exits / decision "
         "| mean stated δ |\n"
-        "| --- | ---: | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"
+        "| --- | ---: | --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"
     )
     lines = [head]
     order = {(k, v): i for i, (k, v, _, _) in enumerate(GRID)}
     for r in sorted(
-        records, key=lambda r: (r["policy"], r["density"], order.get((r["knob"], r["value"]), 99))
+        records,
+        key=lambda r: (
+            r["policy"],
+            r["density"],
+            order.get((r["knob"], r["value"]), 99),
+            r.get("fix", ""),
+        ),
     ):
         row = r["row"]
         lo, hi = row["collisions_per_million_gos_ci95"]
@@ -257,7 +286,8 @@ def table(records: list[dict[str, Any]]) -> str:
         knob = "—" if r["knob"] == "none" else f"`{r['knob']}`"
         value = labels.get((r["knob"], r["value"]), r["value"])
         lines.append(
-            f"| {r['policy']} | {r['density']} | {knob} | {value} | {r['episodes']:,} | {col} "
+            f"| {r['policy']} | {r['density']} | {knob} | {value} "
+            f"| {'`' + r['fix'] + '`' if r.get('fix') else '—'} | {r['episodes']:,} | {col} "
             f"| {rate:,.0f} [{lo:,.0f}, {hi:,.0f}] | {row['timeouts']:,} | {row['go_decisions']:,} "
             f"| {row.get('decisions_with_unseen_intrusion', 0):,} "
             f"| {row['toward_rate_per_decision']:.2e} | {row['mean_delta']:.2e} |"

@@ -32,8 +32,9 @@ ENVS_PER_CLIENT = 2
 # has not seen yet; a leak of ENVS_PER_CLIENT per vanished client exhausts it within a few waves.
 MAX_ENVS = CLIENTS * ENVS_PER_CLIENT + 32
 # Since every env job runs on a runner thread of its own (server/sched.rs), the first waves
-# also grow the runners and glibc's per-thread malloc arenas (16 on 2 cores): RSS rose 16 -> 29
-# MiB over the first 10 waves, then about 0.1 MiB a wave, levelling off near 39 MiB.
+# also grow the runners and glibc's per-thread malloc arenas (16 on 2 cores). The server gives
+# free pages back after handles are freed, so RSS then moves between about 19 and 28 MiB from
+# wave to wave (measured over 250 waves: its troughs drift up about 20 kB a wave).
 WARMUP_WAVES = 10
 MAX_WAVES = 100
 TIME_BUDGET_S = 30.0

@@ -42,8 +42,11 @@ def test_the_table_orders_points_as_the_grid_and_bolds_no_collision() -> None:
     rows = [line for line in stress_grid.table(records).splitlines() if line.startswith("| random")]
     assert [r.split(" | ")[2] for r in rows] == ["—", "`sensing.p_detect`", "`sensing.latency`"]
     assert "| **0** | 0 [0, 3,000] |" in rows[0]
-    assert "| 120 | 120,000 [96,000, 147,000] | 7 | 1,000 | 0 |" in rows[1]
+    assert "| — | 1,000 | 120 | 120,000 [96,000, 147,000] | 7 | 1,000 | 0 |" in rows[1]
     assert "| 0.2 s |" in rows[2]
+    fixed = record("sensing.p_detect", "0.9", "random", 0) | {"fix": "sensing.coast_steps=5"}
+    rows = [line for line in stress_grid.table([fixed]).splitlines() if line.startswith("| random")]
+    assert "| 0.9 | `sensing.coast_steps=5` | 1,000 | **0** |" in rows[0]
 
 
 def test_figures_are_drawn_for_every_knob_even_with_points_missing() -> None:

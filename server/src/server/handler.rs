@@ -69,6 +69,8 @@ pub struct State {
     pending: HashMap<u64, ClientKey>,
     next_handle: u64,
     envs_total: u64,
+    /// Handles freed so far (the serving loop gives freed memory back to the OS after some).
+    pub(crate) dropped: u64,
     /// Envs and handles held by each client identity (those out with a job included).
     holding: HashMap<ClientKey, Holding>,
     /// The current step's actions, decoded (reused from request to request).
@@ -446,6 +448,7 @@ impl State {
             pending: HashMap::new(),
             next_handle: 1,
             envs_total: 0,
+            dropped: 0,
             holding: HashMap::new(),
             actions: Vec::new(),
             accels: Vec::new(),
@@ -639,6 +642,7 @@ impl State {
         if let Some(h) = self.handles.remove(&key) {
             let envs = h.batch.slots.len() as u64;
             self.envs_total -= envs;
+            self.dropped += 1;
             quota::give_back(&mut self.holding, &h.client, envs);
         }
     }

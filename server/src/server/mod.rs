@@ -163,6 +163,15 @@ fn receive(sock: &zmq::Socket) -> Result<Option<Incoming>, zmq::Error> {
     Ok(Some(Incoming { peer: peer.to_vec(), delimited, payload, conn: fd.and_then(Conn::of_fd), user }))
 }
 
+/// Returns the free pages of every malloc arena to the OS (glibc only; elsewhere nothing).
+fn give_back_free_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: malloc_trim takes no pointers and only releases memory malloc holds free.
+    unsafe {
+        libc::malloc_trim(0);
+    }
+}
+
 /// Queues a reply without waiting. With `ROUTER_MANDATORY`, `EAGAIN` means the peer's queue is
 /// full and `EHOSTUNREACH` that the peer is gone; nothing was queued in either case.
 fn send(sock: &zmq::Socket, peer: &[u8], delimited: bool, payload: &[u8]) -> Result<(), zmq::Error> {
@@ -325,6 +334,10 @@ pub fn serve(opts: ServeOptions) -> Result<()> {
     );
     let sweep_every = Duration::from_millis(250);
     let mut next_sweep = Instant::now() + sweep_every;
+    // After handles are freed, the sweeps of the next second give glibc's free pages back to
+    // the OS (a big handle's buffers, and the replies libzmq frees when a dropped peer's
+    // connection closes, would otherwise stay in the process's arenas).
+    let (mut dropped_seen, mut trims_left) = (0u64, 0u32);
     while !stop.requested() {
         // A stop request is seen within 100 ms when idle; a job's end wakes the loop at once.
         let wait = if !srv.held.is_empty() { 2 } else { 100 };
@@ -388,6 +401,14 @@ pub fn serve(opts: ServeOptions) -> Result<()> {
                     let handles: Vec<u64> = unused.iter().map(|(_, k)| *k).collect();
                     tracing::warn!(?handles, "handles unused for longer than --idle-timeout: freed");
                 }
+            }
+            if srv.state.dropped != dropped_seen {
+                dropped_seen = srv.state.dropped;
+                trims_left = 4;
+            }
+            if trims_left > 0 {
+                trims_left -= 1;
+                give_back_free_memory();
             }
         }
     }
