@@ -120,7 +120,10 @@ def main() -> int:
             records.append(run_point(args.binary, pt, p, d, args.episodes, args.threads))
             RECORDS.parent.mkdir(parents=True, exist_ok=True)
             RECORDS.write_text(json.dumps(records, indent=1) + "\n")
-    print(table(records))
+    print(table([r for r in records if not r.get("fix")]))
+    if any(r.get("fix") for r in records):
+        print()
+        print(fixes_table(records))
     for d in sorted({r["density"] for r in records}):
         plain = [r for r in records if r["density"] == d and not r.get("fix")]
         for name, fig in figures(plain).items():
@@ -258,6 +261,45 @@ def figures(records: list[dict[str, Any]]) -> dict[str, Any]:
         "",
     )
     return {"collisions": collisions, "envelope": envelope}
+
+
+def fixes_table(records: list[dict[str, Any]]) -> str:
+    """Each fixed point beside the same point without its fix (same policy, density, episodes)."""
+    labels = {(k, v): lab for (k, v, _, lab) in GRID}
+    plain = {
+        (r["knob"], r["value"], r["policy"], r["density"], r["episodes"]): r
+        for r in records
+        if not r.get("fix")
+    }
+    lines = [
+        "| policy | density | knob | value | fix | collisions without → with "
+        "| per 10⁶ gos with [95 % CI] | timeouts without → with | gos with "
+        "| toward-ego exits / decision without → with |",
+        "| --- | ---: | --- | --- | --- | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    order = {pt: i for i, pt in enumerate(FIXES)}
+    fixed = [r for r in records if r.get("fix")]
+    for r in sorted(
+        fixed,
+        key=lambda r: (r["policy"], r["density"], order.get((r["knob"], r["value"], r["fix"]), 99)),
+    ):
+        base = plain.get((r["knob"], r["value"], r["policy"], r["density"], r["episodes"]))
+        row = r["row"]
+        lo, hi = row["collisions_per_million_gos_ci95"]
+        col = f"**{row['collisions']:,}**" if row["collisions"] == 0 else f"{row['collisions']:,}"
+        b = base["row"] if base else None
+        value = labels.get((r["knob"], r["value"]), r["value"])
+        was_col = f"{b['collisions']:,}" if b else "—"
+        was_to = f"{b['timeouts']:,}" if b else "—"
+        was_ex = f"{b['toward_rate_per_decision']:.2e}" if b else "—"
+        lines.append(
+            f"| {r['policy']} | {r['density']} | `{r['knob']}` | {value} | `{r['fix']}` "
+            f"| {was_col} → {col} "
+            f"| {row['collisions_per_million_gos']:,.0f} [{lo:,.0f}, {hi:,.0f}] "
+            f"| {was_to} → {row['timeouts']:,} | {row['go_decisions']:,} "
+            f"| {was_ex} → {row['toward_rate_per_decision']:.2e} |"
+        )
+    return "\n".join(lines)
 
 
 def table(records: list[dict[str, Any]]) -> str:

@@ -59,3 +59,15 @@ def test_figures_are_drawn_for_every_knob_even_with_points_missing() -> None:
         # Something beyond white was drawn in every panel's box.
         colours = img.getcolors(1 << 20)
         assert colours is not None and len(colours) > 10
+
+
+def test_a_fixed_point_stands_beside_the_same_point_without_its_fix() -> None:
+    plain = record("sensing.p_detect", "0.9", "random", 120)
+    fixed = record("sensing.p_detect", "0.9", "random", 0) | {"fix": "sensing.coast_steps=5"}
+    lonely = record("sensing.latency", "0.2", "random", 0) | {
+        "fix": "sensing.compensate_latency=true"
+    }
+    rows = stress_grid.fixes_table([plain, fixed, lonely]).splitlines()[2:]
+    assert len(rows) == 2  # fixed points only
+    assert "| `sensing.coast_steps=5` | 120 → **0** | 0 [0, 3,000] | 7 → 7 | 1,000 |" in rows[0]
+    assert "| — → **0** |" in rows[1]  # no unfixed twin: said, not invented
