@@ -33,8 +33,9 @@ ENVS_PER_CLIENT = 2
 MAX_ENVS = CLIENTS * ENVS_PER_CLIENT + 32
 # Since every env job runs on a runner thread of its own (server/sched.rs), the first waves
 # also grow the runners and glibc's per-thread malloc arenas (16 on 2 cores). The server gives
-# free pages back after handles are freed, so RSS then moves between about 19 and 28 MiB from
-# wave to wave (measured over 250 waves: its troughs drift up about 20 kB a wave).
+# free pages back after handles are freed, so RSS then moves between about 17 and 26 MiB from
+# wave to wave (`pytest -s tests/test_soak.py -k soak_32` prints the series: 16-26 MiB over
+# 100 waves, its troughs drifting up some 50 kB a wave).
 WARMUP_WAVES = 10
 MAX_WAVES = 100
 TIME_BUDGET_S = 30.0
@@ -230,6 +231,7 @@ def test_soak_32_clients(server: Server) -> None:
         assert tally.vanished >= CLIENTS, f"only {tally.vanished} clients vanished"
         growth = rss[-1] - rss[WARMUP_WAVES - 1]
         series = ", ".join(f"{r // 1024}" for r in rss)
+        print(f"{waves} waves; server RSS per wave, MiB: {series}")  # pytest -s shows it
         assert growth < RSS_GROWTH_LIMIT_KB, (
             f"RSS grew {growth} kB after warm-up (MiB per wave: {series})"
         )
