@@ -1,15 +1,16 @@
 #!/usr/bin/env python3
-"""Runs a `junction-baselines sweep` on a Ray cluster: one Ray task per cell, then the merge.
+"""Runs a `junction-baselines sweep` on a Ray cluster: one Ray task per sweep task, then the merge.
 
     scripts/sweep_ray.py [--address ray://head:10001 | --num-cpus 8] -- \\
         --densities 0.05,0.1,0.2,0.3 --z -1,-5,-10 --out /shared/sweep
 
 Everything after ``--`` is passed to ``junction-baselines sweep`` unchanged (docs/sweeps.md):
-``--list-cells --json`` first (which also writes ``OUT/sweep.toml``), then every cell as
-``--cell I --quiet`` in its own Ray task (one CPU each, any order, on any node that sees ``OUT``
+``--list-cells --json`` first (which also writes ``OUT/sweep.toml`` and names each cell's task: a
+density's baselines, or a population of nets that learn together), then every task as
+``--task T --quiet`` in its own Ray task (one CPU each, any order, on any node that sees ``OUT``
 and has the binary at the same path), then ``--merge`` here. The result is the local sweep's:
-every number in ``summary.csv`` depends only on the spec. A failed cell leaves the others
-finished; the merge is not run, the failed cells and the end of their output are printed, and
+every number in ``summary.csv`` depends only on the spec. A failed task leaves the others
+finished; the merge is not run, the failed tasks and the end of their output are printed, and
 running the same command again resumes (finished cells are skipped).
 """
 
@@ -33,9 +34,9 @@ def sweep(binary: Path, args: list[str], *extra: str) -> subprocess.CompletedPro
     )
 
 
-def run_cell(binary: str, args: list[str], index: int) -> tuple[int, int, str]:
-    """One cell (a Ray task's body): (index, exit status, the end of its stderr)."""
-    done = sweep(Path(binary), args, "--cell", str(index), "--quiet")
+def run_task(binary: str, args: list[str], index: int) -> tuple[int, int, str]:
+    """One sweep task (a Ray task's body): (index, exit status, the end of its stderr)."""
+    done = sweep(Path(binary), args, "--task", str(index), "--quiet")
     return index, done.returncode, done.stderr[-2000:]
 
 
@@ -60,19 +61,20 @@ def main(argv: list[str] | None = None) -> int:
         print(listed.stderr, file=sys.stderr, end="")
         return listed.returncode
     cells: list[dict[str, Any]] = json.loads(listed.stdout)
+    tasks: dict[int, str] = {int(c["task"]): str(c["task_id"]) for c in cells}
 
     import ray  # an optional extra: pip install 'junction-gym[ray]'
 
     ray.init(address=a.address, num_cpus=a.num_cpus, include_dashboard=False, log_to_driver=False)
     try:
-        task = ray.remote(num_cpus=1)(run_cell)
+        task = ray.remote(num_cpus=1)(run_task)
         binary = str(a.baselines.resolve())
-        results = ray.get([task.remote(binary, sweep_args, int(c["index"])) for c in cells])
+        results = ray.get([task.remote(binary, sweep_args, t) for t in sorted(tasks)])
     finally:
         ray.shutdown()
     failed = [(i, rc, err) for i, rc, err in results if rc != 0]
     for i, rc, err in failed:
-        print(f"cell {i} ({cells[i]['id']}) failed with status {rc}:\n{err}", file=sys.stderr)
+        print(f"task {i} ({tasks[i]}) failed with status {rc}:\n{err}", file=sys.stderr)
     if failed:
         return 1
     merged = sweep(a.baselines, sweep_args, "--merge")

@@ -165,10 +165,18 @@ struct SweepArgs {
     /// Start a `junction serve` for the sweep and play every episode through it.
     #[arg(long, conflicts_with = "via")]
     serve: bool,
-    /// Print the cells (index, id, work units) and exit.
-    #[arg(long, conflicts_with_all = ["cell", "merge"])]
+    /// At most this many nets learn together in one population (one batched learner) [default: 12].
+    /// No number depends on it: a net trains the same alone or in any population.
+    #[arg(long)]
+    population: Option<usize>,
+    /// Print the cells (index, id, work units, the task that runs it) and exit.
+    #[arg(long, conflicts_with_all = ["cell", "task", "merge"])]
     list_cells: bool,
-    /// Run only this cell (see --list-cells), e.g. one task of a job array.
+    /// Run only this task (see --list-cells: a density's baselines, or a population of nets),
+    /// e.g. one task of a job array.
+    #[arg(long, conflicts_with_all = ["cell", "merge"])]
+    task: Option<usize>,
+    /// Run only this cell, a net alone (see --list-cells); it gives what its population gives.
     #[arg(long, conflicts_with = "merge")]
     cell: Option<usize>,
     /// Only merge the finished cells into summary.csv, the figures and report.md.
@@ -262,10 +270,10 @@ fn run(cmd: Command) -> Result<()> {
                         source: (scenario.clone(), o),
                         seed,
                         out: out.join(format!("seed-{seed}")),
+                        resume,
                     })
                     .collect();
-                let opts =
-                    PopulationOptions { nets, config, episodes, resume, quiet, device, on_episode: None };
+                let opts = PopulationOptions { nets, config, episodes, quiet, device, on_episode: None };
                 let reports = match &via {
                     None => {
                         let mut envs = opts
@@ -357,6 +365,7 @@ fn sweep_spec(a: &SweepArgs) -> Result<SweepSpec> {
     }
     s.eval_seed = a.eval_seed.unwrap_or(s.eval_seed);
     s.go_accel = a.go_accel.unwrap_or(s.go_accel);
+    s.population = a.population.unwrap_or(s.population);
     if let Some(p) = &a.config {
         s.dqn = DqnConfig::load(p)?;
     }
@@ -376,30 +385,67 @@ fn sweep(a: SweepArgs) -> Result<()> {
     if a.list_cells {
         // The spec file too, for the cells to be run elsewhere with --spec.
         driver::write_spec(&spec, &layout)?;
-        let cells: Vec<_> = spec
-            .cells()
-            .into_iter()
-            .map(|c| serde_json::json!({"index": c.index, "id": c.id(), "units": cell::units(&spec, &c)}))
+        let cells = spec.cells();
+        let tasks = spec.tasks();
+        let rows: Vec<_> = cells
+            .iter()
+            .map(|c| {
+                let task = tasks.iter().find(|t| t.cells.contains(&c.index));
+                serde_json::json!({
+                    "index": c.index,
+                    "id": c.id(),
+                    "units": cell::units(&spec, c),
+                    "task": task.map(|t| t.index),
+                    "task_id": task.map(|t| t.id(&cells)),
+                })
+            })
             .collect();
         if a.json {
-            println!("{}", serde_json::to_string(&cells)?);
+            println!("{}", serde_json::to_string(&rows)?);
         } else {
-            for c in &cells {
-                println!("{}\t{}\t{}", c["index"], c["id"].as_str().unwrap_or_default(), c["units"]);
+            for c in &rows {
+                println!(
+                    "{}\t{}\t{}\ttask {} ({})",
+                    c["index"],
+                    c["id"].as_str().unwrap_or_default(),
+                    c["units"],
+                    c["task"],
+                    c["task_id"].as_str().unwrap_or_default()
+                );
             }
         }
         return Ok(());
     }
-    if let Some(i) = a.cell {
+    let only = match (a.task, a.cell) {
+        (Some(t), _) => Some((format!("task {t}"), driver::task_cells(&spec, t)?)),
+        (None, Some(i)) => Some((format!("cell {i}"), driver::cell_index(&spec, i)?)),
+        (None, None) => None,
+    };
+    if let Some((what, which)) = only {
         let via = a.via.clone();
         let server = if a.serve { Some(serve::start(1)?) } else { None };
         let via = server.as_ref().map(|s| s.endpoint().to_string()).or(via);
-        let r = driver::run_one(&spec, &layout, i, via.as_deref(), a.keep_replay, a.progress_lines, a.quiet)?;
+        let results = driver::run_cells(
+            &spec,
+            &layout,
+            &which,
+            via.as_deref(),
+            a.keep_replay,
+            a.progress_lines,
+            a.quiet,
+        )?;
         if !a.progress_lines {
             if a.json {
-                println!("{}", serde_json::to_string(&r)?);
+                let one = if results.len() == 1 {
+                    serde_json::to_value(&results[0])?
+                } else {
+                    serde_json::to_value(&results)?
+                };
+                println!("{}", serde_json::to_string(&one)?);
             } else if !a.quiet {
-                eprintln!("sweep: cell {i} ({}) finished in {}", r.id, layout.cell_dir(&r.cell).display());
+                for r in &results {
+                    eprintln!("sweep: {what}: {} finished in {}", r.id, layout.cell_dir(&r.cell).display());
+                }
             }
         }
         return Ok(());

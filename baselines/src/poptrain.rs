@@ -40,6 +40,8 @@ pub struct NetSpec {
     pub seed: u64,
     /// Its run's folder (checkpoint, train.csv, summary.json), as `train --out`.
     pub out: PathBuf,
+    /// Continue the run in `out` (which must hold its checkpoint) up to the population's trials.
+    pub resume: bool,
 }
 
 pub struct PopulationOptions {
@@ -48,7 +50,6 @@ pub struct PopulationOptions {
     pub config: DqnConfig,
     /// Trials per net (a resumed run goes on up to this many).
     pub episodes: u64,
-    pub resume: bool,
     pub quiet: bool,
     pub device: Device,
     /// Called with the trials finished over the whole population after each one.
@@ -99,7 +100,7 @@ pub fn train_population(envs: &mut dyn PopEnvs, opts: &PopulationOptions) -> Res
         if ObsLayout::from_spec(source.spec())? != layout {
             bail!("net {i} ({}): its env's observation layout differs from net 0's", net.out.display());
         }
-        let state = if opts.resume {
+        let state = if net.resume {
             if !checkpoint::exists(&net.out) {
                 bail!("--resume: {} holds no checkpoint", net.out.display());
             }
@@ -125,14 +126,14 @@ pub fn train_population(envs: &mut dyn PopEnvs, opts: &PopulationOptions) -> Res
         let replay_path = net.out.join(REPLAY_FILE);
         // One agent's transitions follow each other: each observation stored once.
         let shared = source.n_agents() == 1;
-        let replay = if opts.resume && replay_path.exists() {
+        let replay = if net.resume && replay_path.exists() {
             Replay::load(&replay_path, cfg.replay.capacity, layout.obs_len, layout.n_actions)?
         } else if shared {
             Replay::new_shared(cfg.replay.capacity, layout.obs_len, layout.n_actions)
         } else {
             Replay::new(cfg.replay.capacity, layout.obs_len, layout.n_actions)
         };
-        let log = TrialLog::open(&net.out.join(LOG_FILE), opts.resume.then_some(state.episodes_done))?;
+        let log = TrialLog::open(&net.out.join(LOG_FILE), net.resume.then_some(state.episodes_done))?;
         let n = source.n_agents();
         members.push(Member {
             first: state.episodes_done,

@@ -833,12 +833,13 @@ impl Population {
         tch::no_grad(|| self.target.get(i as i64).copy_(&self.online.get(i as i64)));
     }
 
-    /// Net `i`'s parameters by name, as [`crate::net::QNet`] names and shapes them.
+    /// Net `i`'s parameters by name, as [`crate::net::QNet`] names and shapes them, each in a
+    /// storage of its own (a view would save the whole population's storage into every file).
     fn named(&self, rows: &Tensor, i: usize) -> Vec<(String, Tensor)> {
         let row = rows.get(i as i64).to_device(Device::Cpu);
         self.params
             .iter()
-            .map(|p| (p.name.clone(), p.torch_shaped(&row.narrow(0, p.offset, p.numel))))
+            .map(|p| (p.name.clone(), p.torch_shaped(&row.narrow(0, p.offset, p.numel)).copy()))
             .collect()
     }
 

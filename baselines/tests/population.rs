@@ -38,7 +38,7 @@ fn out_dir(name: &str) -> PathBuf {
 fn spec(reward: RewardKind, z: Option<f64>, density: Option<f64>, seed: u64, out: PathBuf) -> NetSpec {
     let o = Overrides { reward: Some(reward), z, density, margin: None };
     let scenario = junction_baselines::scenario::load("t-junction-left", &o).unwrap();
-    NetSpec { scenario, source: ("t-junction-left".into(), o), seed, out }
+    NetSpec { scenario, source: ("t-junction-left".into(), o), seed, out, resume: false }
 }
 
 fn run(nets: Vec<NetSpec>, episodes: u64, resume: bool) {
@@ -49,13 +49,13 @@ fn run(nets: Vec<NetSpec>, episodes: u64, resume: bool) {
     run_in(&mut sources, nets, episodes, resume);
 }
 
-fn run_in(envs: &mut dyn PopEnvs, nets: Vec<NetSpec>, episodes: u64, resume: bool) {
+fn run_in(envs: &mut dyn PopEnvs, mut nets: Vec<NetSpec>, episodes: u64, resume: bool) {
     tch::set_num_threads(1);
+    nets.iter_mut().for_each(|n| n.resume = resume);
     let opts = PopulationOptions {
         nets,
         config: short_config(),
         episodes,
-        resume,
         quiet: true,
         device: Device::Cpu,
         on_episode: None,

@@ -188,6 +188,8 @@ fn cells_run_apart_and_merged_equal_one_run_through_the_server() {
     let cell: serde_json::Value =
         serde_json::from_str(&read(&whole.join("cells/d0.1-net-b-s3/cell.json"))).unwrap();
     assert!(cell["ran"].as_str().unwrap().starts_with("tcp://127.0.0.1:"), "{}", cell["ran"]);
+    // The density's four nets trained as one population (the cells apart below train alone).
+    assert_eq!(cell["trained_with"].as_array().map(Vec::len), Some(3), "{}", cell["trained_with"]);
 
     // The same sweep cell by cell, as a job array would run it: separate processes, in-process
     // episodes, two at a time, in reverse order; then the merge.
@@ -242,6 +244,9 @@ fn bad_sweeps_are_refused_with_the_reason() {
     fails(&["--scenario", "no-such-scenario", "--list-cells"], "no-such-scenario");
     fails(&["--densities", "0.1", "--cell", "20"], "--cell 20: this sweep has 13 cells (0 to 12)");
     fails(&["--seeds", "1,1", "--list-cells"], "seeds: a value is given twice");
+    fails(&["--population", "0", "--list-cells"], "population: must be ≥ 1");
+    fails(&["--densities", "0.1", "--task", "9"], "--task 9: this sweep has 2 tasks (0 to 1)");
+    fails(&["--task", "1", "--cell", "1"], "cannot be used with");
     fails(&["--densities", "x"], "invalid value 'x'");
     fails(&["--serve", "--via", "tcp://127.0.0.1:1"], "cannot be used with");
     std::fs::create_dir_all(&out).unwrap();
@@ -273,5 +278,68 @@ fn bad_sweeps_are_refused_with_the_reason() {
             "d0.3-net-m-3-s7"
         ]
     );
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+/// A sweep's population: the cells of one density train together in one process (`--task`), and
+/// each net's run (its log, weights, optimiser state and evaluation) is byte for byte the run of
+/// the same cell alone (`--cell`), with enough trials that the nets learn.
+#[test]
+fn a_population_task_trains_each_net_as_its_cell_alone_does() {
+    let out = dir("pop");
+    std::fs::create_dir_all(&out).unwrap();
+    let quick = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/dqn-quick.toml")).unwrap();
+    let config = out.join("dqn.toml");
+    std::fs::write(&config, quick.replace("learning_starts = 500", "learning_starts = 60")).unwrap();
+    let args = [
+        "--densities",
+        "0.1",
+        "--z",
+        "-1,-5",
+        "--margins",
+        "0",
+        "--episodes",
+        "90",
+        "--eval-episodes",
+        "10",
+        "--seeds",
+        "1,2",
+        "--config",
+        config.to_str().unwrap(),
+    ];
+    let run = |dir: &Path, extra: &[&str]| {
+        ok(bin().arg("sweep").args(args).arg("--out").arg(dir).args(extra).output().unwrap())
+    };
+    let together = out.join("together");
+    let listed = run(&together, &["--list-cells", "--json"]);
+    let cells: serde_json::Value = serde_json::from_slice(&listed.stdout).unwrap();
+    let tasks: Vec<u64> = cells.as_array().unwrap().iter().map(|c| c["task"].as_u64().unwrap()).collect();
+    // The baselines alone, then the six nets in one population.
+    assert_eq!(tasks, [0, 1, 1, 1, 1, 1, 1]);
+    assert_eq!(cells[1]["task_id"], "d0.1-net-b-s1+5");
+    run(&together, &["--task", "1", "--quiet"]);
+    // Four per population at most: two populations of three.
+    let listed = run(&out.join("fours"), &["--population", "4", "--list-cells", "--json"]);
+    let cells: serde_json::Value = serde_json::from_slice(&listed.stdout).unwrap();
+    let tasks: Vec<u64> = cells.as_array().unwrap().iter().map(|c| c["task"].as_u64().unwrap()).collect();
+    // Ordered by net, then seed: (b-s1, b-s2, m-1-s1), (m-1-s2, m-5-s1, m-5-s2).
+    assert_eq!(tasks, [0, 1, 1, 2, 1, 2, 2], "{cells}");
+
+    let alone = out.join("alone");
+    // Cell 5: Net M z = -1, seed 2, the fifth net of the population.
+    run(&alone, &["--cell", "5", "--quiet"]);
+    let id = "d0.1-net-m-1-s2";
+    let (a, b) = (together.join("cells").join(id), alone.join("cells").join(id));
+    let state: serde_json::Value = serde_json::from_str(&read(&a.join("train/checkpoint.json"))).unwrap();
+    assert!(state["gradient_steps"].as_u64().unwrap() > 20, "the nets learn: {state}");
+    for f in ["train/train.csv", "train/online.ot", "train/target.ot", "train/optim.ot", "eval-net-m-1.csv"] {
+        let bytes =
+            |d: &Path| std::fs::read(d.join(f)).unwrap_or_else(|e| panic!("{}/{f}: {e}", d.display()));
+        assert!(bytes(&a) == bytes(&b), "{f} of {id} differs between its population and alone");
+    }
+    let cell: serde_json::Value = serde_json::from_str(&read(&a.join("cell.json"))).unwrap();
+    assert_eq!(cell["trained_with"].as_array().map(Vec::len), Some(5));
+    let cell: serde_json::Value = serde_json::from_str(&read(&b.join("cell.json"))).unwrap();
+    assert!(cell.get("trained_with").is_none(), "alone: {cell}");
     let _ = std::fs::remove_dir_all(&out);
 }

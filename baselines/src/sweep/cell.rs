@@ -1,11 +1,14 @@
 //! One cell of a sweep: train a net and evaluate it greedily, or evaluate the baselines, at one
-//! density. Everything goes into the cell's folder; `cell.json`, written last, marks it done.
+//! density; nets train in populations ([`run_nets`]). Everything goes into the cell's folder;
+//! `cell.json`, written last, marks it done.
 
 use super::{num, Cell, CellKind, Layout, SweepSpec, CELL_FILE};
 use crate::checkpoint::{self, Totals, REPLAY_FILE};
 use crate::eval::{open, play_greedy, play_policy};
+use crate::poptrain::{train_population, NetSpec, PopulationOptions};
+use crate::remote::RemotePopulation;
 use crate::scenario::Overrides;
-use crate::train::{train, TrainOptions};
+use crate::source::{InProcess, Source};
 use anyhow::{bail, Context, Result};
 use junction::scenario::{RewardKind, Scenario};
 use junction::study::play::{Policy, PolicyKind, Summary};
@@ -53,9 +56,14 @@ pub struct CellResult {
     pub key: serde_json::Value,
     pub results: Vec<PolicyResult>,
     pub train: Option<TrainResult>,
+    /// Wall time: the baselines' evaluations, or a net's population training (shared with the
+    /// nets it trained with) and its own evaluation.
     pub seconds: f64,
     /// Where the episodes ran: `in-process` or the server's endpoint.
     pub ran: String,
+    /// The other cells of the population the net trained in (empty: alone, or the baselines).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub trained_with: Vec<String>,
 }
 
 /// What a cell's results depend on (values that do not matter to the cell are left out).
@@ -115,7 +123,8 @@ pub fn finished(spec: &SweepSpec, layout: &Layout, cell: &Cell) -> Result<Option
 }
 
 /// Runs the cell (unless it is finished and current) and writes its `cell.json`. `progress`
-/// gets the units done so far. `via`: a running server's endpoint (else in-process).
+/// gets the units done so far. `via`: a running server's endpoint (else in-process). A net's
+/// cell trains as a population of one, which gives what any population gives ([`run_nets`]).
 pub fn run(
     spec: &SweepSpec,
     layout: &Layout,
@@ -124,6 +133,10 @@ pub fn run(
     keep_replay: bool,
     progress: Rc<dyn Fn(u64)>,
 ) -> Result<CellResult> {
+    if cell.kind != CellKind::Baselines {
+        let mut r = run_nets(spec, layout, &[*cell], via, keep_replay, progress)?;
+        return r.pop().context("a population of one gives one result");
+    }
     if let Some(done) = finished(spec, layout, cell)? {
         progress(units(spec, cell));
         return Ok(done);
@@ -132,18 +145,16 @@ pub fn run(
     let dir = layout.cell_dir(cell);
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     let _ = std::fs::remove_file(dir.join(CELL_FILE));
-    let (results, train) = match cell.kind {
-        CellKind::Baselines => (baselines(spec, cell, &dir, via, progress)?, None),
-        _ => net(spec, cell, &dir, via, keep_replay, progress)?,
-    };
+    let results = baselines(spec, cell, &dir, via, progress)?;
     let result = CellResult {
         id: cell.id(),
         cell: *cell,
         key: key(spec, cell)?,
         results,
-        train,
+        train: None,
         seconds: t0.elapsed().as_secs_f64(),
         ran: via.unwrap_or("in-process").to_string(),
+        trained_with: Vec::new(),
     };
     checkpoint::write_atomic(&dir.join(CELL_FILE), &serde_json::to_string_pretty(&result)?)?;
     Ok(result)
@@ -195,70 +206,141 @@ fn baselines(
     Ok(results)
 }
 
-fn net(
+/// Whether the unfinished run in `run_dir` is this cell's, to resume; a stale one is removed.
+fn resumable(spec: &SweepSpec, cell: &Cell, sc: &Scenario, run_dir: &Path) -> Result<bool> {
+    if !checkpoint::exists(run_dir) {
+        return Ok(false);
+    }
+    let current = checkpoint::read_state(run_dir).ok().is_some_and(|s| {
+        s.config == spec.dqn
+            && Some(s.seed) == cell.seed
+            && s.episodes_done <= spec.train_episodes
+            && s.scenario().ok().as_ref() == Some(sc)
+    });
+    if !current {
+        std::fs::remove_dir_all(run_dir)
+            .with_context(|| format!("removing the stale {}", run_dir.display()))?;
+    }
+    Ok(current)
+}
+
+/// Trains the unfinished net cells of `cells` as one population (each net its own seed, reward,
+/// z and density; through one server handle with `via`), then evaluates each net greedily
+/// alone, and writes each cell's `cell.json`. Finished cells are returned as they are.
+/// `progress` gets the units of all `cells` done so far.
+pub fn run_nets(
     spec: &SweepSpec,
-    cell: &Cell,
-    dir: &Path,
+    layout: &Layout,
+    cells: &[Cell],
     via: Option<&str>,
     keep_replay: bool,
     progress: Rc<dyn Fn(u64)>,
-) -> Result<(Vec<PolicyResult>, Option<TrainResult>)> {
-    let label = cell.net().unwrap_or_default();
-    let seed = cell.seed.context("a net's cell has a training seed")?;
-    let sc = scenario(spec, cell, None)?;
-    let run_dir = dir.join(TRAIN_DIR);
-    // Resume a run left unfinished, unless it is not this cell's run any more.
-    let resume = checkpoint::exists(&run_dir) && {
-        let current = checkpoint::read_state(&run_dir).ok().is_some_and(|s| {
-            s.config == spec.dqn
-                && s.seed == seed
-                && s.episodes_done <= spec.train_episodes
-                && s.scenario().ok().as_ref() == Some(&sc)
-        });
-        if !current {
-            std::fs::remove_dir_all(&run_dir)
-                .with_context(|| format!("removing the stale {}", run_dir.display()))?;
+) -> Result<Vec<CellResult>> {
+    let t0 = Instant::now();
+    let mut done = Vec::new();
+    let mut todo = Vec::new();
+    for c in cells {
+        if c.kind == CellKind::Baselines {
+            bail!("cell {} ({}) is not a net's: it trains in no population", c.index, c.id());
         }
-        current
-    };
+        match finished(spec, layout, c)? {
+            Some(r) => done.push(r),
+            None => todo.push(*c),
+        }
+    }
+    let done_units: u64 = done.iter().map(|r| units(spec, &r.cell)).sum();
+    progress(done_units);
+    if todo.is_empty() {
+        return Ok(done);
+    }
+    let mut nets = Vec::with_capacity(todo.len());
+    for c in &todo {
+        let dir = layout.cell_dir(c);
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        let _ = std::fs::remove_file(dir.join(CELL_FILE));
+        let sc = scenario(spec, c, None)?;
+        let run_dir = dir.join(TRAIN_DIR);
+        let resume = resumable(spec, c, &sc, &run_dir)?;
+        nets.push(NetSpec {
+            scenario: sc,
+            source: (spec.scenario.clone(), overrides(c, None)),
+            seed: c.seed.context("a net's cell has a training seed")?,
+            out: run_dir,
+            resume,
+        });
+    }
     let p = progress.clone();
-    let opts = TrainOptions {
-        scenario: sc.clone(),
-        source: (spec.scenario.clone(), overrides(cell, None)),
+    let opts = PopulationOptions {
+        nets,
         config: spec.dqn.clone(),
         episodes: spec.train_episodes,
-        out: run_dir.clone(),
-        seed,
-        resume,
         quiet: true,
-        on_episode: Some(Box::new(move |n| p(n))),
+        device: tch::Device::Cpu,
+        on_episode: Some(Box::new(move |n| p(done_units + n))),
     };
     tch::set_num_threads(spec.dqn.train.threads);
-    let mut source = open(sc, via)?;
-    let (report, agent) = train(source.as_mut(), &opts).with_context(|| format!("training {label}"))?;
-    if !keep_replay {
-        // Only a resume needs it, and a finished run is not resumed (≈ 65 MB at full capacity).
-        let _ = std::fs::remove_file(run_dir.join(REPLAY_FILE));
+    let labels: Vec<String> = todo.iter().map(Cell::id).collect();
+    let reports = match via {
+        None => {
+            let mut envs = opts
+                .nets
+                .iter()
+                .map(|n| Ok(Box::new(InProcess::new(n.scenario.clone())?) as Box<dyn Source>))
+                .collect::<Result<Vec<_>>>()?;
+            train_population(&mut envs, &opts)
+        }
+        Some(endpoint) => {
+            // One handle of P envs: one step request per population step.
+            let base = crate::scenario::load(&spec.scenario, &Overrides::default())?;
+            let o: Vec<Overrides> = opts.nets.iter().map(|n| n.source.1).collect();
+            let mut envs = RemotePopulation::connect(endpoint, &base, &o)?;
+            train_population(&mut envs, &opts)
+        }
     }
-    let file = format!("eval-{label}.csv");
-    let mut tick = ticker(&progress, spec.train_episodes);
-    let summary = play_greedy(
-        &agent,
-        source.as_mut(),
-        spec.eval_episodes,
-        spec.eval_seed,
-        Some(&dir.join(&file)),
-        &mut tick,
-    )?;
-    let train = TrainResult {
-        totals: report.totals,
-        transitions: report.transitions,
-        gradient_steps: report.gradient_steps,
-        seconds: report.seconds,
-        log: format!("{TRAIN_DIR}/{}", checkpoint::LOG_FILE),
-    };
-    Ok((
-        vec![PolicyResult { policy: label, margin: 0.0, seed: Some(seed), summary, trials: file }],
-        Some(train),
-    ))
+    .with_context(|| format!("training the population {}", labels.join(", ")))?;
+    let trained = t0.elapsed().as_secs_f64();
+    let mut evaluated = done_units + todo.len() as u64 * spec.train_episodes;
+    for ((c, net), report) in todo.iter().zip(&opts.nets).zip(reports) {
+        let t1 = Instant::now();
+        let dir = layout.cell_dir(c);
+        if !keep_replay {
+            // Only a resume needs it, and a finished run is not resumed (≈ 65 MB at full capacity).
+            let _ = std::fs::remove_file(net.out.join(REPLAY_FILE));
+        }
+        let label = c.net().unwrap_or_default();
+        let (agent, _) = checkpoint::load(&net.out).with_context(|| format!("loading {label}"))?;
+        let file = format!("eval-{label}.csv");
+        let mut tick = ticker(&progress, evaluated);
+        let mut source = open(net.scenario.clone(), via)?;
+        let summary = play_greedy(
+            &agent,
+            source.as_mut(),
+            spec.eval_episodes,
+            spec.eval_seed,
+            Some(&dir.join(&file)),
+            &mut tick,
+        )?;
+        evaluated += spec.eval_episodes;
+        let train = TrainResult {
+            totals: report.totals,
+            transitions: report.transitions,
+            gradient_steps: report.gradient_steps,
+            seconds: report.seconds,
+            log: format!("{TRAIN_DIR}/{}", checkpoint::LOG_FILE),
+        };
+        let result = CellResult {
+            id: c.id(),
+            cell: *c,
+            key: key(spec, c)?,
+            results: vec![PolicyResult { policy: label, margin: 0.0, seed: c.seed, summary, trials: file }],
+            train: Some(train),
+            seconds: trained + t1.elapsed().as_secs_f64(),
+            ran: via.unwrap_or("in-process").to_string(),
+            trained_with: labels.iter().filter(|l| **l != c.id()).cloned().collect(),
+        };
+        checkpoint::write_atomic(&dir.join(CELL_FILE), &serde_json::to_string_pretty(&result)?)?;
+        done.push(result);
+    }
+    done.sort_by_key(|r| r.cell.index);
+    Ok(done)
 }

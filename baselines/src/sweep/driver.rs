@@ -1,11 +1,11 @@
-//! Running a sweep's cells: each in its own child process (`sweep --cell I`), up to `jobs` at
-//! once, with one progress bar over all of them. A process per cell keeps every cell exactly
-//! what `--cell I` gives on another machine (torch's global state included), and a failing cell
-//! takes no other down.
+//! Running a sweep's tasks (the baselines' cells, and the nets' populations): each in its own
+//! child process (`sweep --task T`), up to `jobs` at once, with one progress bar over all of
+//! them. A process per task keeps every task exactly what `--task T` gives on another machine
+//! (torch's global state included), and a failing task takes no other down.
 
 use super::cell::{self, CellResult};
 use super::serve;
-use super::{Cell, Layout, SweepSpec};
+use super::{Cell, Layout, SweepSpec, Task};
 use crate::checkpoint::write_atomic;
 use anyhow::{bail, Context, Result};
 use std::collections::HashMap;
@@ -53,17 +53,33 @@ fn tail(path: &std::path::Path, lines: usize) -> String {
     v[v.len().saturating_sub(lines)..].join("\n    ")
 }
 
-/// Runs every unfinished cell; returns the number run (finished cells are skipped).
+/// The work units of a task's cells.
+fn task_units(spec: &SweepSpec, cells: &[Cell], task: &Task) -> u64 {
+    task.cells.iter().map(|&i| cell::units(spec, &cells[i])).sum()
+}
+
+/// Runs every task with an unfinished cell; returns the number of cells run (finished cells are
+/// skipped; a population whose cells are partly finished trains the rest).
 pub fn run_all(opts: &RunOptions) -> Result<usize> {
     let spec_path = write_spec(&opts.spec, &opts.layout)?;
     let cells = opts.spec.cells();
-    let mut todo: Vec<Cell> = Vec::new();
+    let mut unfinished = vec![false; cells.len()];
     for c in &cells {
-        if cell::finished(&opts.spec, &opts.layout, c)?.is_none() {
-            todo.push(*c);
-        }
+        unfinished[c.index] = cell::finished(&opts.spec, &opts.layout, c)?.is_none();
     }
-    let skipped = cells.len() - todo.len();
+    let mut todo: Vec<Task> =
+        opts.spec.tasks().into_iter().filter(|t| t.cells.iter().any(|&i| unfinished[i])).collect();
+    // Longest first, as far as it is known beforehand: denser traffic makes longer trials (more
+    // waiting, so more decisions and gradient steps), so the densest populations start first and
+    // the short baselines fill the end.
+    let first = |t: &Task| cells[t.cells[0]];
+    todo.sort_by(|a, b| {
+        let (x, y) = (first(a), first(b));
+        let baselines = |c: &Cell| c.kind == super::CellKind::Baselines;
+        baselines(&x).cmp(&baselines(&y)).then(y.density.total_cmp(&x.density)).then(a.index.cmp(&b.index))
+    });
+    let to_run = unfinished.iter().filter(|&&u| u).count();
+    let skipped = cells.len() - to_run;
     if !opts.quiet && skipped > 0 {
         eprintln!("sweep: {skipped} of {} cells already finished, skipped", cells.len());
     }
@@ -76,7 +92,7 @@ pub fn run_all(opts: &RunOptions) -> Result<usize> {
         eprintln!("sweep: started `junction serve` on {}; every cell plays through it", s.endpoint());
     }
 
-    let total: u64 = todo.iter().map(|c| cell::units(&opts.spec, c)).sum();
+    let total: u64 = todo.iter().map(|t| task_units(&opts.spec, &cells, t)).sum();
     let bar = (!opts.quiet && std::io::stderr().is_terminal()).then(|| {
         let style = indicatif::ProgressStyle::with_template(
             "{bar:30} {percent:>3}% cells {msg} elapsed {elapsed_precise} eta {eta}",
@@ -92,14 +108,16 @@ pub fn run_all(opts: &RunOptions) -> Result<usize> {
     let mut last_line = std::time::Instant::now();
     while finished < todo.len() {
         while running < jobs && next < todo.len() {
-            let c = todo[next];
+            let t = &todo[next];
             next += 1;
-            let dir = opts.layout.cell_dir(&c);
-            std::fs::create_dir_all(&dir)?;
-            let log = std::fs::File::create(dir.join("log.txt"))?;
+            let log_path = opts.layout.task_log(t, &cells);
+            if let Some(dir) = log_path.parent() {
+                std::fs::create_dir_all(dir)?;
+            }
+            let log = std::fs::File::create(&log_path)?;
             let mut cmd = Command::new(&exe);
             cmd.arg("sweep").arg("--spec").arg(&spec_path).arg("--out").arg(&opts.layout.out);
-            cmd.args(["--cell", &c.index.to_string(), "--progress-lines"]);
+            cmd.args(["--task", &t.index.to_string(), "--progress-lines"]);
             if let Some(v) = &via {
                 cmd.args(["--via", v]);
             }
@@ -113,7 +131,7 @@ pub fn run_all(opts: &RunOptions) -> Result<usize> {
                 .spawn()
                 .with_context(|| format!("starting {}", exe.display()))?;
             let stdout = child.stdout.take().context("the child's stdout")?;
-            let (t1, t2, i) = (tx.clone(), tx.clone(), c.index);
+            let (t1, t2, i) = (tx.clone(), tx.clone(), next - 1);
             std::thread::spawn(move || {
                 for line in BufReader::new(stdout).lines().map_while(|l| l.ok()) {
                     if let Some(n) = line.strip_prefix(PROGRESS).and_then(|r| r.trim().parse().ok()) {
@@ -134,27 +152,31 @@ pub fn run_all(opts: &RunOptions) -> Result<usize> {
             Event::Exited(i, status) => {
                 running -= 1;
                 finished += 1;
-                let c = cells[i];
+                let t = &todo[i];
                 let ok = matches!(&status, Ok(s) if s.success());
                 if ok {
-                    done_units.insert(i, cell::units(&opts.spec, &c));
+                    done_units.insert(i, task_units(&opts.spec, &cells, t));
                 } else {
-                    let log = opts.layout.cell_dir(&c).join("log.txt");
+                    let log = opts.layout.task_log(t, &cells);
                     let why = match status {
                         Ok(s) => s.to_string(),
                         Err(e) => e.to_string(),
                     };
                     failed.push(format!(
-                        "cell {i} ({}) failed ({why}); {}:\n    {}",
-                        c.id(),
+                        "task {} ({}, {} cell{}) failed ({why}); {}:\n    {}",
+                        t.index,
+                        t.id(&cells),
+                        t.cells.len(),
+                        if t.cells.len() == 1 { "" } else { "s" },
                         log.display(),
                         tail(&log, 5)
                     ));
                 }
                 if !opts.quiet && bar.is_none() {
                     eprintln!(
-                        "sweep: cell {i} ({}) {} — {finished}/{} done",
-                        c.id(),
+                        "sweep: task {} ({}) {} — {finished}/{} done",
+                        t.index,
+                        t.id(&cells),
                         if ok { "finished" } else { "FAILED" },
                         todo.len()
                     );
@@ -176,37 +198,42 @@ pub fn run_all(opts: &RunOptions) -> Result<usize> {
     drop(server);
     if !failed.is_empty() {
         bail!(
-            "{} of {} cells failed (the others are kept; run the same command again to retry):\n  {}",
+            "{} of {} tasks failed (the others are kept; run the same command again to retry):\n  {}",
             failed.len(),
             todo.len(),
             failed.join("\n  ")
         );
     }
-    Ok(todo.len())
+    Ok(to_run)
 }
 
-/// Runs one cell in this process (`--cell I`).
-pub fn run_one(
+/// Runs the cells `which` in this process: a task (`--task T`: the baselines' cell, or a
+/// population) or one cell (`--cell I`, a net alone). `what` names them in errors.
+pub fn run_cells(
     spec: &SweepSpec,
     layout: &Layout,
-    index: usize,
+    which: &[usize],
     via: Option<&str>,
     keep_replay: bool,
     progress_lines: bool,
     quiet: bool,
-) -> Result<CellResult> {
+) -> Result<Vec<CellResult>> {
     let cells = spec.cells();
-    let Some(c) = cells.get(index) else {
-        bail!(
-            "--cell {index}: this sweep has {} cells (0 to {}); see --list-cells",
-            cells.len(),
-            cells.len().saturating_sub(1)
-        );
-    };
+    let chosen: Vec<Cell> = which.iter().filter_map(|&i| cells.get(i).copied()).collect();
     write_spec(spec, layout)?;
-    let total = cell::units(spec, c);
-    let bar = (!quiet && !progress_lines && std::io::stderr().is_terminal())
-        .then(|| indicatif::ProgressBar::new(total).with_message(c.id()));
+    let total: u64 = chosen.iter().map(|c| cell::units(spec, c)).sum();
+    let label = chosen.first().map(Cell::id).unwrap_or_default();
+    let bar = (!quiet && !progress_lines && std::io::stderr().is_terminal()).then(|| {
+        let style = indicatif::ProgressStyle::with_template(
+            "{bar:30} {percent:>3}% {msg} {per_sec} elapsed {elapsed_precise} eta {eta}",
+        )
+        .expect("valid template");
+        indicatif::ProgressBar::new(total).with_style(style).with_message(if chosen.len() > 1 {
+            format!("{label} and {} more (trials)", chosen.len() - 1)
+        } else {
+            format!("{label} (trials)")
+        })
+    });
     let b = bar.clone();
     let progress: std::rc::Rc<dyn Fn(u64)> = std::rc::Rc::new(move |n| {
         if progress_lines {
@@ -216,9 +243,34 @@ pub fn run_one(
             b.set_position(n);
         }
     });
-    let result = cell::run(spec, layout, c, via, keep_replay, progress)?;
+    let results = match chosen.as_slice() {
+        [one] => vec![cell::run(spec, layout, one, via, keep_replay, progress)?],
+        many => cell::run_nets(spec, layout, many, via, keep_replay, progress)?,
+    };
     if let Some(b) = bar {
         b.finish_and_clear();
     }
-    Ok(result)
+    Ok(results)
+}
+
+/// The cells of task `index` (`--task T`).
+pub fn task_cells(spec: &SweepSpec, index: usize) -> Result<Vec<usize>> {
+    let tasks = spec.tasks();
+    match tasks.get(index) {
+        Some(t) => Ok(t.cells.clone()),
+        None => bail!(
+            "--task {index}: this sweep has {} tasks (0 to {}); see --list-cells",
+            tasks.len(),
+            tasks.len().saturating_sub(1)
+        ),
+    }
+}
+
+/// Checks `--cell I` against the sweep.
+pub fn cell_index(spec: &SweepSpec, index: usize) -> Result<Vec<usize>> {
+    let n = spec.cells().len();
+    if index >= n {
+        bail!("--cell {index}: this sweep has {n} cells (0 to {}); see --list-cells", n.saturating_sub(1));
+    }
+    Ok(vec![index])
 }

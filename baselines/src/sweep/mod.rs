@@ -49,6 +49,10 @@ pub struct SweepSpec {
     /// seeds is known.
     pub seeds: Vec<u64>,
     pub eval_seed: u64,
+    /// At most this many nets learn together as one population (one batched learner) — the nets
+    /// of a density, split into populations of near-equal size. No number depends on it: a net
+    /// trains bit-identically alone or in any population (`baselines/tests/population.rs`).
+    pub population: usize,
     /// The DQN's hyper-parameters (the reference `baselines/dqn.toml` by default).
     pub dqn: DqnConfig,
 }
@@ -66,6 +70,7 @@ impl Default for SweepSpec {
             eval_episodes: 1000,
             seeds: vec![1, 2, 3],
             eval_seed: 0,
+            population: 12,
             dqn: DqnConfig::reference(),
         }
     }
@@ -93,6 +98,25 @@ pub struct Cell {
     /// A net's training seed (none for the baselines).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub seed: Option<u64>,
+}
+
+/// A unit of work: the baselines' cell, or a population of net cells trained together.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Task {
+    pub index: usize,
+    /// Indices into [`SweepSpec::cells`].
+    pub cells: Vec<usize>,
+}
+
+impl Task {
+    /// `d0.1-baselines`, or the population's first cell and its size: `d0.1-net-b-s1+9`.
+    pub fn id(&self, cells: &[Cell]) -> String {
+        let first = self.cells.first().and_then(|&i| cells.get(i)).map(Cell::id).unwrap_or_default();
+        match self.cells.len() {
+            0 | 1 => first,
+            n => format!("{first}+{}", n - 1),
+        }
+    }
 }
 
 /// A number as a short, file-name-safe label: 0.1 → "0.1", −5 → "-5".
@@ -192,6 +216,9 @@ impl SweepSpec {
         if self.eval_episodes == 0 {
             bad.push("eval_episodes: must be ≥ 1".to_string());
         }
+        if self.population == 0 {
+            bad.push("population: must be ≥ 1 (nets per population)".to_string());
+        }
         if bad.is_empty() {
             Ok(())
         } else {
@@ -216,6 +243,48 @@ impl SweepSpec {
             }
         }
         cells
+    }
+
+    /// The units of work in their fixed order: per density, the baselines' cell alone, then the
+    /// density's nets in populations of at most `population` nets. A density's n nets, ordered
+    /// by net then seed, are cut into ⌈n / population⌉ consecutive runs of near-equal size, so
+    /// the seeds of one net (whose runs last about as long) train together where they fit.
+    pub fn tasks(&self) -> Vec<Task> {
+        let cells = self.cells();
+        let nets = self.nets();
+        let mut tasks = Vec::new();
+        for &density in &self.densities {
+            let here: Vec<&Cell> = cells.iter().filter(|c| c.density == density).collect();
+            for c in here.iter().filter(|c| c.kind == CellKind::Baselines) {
+                tasks.push(Task { index: tasks.len(), cells: vec![c.index] });
+            }
+            let mut members: Vec<&Cell> =
+                here.into_iter().filter(|c| c.kind != CellKind::Baselines).collect();
+            let rank = |c: &Cell| {
+                let net = nets.iter().position(|n| Some(n) == c.net().as_ref()).unwrap_or(usize::MAX);
+                let seed = self.seeds.iter().position(|&s| Some(s) == c.seed).unwrap_or(usize::MAX);
+                (net, seed)
+            };
+            members.sort_by_key(|c| rank(c));
+            let n = members.len();
+            if n == 0 {
+                continue;
+            }
+            let k = n.div_ceil(self.population.max(1));
+            let mut start = 0;
+            for j in 0..k {
+                let size = n / k + usize::from(j < n % k);
+                let group = members[start..start + size].iter().map(|c| c.index).collect();
+                tasks.push(Task { index: tasks.len(), cells: group });
+                start += size;
+            }
+        }
+        tasks
+    }
+
+    /// The task that runs cell `index`.
+    pub fn task_of(&self, index: usize) -> Option<Task> {
+        self.tasks().into_iter().find(|t| t.cells.contains(&index))
     }
 
     /// The nets' labels in order (`net-b`, `net-m-1`, …).
@@ -244,5 +313,9 @@ impl Layout {
     }
     pub fn figures(&self) -> PathBuf {
         self.out.join("figures")
+    }
+    /// A task process's stderr.
+    pub fn task_log(&self, task: &Task, cells: &[Cell]) -> PathBuf {
+        self.out.join("logs").join(format!("{}.txt", task.id(cells)))
     }
 }
