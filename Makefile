@@ -28,14 +28,16 @@ JUNCTION := target/release/junction
 # Only junction-baselines links it; `cargo build -p junction` needs none of this.
 export LIBTORCH := $(HOME)/.cache/junction/libtorch/torch
 
-# The reference experiment run by `make main`: a small sweep of the paper's experiment (Net B and
-# Net M for two z, the random and go-when-safe baselines over margins 0–64 m, three densities),
-# every episode played through a `junction serve` that the sweep starts and stops: 1500 training
-# trials per net, one training seed (the full size, 20,000 trials × 3 seeds: docs/results.md,
-# docs/sweeps.md). About 8 minutes on 2 cores. A rerun resumes (finished cells are skipped).
+# The reference experiment run by `make main`: the paper's experiment at its size at density 0.1
+# (the paper's): Net B and Net M for z = -1, -5, -10, each over 3 training seeds, 20,000 training
+# trials per net with the reference baselines/dqn.toml, 1000 evaluation trials per policy, beside
+# random and go-when-safe over margins 0-64 m; every episode played through a `junction serve`
+# that the sweep starts and stops. The 12 nets learn as two populations of 6, one per core
+# (docs/sweeps.md). About 10 minutes on 2 cores. A rerun resumes (finished cells are skipped).
+# The three densities and 10 seeds: docs/results.md.
 MAIN_OUT ?= out/main
-MAIN_CMD ?= target/release/junction-baselines sweep --serve --densities 0.05,0.1,0.2 --z -1,-5 \
-	--episodes 1500 --eval-episodes 200 --seeds 1 --config baselines/dqn-quick.toml --out $(MAIN_OUT)
+MAIN_CMD ?= target/release/junction-baselines sweep --serve --densities 0.1 --z -1,-5,-10 \
+	--episodes 20000 --eval-episodes 1000 --seeds 1,2,3 --population 6 --out $(MAIN_OUT)
 
 .PHONY: help setup venv ray rust-tools system-libs libtorch torch build main test bench wheel sdist
 

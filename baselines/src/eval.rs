@@ -42,6 +42,9 @@ pub struct EvalOptions {
     /// Default: the checkpoint's training scenario, or `t-junction-left` for a built-in policy.
     pub scenario: Option<String>,
     pub overrides: Overrides,
+    /// Any scenario fields as dotted keys (`sensing.p_detect = 0.95`, `shield.mode = "off"`),
+    /// applied last: e.g. a net trained in the default scenario, evaluated under a stress knob.
+    pub set: toml::Table,
     /// go-when-safe's go acceleration, m/s².
     pub go_accel: f64,
     pub episodes: u64,
@@ -187,6 +190,7 @@ pub fn eval(mut opts: EvalOptions) -> Result<Summary> {
             let sc = opts
                 .overrides
                 .apply(Scenario::load(opts.scenario.as_deref().unwrap_or("t-junction-left"))?)?;
+            let sc = with_set(sc, &opts.set)?;
             let accels = &sc.ego[0].go_accels;
             let go_action = match accels.iter().position(|a| (a - opts.go_accel).abs() < 1e-9) {
                 Some(j) => j + 1,
@@ -211,13 +215,36 @@ pub fn eval(mut opts: EvalOptions) -> Result<Summary> {
                 }
                 None => trained,
             };
-            let mut source = open(opts.overrides.apply(sc)?, opts.via.as_deref())?;
+            let mut source = open(with_set(opts.overrides.apply(sc)?, &opts.set)?, opts.via.as_deref())?;
             if ObsLayout::from_spec(source.spec())? != agent.layout {
                 bail!("the scenario's observation layout differs from the one the net was trained on");
             }
             play_greedy(&agent, source.as_mut(), opts.episodes, opts.seed, opts.trials.as_ref(), &mut each)
         }
     }
+}
+
+fn with_set(sc: Scenario, set: &toml::Table) -> Result<Scenario> {
+    if set.is_empty() {
+        return Ok(sc);
+    }
+    Ok(sc.with_overrides(set.clone())?)
+}
+
+/// `--set KEY=VALUE`: the value as TOML (`0.95`, `true`, `"off"`, `[[1, 2]]`), or else as a string.
+pub fn parse_set(s: &str) -> std::result::Result<(String, toml::Value), String> {
+    let Some((k, v)) = s.split_once('=') else {
+        return Err(format!("'{s}' is not KEY=VALUE (e.g. sensing.p_detect=0.95)"));
+    };
+    let (k, v) = (k.trim(), v.trim());
+    if k.is_empty() {
+        return Err(format!("'{s}': the key is empty"));
+    }
+    let value = match format!("v = {v}").parse::<toml::Table>() {
+        Ok(mut t) => t.remove("v").unwrap_or_else(|| toml::Value::String(v.into())),
+        Err(_) => toml::Value::String(v.into()),
+    };
+    Ok((k.to_string(), value))
 }
 
 /// `episodes` trials of the agent's greedy policy (every agent of a scenario shares the net);

@@ -93,6 +93,10 @@ enum Command {
         margin: Option<f64>,
         #[arg(long)]
         density: Option<f64>,
+        /// Set any scenario field (repeatable), applied last: --set sensing.p_detect=0.95,
+        /// --set shield.mode=off (a net trained in one scenario, evaluated in another).
+        #[arg(long = "set", value_name = "KEY=VALUE", value_parser = junction_baselines::eval::parse_set)]
+        set: Vec<(String, toml::Value)>,
         /// go-when-safe's go acceleration, m/s² (one of the scenario's go_accels).
         #[arg(long, default_value_t = 1.5)]
         go_accel: f64,
@@ -113,6 +117,19 @@ enum Command {
     /// Train and evaluate every net, and the baselines, over densities × z (docs/sweeps.md):
     /// per-cell results, summary.csv, the figures (PNG) and report.md in --out.
     Sweep(Box<SweepArgs>),
+    /// Rebuild a sweep's summary.csv, summary.json, figures and report.md from its files alone
+    /// (its sweep.toml and cells/: e.g. the artefacts committed under bench/results/).
+    Report {
+        /// A sweep's output folder, or a copy of its sweep.toml and cells/.
+        #[arg(long)]
+        from: PathBuf,
+        /// Where to write them [default: --from].
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Print what was written as one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 #[derive(clap::Args)]
@@ -141,7 +158,7 @@ struct SweepArgs {
     /// Evaluation trials per policy [default: 1000].
     #[arg(long)]
     eval_episodes: Option<u64>,
-    /// Training seeds, one net per seed [default: 1,2,3].
+    /// Training seeds, one net per seed [default: 1,2,...,10].
     #[arg(long, value_delimiter = ',')]
     seeds: Option<Vec<u64>>,
     /// First evaluation seed [default: 0].
@@ -310,7 +327,19 @@ fn run(cmd: Command) -> Result<()> {
             let (report, _) = train(source.as_mut(), &opts)?;
             print(&report, json)
         }
-        Command::Eval { policy, scenario, margin, density, go_accel, episodes, seed, trials, via, json } => {
+        Command::Eval {
+            policy,
+            scenario,
+            margin,
+            density,
+            set,
+            go_accel,
+            episodes,
+            seed,
+            trials,
+            via,
+            json,
+        } => {
             tch::set_num_threads(1);
             let bar = (!json).then(|| indicatif::ProgressBar::new(episodes));
             let tick = bar.clone();
@@ -318,6 +347,7 @@ fn run(cmd: Command) -> Result<()> {
                 policy: PolicySpec::parse(&policy),
                 scenario,
                 overrides: Overrides { margin, density, ..Default::default() },
+                set: set.into_iter().collect(),
                 go_accel,
                 episodes,
                 seed,
@@ -335,6 +365,17 @@ fn run(cmd: Command) -> Result<()> {
             print(&summary, json)
         }
         Command::Sweep(args) => sweep(*args),
+        Command::Report { from, out, json } => {
+            let spec = SweepSpec::load(&from.join(junction_baselines::sweep::SPEC_FILE))?;
+            let written =
+                report::write_to(&spec, &Layout { out: from.clone() }, out.as_ref().unwrap_or(&from))?;
+            if json {
+                println!("{}", serde_json::to_string(&written)?);
+            } else {
+                println!("report: {}", written.report.display());
+            }
+            Ok(())
+        }
     }
 }
 

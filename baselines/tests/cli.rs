@@ -63,6 +63,27 @@ fn train_resume_and_eval_through_the_command_line() {
         assert_eq!(e["episodes"], 20);
         assert_eq!(e["collisions"], 0);
     }
+    // --set: any scenario field, applied last. Without the shield and with missed detections
+    // the random policy collides on the same traffic where inside the shield it did not; the
+    // trained net under the same knob plays its own scenario with the knob on top.
+    let eval = |policy: &str, set: &[&str]| {
+        let mut c = bin();
+        c.args(["eval", "--policy", policy, "--episodes", "60", "--density", "0.1", "--json"]);
+        for s in set {
+            c.args(["--set", s]);
+        }
+        last_json(&c.output().unwrap())
+    };
+    let stressed = eval("random", &["shield.mode=off", "sensing.p_detect=0.9"]);
+    assert!(stressed["collisions"].as_u64().unwrap() > 0, "{stressed}");
+    assert_eq!(eval("random", &[])["collisions"], 0);
+    let net = last_json(
+        &bin()
+            .args(["eval", "--policy", o, "--episodes", "20", "--json", "--set", "sensing.latency=0.4"])
+            .output()
+            .unwrap(),
+    );
+    assert_eq!(net["episodes"], 20);
     std::fs::remove_dir_all(&out).unwrap();
 }
 
@@ -79,6 +100,15 @@ fn bad_input_fails_with_a_message() {
     let bad_config = run(&["train", "--reward", "braking", "--out", o, "--config", cfg.to_str().unwrap()]);
     assert!(!bad_config.status.success());
     assert!(String::from_utf8_lossy(&bad_config.stderr).contains("config"));
+    for (set, says) in [
+        ("nokey=1", "unknown field `nokey`"),
+        ("sensing.p_detect=2", "sensing.p_detect"),
+        ("sensing.p_detect", "is not KEY=VALUE"),
+    ] {
+        let o = run(&["eval", "--policy", "random", "--episodes", "1", "--set", set]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains(says), "--set {set}: {err}");
+    }
     let no_checkpoint = run(&["eval", "--policy", "/nonexistent/run"]);
     assert!(String::from_utf8_lossy(&no_checkpoint.stderr).contains("not a checkpoint directory"));
     let no_server =

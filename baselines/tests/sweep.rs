@@ -221,6 +221,13 @@ fn cells_run_apart_and_merged_equal_one_run_through_the_server() {
     }
     ok(sweep(&apart, &["--merge"]));
     assert_eq!(read(&apart.join("summary.csv")), read(&whole.join("summary.csv")));
+    // `report --from`: the same files rebuilt elsewhere from the folder alone.
+    let rebuilt = dir("rebuilt");
+    ok(bin().args(["report", "--from"]).arg(&apart).arg("--out").arg(&rebuilt).output().unwrap());
+    for f in ["summary.csv", "report.md"] {
+        assert_eq!(read(&rebuilt.join(f)), read(&apart.join(f)), "{f}");
+    }
+    let _ = std::fs::remove_dir_all(&rebuilt);
     for f in FIGURES {
         assert!(apart.join("figures").join(f).is_file());
     }
@@ -242,10 +249,10 @@ fn bad_sweeps_are_refused_with_the_reason() {
     fails(&["--margins", "1,1", "--list-cells"], "margins: a value is given twice");
     fails(&["--eval-episodes", "0", "--list-cells"], "eval_episodes: must be ≥ 1");
     fails(&["--scenario", "no-such-scenario", "--list-cells"], "no-such-scenario");
-    fails(&["--densities", "0.1", "--cell", "20"], "--cell 20: this sweep has 13 cells (0 to 12)");
+    fails(&["--densities", "0.1", "--cell", "50"], "--cell 50: this sweep has 41 cells (0 to 40)");
     fails(&["--seeds", "1,1", "--list-cells"], "seeds: a value is given twice");
     fails(&["--population", "0", "--list-cells"], "population: must be ≥ 1");
-    fails(&["--densities", "0.1", "--task", "9"], "--task 9: this sweep has 2 tasks (0 to 1)");
+    fails(&["--densities", "0.1", "--task", "9"], "--task 9: this sweep has 5 tasks (0 to 4)");
     fails(&["--task", "1", "--cell", "1"], "cannot be used with");
     fails(&["--densities", "x"], "invalid value 'x'");
     fails(&["--serve", "--via", "tcp://127.0.0.1:1"], "cannot be used with");

@@ -68,7 +68,7 @@ impl Default for SweepSpec {
             go_accel: 1.5,
             train_episodes: 20_000,
             eval_episodes: 1000,
-            seeds: vec![1, 2, 3],
+            seeds: (1..=10).collect(),
             eval_seed: 0,
             population: 12,
             dqn: DqnConfig::reference(),

@@ -5,7 +5,7 @@
 use super::trials::{self, Loaded};
 use super::{num, plots, Layout, SweepSpec};
 use crate::checkpoint::write_atomic;
-use anyhow::Result;
+use anyhow::{Context, Result};
 use junction::study::play::Summary;
 use serde::Serialize;
 use std::fmt::Write as _;
@@ -245,11 +245,18 @@ fn paired_table(spec: &SweepSpec, cells: &[Loaded], rows: &[Row], density: f64) 
 
 /// Merges the finished cells; writes the summary, the figures and the report.
 pub fn write(spec: &SweepSpec, layout: &Layout) -> Result<Written> {
-    let cells = trials::load(spec, layout)?;
+    write_to(spec, layout, &layout.out)
+}
+
+/// Merges the finished cells of `from`; writes the summary, the figures and the report into
+/// `out` (`report --from`: a sweep's results rebuilt from its files, e.g. the committed ones).
+pub fn write_to(spec: &SweepSpec, from: &Layout, out: &std::path::Path) -> Result<Written> {
+    let cells = trials::load(spec, from)?;
     let rows = rows(&cells);
-    let summary_csv_path = layout.out.join("summary.csv");
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let summary_csv_path = out.join("summary.csv");
     write_atomic(&summary_csv_path, &summary_csv(&rows))?;
-    let figures = plots::all(spec, &cells, &layout.figures())?;
+    let figures = plots::all(spec, &cells, &out.join("figures"))?;
 
     let timings: Vec<serde_json::Value> = cells
         .iter()
@@ -262,7 +269,7 @@ pub fn write(spec: &SweepSpec, layout: &Layout) -> Result<Written> {
             })
         })
         .collect();
-    let summary_json_path = layout.out.join("summary.json");
+    let summary_json_path = out.join("summary.json");
     let json = serde_json::json!({ "spec": spec, "rows": rows, "cells": timings });
     write_atomic(&summary_json_path, &serde_json::to_string_pretty(&json)?)?;
 
@@ -362,7 +369,7 @@ pub fn write(spec: &SweepSpec, layout: &Layout) -> Result<Written> {
         let name = f.path.file_name().and_then(|n| n.to_str()).unwrap_or_default();
         let _ = writeln!(md, "### {}\n\n![{}](figures/{name})\n\n{}\n", f.title, f.title, f.caption);
     }
-    let report = layout.out.join("report.md");
+    let report = out.join("report.md");
     write_atomic(&report, &md)?;
     Ok(Written {
         report,

@@ -39,9 +39,25 @@ pub struct Loaded {
     pub train: Vec<Trial>,
 }
 
+/// A trial CSV's text: `path`, or where it is absent `path.gz` (the committed sweep keeps its
+/// logs gzipped).
+fn read_csv(path: &Path) -> Result<String> {
+    if path.exists() {
+        return std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()));
+    }
+    let mut gz = path.as_os_str().to_owned();
+    gz.push(".gz");
+    let gz = Path::new(&gz);
+    let file = std::fs::File::open(gz).with_context(|| format!("reading {} (or {})", path.display(), gz.display()))?;
+    let mut text = String::new();
+    std::io::Read::read_to_string(&mut flate2::read::GzDecoder::new(file), &mut text)
+        .with_context(|| format!("reading {}", gz.display()))?;
+    Ok(text)
+}
+
 /// Reads the outcome, min gap and braking columns of a trial CSV (by header names).
 fn read_trials(path: &Path, gap: &str) -> Result<Vec<Trial>> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let text = read_csv(path)?;
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
     let col = |name: &str| {
