@@ -313,7 +313,8 @@ def _iqm_last_axis(x: FloatArray) -> FloatArray:
     """Trimmed mean along the last axis, as scipy.stats.trim_mean(x, 0.25, axis=-1)."""
     n = x.shape[-1]
     cut = int(0.25 * n)
-    s = np.sort(x, axis=-1)
+    # scipy's own partition (not a sort), so that the kept scores are summed in the same order
+    s = np.partition(x, (cut, n - cut - 1), axis=-1)
     return np.mean(s[..., cut : n - cut], axis=-1)
 
 
