@@ -615,12 +615,13 @@ def analyse_density(
             differences[(xn, yn, key)] = hierarchical_paired_difference(
                 x.matrix(key, cols), y.matrix(key, cols), reps, rng_for(seed, tag, xn, yn, key)
             )
-            improvement[(xn, yn, key)] = probability_of_improvement_ci(
-                _oriented(key, x.scores(key)),
-                _oriented(key, y.scores(key)),
-                reps,
-                rng_for(seed, tag, xn, yn, key, "poi"),
-            )
+            xs, ys = x.scores(key), y.scores(key)  # NaN: a run with no trial that went
+            xs, ys = xs[~np.isnan(xs)], ys[~np.isnan(ys)]
+            if len(xs) and len(ys):
+                improvement[(xn, yn, key)] = probability_of_improvement_ci(
+                    _oriented(key, xs), _oriented(key, ys), reps,
+                    rng_for(seed, tag, xn, yn, key, "poi"),
+                )  # fmt: skip
     return DensityStats(
         density, [p.name for p in pols], {p.name: len(p.runs) for p in pols},
         aggregates, rare, differences, improvement, pairs,
@@ -653,6 +654,8 @@ def analyse_all(
         for key in METRIC_KEYS:
             xs = np.stack([_oriented(key, q[xn].scores(key)) for q in per], axis=1)
             ys = np.stack([_oriented(key, q[yn].scores(key)) for q in per], axis=1)
+            if np.isnan(xs).any() or np.isnan(ys).any():
+                continue
             improvement[(xn, yn, key)] = probability_of_improvement_ci(
                 xs, ys, reps, rng_for(seed, "all", xn, yn, key, "poi")
             )
@@ -759,8 +762,8 @@ def density_markdown(s: DensityStats) -> list[str]:
         for xn, yn in s.pairs:
             cells = []
             for k in METRIC_KEYS:
-                e = s.improvement[(xn, yn, k)]
-                cells.append(f"{e.point:.2f} [{e.low:.2f}, {e.high:.2f}]")
+                e = s.improvement.get((xn, yn, k))
+                cells.append("–" if e is None else f"{e.point:.2f} [{e.low:.2f}, {e.high:.2f}]")
             out.append("| " + " | ".join([f"{xn} vs {yn}", *cells]) + " |")
     return out
 

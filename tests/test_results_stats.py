@@ -408,3 +408,16 @@ def test_cli_on_a_real_sweep(repo_root: Path, tmp_path: Path) -> None:
     text = md.read_text()
     assert "40 evaluation episodes per run (seeds 0–39" in text and "2,000 resamples" in text
     assert "| net-b | 3 |" in text and "| net-m-5 − go-when-safe m=0 |" in text
+
+
+def test_a_run_that_never_went_is_left_out_of_d_went(tmp_path: Path) -> None:
+    sweep_dir = make_synthetic_sweep(tmp_path / "sweep", densities=(0.1,), seeds=(1, 2, 3))
+    path = sweep_dir / "cells" / "d0.1-net-b-s2" / "eval-net-b.csv"
+    _write_trials(path, np.random.default_rng(0), p_timeout=1.0, p_crash=0.0)
+    sweep = rs.read_sweep(sweep_dir)
+    stats = rs.analyse_density(sweep.policies[0.1], reps=200)
+    assert stats.aggregates[("net-b", "d_went", "mean")].n == 2
+    assert stats.aggregates[("net-b", "d_all", "mean")].n == 3
+    assert stats.aggregates[("net-b", "timeout", "mean")].point > 1 / 3
+    assert stats.improvement[("net-b", "random m=0", "d_went")].n == 2
+    assert "## Density 0.1" in rs.markdown(sweep, reps=200)
