@@ -132,7 +132,8 @@ def test_probability_of_improvement_equals_rliable(rliable) -> None:
 def test_probability_of_improvement_interval_agrees_with_rliable(rliable) -> None:
     library, metrics = rliable
     rng = np.random.default_rng(5)
-    x, y = rng.normal(0.4, 1, size=(10, 4)), rng.normal(0, 1, size=(8, 4))
+    # Two tasks: rliable runs scipy.stats.mannwhitneyu per task and resample (slow).
+    x, y = rng.normal(0.4, 1, size=(10, 2)), rng.normal(0, 1, size=(8, 2))
     np.random.seed(4321)
     points, intervals = library.get_interval_estimates(
         {"xy": [x, y]}, lambda a, b: np.array([metrics.probability_of_improvement(a, b)]),
