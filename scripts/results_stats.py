@@ -65,6 +65,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import gzip
 import json
 import math
 import sys
@@ -139,9 +140,15 @@ class Trials:
 
 
 def read_trials(path: Path) -> Trials:
-    """An evaluation CSV (trial,seed,agent,outcome,min_distance,braking_steps,...)."""
-    with path.open(newline="") as f:
-        rows = list(csv.DictReader(f))
+    """An evaluation CSV (trial,seed,agent,outcome,min_distance,braking_steps,...), or where it
+    is absent its gzipped copy `path.gz` (the committed sweep's, bench/results/sweep10/)."""
+    gz = path.with_name(path.name + ".gz")
+    if not path.exists() and gz.exists():
+        with gzip.open(gz, "rt", newline="") as f:
+            rows = list(csv.DictReader(f))
+    else:
+        with path.open(newline="") as f:
+            rows = list(csv.DictReader(f))
     rows.sort(key=lambda r: int(r["seed"]))
     seeds = np.array([int(r["seed"]) for r in rows], dtype=np.int64)
     if len(np.unique(seeds)) != len(seeds):
