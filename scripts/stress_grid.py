@@ -50,11 +50,49 @@ FIXES: list[tuple[str, str, str]] = [
     ("sensing.p_detect", "0.8", "sensing.coast_steps=8"),
     *[("sensing.latency", v, "sensing.compensate_latency=true") for v in ("0.2", "0.4", "0.6")],
     ("sensing.occluders", OCCLUDED_CORNERS, "shield.occlusion_phantoms=true"),
+    # The speeders' fix: the phantom beyond the range as fast as the fastest speeder.
+    *[
+        ("traffic.speeders.share", v, "shield.unseen_speed_factor=2.0")
+        for v in ("0.01", "0.05", "0.1")
+    ],
 ]
 
+# The certificate inputs measured on the knob-free traffic (`--measured-delta`): the worst
+# profile's α_c and κ_c of `junction certificate --measure --scenario S --json` (200 episodes ×
+# 300 steps, seed 0), S = t-junction-left at the density: 0.4596 / 0.0752 at 0.1 and
+# 0.5267 / 0.0549 at 0.2. They change only the δ the audit states (not a single decision), so
+# such a point plays the same episodes as its stated-δ twin.
+MEASURED: dict[float, tuple[str, str]] = {0.1: ("0.460", "0.075"), 0.2: ("0.527", "0.055")}
 
-def key(r: dict[str, Any]) -> tuple[str, str, str, str, float, int]:
+
+def key(r: dict[str, Any]) -> tuple[str, str, str, str, float, int, str]:
+    return (
+        r["knob"],
+        r["value"],
+        r.get("fix", ""),
+        r["policy"],
+        r["density"],
+        r["episodes"],
+        r.get("delta", ""),
+    )
+
+
+def twin(r: dict[str, Any]) -> tuple[str, str, str, str, float, int]:
+    """The point a measured-δ record repeats (the same episodes, another stated δ)."""
     return (r["knob"], r["value"], r.get("fix", ""), r["policy"], r["density"], r["episodes"])
+
+
+def same_episodes(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    """Whether two records played the same trajectories: every count but δ's equal."""
+    keys = ("collisions", "timeouts", "go_decisions", "decisions_with_exit_toward", "env_steps")
+    return all(a["row"].get(k) == b["row"].get(k) for k in keys)
+
+
+def measured_args(density: float) -> list[str]:
+    if density not in MEASURED:
+        sys.exit(f"no measured certificate inputs for density {density} (MEASURED)")
+    a, k = MEASURED[density]
+    return ["--set", f"shield.alpha_c={a}", "--set", f"shield.kappa_c={k}"]
 
 
 def run_point(
@@ -64,6 +102,7 @@ def run_point(
     density: float,
     episodes: int,
     threads: int,
+    measured: bool = False,
 ) -> dict[str, Any]:
     knob, value, fix = point
     cmd = [str(binary), "audit", "--episodes", str(episodes), "--densities", str(density)]
@@ -72,13 +111,15 @@ def run_point(
         cmd += ["--stress", f"{knob}={value}"]
     if fix:
         cmd += ["--stress", fix]
+    if measured:
+        cmd += measured_args(density)
     t0 = time.monotonic()
     out = subprocess.run(cmd, capture_output=True, text=True)
     if out.returncode not in (0, 1):  # 1: the shield let a collision through
         sys.exit(f"{' '.join(cmd)} failed ({out.returncode}):\n{out.stderr}")
     report = json.loads(out.stdout)
     row = report["rows"][0]
-    return {
+    record = {
         "knob": knob,
         "value": value,
         "fix": fix,
@@ -89,6 +130,9 @@ def run_point(
         "wall_s": round(time.monotonic() - t0, 2),
         "row": row,
     }
+    if measured:
+        record["delta"] = "measured"
+    return record
 
 
 def main() -> int:
@@ -101,6 +145,11 @@ def main() -> int:
     ap.add_argument("--policies", default=",".join(POLICIES))
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--fixes", action="store_true", help="the fixed points of FIXES, not GRID")
+    ap.add_argument(
+        "--measured-delta",
+        action="store_true",
+        help="GRID's points with the measured certificate inputs (MEASURED): the δ they state",
+    )
     ap.add_argument("--render-only", action="store_true")
     args = ap.parse_args()
     records: list[dict[str, Any]] = json.loads(RECORDS.read_text()) if RECORDS.exists() else []
@@ -109,24 +158,29 @@ def main() -> int:
 
         done = {key(r) for r in records}
         points = FIXES if args.fixes else [(k, v, "") for (k, v, _, _) in GRID]
+        tag = "measured" if args.measured_delta else ""
         todo = [
             (pt, p, float(d))
             for d in args.densities.split(",")
             for p in args.policies.split(",")
             for pt in points
-            if (*pt, p, float(d), args.episodes) not in done
+            if (*pt, p, float(d), args.episodes, tag) not in done
         ]
         for pt, p, d in tqdm(todo, desc="stress grid", unit="point"):
-            records.append(run_point(args.binary, pt, p, d, args.episodes, args.threads))
+            records.append(
+                run_point(args.binary, pt, p, d, args.episodes, args.threads, args.measured_delta)
+            )
             RECORDS.parent.mkdir(parents=True, exist_ok=True)
             RECORDS.write_text(json.dumps(records, indent=1) + "\n")
-    print(table([r for r in records if not r.get("fix")]))
-    if any(r.get("fix") for r in records):
+    measured = {twin(r): r for r in records if r.get("delta") == "measured"}
+    stated = [r for r in records if not r.get("delta")]
+    print(table([r for r in stated if not r.get("fix")], measured))
+    if any(r.get("fix") for r in stated):
         print()
-        print(fixes_table(records))
+        print(fixes_table(stated))
     for d in sorted({r["density"] for r in records}):
-        plain = [r for r in records if r["density"] == d and not r.get("fix")]
-        for name, fig in figures(plain).items():
+        plain = [r for r in stated if r["density"] == d and not r.get("fix")]
+        for name, fig in figures(plain, measured).items():
             path = FIGURES / f"stress_{name}_{d}.png"
             fig.save(path)
             print(f"wrote {path.relative_to(ROOT)}")
@@ -145,7 +199,12 @@ KNOBS = [
     ("sensing.clutter", "false detections / step"),
     ("sensing.occluders", "occluders"),
 ]
-COLOURS = {"random": (31, 119, 180), "go-when-safe": (214, 39, 40), "delta": (90, 90, 90)}
+COLOURS = {
+    "random": (31, 119, 180),
+    "go-when-safe": (214, 39, 40),
+    "delta": (90, 90, 90),
+    "measured": (44, 160, 44),
+}
 
 
 def log_axis(lo: float, hi: float, y0: int, y1: int) -> Any:
@@ -227,15 +286,23 @@ def panels(
     lx = left
     for policy, colour, _ in series:
         g.ellipse([lx, img.height - 22, lx + 8, img.height - 14], fill=COLOURS[colour])
-        name = "stated mean delta" if colour == "delta" else policy
+        name = {
+            "delta": "stated mean delta (alpha_c 0.8, kappa_c 2)",
+            "measured": "measured mean delta (alpha_c, kappa_c of certificate --measure)",
+        }.get(colour, policy)
         g.text((lx + 14, img.height - 18), name, fill="black", font=font, anchor="lm")
-        lx += 170
+        lx += 170 if colour not in ("delta", "measured") else 330
     return img
 
 
-def figures(records: list[dict[str, Any]]) -> dict[str, Any]:
+def figures(
+    records: list[dict[str, Any]], measured: dict[Any, dict[str, Any]] | None = None
+) -> dict[str, Any]:
     d = records[0]["density"] if records else 0
     policies = sorted({r["policy"] for r in records})
+    measured = measured or {}
+    # The measured-δ twin of each stated row, looked up by the row's own identity.
+    by_row = {id(r["row"]): measured.get(twin(r)) for r in records}
 
     def rate(row: dict[str, Any]) -> tuple[float, float, float]:
         lo, hi = row["collisions_per_million_gos_ci95"]
@@ -250,12 +317,18 @@ def figures(records: list[dict[str, Any]]) -> dict[str, Any]:
         1e6,
         "",
     )
+
+    def measured_delta(row: dict[str, Any]) -> tuple[float, None, None] | None:
+        m = by_row.get(id(row))
+        return (m["row"]["mean_delta"], None, None) if m else None
+
     envelope = panels(
         records,
-        f"Exits toward the ego per go decision (dots) vs the shield's stated mean delta (grey), "
-        f"density {d}",
+        f"Exits toward the ego per go decision (dots) vs the shield's mean delta, stated "
+        f"(grey) and measured (green), density {d}",
         [(p, p, lambda row: (row["toward_rate_per_decision"], None, None)) for p in policies]
-        + [(policies[0], "delta", lambda row: (row["mean_delta"], None, None))],
+        + [(policies[0], "delta", lambda row: (row["mean_delta"], None, None))]
+        + [(policies[0], "measured", measured_delta)],
         1e-4,
         1.0,
         "",
@@ -274,8 +347,9 @@ def fixes_table(records: list[dict[str, Any]]) -> str:
     lines = [
         "| policy | density | knob | value | fix | collisions without → with "
         "| per 10⁶ gos with [95 % CI] | timeouts without → with | gos with "
-        "| toward-ego exits / decision without → with |",
-        "| --- | ---: | --- | --- | --- | ---: | ---: | ---: | ---: | ---: |",
+        "| toward-ego exits / decision without → with "
+        "| mean decision steps without → with |",
+        "| --- | ---: | --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     order = {pt: i for i, pt in enumerate(FIXES)}
     fixed = [r for r in records if r.get("fix")]
@@ -292,23 +366,29 @@ def fixes_table(records: list[dict[str, Any]]) -> str:
         was_col = f"{b['collisions']:,}" if b else "—"
         was_to = f"{b['timeouts']:,}" if b else "—"
         was_ex = f"{b['toward_rate_per_decision']:.2e}" if b else "—"
+        steps = row.get("mean_decision_steps")
+        was_st = b.get("mean_decision_steps") if b else None
+        st = f"{was_st:.1f}" if was_st is not None else "—"
+        st += f" → {steps:.1f}" if steps is not None else " → —"
         lines.append(
             f"| {r['policy']} | {r['density']} | `{r['knob']}` | {value} | `{r['fix']}` "
             f"| {was_col} → {col} "
             f"| {row['collisions_per_million_gos']:,.0f} [{lo:,.0f}, {hi:,.0f}] "
             f"| {was_to} → {row['timeouts']:,} | {row['go_decisions']:,} "
-            f"| {was_ex} → {row['toward_rate_per_decision']:.2e} |"
+            f"| {was_ex} → {row['toward_rate_per_decision']:.2e} | {st} |"
         )
     return "\n".join(lines)
 
 
-def table(records: list[dict[str, Any]]) -> str:
+def table(records: list[dict[str, Any]], measured: dict[Any, dict[str, Any]] | None = None) -> str:
     labels = {(k, v): lab for (k, v, _, lab) in GRID}
+    measured = measured or {}
     head = (
         "| policy | density | knob | value | fix | episodes | collisions | per 10⁶ gos [95 % CI] "
         "| timeouts | gos | gos with an unseen intrusion | toward-ego exits / decision "
-        "| mean stated δ |\n"
-        "| --- | ---: | --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"
+        "| mean stated δ | mean measured δ |\n"
+        "| --- | ---: | --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: "
+        "| ---: |"
     )
     lines = [head]
     order = {(k, v): i for i, (k, v, _, _) in enumerate(GRID)}
@@ -332,9 +412,21 @@ def table(records: list[dict[str, Any]]) -> str:
             f"| {'`' + r['fix'] + '`' if r.get('fix') else '—'} | {r['episodes']:,} | {col} "
             f"| {rate:,.0f} [{lo:,.0f}, {hi:,.0f}] | {row['timeouts']:,} | {row['go_decisions']:,} "
             f"| {row.get('decisions_with_unseen_intrusion', 0):,} "
-            f"| {row['toward_rate_per_decision']:.2e} | {row['mean_delta']:.2e} |"
+            f"| {row['toward_rate_per_decision']:.2e} | {row['mean_delta']:.2e} "
+            f"| {measured_cell(r, measured.get(twin(r)))} |"
         )
     return "\n".join(lines)
+
+
+def measured_cell(r: dict[str, Any], m: dict[str, Any] | None) -> str:
+    """The measured δ of the row's twin, bold where the exits toward the ego exceed it; a twin
+    that did not play the same episodes is an error."""
+    if m is None:
+        return "—"
+    if not same_episodes(r, m):
+        sys.exit(f"the measured-δ twin of {twin(r)} played other episodes: {m.get('command', '')}")
+    d = m["row"]["mean_delta"]
+    return f"**{d:.2e}**" if r["row"]["toward_rate_per_decision"] > d else f"{d:.2e}"
 
 
 if __name__ == "__main__":

@@ -71,3 +71,39 @@ def test_a_fixed_point_stands_beside_the_same_point_without_its_fix() -> None:
     assert len(rows) == 2  # fixed points only
     assert "| `sensing.coast_steps=5` | 120 → **0** | 0 [0, 3,000] | 7 → 7 | 1,000 |" in rows[0]
     assert "| — → **0** |" in rows[1]  # no unfixed twin: said, not invented
+
+
+def test_the_measured_delta_twin_is_set_beside_the_stated_and_bold_when_exceeded() -> None:
+    plain = record("sensing.latency", "0.4", "random", 0)
+    plain["row"]["toward_rate_per_decision"] = 2e-2
+    twin = record("sensing.latency", "0.4", "random", 0) | {"delta": "measured"}
+    twin["row"]["toward_rate_per_decision"] = 2e-2
+    twin["row"]["mean_delta"] = 5e-2
+    measured = {stress_grid.twin(twin): twin}
+    row = stress_grid.table([plain], measured).splitlines()[2]
+    assert row.endswith("| 2.00e-02 | 1.70e-02 | 5.00e-02 |")  # exits above stated, not measured
+    twin["row"]["mean_delta"] = 1e-2
+    assert stress_grid.table([plain], measured).splitlines()[2].endswith("| **1.00e-02** |")
+    figs = stress_grid.figures([plain], measured)
+    assert (44, 160, 44) in {c for _, c in figs["envelope"].getcolors(1 << 20)}
+    # A twin that played other episodes is refused, not drawn.
+    twin["row"]["timeouts"] = 8
+    try:
+        stress_grid.table([plain], measured)
+    except SystemExit as e:
+        assert "other episodes" in str(e)
+    else:
+        raise AssertionError("a twin with other counts was accepted")
+
+
+def test_the_fix_table_sets_decision_steps_beside_where_recorded() -> None:
+    plain = record("traffic.speeders.share", "0.1", "random", 1)
+    plain["row"]["mean_decision_steps"] = 16.2
+    fixed = record("traffic.speeders.share", "0.1", "random", 0) | {
+        "fix": "shield.unseen_speed_factor=2.0"
+    }
+    fixed["row"]["mean_decision_steps"] = 19.5
+    rows = stress_grid.fixes_table([plain, fixed]).splitlines()[2:]
+    assert rows[0].endswith("| 16.2 → 19.5 |")
+    del plain["row"]["mean_decision_steps"]
+    assert stress_grid.fixes_table([plain, fixed]).splitlines()[2].endswith("| — → 19.5 |")
