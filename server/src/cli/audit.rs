@@ -3,7 +3,7 @@
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use junction::scenario::{Scenario, ShieldMode, STRESS_FIXES, STRESS_KNOBS};
+use junction::scenario::{Scenario, ShieldMode, SpeedCover, STRESS_FIXES, STRESS_KNOBS};
 use junction::study::audit::{audit, AuditReport};
 use junction::study::play::{Policy, PolicyKind};
 use serde::Serialize;
@@ -38,8 +38,8 @@ pub struct AuditArgs {
     /// apply together). Knobs: sensing.occluders, sensing.p_detect, sensing.clutter,
     /// sensing.latency, traffic.speeders.share / .min / .max, traffic.non_yielding
     /// (docs/scenarios.md; docs/safety.md, "When the assumptions break"); and their fixes,
-    /// sensing.coast_steps, sensing.compensate_latency and shield.occlusion_phantoms
-    /// (docs/safety.md §8.1, "Fixes").
+    /// sensing.coast_steps, sensing.compensate_latency, shield.occlusion_phantoms and
+    /// shield.unseen_speed_factor (docs/safety.md §8.1, "Fixes").
     #[arg(long = "stress", value_name = "KNOB=VALUE", value_parser = parse_stress)]
     stress: Vec<(String, toml::Value)>,
     /// Override any scenario field: --set traffic.imperfection=0 (repeatable).
@@ -86,6 +86,12 @@ struct Output<'a> {
     policy: PolicyKind,
     /// The stress knobs given, as set (field → value).
     stress: serde_json::Map<String, serde_json::Value>,
+    /// The share of drivers' speed factors at most the phantom's (it does not depend on the
+    /// density): the drivers the guarantee covers from beyond the sensing range.
+    #[serde(flatten)]
+    cover: SpeedCover,
+    /// Valid settings that break an assumption of the guarantee (`Scenario::warnings`).
+    warnings: Vec<String>,
     seed: u64,
     episodes_per_density: u64,
     threads: usize,
@@ -106,6 +112,10 @@ fn print_table(out: &Output<'_>) -> std::io::Result<()> {
     if !out.stress.is_empty() {
         let knobs: Vec<String> = out.stress.iter().map(|(k, v)| format!("{k} = {v}")).collect();
         outln!("stress: {}", knobs.join(", "))?;
+    }
+    outln!("{}", out.cover.text())?;
+    for w in &out.warnings {
+        outln!("warning: {w}")?;
     }
     outln!(
         "{:>8} {:>9} {:>6} {:>19} {:>8} {:>9} {:>10} {:>6} {:>11} {:>11} {:>7} {:>11} {:>7} {:>10} {:>10} {:>11} {:>8}",
@@ -195,6 +205,12 @@ pub fn run(args: AuditArgs) -> Result<ExitCode> {
         base = base.with_overrides(set)?;
     }
     let mode = base.shield.mode;
+    let warnings = base.warnings();
+    if args.json {
+        for w in &warnings {
+            eprintln!("warning: {w}");
+        }
+    }
     let policy =
         Policy { kind: args.policy, go_action: super::go_action(&base, args.policy, args.go_accel)? };
     let bar = super::progress(args.episodes * args.densities.len() as u64, "episodes")?;
@@ -216,6 +232,8 @@ pub fn run(args: AuditArgs) -> Result<ExitCode> {
         shield_mode: mode,
         policy: args.policy,
         stress: args.stress.iter().map(|(k, v)| (k.clone(), toml_to_json(v))).collect(),
+        cover: base.unseen_speed_cover(),
+        warnings,
         seed: args.seed,
         episodes_per_density: args.episodes,
         threads,

@@ -443,6 +443,8 @@ fn measured_text(m: &junction::study::measure::Measured) -> String {
         "worst profile: alpha_c {:.3}, kappa_c {:.3}, kappa_n {:.2}, delta {:.3e} (Cantelli {:.3e})\n",
         m.alpha_c, m.kappa_c, m.kappa_n, m.delta, m.delta_cantelli
     );
+    s += &m.unseen_speed.text();
+    s.push('\n');
     s
 }
 
@@ -578,6 +580,9 @@ fn run(cmd: Command) -> Result<ExitCode> {
                 bail!("--episodes and --steps must be at least 1");
             }
             let sc = Scenario::load(&scenario)?;
+            for w in sc.warnings() {
+                eprintln!("warning: {w}");
+            }
             eprintln!("measuring over {episodes} episodes of {steps} steps, with and without noise");
             let m = junction::study::measure::measure(&sc, episodes, steps, seed);
             if json {

@@ -269,3 +269,25 @@ pub(super) fn validate(s: &Scenario) -> Result<(), ScenarioError> {
         Err(ScenarioError::Invalid(c.0))
     }
 }
+
+/// Valid settings under which the guarantee does not cover every driver (`Scenario::warnings`).
+pub(super) fn warnings(s: &Scenario) -> Vec<String> {
+    let mut w = Vec::new();
+    let sp = &s.traffic.speeders;
+    let u = s.shield.unseen_speed_factor;
+    if sp.share > 0.0 && sp.max > u && s.shield.enabled && s.shield.mode != ShieldMode::Off {
+        let cover = s.unseen_speed_cover();
+        w.push(format!(
+            "traffic.speeders.max = {} exceeds shield.unseen_speed_factor = {u}: {:.1} % of the speeders \
+             (traffic.speeders.share = {}) can arrive from beyond the sensing range faster than the \
+             shield's phantom, outside its guarantee (unseen speed cover {:.6}); set \
+             shield.unseen_speed_factor to at least {} to cover them (docs/safety.md §8.1)",
+            sp.max,
+            100.0 * (1.0 - cover.speeders_cover),
+            sp.share,
+            cover.unseen_speed_cover,
+            sp.max
+        ));
+    }
+    w
+}

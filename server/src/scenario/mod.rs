@@ -5,9 +5,11 @@
 
 mod builtin;
 mod check;
+mod cover;
 mod overrides;
 
 pub use builtin::{builtin, builtin_names};
+pub use cover::SpeedCover;
 pub(crate) use overrides::resolve_alias;
 pub use overrides::{overrides_table, parse_override};
 
@@ -65,8 +67,12 @@ pub const STRESS_KNOBS: [&str; 8] = [
 
 /// The fixes for the stress knobs (docs/safety.md §8.1, "Fixes"), each off by default: scenario
 /// fields that `junction audit --stress` takes beside the knobs.
-pub const STRESS_FIXES: [&str; 3] =
-    ["sensing.coast_steps", "sensing.compensate_latency", "shield.occlusion_phantoms"];
+pub const STRESS_FIXES: [&str; 4] = [
+    "sensing.coast_steps",
+    "sensing.compensate_latency",
+    "shield.occlusion_phantoms",
+    "shield.unseen_speed_factor",
+];
 
 /// Every number the simulator uses, in the sections of a scenario file (docs/scenarios.md).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -808,6 +814,18 @@ impl Scenario {
     /// Checks every range and cross-field constraint (docs/scenarios.md); what `from_toml` runs.
     pub fn validate(&self) -> Result<(), ScenarioError> {
         check::validate(self)
+    }
+
+    /// What is valid but breaks an assumption of the guarantee, one message each naming the
+    /// keys at fault (`junction audit` and `certificate --measure` print them): speeders faster
+    /// than the phantom beyond the sensing range.
+    pub fn warnings(&self) -> Vec<String> {
+        check::warnings(self)
+    }
+
+    /// The share of drivers' speed factors the phantom beyond the sensing range covers.
+    pub fn unseen_speed_cover(&self) -> SpeedCover {
+        SpeedCover::of(self)
     }
 }
 

@@ -233,6 +233,9 @@ pub struct Measured {
     pub stated_alpha_c: f64,
     /// The scenario's stated κ_c.
     pub stated_kappa_c: f64,
+    /// The share of drivers' speed factors at most `shield.unseen_speed_factor`: the drivers
+    /// the certificate covers from beyond the sensing range (docs/safety.md §8.1).
+    pub unseen_speed: crate::scenario::SpeedCover,
     /// Each go profile's measured certificate.
     pub profiles: Vec<ProfileBound>,
     /// The spread at every horizon, s.
@@ -336,6 +339,7 @@ pub fn measure(sc: &Scenario, episodes: u32, steps: u32, seed: u64) -> Measured 
         delta_cantelli: worst.delta_cantelli,
         stated_alpha_c: sc.shield.alpha_c,
         stated_kappa_c: sc.shield.kappa_c,
+        unseen_speed: sc.unseen_speed_cover(),
         profiles,
         spread: spreads,
     }
