@@ -85,6 +85,9 @@ pub struct Tally {
     /// Agent trials that ended in a collision.
     pub collisions: u64,
     pub(crate) timeouts: u64,
+    /// Decision steps over all trials (each trial's `EpisodeMetrics::decision_steps`): the
+    /// waiting a stricter shield costs, beside the timeouts.
+    pub(crate) decision_steps: u64,
     /// Episode seeds of the first collisions (`junction simulate --seed S --episodes 1`
     /// replays one).
     pub collision_seeds: Vec<u64>,
@@ -156,6 +159,7 @@ impl Tally {
         self.successes += o.successes;
         self.collisions += o.collisions;
         self.timeouts += o.timeouts;
+        self.decision_steps += o.decision_steps;
         let room = MAX_SEEDS.saturating_sub(self.collision_seeds.len());
         self.collision_seeds.extend(o.collision_seeds.iter().take(room));
         self.env_steps += o.env_steps;
@@ -186,6 +190,7 @@ impl Tally {
 
     fn trial(&mut self, m: &EpisodeMetrics, seed: u64) {
         self.trials += 1;
+        self.decision_steps += u64::from(m.decision_steps);
         self.cost += m.cost;
         for (term, c) in CostTerm::ALL.iter().zip(m.costs) {
             *self.costs.entry(term.name().to_string()).or_insert(0.0) += c;
@@ -222,6 +227,8 @@ pub struct AuditReport {
     /// Mean per-vehicle bound 1/(2κ_n²) over go decisions.
     pub mean_vehicle_bound: f64,
     pub(crate) mean_vehicles_per_decision: f64,
+    /// Mean decision steps per agent trial.
+    pub mean_decision_steps: f64,
     /// Collisions per 10⁶ go decisions (agent trials that collided ÷ go decisions × 10⁶).
     pub collisions_per_million_gos: f64,
     /// Its two-sided 95 % Clopper–Pearson interval, per 10⁶ go decisions.
@@ -243,6 +250,7 @@ impl AuditReport {
             mean_delta: mean(tally.sum_delta, tally.go_decisions),
             mean_vehicle_bound: mean(tally.sum_vehicle_bound, tally.go_decisions),
             mean_vehicles_per_decision: per(tally.vehicle_decisions, tally.go_decisions),
+            mean_decision_steps: per(tally.decision_steps, tally.trials),
             collisions_per_million_gos: per(tally.collisions, tally.go_decisions) * 1e6,
             collisions_per_million_gos_ci95: [ci.0 * 1e6, ci.1 * 1e6],
             seconds,
