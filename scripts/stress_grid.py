@@ -288,10 +288,10 @@ def panels(
         g.ellipse([lx, img.height - 22, lx + 8, img.height - 14], fill=COLOURS[colour])
         name = {
             "delta": "stated mean delta (alpha_c 0.8, kappa_c 2)",
-            "measured": "measured mean delta (alpha_c, kappa_c of certificate --measure)",
+            "measured": "measured delta (certificate --measure)",
         }.get(colour, policy)
         g.text((lx + 14, img.height - 18), name, fill="black", font=font, anchor="lm")
-        lx += 170 if colour not in ("delta", "measured") else 330
+        lx += 170 if colour not in ("delta", "measured") else 300
     return img
 
 
@@ -303,6 +303,12 @@ def figures(
     measured = measured or {}
     # The measured-δ twin of each stated row, looked up by the row's own identity.
     by_row = {id(r["row"]): measured.get(twin(r)) for r in records}
+    # The δs are drawn for one policy's gos (the two differ little): the one with the most
+    # measured twins, so a partial measured run draws what it has.
+    ref = max(
+        policies or [""],
+        key=lambda p: sum(twin(r) in measured for r in records if r["policy"] == p),
+    )
 
     def rate(row: dict[str, Any]) -> tuple[float, float, float]:
         lo, hi = row["collisions_per_million_gos_ci95"]
@@ -327,8 +333,8 @@ def figures(
         f"Exits toward the ego per go decision (dots) vs the shield's mean delta, stated "
         f"(grey) and measured (green), density {d}",
         [(p, p, lambda row: (row["toward_rate_per_decision"], None, None)) for p in policies]
-        + [(policies[0], "delta", lambda row: (row["mean_delta"], None, None))]
-        + [(policies[0], "measured", measured_delta)],
+        + [(ref, "delta", lambda row: (row["mean_delta"], None, None))]
+        + [(ref, "measured", measured_delta)],
         1e-4,
         1.0,
         "",
