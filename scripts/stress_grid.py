@@ -150,6 +150,9 @@ def main() -> int:
         action="store_true",
         help="GRID's points with the measured certificate inputs (MEASURED): the δ they state",
     )
+    ap.add_argument(
+        "--only", default="", help="run only the points of these knobs (comma-separated)"
+    )
     ap.add_argument("--render-only", action="store_true")
     args = ap.parse_args()
     records: list[dict[str, Any]] = json.loads(RECORDS.read_text()) if RECORDS.exists() else []
@@ -165,6 +168,7 @@ def main() -> int:
             for p in args.policies.split(",")
             for pt in points
             if (*pt, p, float(d), args.episodes, tag) not in done
+            and (not args.only or pt[0] in args.only.split(","))
         ]
         for pt, p, d in tqdm(todo, desc="stress grid", unit="point"):
             records.append(
