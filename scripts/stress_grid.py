@@ -358,8 +358,8 @@ def fixes_table(records: list[dict[str, Any]]) -> str:
         "| policy | density | knob | value | fix | collisions without → with "
         "| per 10⁶ gos with [95 % CI] | timeouts without → with | gos with "
         "| toward-ego exits / decision without → with "
-        "| mean decision steps without → with |",
-        "| --- | ---: | --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |",
+        "| mean decision steps without → with | world steps / episode without → with |",
+        "| --- | ---: | --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     order = {pt: i for i, pt in enumerate(FIXES)}
     fixed = [r for r in records if r.get("fix")]
@@ -380,12 +380,18 @@ def fixes_table(records: list[dict[str, Any]]) -> str:
         was_st = b.get("mean_decision_steps") if b else None
         st = f"{was_st:.1f}" if was_st is not None else "—"
         st += f" → {steps:.1f}" if steps is not None else " → —"
+
+        def world(rec: dict[str, Any] | None) -> str:
+            n = rec["row"].get("env_steps") if rec else None
+            return f"{n / rec['episodes']:.1f}" if n is not None and rec else "—"
+
+        ws = f"{world(base)} → {world(r)}"
         lines.append(
             f"| {r['policy']} | {r['density']} | `{r['knob']}` | {value} | `{r['fix']}` "
             f"| {was_col} → {col} "
             f"| {row['collisions_per_million_gos']:,.0f} [{lo:,.0f}, {hi:,.0f}] "
             f"| {was_to} → {row['timeouts']:,} | {row['go_decisions']:,} "
-            f"| {was_ex} → {row['toward_rate_per_decision']:.2e} | {st} |"
+            f"| {was_ex} → {row['toward_rate_per_decision']:.2e} | {st} | {ws} |"
         )
     return "\n".join(lines)
 

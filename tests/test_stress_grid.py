@@ -103,7 +103,8 @@ def test_the_fix_table_sets_decision_steps_beside_where_recorded() -> None:
         "fix": "shield.unseen_speed_factor=2.0"
     }
     fixed["row"]["mean_decision_steps"] = 19.5
+    plain["row"]["env_steps"] = 198_000
     rows = stress_grid.fixes_table([plain, fixed]).splitlines()[2:]
-    assert rows[0].endswith("| 16.2 → 19.5 |")
+    assert rows[0].endswith("| 16.2 → 19.5 | 198.0 → — |")
     del plain["row"]["mean_decision_steps"]
-    assert stress_grid.fixes_table([plain, fixed]).splitlines()[2].endswith("| — → 19.5 |")
+    assert "| — → 19.5 |" in stress_grid.fixes_table([plain, fixed]).splitlines()[2]
