@@ -6,7 +6,9 @@
 
 `junction-baselines report --from bench/results/sweep10` rebuilds the sweep's report.md and its
 figures from the committed files alone; this script puts the report's tables (its sections from
-"## Density" up to "## Figures") between the page's markers and its figures into docs/figures/.
+"## Density" up to "## Figures") between the page's markers and its figures into docs/figures/,
+and writes docs/results-statistics.md with scripts/results_stats.py (deterministic: its bootstrap
+generators are seeded).
 Everything else on the page (status, the claims table, notes) is written by hand from those
 tables. tests/test_artefacts.py runs `--check`.
 """
@@ -24,6 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PAGE = ROOT / "docs" / "results.md"
 FIGURES = ROOT / "docs" / "figures"
 SWEEP = ROOT / "bench" / "results" / "sweep10"
+STATS = ROOT / "docs" / "results-statistics.md"
 BEGIN, END = "<!-- report:begin -->", "<!-- report:end -->"
 
 
@@ -61,13 +64,24 @@ def main() -> int:
         )
         page = PAGE.read_text()
         new = splice(page, tables((out / "report.md").read_text()))
+        stats = out / "statistics.md"
+        subprocess.run(
+            [sys.executable, str(ROOT / "scripts" / "results_stats.py"), "--sweep", str(a.sweep)]
+            + ["--markdown", str(stats)],
+            check=True,
+            capture_output=True,
+        )
         if a.check:
-            if new != page:
-                print(f"{PAGE.relative_to(ROOT)} differs from what {a.sweep} rebuilds")
-                return 1
-            print(f"{PAGE.relative_to(ROOT)}: its tables are what {a.sweep} rebuilds")
-            return 0
+            bad = [p for p, t in [(PAGE, new), (STATS, stats.read_text())] if p.read_text() != t]
+            for p in bad:
+                print(f"{p.relative_to(ROOT)} differs from what {a.sweep} rebuilds")
+            if not bad:
+                print(
+                    f"{PAGE.relative_to(ROOT)} and {STATS.relative_to(ROOT)}: what {a.sweep} gives"
+                )
+            return 1 if bad else 0
         PAGE.write_text(new)
+        shutil.copy2(stats, STATS)
         for f in sorted((out / "figures").glob("*.png")):
             shutil.copy2(f, FIGURES / f.name)
         print(

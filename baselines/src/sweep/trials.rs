@@ -48,7 +48,8 @@ fn read_csv(path: &Path) -> Result<String> {
     let mut gz = path.as_os_str().to_owned();
     gz.push(".gz");
     let gz = Path::new(&gz);
-    let file = std::fs::File::open(gz).with_context(|| format!("reading {} (or {})", path.display(), gz.display()))?;
+    let file = std::fs::File::open(gz)
+        .with_context(|| format!("reading {} (or {})", path.display(), gz.display()))?;
     let mut text = String::new();
     std::io::Read::read_to_string(&mut flate2::read::GzDecoder::new(file), &mut text)
         .with_context(|| format!("reading {}", gz.display()))?;
