@@ -33,18 +33,19 @@ SAFETY = ROOT / "docs" / "safety.md"
 BEGIN, END = "<!-- stress-nets:begin -->", "<!-- stress-nets:end -->"
 
 sys.path.insert(0, str(ROOT / "scripts"))
-from stress_grid import OCCLUDED_CORNERS  # noqa: E402
+from stress_grid import GRID  # noqa: E402
 
-# (knob, value as --set takes it, label): one value per knob, the grid's harshest that a
-# decision still survives often enough to compare policies.
+# (knob, value as --set takes it, label): every point of scripts/stress_grid.py's grid.
+KNOB_NAMES = {
+    "sensing.p_detect": "p_detect",
+    "sensing.latency": "latency",
+    "traffic.speeders.share": "speeders",
+    "traffic.non_yielding": "not yielding",
+    "sensing.clutter": "clutter",
+    "sensing.occluders": "occluders",
+}
 POINTS: list[tuple[str, str, str]] = [
-    ("none", "", "none"),
-    ("sensing.p_detect", "0.95", "p_detect 0.95"),
-    ("sensing.latency", "0.4", "latency 0.4 s"),
-    ("traffic.speeders.share", "0.1", "10 % speeders"),
-    ("traffic.non_yielding", "0.05", "5 % not yielding"),
-    ("sensing.clutter", "1", "clutter 1 / step"),
-    ("sensing.occluders", OCCLUDED_CORNERS, "occluded corners"),
+    (k, v, "none" if k == "none" else f"{KNOB_NAMES[k]} {lab}") for (k, v, _, lab) in GRID
 ]
 MODES = ["mask", "off"]
 BUILTINS = ["random", "go-when-safe"]
