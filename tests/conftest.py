@@ -24,3 +24,12 @@ def junction_bin() -> Path:
         return find_binary(search_from=REPO_ROOT)
     except BinaryNotFoundError as err:
         pytest.fail(str(err), pytrace=False)
+
+
+@pytest.fixture(scope="session")
+def baselines_bin() -> Path:
+    """This repo's `junction-baselines` release build (the sweeps', eval's and report's tests)."""
+    b = REPO_ROOT / "target" / "release" / "junction-baselines"
+    if not b.is_file():
+        pytest.fail(f"{b} not built: cargo build --release -p junction-baselines", pytrace=False)
+    return b

@@ -25,11 +25,8 @@ def artefacts(repo_root: Path) -> Path:
 
 
 @pytest.fixture(scope="module")
-def baselines(repo_root: Path) -> Path:
-    b = repo_root / "target" / "release" / "junction-baselines"
-    if not b.is_file():
-        pytest.fail(f"{b} not built: cargo build --release -p junction-baselines", pytrace=False)
-    return b
+def baselines(baselines_bin: Path) -> Path:
+    return baselines_bin
 
 
 def test_the_committed_files_rebuild_the_committed_report(

@@ -28,11 +28,8 @@ def _load(repo_root: Path):  # noqa: ANN202 (a module)
 
 
 @pytest.fixture(scope="module")
-def baselines(repo_root: Path) -> Path:
-    b = repo_root / "target" / "release" / "junction-baselines"
-    if not b.is_file():
-        pytest.fail(f"{b} not built: cargo build --release -p junction-baselines", pytrace=False)
-    return b
+def baselines(baselines_bin: Path) -> Path:
+    return baselines_bin
 
 
 def test_ray_sweep_equals_the_local_sweep(repo_root: Path, baselines: Path, tmp_path: Path) -> None:

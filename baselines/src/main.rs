@@ -5,8 +5,7 @@ use clap::{Parser, Subcommand, ValueEnum};
 use junction::scenario::RewardKind;
 use junction_baselines::config::DqnConfig;
 use junction_baselines::eval::{eval, EvalOptions, PolicySpec};
-use junction_baselines::poptrain::{train_population, NetSpec, PopulationOptions};
-use junction_baselines::remote::RemotePopulation;
+use junction_baselines::poptrain::{train_population_in, NetSpec, PopulationOptions};
 use junction_baselines::scenario::{self, Overrides};
 use junction_baselines::source::{InProcess, Source};
 use junction_baselines::sweep::driver::{self, RunOptions};
@@ -291,22 +290,7 @@ fn run(cmd: Command) -> Result<()> {
                     })
                     .collect();
                 let opts = PopulationOptions { nets, config, episodes, quiet, device, on_episode: None };
-                let reports = match &via {
-                    None => {
-                        let mut envs = opts
-                            .nets
-                            .iter()
-                            .map(|n| Ok(Box::new(InProcess::new(n.scenario.clone())?) as Box<dyn Source>))
-                            .collect::<Result<Vec<_>>>()?;
-                        train_population(&mut envs, &opts)?
-                    }
-                    Some(endpoint) => {
-                        // One handle of P envs: one step request per population step.
-                        let base = scenario::load(&scenario, &Overrides::default())?;
-                        let mut envs = RemotePopulation::connect(endpoint, &base, &vec![o; opts.nets.len()])?;
-                        train_population(&mut envs, &opts)?
-                    }
-                };
+                let reports = train_population_in(&opts, via.as_deref(), &scenario)?;
                 return print(&reports, json);
             }
             if device != tch::Device::Cpu {

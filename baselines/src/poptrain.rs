@@ -19,7 +19,7 @@ use crate::population::Population;
 use crate::progress::{Bar, Rates};
 use crate::replay::{BatchBuf, Replay, Transition};
 use crate::scenario::Overrides;
-use crate::source::PopEnvs;
+use crate::source::{InProcess, PopEnvs, Source};
 use crate::train::{training_seed, TrainReport};
 use anyhow::{bail, Context, Result};
 use junction::env::Outcome;
@@ -81,6 +81,32 @@ struct Member {
     /// Batches sampled this population step and not yet learnt from.
     due: usize,
     out: PathBuf,
+}
+
+/// Trains (or resumes) every net of `opts` in envs of its own: in-process, or through the server
+/// at `via` as one handle of P envs of `base` (the nets' scenario before their overrides: one
+/// step request per population step).
+pub fn train_population_in(
+    opts: &PopulationOptions,
+    via: Option<&str>,
+    base: &str,
+) -> Result<Vec<TrainReport>> {
+    match via {
+        None => {
+            let mut envs = opts
+                .nets
+                .iter()
+                .map(|n| Ok(Box::new(InProcess::new(n.scenario.clone())?) as Box<dyn Source>))
+                .collect::<Result<Vec<_>>>()?;
+            train_population(&mut envs, opts)
+        }
+        Some(endpoint) => {
+            let base = crate::scenario::load(base, &Overrides::default())?;
+            let o: Vec<Overrides> = opts.nets.iter().map(|n| n.source.1).collect();
+            let mut envs = crate::remote::RemotePopulation::connect(endpoint, &base, &o)?;
+            train_population(&mut envs, opts)
+        }
+    }
 }
 
 /// Trains (or resumes) every net of `opts`; net i plays in `envs`' env i, all stepped at once.

@@ -5,10 +5,8 @@
 use super::{num, Cell, CellKind, Layout, SweepSpec, CELL_FILE};
 use crate::checkpoint::{self, Totals, REPLAY_FILE};
 use crate::eval::{open, play_greedy, play_policy};
-use crate::poptrain::{train_population, NetSpec, PopulationOptions};
-use crate::remote::RemotePopulation;
+use crate::poptrain::{train_population_in, NetSpec, PopulationOptions};
 use crate::scenario::Overrides;
-use crate::source::{InProcess, Source};
 use anyhow::{bail, Context, Result};
 use junction::scenario::{RewardKind, Scenario};
 use junction::study::play::{Policy, PolicyKind, Summary};
@@ -280,24 +278,8 @@ pub fn run_nets(
     };
     tch::set_num_threads(spec.dqn.train.threads);
     let labels: Vec<String> = todo.iter().map(Cell::id).collect();
-    let reports = match via {
-        None => {
-            let mut envs = opts
-                .nets
-                .iter()
-                .map(|n| Ok(Box::new(InProcess::new(n.scenario.clone())?) as Box<dyn Source>))
-                .collect::<Result<Vec<_>>>()?;
-            train_population(&mut envs, &opts)
-        }
-        Some(endpoint) => {
-            // One handle of P envs: one step request per population step.
-            let base = crate::scenario::load(&spec.scenario, &Overrides::default())?;
-            let o: Vec<Overrides> = opts.nets.iter().map(|n| n.source.1).collect();
-            let mut envs = RemotePopulation::connect(endpoint, &base, &o)?;
-            train_population(&mut envs, &opts)
-        }
-    }
-    .with_context(|| format!("training the population {}", labels.join(", ")))?;
+    let reports = train_population_in(&opts, via, &spec.scenario)
+        .with_context(|| format!("training the population {}", labels.join(", ")))?;
     let trained = t0.elapsed().as_secs_f64();
     let mut evaluated = done_units + todo.len() as u64 * spec.train_episodes;
     for ((c, net), report) in todo.iter().zip(&opts.nets).zip(reports) {
