@@ -130,8 +130,15 @@ def run(
     }
 
 
-def pooled(records: list[dict[str, Any]], policy: str, knob: str, mode: str) -> dict[str, Any]:
-    rs = [r for r in records if r["policy"] == policy and r["knob"] == knob and r["mode"] == mode]
+def pooled(
+    records: list[dict[str, Any]], policy: str, knob: str, value: str, mode: str
+) -> dict[str, Any]:
+    """A policy's trials at one stress point and mode, pooled over its training seeds."""
+    rs = [
+        r
+        for r in records
+        if (r["policy"], r["knob"], r["value"], r["mode"]) == (policy, knob, value, mode)
+    ]
     n = sum(r["summary"]["episodes"] for r in rs)
     k = sum(r["summary"]["collisions"] for r in rs)
     t = sum(r["summary"]["timeouts"] for r in rs)
@@ -162,11 +169,11 @@ def table(records: list[dict[str, Any]]) -> str:
         cols = " | ".join(f"{p} {m}" for p in pols for m in ("shield", "none"))
         out.append(f"| {what} | {cols} |")
         out.append("| --- |" + " --- |" * (2 * len(pols)))
-        for knob, _, label in POINTS:
+        for knob, value, label in POINTS:
             cells = []
             for p in pols:
                 for mode in MODES:
-                    g = pooled(records, p, knob, mode)
+                    g = pooled(records, p, knob, value, mode)
                     if g["n"] == 0:
                         cells.append("—")
                     elif what == "collisions":
@@ -201,10 +208,10 @@ def figure(records: list[dict[str, Any]]) -> Any:
         fill="black",
         font=ImageFont.load_default(size=16),
     )
-    groups = [pooled(records, p, k, m) for p in pols for (k, _, _) in POINTS for m in MODES]
+    groups = [pooled(records, p, k, v, m) for p in pols for (k, v, _) in POINTS for m in MODES]
     peak = max([clopper_pearson(gr["k"], gr["n"])[1] for gr in groups if gr["n"]] + [1e-3])
     ymax = 1000 * peak * 1.05
-    for i, (knob, _, label) in enumerate(POINTS):
+    for i, (knob, value, label) in enumerate(POINTS):
         x0, y0 = left + (i % cols) * pw, top + (i // cols) * ph
         x1, y1 = x0 + pw - 30, y0 + ph - 70
         g.rectangle([x0, y0, x1, y1], outline="black")
@@ -217,7 +224,7 @@ def figure(records: list[dict[str, Any]]) -> Any:
         slot = (x1 - x0) / len(pols)
         for j, p in enumerate(pols):
             for m_i, mode in enumerate(MODES):
-                gr = pooled(records, p, knob, mode)
+                gr = pooled(records, p, knob, value, mode)
                 if gr["n"] == 0:
                     continue
                 lo, hi = clopper_pearson(gr["k"], gr["n"])

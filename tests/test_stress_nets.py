@@ -42,8 +42,10 @@ def test_clopper_pearson_at_its_closed_forms() -> None:
     assert lo < 0.03 < hi and hi - lo < 0.03
 
 
-def test_nets_are_pooled_over_seeds_and_modes_kept_apart() -> None:
+def test_nets_are_pooled_over_seeds_and_values_and_modes_kept_apart() -> None:
     records = [
+        # Another value of a knob is another row, never pooled with the first.
+        {**record("random", None, "sensing.p_detect", "mask", 9, 0), "value": "0.8"},
         record("random", None, "none", "mask", 0, 1),
         record("random", None, "none", "off", 20, 0),
         record("net-m-5", 1, "none", "mask", 0, 3),
@@ -51,7 +53,7 @@ def test_nets_are_pooled_over_seeds_and_modes_kept_apart() -> None:
         record("net-m-5", 1, "none", "off", 6, 0),
         record("net-m-5", 2, "none", "off", 10, 0),
     ]
-    g = stress_nets.pooled(records, "net-m-5", "none", "off")
+    g = stress_nets.pooled(records, "net-m-5", "none", "", "off")
     assert (g["n"], g["k"], g["seeds"]) == (200, 16, 2)
     text = stress_nets.table(records)
     rows = [line for line in text.splitlines() if line.startswith("| none |")]
@@ -62,6 +64,10 @@ def test_nets_are_pooled_over_seeds_and_modes_kept_apart() -> None:
     assert cells[3].startswith("80.0 [")
     assert [c.strip() for c in timeouts.split("|")[2:-1]] == ["10.0", "0.0", "40.0", "0.0"]
     assert "pooled over training seeds 1, 2" in text
+    p99 = next(line for line in text.splitlines() if line.startswith("| p_detect 0.99 |"))
+    assert p99.split("|")[2].strip() == "—"  # only 0.8 was run
+    p80 = next(line for line in text.splitlines() if line.startswith("| p_detect 0.8 |"))
+    assert p80.split("|")[2].strip().startswith("**90.0**")
 
 
 def test_one_eval_under_a_knob_without_the_shield(repo_root: Path, tmp_path: Path) -> None:
