@@ -271,7 +271,11 @@ def ordered(policies: dict[str, Policy]) -> list[Policy]:
     nets = sorted((p for p in policies.values() if p.is_net), key=lambda p: net_order(p.name))
     base = sorted(
         (p for p in policies.values() if not p.is_net),
-        key=lambda p: (p.name.split(" m=")[0] != "random", p.name),
+        key=lambda p: (
+            p.name.split(" m=")[0] != "random",
+            p.name.split(" m=")[0],
+            float(p.name.split(" m=")[1]) if " m=" in p.name else 0.0,
+        ),
     )
     return base + nets
 
